@@ -1,0 +1,45 @@
+# The two commands of the README: `make demo` and `make test`. Both create .venv on
+# first use and install every part of the stack pinned by requirements/constraints.txt.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim services/mitm-proxy cli
+PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
+ARGS ?=
+
+.PHONY: demo test lint typecheck unit e2e bench install clean
+
+$(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade "pip>=24"
+	$(BIN)/python -m pip install -q -c requirements/constraints.txt -r requirements/dev.txt $(addprefix -e ,$(PARTS))
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/tod demo $(ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python proto/generate.py --check
+
+typecheck: $(STAMP)
+	$(BIN)/mypy --strict \
+		libs/tod-common/src/tod_common \
+		proto/src/tod_proto/keys.py proto/src/tod_proto/codec.py \
+		services/vehicle-sim/src/tod_vehicle_sim/physics.py services/vehicle-sim/src/tod_vehicle_sim/params.py \
+		services/operator-sim/src/tod_operator_sim/grid.py services/operator-sim/src/tod_operator_sim/mission.py \
+		services/operator-sim/src/tod_operator_sim/planner.py services/operator-sim/src/tod_operator_sim/driver.py \
+		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py
+
+test: lint typecheck
+	$(BIN)/pytest
+
+bench: $(STAMP)
+	$(BIN)/tod bench physics
+	$(BIN)/tod bench relay
+
+clean:
+	rm -rf $(VENV)

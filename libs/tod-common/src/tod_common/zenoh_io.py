@@ -1,0 +1,92 @@
+"""Thin Zenoh adapter: configuration and a bounded inbox fed by subscriber callbacks.
+
+Rules of the stack: multicast scouting is off and endpoints are explicit; Zenoh
+callbacks never block and never call Zenoh, they only hand the sample to an
+:class:`Inbox` that worker threads drain.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import zenoh
+
+Mode = Literal["peer", "client", "router"]
+
+
+def make_config(
+    mode: Mode = "client",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+) -> zenoh.Config:
+    """A Zenoh config with multicast scouting off and explicit endpoints."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if mode != "router":
+        # Keep retrying the router instead of failing at start-up (compose starts us in any order).
+        conf.insert_json5("connect/timeout_ms", "-1")
+    return conf
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (for tests and the local launcher)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One sample as handed over by a Zenoh callback."""
+
+    stream: str
+    key: str
+    payload: bytes
+    recv_ns: int
+
+
+class Inbox:
+    """A bounded queue between Zenoh callbacks and worker threads.
+
+    ``on_overflow`` is called (from the callback thread, must not block) when the
+    queue is full, so overload is counted instead of silently lost.
+    """
+
+    def __init__(self, maxsize: int = 10_000, on_overflow: Callable[[str], None] | None = None) -> None:
+        self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self._on_overflow = on_overflow
+
+    def callback(self, stream: str) -> Callable[[Any], None]:
+        """A Zenoh subscriber callback for ``stream``: copies the bytes and enqueues."""
+
+        def on_sample(sample: Any) -> None:
+            item = Received(stream, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            try:
+                self._q.put_nowait(item)
+            except queue.Full:
+                if self._on_overflow is not None:
+                    self._on_overflow(stream)
+
+        return on_sample
+
+    def put(self, item: Received) -> None:
+        self._q.put_nowait(item)
+
+    def get(self, timeout: float) -> Received | None:
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def qsize(self) -> int:
+        return self._q.qsize()

@@ -103,3 +103,29 @@ def passages_through(
         )
         i = j + 1
     return out
+
+
+def approach_passage(
+    poses: Sequence[Pose],
+    cx: float,
+    cy: float,
+    radius_m: float,
+    approach_heading: float,
+    tolerance_deg: float = 60.0,
+) -> IntersectionPassage | None:
+    """The first passage through the zone entered along ``approach_heading`` (rad).
+
+    This is the vehicle doing the route's maneuver at that intersection; a passage
+    entered from another street (a detour or a re-plan rejoining the route) is
+    not, and is skipped.
+    """
+    r2 = radius_m * radius_m
+    for p in passages_through(poses, cx, cy, radius_m):
+        before = [q for q in poses if q.t_sim < p.t_enter and (q.x - cx) ** 2 + (q.y - cy) ** 2 > r2]
+        if not before:
+            continue
+        q = before[-1]
+        d = math.degrees(math.remainder(q.heading - approach_heading, 2.0 * math.pi))
+        if abs(d) <= tolerance_deg:
+            return p
+    return None

@@ -1,0 +1,1 @@
+"""The ``tod`` command line: the local stack launcher and the tools around it."""

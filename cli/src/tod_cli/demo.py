@@ -1,0 +1,353 @@
+"""``tod demo``: the whole stack as separate OS processes on 127.0.0.1, playing the scenario.
+
+The launcher hosts an embedded Zenoh router (listening on a free loopback port,
+multicast scouting off); every service is a client of it. It generates the two
+missions, starts the MITM proxy, the vehicle and operator simulators (and the
+detector when it is installed), plays the scenario of :mod:`tod_cli.scenario`,
+shows a live table, and writes a JSON summary at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import zenoh
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from tod_cli.observer import Observer, VehicleView
+from tod_cli.processes import ProcessGroup
+from tod_cli.scenario import VEHICLES, Director, node_id, plan_for
+from tod_common.maneuver import approach_passage
+from tod_common.zenoh_io import free_port, make_config
+from tod_operator_sim.grid import Node
+from tod_operator_sim.mission import Intersection, Mission, generate_mission, to_geojson
+from tod_proto import codec, keys, tod_pb2
+
+log = logging.getLogger("tod.demo")
+
+ZONE_RADIUS_M = 25.0
+END_RADIUS_M = 15.0
+
+
+@dataclass
+class DemoOptions:
+    duration_s: float | None = None
+    time_scale: float = 5.0
+    summary: Path | None = None
+    log_dir: Path = Path("out/demo")
+    live: bool = True
+    max_wall_s: float = 900.0
+
+
+def parse_args(argv: list[str]) -> DemoOptions:
+    p = argparse.ArgumentParser(prog="tod demo", description=__doc__)
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop cleanly after S wall seconds (default: when every mission is completed)")
+    p.add_argument("--time-scale", type=float, default=5.0, metavar="K", help="run K times faster than real time")
+    p.add_argument("--summary", type=Path, default=None, metavar="FILE", help="write the JSON summary here")
+    p.add_argument("--log-dir", type=Path, default=Path("out/demo"), help="child process logs and missions")
+    p.add_argument("--no-live", action="store_true", help="no live console table (periodic lines instead)")
+    ns = p.parse_args(argv)
+    if not (0 < ns.time_scale <= 100):
+        p.error("--time-scale must be in (0, 100]")
+    if ns.duration is not None and ns.duration <= 0:
+        p.error("--duration must be positive")
+    return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live)
+
+
+def mission_completed(view: VehicleView) -> bool:
+    if view.mission is None or view.last is None or not view.poses:
+        return False
+    ex, ey = view.mission.route[-1]
+    p = view.poses[-1]
+    return math.hypot(p.x - ex, p.y - ey) < END_RADIUS_M and abs(view.last.velocity_mps) < 0.3
+
+
+def executed_maneuvers(view: VehicleView) -> list[dict[str, Any]]:
+    m = view.mission
+    if m is None:
+        return []
+    out = []
+    for it in m.intersections:
+        px, py = m.grid.xy(m.route_nodes[it.route_index - 1])
+        passage = approach_passage(view.poses, it.x, it.y, ZONE_RADIUS_M, math.atan2(it.y - py, it.x - px))
+        out.append({
+            "id": it.id,
+            "expected": str(it.maneuver),
+            "executed": None if passage is None else str(passage.maneuver),
+            "t_sim": None if passage is None else round(passage.t_enter, 2),
+        })
+    return out
+
+
+class Stack:
+    """The running processes plus the launcher's own Zenoh session."""
+
+    def __init__(self, opts: DemoOptions, missions: dict[str, Mission], configs: dict[str, str]) -> None:
+        self.opts = opts
+        self.missions = missions
+        self.configs = configs
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.mitm_api_port = free_port()
+        self.detector_api_port = free_port()
+        self.procs = ProcessGroup(opts.log_dir)
+        self.session: Any = None
+        self.observer: Observer | None = None
+        self.http = httpx.Client(timeout=5.0)
+        self.context_pubs: dict[str, Any] = {}
+        self.context_seq = 0
+        self.has_detector = importlib.util.find_spec("tod_detector") is not None
+
+    @property
+    def mitm_url(self) -> str:
+        return f"http://127.0.0.1:{self.mitm_api_port}"
+
+    def start(self) -> None:
+        self.session = zenoh.open(make_config("router", listen=[self.endpoint]))
+        self.observer = Observer(self.session, self.missions)
+        self.observer.start()
+        common = ["--connect", self.endpoint, "--time-scale", str(self.opts.time_scale)]
+        self.procs.start("mitm-proxy", "tod_mitm_proxy", [*common, "--api-port", str(self.mitm_api_port)])
+        if self.has_detector:
+            self.procs.start("detector", "tod_detector", [*common, "--api-port", str(self.detector_api_port),
+                                                           "--db", str(self.opts.log_dir / "alerts.sqlite")])
+        mission_args: list[str] = []
+        for vid, m in self.missions.items():
+            path = self.opts.log_dir / f"mission-{vid}.geojson"
+            path.write_text(json.dumps(to_geojson(m)))
+            mission_args += ["--mission", f"{vid}={path}"]
+        driver_seeds = {v[0]: v[3] for v in VEHICLES}
+        for vid in self.missions:
+            mission_args += ["--driver-seed", f"{vid}={driver_seeds.get(vid, 0)}"]
+        self.procs.start("operator-sim", "tod_operator_sim", [*common, *mission_args])
+        vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
+        self.procs.start("vehicle-sim", "tod_vehicle_sim", [*common, *vehicle_args])
+        self.wait_ready()
+
+    def wait_ready(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.procs.dead():
+                raise RuntimeError(f"{self.procs.dead()[0].name} exited during start-up; see {self.opts.log_dir}")
+            try:
+                if self.http.get(f"{self.mitm_url}/healthz").status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError("the MITM proxy did not become healthy in time")
+
+    # -- scenario side effects ----------------------------------------------------------------------
+    def publish_closure(self, vehicle_id: str, it: Intersection, a: Node, b: Node, t_sim: float) -> None:
+        m = self.missions[vehicle_id]
+        lon, lat = m.origin.to_lonlat(it.x, it.y)
+        pub = self.context_pubs.get(vehicle_id)
+        if pub is None:
+            pub = self.context_pubs[vehicle_id] = self.session.declare_publisher(
+                keys.vehicle_key(vehicle_id, keys.CONTEXT))
+        ev = tod_pb2.ContextEvent(
+            header=codec.header(vehicle_id, self.context_seq, t_sim),
+            event_id=f"closure-{it.id}", kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=it.id,
+            latitude_deg=lat, longitude_deg=lon, radius_m=m.grid.block_m * 1.5, t_start=t_sim, active=True,
+            closed_edges=[tod_pb2.GridEdge(from_node=node_id(a), to_node=node_id(b))],
+            description=f"road closed after {it.id} (roadworks)",
+        )
+        self.context_seq += 1
+        pub.put(ev.SerializeToString())
+
+    def start_attack(self, spec: dict[str, Any]) -> str:
+        r = self.http.post(f"{self.mitm_url}/api/v1/attacks", json=spec)
+        r.raise_for_status()
+        return str(r.json()["id"])
+
+    def mitm_status(self) -> dict[str, Any]:
+        try:
+            r = self.http.get(f"{self.mitm_url}/api/v1/status")
+            return dict(r.json()) if r.status_code == 200 else {}
+        except httpx.HTTPError:
+            return {}
+
+    def alerts(self) -> list[dict[str, Any]]:
+        if not self.has_detector:
+            return []
+        try:
+            r = self.http.get(f"http://127.0.0.1:{self.detector_api_port}/api/v1/alerts", params={"limit": 1000})
+            return list(r.json().get("items", [])) if r.status_code == 200 else []
+        except httpx.HTTPError:
+            return []
+
+    def stop(self) -> None:
+        self.procs.stop()
+        if self.observer is not None:
+            self.observer.stop()
+        if self.session is not None:
+            self.session.close()
+        self.http.close()
+
+
+def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Director]) -> Table:
+    t = Table(title=f"PCADS demo  (time scale x{stack.opts.time_scale:g})", expand=False)
+    for col in ("vehicle", "config", "t_sim", "lat, lon", "speed km/h", "next intersection", "attack", "alerts"):
+        t.add_column(col)
+    attacks = status.get("attacks", [])
+    assert stack.observer is not None
+    with stack.observer.lock:
+        for vid, view in stack.observer.vehicles.items():
+            tl = view.last
+            if tl is None:
+                t.add_row(vid, stack.configs[vid], "-", "waiting", "-", "-", "-", "-")
+                continue
+            nxt = "-"
+            if view.mission is not None and view.poses:
+                p = view.poses[-1]
+                ahead = [it for it in view.mission.intersections
+                         if math.hypot(p.x - it.x, p.y - it.y) < 200 and it.route_index > 0]
+                if ahead:
+                    it = min(ahead, key=lambda i: math.hypot(p.x - i.x, p.y - i.y))
+                    nxt = f"{it.id} {it.maneuver} {math.hypot(p.x - it.x, p.y - it.y):.0f} m"
+            mine = [a for a in attacks if a.get("vehicle_id") == vid and a.get("state") in ("armed", "active")]
+            att = ", ".join(f"{a.get('profile')} {a.get('state')}" for a in mine) or "-"
+            if completed := mission_completed(view):
+                nxt = "mission completed"
+            t.add_row(vid, stack.configs[vid], f"{tl.header.t_sim:7.1f}",
+                      f"{tl.latitude_deg:.5f}, {tl.longitude_deg:.5f}", f"{tl.velocity_mps * 3.6:5.1f}",
+                      nxt, att, str(len(view.alerts)))
+            _ = completed
+    return t
+
+
+def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors: dict[str, Director],
+                  alerts: list[dict[str, Any]]) -> dict[str, Any]:
+    assert stack.observer is not None
+    vehicles: dict[str, Any] = {}
+    for vid, view in stack.observer.vehicles.items():
+        raw = view.last_raw or view.last
+        vehicles[vid] = {
+            "config": stack.configs[vid],
+            "mission_id": view.mission.mission_id if view.mission else None,
+            "mission_completed": mission_completed(view),
+            "telemetry_published": (raw.header.seq + 1) if raw is not None else 0,
+            "commands_received": view.last.commands_received if view.last is not None else 0,
+            "intersections": executed_maneuvers(view),
+            "streams": {s: st.as_dict() for s, st in view.streams.items()},
+            "scenario_events": directors[vid].events if vid in directors else [],
+        }
+    attacks = [
+        {k: a.get(k) for k in ("id", "vehicle_id", "profile", "t_start", "t_end", "stealth", "state", "modified")}
+        for a in status.get("attacks", [])
+    ]
+    return {
+        "duration_s": round(wall_s, 2),
+        "time_scale": stack.opts.time_scale,
+        "vehicles": vehicles,
+        "mitm": {"forwarded": status.get("forwarded", 0), "modified": status.get("modified", 0),
+                 "attacks": attacks},
+        "alerts": alerts,
+    }
+
+
+def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any]:
+    console = console or Console(stderr=True)
+    missions = {vid: generate_mission(seed, vid) for vid, _c, seed, _d in VEHICLES}
+    configs = {vid: c for vid, c, _s, _d in VEHICLES}
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    stack = Stack(opts, missions, configs)
+    t0 = time.monotonic()
+    status: dict[str, Any] = {}
+    alerts: list[dict[str, Any]] = []
+    directors: dict[str, Director] = {}
+    try:
+        stack.start()
+        vid0 = VEHICLES[0][0]
+        directors[vid0] = Director(
+            vid0, missions[vid0], plan_for(missions[vid0]),
+            publish_closure=lambda it, a, b, t: stack.publish_closure(vid0, it, a, b, t),
+            start_attack=stack.start_attack,
+        )
+        live = Live(console=console, refresh_per_second=4, transient=False) if opts.live else None
+        if live is not None:
+            live.start()
+        last_status = 0.0
+        last_line = 0.0
+        try:
+            while not stop.is_set():
+                time.sleep(0.05)
+                now = time.monotonic()
+                if now - last_status > 0.5:
+                    status, last_status = stack.mitm_status(), now
+                states = {str(a.get("id")): str(a.get("state")) for a in status.get("attacks", [])}
+                assert stack.observer is not None
+                with stack.observer.lock:
+                    for vid, d in directors.items():
+                        view = stack.observer.vehicles[vid]
+                        if view.poses:
+                            p = view.poses[-1]
+                            d.tick(p.t_sim, p.x, p.y, p.heading, states)
+                    done = all(mission_completed(v) for v in stack.observer.vehicles.values())
+                if live is not None:
+                    live.update(live_table(stack, status, directors))
+                elif now - last_line > 5.0:
+                    last_line = now
+                    console.print(live_table(stack, status, directors))
+                if dead := stack.procs.dead():
+                    raise RuntimeError(f"{dead[0].name} exited unexpectedly; see {dead[0].log_path}")
+                wall = now - t0
+                if opts.duration_s is not None and wall >= opts.duration_s:
+                    break
+                if opts.duration_s is None and (done or wall > opts.max_wall_s):
+                    break
+        finally:
+            if live is not None:
+                live.stop()
+        status = stack.mitm_status() or status
+        alerts = stack.alerts()
+    finally:
+        stack.stop()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    summary = build_summary(stack, time.monotonic() - t0, status, directors, alerts)
+    if opts.summary is not None:
+        opts.summary.parent.mkdir(parents=True, exist_ok=True)
+        opts.summary.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def demo_main(argv: list[str]) -> int:
+    opts = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    console = Console(stderr=True)
+    try:
+        summary = run_demo(opts, console)
+    except RuntimeError as exc:
+        console.print(f"[red]demo failed:[/red] {exc}")
+        return 1
+    for vid, v in summary["vehicles"].items():
+        console.print(f"{vid} ({v['config']}): mission completed={v['mission_completed']}, "
+                      f"telemetry={v['telemetry_published']}, commands={v['commands_received']}")
+        for it in v["intersections"]:
+            mark = "" if it["executed"] == it["expected"] else "   <-- deviation"
+            console.print(f"   {it['id']}: expected {it['expected']}, executed {it['executed']}{mark}")
+    console.print(f"mitm: forwarded={summary['mitm']['forwarded']} modified={summary['mitm']['modified']}")
+    if opts.summary:
+        console.print(f"summary written to {opts.summary}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(demo_main(sys.argv[1:]))

@@ -1,0 +1,72 @@
+"""``tod``: one entry point, one subcommand per tool; each tool parses its own flags."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+USAGE = """usage: tod <command> [options]
+
+commands:
+  demo      run the local stack (simulators, MITM, detector) and play the scenario
+  attack    start, stop and list FDI attacks on the running MITM proxy
+  mission   generate or show delivery missions
+  bench     benchmarks: `tod bench physics`, `tod bench relay`
+
+`tod <command> --help` shows the options of a command.
+"""
+
+
+def _demo(argv: list[str]) -> int:
+    from tod_cli.demo import demo_main
+
+    return demo_main(argv)
+
+
+def _attack(argv: list[str]) -> int:
+    from tod_mitm_proxy.cli import attack_main
+
+    return attack_main(argv)
+
+
+def _mission(argv: list[str]) -> int:
+    from tod_operator_sim.cli import mission_main
+
+    return mission_main(argv)
+
+
+def _bench(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("physics", "relay"):
+        print("usage: tod bench {physics,relay} [options]", file=sys.stderr)
+        return 2
+    if argv[0] == "physics":
+        from tod_vehicle_sim.bench import main as physics_bench
+
+        return physics_bench(argv[1:])
+    from tod_mitm_proxy.bench import main as relay_bench
+
+    return relay_bench(argv[1:])
+
+
+COMMANDS: dict[str, Callable[[list[str]], int]] = {
+    "demo": _demo,
+    "attack": _attack,
+    "mission": _mission,
+    "bench": _bench,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if args else 2
+    command = COMMANDS.get(args[0])
+    if command is None:
+        print(f"tod: unknown command {args[0]!r}\n\n{USAGE}", file=sys.stderr)
+        return 2
+    return command(args[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

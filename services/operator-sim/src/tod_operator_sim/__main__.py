@@ -1,0 +1,65 @@
+"""``python -m tod_operator_sim``: run the simulated operator station."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from tod_common.logs import setup_logging
+from tod_common.metrics_http import serve_metrics
+from tod_common.settings import add_common_args, settings_from_args
+from tod_common.zenoh_io import make_config
+from tod_operator_sim.mission import Mission
+from tod_operator_sim.service import OperatorSimService, load_missions
+from tod_operator_sim.settings import OperatorSimSettings
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="tod-operator-sim", description="Simulated remote operator station")
+    p.add_argument(
+        "--mission",
+        dest="missions",
+        action="append",
+        metavar="ID=FILE|ID=seed:N",
+        help="a vehicle's mission (repeatable)",
+    )
+    p.add_argument("--driver-seed", dest="driver_seeds", action="append", metavar="ID=N")
+    add_common_args(p)
+    return p.parse_args(argv)
+
+
+def main(settings: OperatorSimSettings, missions: dict[str, Mission], stop: threading.Event) -> None:
+    registry = CollectorRegistry()
+    server = (
+        serve_metrics(registry, settings.metrics_port, settings.metrics_addr)
+        if settings.metrics_port
+        else None
+    )
+    try:
+        with zenoh.open(
+            make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+        ) as session:
+            OperatorSimService(settings, session, registry, missions).run(stop)
+    finally:
+        if server is not None:
+            server.shutdown()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    settings = settings_from_args(OperatorSimSettings, parse_args(argv))
+    setup_logging("operator-sim", settings.log_level)
+    missions = load_missions(settings)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    main(settings, missions, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,216 @@
+"""operator-sim imperative shell: the remote operator station on Zenoh.
+
+Per vehicle it publishes the mission (a put at start plus a queryable), and on
+every delivered telemetry sample it lets the closed-loop driver react and
+publishes one ControlCommand on ``tod/<v>/cmd/operator`` (so commands run at the
+10 Hz of the telemetry). Road-closure context events on ``tod/<v>/context`` make
+the driver re-plan. Zenoh callbacks only enqueue; one worker thread does the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from tod_common.badinput import RejectCounter
+from tod_common.zenoh_io import Inbox, Received
+from tod_operator_sim.cli import load_mission
+from tod_operator_sim.driver import Driver, DriverStyle, Observation
+from tod_operator_sim.mission import Mission, generate_mission, to_geojson
+from tod_operator_sim.settings import OperatorSimSettings
+from tod_proto import codec, keys, tod_pb2
+
+log = logging.getLogger("tod.operator_sim")
+
+
+def parse_node(text: str) -> tuple[int, int]:
+    i, sep, j = text.partition("_")
+    if not sep or not i.isdigit() or not j.isdigit():
+        raise ValueError(f"bad grid node id {text[:20]!r}: expected <i>_<j>")
+    return int(i), int(j)
+
+
+def load_missions(settings: OperatorSimSettings) -> dict[str, Mission]:
+    out: dict[str, Mission] = {}
+    for vid, src in settings.mission_sources().items():
+        if src.startswith("seed:"):
+            out[vid] = generate_mission(int(src.removeprefix("seed:")), vid)
+        else:
+            m = load_mission(Path(src))
+            if m.vehicle_id != vid:
+                raise ValueError(f"{src}: mission is for {m.vehicle_id!r}, not {vid!r}")
+            out[vid] = m
+    return out
+
+
+class Metrics:
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.commands = Counter(
+            "tod_operator_sim_commands_published_total", "Commands published", registry=registry
+        )
+        self.messages = Counter(
+            "tod_operator_sim_messages_total",
+            "Messages received, by stream and result",
+            ["stream", "result"],
+            registry=registry,
+        )
+        self.replans = Counter(
+            "tod_operator_sim_replans_total", "Driver re-plans, by reason", ["reason"], registry=registry
+        )
+        self.completed = Gauge("tod_operator_sim_missions_completed", "Missions completed", registry=registry)
+        self.reaction = Histogram(
+            "tod_operator_sim_reaction_seconds",
+            "Wall time from telemetry send to command publish",
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5),
+            registry=registry,
+        )
+        self.rejected = RejectCounter(registry, "tod_operator_sim_rejected_messages_total", log)
+
+
+@dataclass
+class Operator:
+    """One vehicle's operator: its mission, driver and outgoing streams."""
+
+    mission: Mission
+    driver: Driver
+    mission_msg: bytes
+    cmd_pub: Any
+    seq: int = 0
+    replans_seen: int = 0
+
+
+class OperatorSimService:
+    def __init__(
+        self,
+        settings: OperatorSimSettings,
+        session: zenoh.Session,
+        registry: CollectorRegistry,
+        missions: dict[str, Mission],
+    ) -> None:
+        self.settings = settings
+        self.session = session
+        self.metrics = Metrics(registry)
+        self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
+        self.ops: dict[str, Operator] = {}
+        self._decl: list[Any] = []
+        self._queryables: list[Any] = []
+        for vid, m in missions.items():
+            rng = np.random.default_rng(settings.driver_seed(vid))
+            driver = Driver(m, style=DriverStyle.sample(rng), rng=rng)
+            msg = tod_pb2.Mission(
+                header=codec.header(vid, 0, 0.0), mission_id=m.mission_id, geojson=json.dumps(to_geojson(m))
+            )
+            self.ops[vid] = Operator(
+                m,
+                driver,
+                msg.SerializeToString(),
+                session.declare_publisher(keys.vehicle_key(vid, keys.CMD_OPERATOR)),
+            )
+
+    def declare(self) -> None:
+        for stream in (keys.TELEMETRY, keys.CONTEXT):
+            self._decl.append(
+                self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream))
+            )
+        for vid, op in self.ops.items():
+            key = keys.vehicle_key(vid, keys.MISSION)
+            self._queryables.append(self.session.declare_queryable(key))
+            self.session.put(key, op.mission_msg)
+
+    def answer_queries(self) -> None:
+        for q in self._queryables:
+            while (query := q.try_recv()) is not None:
+                vid = keys.parse_vehicle_key(str(query.key_expr), keys.MISSION)
+                op = self.ops.get(vid or "")
+                if op is not None:
+                    query.reply(keys.vehicle_key(op.mission.vehicle_id, keys.MISSION), op.mission_msg)
+
+    def handle(self, item: Received) -> None:
+        vid = keys.parse_vehicle_key(item.key, item.stream)
+        if vid is None:
+            self.metrics.rejected.reject("bad_vehicle_id", item.key[:80])
+            return
+        op = self.ops.get(vid)
+        if op is None:
+            self.metrics.messages.labels(stream=item.stream, result="unknown_vehicle").inc()
+            return
+        try:
+            if item.stream == keys.CONTEXT:
+                self.on_context(op, codec.decode(tod_pb2.ContextEvent, item.payload, key_vehicle=vid))
+            else:
+                self.on_telemetry(op, codec.decode(tod_pb2.Telemetry, item.payload, key_vehicle=vid))
+        except codec.BadMessage as exc:
+            self.metrics.rejected.reject(exc.reason, exc.detail)
+            self.metrics.messages.labels(stream=item.stream, result="rejected").inc()
+            return
+        self.metrics.messages.labels(stream=item.stream, result="accepted").inc()
+
+    def on_context(self, op: Operator, ev: tod_pb2.ContextEvent) -> None:
+        if ev.kind != tod_pb2.CONTEXT_KIND_ROAD_CLOSURE or not ev.active:
+            return
+        for edge in ev.closed_edges:
+            try:
+                a, b = parse_node(edge.from_node), parse_node(edge.to_node)
+            except ValueError as exc:
+                self.metrics.rejected.reject("malformed", str(exc))
+                continue
+            if not (op.mission.grid.contains(a) and op.mission.grid.contains(b)):
+                self.metrics.rejected.reject("out_of_range", "closed edge outside the grid")
+                continue
+            try:
+                replanned = op.driver.close_edge(a, b, ev.t_start)
+            except ValueError as exc:  # e.g. two nodes that are not adjacent
+                self.metrics.rejected.reject("out_of_range", str(exc))
+                continue
+            log.info(
+                "%s: closure %s %s-%s, re-planned=%s",
+                op.mission.vehicle_id,
+                ev.event_id,
+                edge.from_node,
+                edge.to_node,
+                replanned,
+            )
+
+    def on_telemetry(self, op: Operator, t: tod_pb2.Telemetry) -> None:
+        x, y = op.mission.origin.to_xy(t.longitude_deg, t.latitude_deg)
+        cmd = op.driver.observe(Observation(t.header.t_sim, x, y, t.heading_rad, t.velocity_mps))
+        vid = op.mission.vehicle_id
+        msg = tod_pb2.ControlCommand(
+            header=codec.header(vid, op.seq, t.header.t_sim),
+            steering_wheel_deg=cmd.sw_deg,
+            accelerator_pct=cmd.accel_pct,
+            brake_pct=cmd.brake_pct,
+        )
+        op.cmd_pub.put(msg.SerializeToString())
+        op.seq += 1
+        self.metrics.commands.inc()
+        self.metrics.reaction.observe(max(0.0, (time.time_ns() - t.header.t_wall_ns) / 1e9))
+        for ev in op.driver.replans[op.replans_seen :]:
+            self.metrics.replans.labels(reason=ev.reason).inc()
+            log.info("%s: re-planned (%s) at t=%.1f from %s", vid, ev.reason, ev.t_sim, ev.from_node)
+        op.replans_seen = len(op.driver.replans)
+        self.metrics.completed.set(sum(o.driver.completed for o in self.ops.values()))
+
+    def run(self, stop: threading.Event) -> None:
+        self.declare()
+        while not stop.is_set():
+            self.answer_queries()
+            item = self.inbox.get(timeout=0.01)
+            if item is None:
+                continue
+            try:
+                self.handle(item)
+            except Exception as exc:  # a driver bug must not take the operator station down
+                log.exception("internal error on %s", item.key[:80])
+                self.metrics.rejected.reject("internal_error", repr(exc))
+        for d in (*self._decl, *self._queryables):
+            d.undeclare()

@@ -1,0 +1,56 @@
+"""``python -m tod_vehicle_sim``: run the vehicle simulator (flags at the edge, settings in the core)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+import zenoh
+from prometheus_client import CollectorRegistry
+from tod_common.logs import setup_logging
+from tod_common.metrics_http import serve_metrics
+from tod_common.settings import add_common_args, settings_from_args
+from tod_common.zenoh_io import make_config
+
+from tod_vehicle_sim.service import VehicleSimService
+from tod_vehicle_sim.settings import VehicleSimSettings
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="tod-vehicle-sim", description="Electric delivery-vehicle simulator")
+    p.add_argument("--vehicle", dest="vehicles", action="append", metavar="ID:CONFIG",
+                   help="vehicle to simulate, e.g. van-1:ev4 (repeatable)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--command-timeout-s", type=float)
+    p.add_argument("--telemetry-direct", action="store_true", default=None,
+                   help="publish on tod/<v>/telemetry (no MITM relay in the path)")
+    add_common_args(p)
+    return p.parse_args(argv)
+
+
+def main(settings: VehicleSimSettings, stop: threading.Event) -> None:
+    registry = CollectorRegistry()
+    server = serve_metrics(registry, settings.metrics_port, settings.metrics_addr) if settings.metrics_port else None
+    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    try:
+        with zenoh.open(conf) as session:
+            VehicleSimService(settings, session, registry).run(stop)
+    finally:
+        if server is not None:
+            server.shutdown()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    settings = settings_from_args(VehicleSimSettings, parse_args(argv))
+    setup_logging("vehicle-sim", settings.log_level)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    main(settings, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,253 @@
+"""vehicle-sim imperative shell: Zenoh in and out around the pure physics core.
+
+One process simulates a fleet. Each vehicle joins the fleet when its mission
+arrives (query at start-up, or a later put on ``tod/<v>/mission``) and is placed
+at the route's start. Every 100 ms of simulation time (``0.1 / time_scale`` wall
+seconds) the service applies the latest delivered command of each vehicle, steps
+the vectorized physics, adds sensor noise and publishes Telemetry.
+
+Commands that stop arriving for ``command_timeout_s`` (sim) trigger a failsafe:
+steering held, accelerator released, moderate braking, health DEGRADED.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from tod_common.badinput import RejectCounter
+from tod_common.clock import SIM_DT, Pacer
+from tod_common.geo import GeoOrigin
+from tod_common.zenoh_io import Inbox, Received
+from tod_proto import codec, keys, tod_pb2
+
+from tod_vehicle_sim.params import FleetParams, preset
+from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
+from tod_vehicle_sim.settings import VehicleSimSettings
+from tod_vehicle_sim.telemetry import build_telemetry
+
+log = logging.getLogger("tod.vehicle_sim")
+
+FAILSAFE_BRAKE_PCT = 30.0
+LANE_OFFSET_M = 2.0  # spawn on the right-hand lane
+
+
+class Metrics:
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.telemetry = Counter("tod_vehicle_sim_telemetry_published_total", "Telemetry messages published",
+                                 registry=registry)
+        self.commands = Counter("tod_vehicle_sim_commands_total", "Commands received, by result", ["result"],
+                                registry=registry)
+        self.vehicles = Gauge("tod_vehicle_sim_vehicles", "Vehicles being simulated", registry=registry)
+        self.failsafe = Gauge("tod_vehicle_sim_failsafe_vehicles", "Vehicles in command-timeout failsafe",
+                              registry=registry)
+        self.loop_lag = Histogram("tod_vehicle_sim_loop_lag_seconds", "How late each 10 Hz tick woke up",
+                                  buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5),
+                                  registry=registry)
+        self.step_seconds = Histogram("tod_vehicle_sim_step_seconds", "Wall time of one fleet tick",
+                                      buckets=(0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.1),
+                                      registry=registry)
+        self.rejected = RejectCounter(registry, "tod_vehicle_sim_rejected_messages_total", log)
+
+
+@dataclass
+class Slot:
+    vehicle_id: str
+    config: str
+    origin: GeoOrigin
+    publisher: Any
+    t_sim: float = 0.0
+    seq: int = 0
+    commands_received: int = 0
+    last_cmd: tod_pb2.ControlCommand | None = None
+    last_cmd_t_sim: float = 0.0
+    started: bool = False
+    faults: list[str] = field(default_factory=list)
+
+
+def start_pose(geojson_text: str) -> tuple[GeoOrigin, float, float, float]:
+    """(origin, x, y, heading) on the right-hand lane at the start of the mission route."""
+    doc = json.loads(geojson_text)
+    if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
+        raise ValueError("mission is not a GeoJSON FeatureCollection")
+    coords: list[Any] | None = None
+    props: dict[str, Any] = {}
+    for feat in doc.get("features", []):
+        geom = feat.get("geometry") or {}
+        if geom.get("type") == "LineString":
+            coords = geom.get("coordinates")
+            props = feat.get("properties") or {}
+            break
+    if not coords or len(coords) < 2:
+        raise ValueError("mission has no route LineString with two points")
+    (lon0, lat0), (lon1, lat1) = (float(c) for c in coords[0][:2]), (float(c) for c in coords[1][:2])
+    if not all(math.isfinite(v) for v in (lon0, lat0, lon1, lat1)):
+        raise ValueError("mission route has non-finite coordinates")
+    o = props.get("origin")
+    origin = (GeoOrigin(lon=float(o["lon"]), lat=float(o["lat"])) if isinstance(o, dict)
+              else GeoOrigin(lon=lon0, lat=lat0))
+    x0, y0 = origin.to_xy(lon0, lat0)
+    x1, y1 = origin.to_xy(lon1, lat1)
+    heading = math.atan2(y1 - y0, x1 - x0)
+    # right-hand lane: offset to the right of the direction of travel
+    x0 += LANE_OFFSET_M * math.sin(heading)
+    y0 -= LANE_OFFSET_M * math.cos(heading)
+    return origin, x0, y0, heading
+
+
+class VehicleSimService:
+    def __init__(self, settings: VehicleSimSettings, session: zenoh.Session, registry: CollectorRegistry) -> None:
+        self.settings = settings
+        self.session = session
+        self.metrics = Metrics(registry)
+        self.rng = np.random.default_rng(settings.seed)
+        self.wanted = dict(settings.fleet())
+        self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
+        self.slots: list[Slot] = []
+        self.index: dict[str, int] = {}
+        self.params: FleetParams | None = None
+        self.state: FleetState | None = None
+        self._subs: list[Any] = []
+        self._tlm_stream = keys.TELEMETRY if settings.telemetry_direct else keys.TELEMETRY_RAW
+
+    # -- set-up -------------------------------------------------------------------------------------
+    def declare(self) -> None:
+        for stream in (keys.CMD_VEHICLE, keys.MISSION):
+            self._subs.append(
+                self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream))
+            )
+
+    def request_missions(self) -> None:
+        """Ask each wanted vehicle's mission queryable (answers land in the inbox)."""
+        for vid in self.wanted:
+            if vid in self.index:
+                continue
+            key = keys.vehicle_key(vid, keys.MISSION)
+            try:
+                for reply in self.session.get(key, timeout=0.5):
+                    if reply.ok is not None:
+                        self.inbox.put(Received(keys.MISSION, str(reply.ok.key_expr),
+                                                reply.ok.payload.to_bytes(), time.time_ns()))
+            except zenoh.ZError as exc:  # router not reachable yet
+                log.debug("mission query for %s failed: %s", vid, exc)
+
+    def _join(self, vehicle_id: str, mission: tod_pb2.Mission) -> None:
+        origin, x, y, heading = start_pose(mission.geojson)
+        config = self.wanted[vehicle_id]
+        publisher = self.session.declare_publisher(keys.vehicle_key(vehicle_id, self._tlm_stream))
+        self.index[vehicle_id] = len(self.slots)
+        self.slots.append(Slot(vehicle_id, config, origin, publisher))
+        self.params = FleetParams.from_list([preset(s.config) for s in self.slots])  # type: ignore[arg-type]
+        new = FleetState.initial(1, x0=x, y0=y, psi0=heading)
+        self.state = new if self.state is None else FleetState.concat([self.state, new])
+        self.metrics.vehicles.set(len(self.slots))
+        log.info("vehicle %s (%s) joined at x=%.1f y=%.1f heading=%.0f deg", vehicle_id, config, x, y,
+                 math.degrees(heading))
+
+    # -- input --------------------------------------------------------------------------------------
+    def _handle(self, item: Received) -> None:
+        stream = item.stream
+        vid = keys.parse_vehicle_key(item.key, stream)
+        if vid is None:
+            self.metrics.rejected.reject("bad_vehicle_id", item.key[:80])
+            return
+        try:
+            if stream == keys.MISSION:
+                mission = codec.decode(tod_pb2.Mission, item.payload, key_vehicle=vid)
+                if vid in self.wanted and vid not in self.index:
+                    try:
+                        self._join(vid, mission)
+                    except (ValueError, KeyError, TypeError, IndexError) as exc:
+                        self.metrics.rejected.reject("malformed", f"mission: {exc}")
+                return
+            cmd = codec.decode(tod_pb2.ControlCommand, item.payload, key_vehicle=vid)
+        except codec.BadMessage as exc:
+            self.metrics.rejected.reject(exc.reason, exc.detail)
+            self.metrics.commands.labels(result="rejected").inc()
+            return
+        i = self.index.get(vid)
+        if i is None:
+            self.metrics.commands.labels(result="unknown_vehicle").inc()
+            return
+        slot = self.slots[i]
+        if slot.last_cmd is not None and cmd.header.seq <= slot.last_cmd.header.seq:
+            self.metrics.commands.labels(result="stale").inc()
+            return
+        slot.last_cmd = cmd
+        slot.last_cmd_t_sim = slot.t_sim
+        slot.commands_received += 1
+        self.metrics.commands.labels(result="accepted").inc()
+
+    def drain(self) -> None:
+        while (item := self.inbox.get(timeout=0.0)) is not None:
+            self._handle(item)
+
+    # -- the tick -----------------------------------------------------------------------------------
+    def controls(self) -> Controls:
+        n = len(self.slots)
+        sw, acc, brk = np.zeros(n), np.zeros(n), np.zeros(n)
+        failsafe = 0
+        for i, s in enumerate(self.slots):
+            c = s.last_cmd
+            timed_out = c is None or s.t_sim - s.last_cmd_t_sim > self.settings.command_timeout_s
+            if c is not None:
+                sw[i] = c.steering_wheel_deg
+            if timed_out and s.started:
+                brk[i] = FAILSAFE_BRAKE_PCT
+                s.faults = ["command_timeout"]
+                failsafe += 1
+            else:
+                s.faults = []
+                if c is not None:
+                    acc[i], brk[i] = c.accelerator_pct, c.brake_pct
+            s.started = s.started or c is not None
+        self.metrics.failsafe.set(failsafe)
+        return Controls(sw_deg=sw, accel_pct=acc, brake_pct=brk)
+
+    def tick(self) -> None:
+        self.drain()
+        if self.state is None or self.params is None:
+            return
+        t0 = time.perf_counter()
+        self.state, sig = step(self.params, self.state, self.controls(), SIM_DT)
+        sig = add_sensor_noise(self.params, sig, self.rng)
+        for i, s in enumerate(self.slots):
+            s.t_sim = round(s.t_sim + SIM_DT, 6)
+            echo = None
+            if s.last_cmd is not None:
+                c = s.last_cmd
+                echo = tod_pb2.CommandEcho(seq=c.header.seq, steering_wheel_deg=c.steering_wheel_deg,
+                                           accelerator_pct=c.accelerator_pct, brake_pct=c.brake_pct)
+            msg = build_telemetry(sig, i, vehicle_id=s.vehicle_id, config=s.config, seq=s.seq, t_sim=s.t_sim,
+                                  origin=s.origin, echo=echo, commands_received=s.commands_received,
+                                  faults=s.faults)
+            s.publisher.put(msg.SerializeToString())
+            s.seq += 1
+            self.metrics.telemetry.inc()
+        self.metrics.step_seconds.observe(time.perf_counter() - t0)
+
+    def run(self, stop: threading.Event) -> None:
+        self.declare()
+        deadline = time.monotonic() + self.settings.mission_wait_s
+        next_query = 0.0
+        pacer = Pacer(SIM_DT / self.settings.time_scale)
+        while not stop.is_set():
+            if len(self.index) < len(self.wanted) and time.monotonic() >= next_query:
+                if time.monotonic() > deadline:
+                    missing = sorted(set(self.wanted) - set(self.index))
+                    log.warning("no mission yet for %s; still waiting", ", ".join(missing))
+                    deadline = time.monotonic() + self.settings.mission_wait_s
+                self.request_missions()
+                next_query = time.monotonic() + 0.5
+            self.metrics.loop_lag.observe(pacer.wait())
+            self.tick()
+        for sub in self._subs:
+            sub.undeclare()

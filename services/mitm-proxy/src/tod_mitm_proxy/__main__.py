@@ -1,0 +1,55 @@
+"""``python -m tod_mitm_proxy``: run the MITM relay (flags at the edge, settings in the core)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import zenoh
+from prometheus_client import CollectorRegistry
+from pydantic import ValidationError
+from tod_common.logs import setup_logging
+from tod_common.settings import add_common_args, settings_from_args
+from tod_common.zenoh_io import make_config
+
+from tod_mitm_proxy.service import MitmService
+from tod_mitm_proxy.settings import MitmSettings
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="tod-mitm-proxy",
+        description="Transparent relay cmd/operator -> cmd/vehicle (and telemetry/raw -> telemetry) "
+        "that injects FDI on the steering command when an attack is armed",
+    )
+    p.add_argument("--api-host", help="REST API bind address (default 127.0.0.1)")
+    p.add_argument("--api-port", type=int, help="REST API port (default 8082, 0 = free port)")
+    p.add_argument("--max-vehicles", type=int)
+    p.add_argument("--max-live-attacks", type=int)
+    p.add_argument("--attacks-file", type=Path, help="JSON list of AttackSpec to arm at start-up")
+    add_common_args(p)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        settings = settings_from_args(MitmSettings, parse_args(argv))
+    except ValidationError as exc:
+        print(f"tod-mitm-proxy: invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    setup_logging("mitm-proxy", settings.log_level)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    registry = CollectorRegistry()
+    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    with zenoh.open(conf) as session:
+        MitmService(settings, session, registry).run(stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

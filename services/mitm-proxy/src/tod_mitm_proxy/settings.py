@@ -1,0 +1,23 @@
+"""mitm-proxy settings: flags and ``TOD_MITM_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+from tod_common.settings import ServiceSettings
+
+
+class MitmSettings(ServiceSettings):
+    model_config = SettingsConfigDict(env_prefix="TOD_MITM_")
+
+    api_host: str = Field(default="127.0.0.1", description="bind address of the REST API")
+    api_port: int = Field(default=8082, ge=0, le=65535, description="REST API port (0 picks a free port)")
+    max_vehicles: int = Field(default=1024, ge=1, description="vehicles relayed (publishers are per vehicle)")
+    max_live_attacks: int = Field(default=64, ge=1)
+    max_attack_history: int = Field(default=256, ge=0)
+    inbox_size: int = Field(
+        default=10_000, ge=16, description="per-direction queue between Zenoh and the workers"
+    )
+    attacks_file: Path | None = Field(default=None, description="JSON list of AttackSpec to arm at start-up")

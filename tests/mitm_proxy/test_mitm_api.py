@@ -1,0 +1,120 @@
+"""REST API of the MITM against a real uvicorn server on a free loopback port."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+from prometheus_client import CollectorRegistry
+from tod_mitm_proxy.api import ApiServer, create_app
+from tod_mitm_proxy.relay import AttackController, RelayMetrics
+
+
+@pytest.fixture
+def api() -> Iterator[tuple[httpx.Client, AttackController]]:
+    reg = CollectorRegistry()
+    ctl = AttackController(max_live=3)
+    RelayMetrics(reg, ctl, logging.getLogger("test.mitm.api"))
+    server = ApiServer(create_app(ctl, reg), "127.0.0.1", 0)
+    server.start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=5.0) as client:
+            yield client, ctl
+    finally:
+        server.stop()
+
+
+def body(**kw: Any) -> dict[str, Any]:
+    b: dict[str, Any] = {"vehicle_id": "van-1", "profile": "pulse", "magnitude_deg": 90.0, "duration_s": 2.0}
+    b.update(kw)
+    return b
+
+
+def test_start_list_get_stop(api: tuple[httpx.Client, AttackController]) -> None:
+    client, ctl = api
+    r = client.post("/api/v1/attacks", json=body(trigger={"kind": "mid_turn"}, stealth=True))
+    assert r.status_code == 201, r.text
+    atk = r.json()
+    assert atk["id"] == "atk-1" and atk["state"] == "armed" and atk["stealth"] is True
+    assert r.headers["location"] == "/api/v1/attacks/atk-1"
+    assert atk["spec"]["trigger"]["kind"] == "mid_turn"
+    assert ctl.get("atk-1") is not None
+
+    r = client.get("/api/v1/attacks")
+    assert r.status_code == 200 and [a["id"] for a in r.json()["attacks"]] == ["atk-1"]
+    assert client.get("/api/v1/attacks/atk-1").json()["profile"] == "pulse"
+
+    r = client.get("/api/v1/status")
+    assert r.status_code == 200 and r.json()["forwarded"] == 0 and len(r.json()["attacks"]) == 1
+
+    r = client.delete("/api/v1/attacks/atk-1")
+    assert r.status_code == 200 and r.json()["state"] == "stopped"
+
+
+@pytest.mark.parametrize(
+    ("patch", "field"),
+    [
+        ({"profile": "lasers"}, "profile"),
+        ({"magnitude_deg": "NaN"}, "magnitude_deg"),
+        ({"duration_s": -2.0}, "duration_s"),
+        ({"trigger": {"kind": "at_time"}}, "trigger.t_sim"),
+        ({"profile": "custom", "waveform": [[0, 1], [0, 2]]}, "waveform"),
+        ({"vehicle_id": "../x"}, "vehicle_id"),
+        ({"vehicle_id": "a/b"}, "vehicle_id"),
+        ({"vehicle_id": "x" * 65}, "vehicle_id"),
+        ({"surprise": True}, "surprise"),
+    ],
+)
+def test_422_problem_names_the_field(
+    api: tuple[httpx.Client, AttackController], patch: dict[str, Any], field: str
+) -> None:
+    client, ctl = api
+    r = client.post("/api/v1/attacks", json=body(**patch))
+    assert r.status_code == 422
+    assert r.headers["content-type"].startswith("application/problem+json")
+    p = r.json()
+    assert p["status"] == 422 and field in [e["field"] for e in p["errors"]]
+    assert field in p["detail"]
+    assert ctl.list() == []
+
+
+def test_422_on_non_json_and_413_on_huge(api: tuple[httpx.Client, AttackController]) -> None:
+    client, _ = api
+    r = client.post("/api/v1/attacks", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    r = client.post(
+        "/api/v1/attacks", content=b"x" * (300 * 1024), headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 413
+
+
+def test_404_and_409(api: tuple[httpx.Client, AttackController]) -> None:
+    client, _ = api
+    for method, path in (
+        ("DELETE", "/api/v1/attacks/nope"),
+        ("GET", "/api/v1/attacks/nope"),
+        ("GET", "/nowhere"),
+    ):
+        r = client.request(method, path)
+        assert r.status_code == 404
+        assert r.headers["content-type"].startswith("application/problem+json")
+    assert client.post("/api/v1/attacks", json=body(id="x1")).status_code == 201
+    r = client.post("/api/v1/attacks", json=body(id="x1"))
+    assert r.status_code == 409 and "x1" in r.json()["detail"]
+    client.post("/api/v1/attacks", json=body())
+    client.post("/api/v1/attacks", json=body())
+    assert client.post("/api/v1/attacks", json=body()).status_code == 409  # max_live=3
+    r = client.delete("/api/v1/attacks")
+    assert r.status_code == 200 and len(r.json()["stopped"]) == 3
+
+
+def test_metrics_and_health(api: tuple[httpx.Client, AttackController]) -> None:
+    client, _ = api
+    assert client.get("/healthz").json() == {"status": "ok"}
+    text = client.get("/metrics").text
+    assert 'tod_mitm_commands_total{result="forwarded"} 0.0' in text
+    assert "tod_mitm_attack_active 0.0" in text
+    assert client.get("/openapi.json").json()["paths"]["/api/v1/attacks"]

@@ -1,0 +1,1 @@
+"""PCADS detector service: context-aware (and later physics-informed) FDI detection."""

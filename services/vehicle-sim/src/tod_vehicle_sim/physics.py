@@ -286,8 +286,10 @@ def _evaluate(
     fade = np.clip((vx - p.regen_fade_lo) / (p.regen_fade_hi - p.regen_fade_lo), 0.0, 1.0)
     om = np.maximum(np.abs(motor_speed), 1e-3)
     t_regen = np.minimum(p.regen_torque, p.regen_power / om) * fade[:, None]
-    t_regen = np.where(p.motor_mask, t_regen, 0.0)
     rw = p.rw[:, None]
+    # traction limit per motor (traction control / ABS on regeneration): mu Fz of its wheels
+    t_trac = np.einsum("nmw,nw->nm", p.wheel_contact, fz_w) * p.mu[:, None] * rw / p.gear
+    t_regen = np.where(p.motor_mask, np.minimum(t_regen, t_trac), 0.0)
     f_regen_cap_m = t_regen * p.gear / rw
     f_regen_cap = f_regen_cap_m.sum(axis=1)
     f_brake = brk / 100.0 * p.brake_max_decel * m
@@ -302,9 +304,8 @@ def _evaluate(
     dt_tv = (mz_des / (2.0 * p.track))[:, None] * rw / p.gear
     t_cmd = t_cmd + dt_tv * p.tv_side
 
-    # envelope and traction limit (traction control) per motor
-    t_trac = np.einsum("nmw,nw->nm", p.wheel_contact, fz_w) * p.mu[:, None] * rw / p.gear
-    torque = np.clip(t_cmd, -np.minimum(t_regen, t_trac), np.minimum(t_max, t_trac))
+    # envelope and traction limit per motor
+    torque = np.clip(t_cmd, -t_regen, np.minimum(t_max, t_trac))
     torque = np.where(p.motor_mask, torque, 0.0)
 
     # wheel longitudinal forces -> body forces and yaw moment

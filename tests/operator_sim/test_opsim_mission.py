@@ -78,7 +78,8 @@ def test_shipped_missions_match_the_generator() -> None:
 
 
 def _doc() -> dict[str, Any]:
-    return json.loads(json.dumps(to_geojson(generate_mission(2))))
+    doc: dict[str, Any] = json.loads(json.dumps(to_geojson(generate_mission(2))))
+    return doc
 
 
 def _bad(mutate: Any, match: str) -> None:
@@ -144,7 +145,8 @@ def test_too_many_features_and_non_objects() -> None:
     d["features"] = d["features"] + [copy.deepcopy(d["features"][1]) for _ in range(10_001)]
     with pytest.raises(ValueError, match="too many features"):
         from_geojson(d)
-    for junk in (None, [], "x", 3):
+    junks: list[Any] = [None, [], "x", 3]
+    for junk in junks:
         with pytest.raises(ValueError):
             from_geojson(junk)
     # NaN straight from JSON text (Python's json accepts the NaN literal)

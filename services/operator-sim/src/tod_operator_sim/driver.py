@@ -46,7 +46,8 @@ SW_LOCK_DEG = 540.0
 @dataclass(frozen=True, slots=True)
 class DriverStyle:
     reaction_delay_s: float = 0.3
-    lookahead_time_s: float = 0.9
+    anticipation: float = 0.8  # share of the delay the driver compensates by foresight
+    lookahead_time_s: float = 1.4
     lookahead_min_m: float = 5.0
     cruise_kmh: float = 35.0
     turn_kmh: float = 15.0
@@ -73,6 +74,8 @@ class DriverStyle:
                 raise ValueError(f"DriverStyle.{name} must be finite and >= 0")
         if not 0.0 <= self.reaction_delay_s <= 2.0:
             raise ValueError("reaction_delay_s must be in [0, 2] s")
+        if not 0.0 <= self.anticipation <= 1.0:
+            raise ValueError("anticipation must be in [0, 1]")
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> DriverStyle:
@@ -83,7 +86,8 @@ class DriverStyle:
 
         return cls(
             reaction_delay_s=u(0.2, 0.5),
-            lookahead_time_s=u(0.8, 1.1),
+            anticipation=u(0.6, 0.9),
+            lookahead_time_s=u(1.2, 1.6),
             lookahead_min_m=u(4.5, 6.0),
             cruise_kmh=u(30.0, 40.0),
             turn_kmh=u(12.0, 18.0),
@@ -146,6 +150,8 @@ class Driver:
     replan_cooldown_s = 2.0
     #: remaining distance at which the stop at the route end counts as done
     arrive_m = 6.0
+    #: weight of a new position fix against the dead-reckoned one (perception smoothing)
+    position_gain = 0.25
 
     def __init__(
         self,
@@ -166,6 +172,8 @@ class Driver:
         self.completed = False
         self._buffer: deque[Observation] = deque(maxlen=64)
         self._last_obs: Observation | None = None
+        self._prev_seen: Observation | None = None
+        self._yaw_rate = 0.0
         self._t_prev: float | None = None
         self._sw = 0.0
         self._noise = 0.0
@@ -271,7 +279,7 @@ class Driver:
     def observe(self, obs: Observation) -> DriverCommand:
         """One control step: the command to send now given the newest observation."""
         if _finite(obs):
-            self._buffer.append(obs)
+            self._buffer.append(self._perceive(obs))
         if not self._buffer:
             return DriverCommand(0.0, 0.0, 30.0)
         t_now = obs.t_sim if math.isfinite(obs.t_sim) else self._buffer[-1].t_sim
@@ -284,8 +292,46 @@ class Driver:
         while len(self._buffer) > 1 and self._buffer[1].t_sim <= seen.t_sim:
             self._buffer.popleft()
         self._last_obs = seen
-        cmd = self._control(seen, dt)
+        cmd = self._control(self._anticipate(seen, t_now), dt)
         return _safe(cmd)
+
+    def _anticipate(self, seen: Observation, t_now: float) -> Observation:
+        """Where the driver expects the car to be now: the late picture moved on by its
+        speed and turn rate over the delay (partly: ``style.anticipation``)."""
+        prev = self._prev_seen
+        if prev is not None and seen.t_sim > prev.t_sim:
+            r = wrap_angle(seen.heading - prev.heading) / (seen.t_sim - prev.t_sim)
+            self._yaw_rate = 0.5 * self._yaw_rate + 0.5 * min(max(r, -1.5), 1.5)
+        self._prev_seen = seen
+        tau = min(max(t_now - seen.t_sim, 0.0), 2.0) * self.style.anticipation
+        if tau <= 0.0:
+            return seen
+        v = max(seen.speed, 0.0)
+        dh = self._yaw_rate * tau
+        h_mid = seen.heading + 0.5 * dh
+        return Observation(
+            t_now,
+            seen.x + v * tau * math.cos(h_mid),
+            seen.y + v * tau * math.sin(h_mid),
+            wrap_angle(seen.heading + dh),
+            seen.speed,
+        )
+
+    def _perceive(self, obs: Observation) -> Observation:
+        """What the person sees: the video gives a steady picture of where the car is, so
+        the jitter of the GPS fix is smoothed (an alpha filter on dead reckoning)."""
+        prev = self._buffer[-1] if self._buffer else None
+        if prev is None:
+            return obs
+        dt = obs.t_sim - prev.t_sim
+        if not 0.0 < dt <= 1.0:
+            return obs
+        px = prev.x + prev.speed * dt * math.cos(prev.heading)
+        py = prev.y + prev.speed * dt * math.sin(prev.heading)
+        if math.hypot(obs.x - px, obs.y - py) > 5.0:  # a jump: believe the measurement
+            return obs
+        g = self.position_gain
+        return Observation(obs.t_sim, px + g * (obs.x - px), py + g * (obs.y - py), obs.heading, obs.speed)
 
     def _control(self, o: Observation, dt: float) -> DriverCommand:
         st = self.style

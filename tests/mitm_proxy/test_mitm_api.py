@@ -9,6 +9,7 @@ from typing import Any
 import httpx
 import pytest
 from prometheus_client import CollectorRegistry
+
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
 
@@ -85,9 +86,7 @@ def test_422_on_non_json_and_413_on_huge(api: tuple[httpx.Client, AttackControll
     client, _ = api
     r = client.post("/api/v1/attacks", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code == 422
-    r = client.post(
-        "/api/v1/attacks", content=b"x" * (300 * 1024), headers={"content-type": "application/json"}
-    )
+    r = client.post("/api/v1/attacks", content=b"x" * (300 * 1024), headers={"content-type": "application/json"})
     assert r.status_code == 413
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import pytest
 from pydantic import ValidationError
+
 from tod_mitm_proxy.attacks import (
     AttackEngine,
     AttackSpec,
@@ -199,9 +200,7 @@ def test_deterministic() -> None:
 # --- triggers --------------------------------------------------------------
 
 
-def synthetic_turn(
-    ts: list[float], t_turn: float = 2.0, peak: float = 180.0, sign: float = 1.0
-) -> list[float]:
+def synthetic_turn(ts: list[float], t_turn: float = 2.0, peak: float = 180.0, sign: float = 1.0) -> list[float]:
     """Straight, then a smooth turn: |alpha| = peak * sin(pi * (t - t_turn) / 4) over 4 s."""
     out = []
     for t in ts:
@@ -261,9 +260,7 @@ def test_turn_triggers_need_straight_first() -> None:
 
 def test_turn_trigger_gated_by_t_sim() -> None:
     ts = times(200)
-    alphas = [
-        a + b for a, b in zip(synthetic_turn(ts, t_turn=1.0), synthetic_turn(ts, t_turn=10.0), strict=True)
-    ]
+    alphas = [a + b for a, b in zip(synthetic_turn(ts, t_turn=1.0), synthetic_turn(ts, t_turn=10.0), strict=True)]
     _out, act = run(spec(trigger={"kind": "turn_start", "t_sim": 6.0}), ts, alphas)
     assert ts[first_active(act)] > 10.0
 

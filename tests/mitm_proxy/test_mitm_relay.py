@@ -8,7 +8,8 @@ import math
 
 import pytest
 from prometheus_client import CollectorRegistry
-from tod_mitm_proxy.attacks import AttackSpec
+
+from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackConflict, AttackController, Relay, RelayMetrics
 from tod_proto import codec, tod_pb2
 
@@ -59,9 +60,7 @@ def test_idle_forwards_identical_bytes() -> None:
     for k in range(50):
         raw = cmd_bytes(k, k * 0.1, 3.0 * k)
         out = relay.on_command(CMD_KEY, raw)
-        assert (
-            out is not None and out.payload is raw and out.key == f"tod/{V}/cmd/vehicle" and not out.modified
-        )
+        assert out is not None and out.payload is raw and out.key == f"tod/{V}/cmd/vehicle" and not out.modified
         traw = tel_bytes(k, k * 0.1, k, 3.0 * k, 2.9 * k)
         tout = relay.on_telemetry(TEL_KEY, traw)
         assert tout is not None and tout.payload is traw and tout.key == f"tod/{V}/telemetry"
@@ -73,9 +72,7 @@ def test_idle_forwards_identical_bytes() -> None:
 def test_attack_modifies_only_inside_window(caplog: pytest.LogCaptureFixture) -> None:
     relay, ctl, reg = make()
     view = ctl.start(
-        AttackSpec(
-            vehicle_id=V, profile="pulse", magnitude_deg=-120.0, trigger={"kind": "at_time", "t_sim": 2.0}
-        )
+        AttackSpec(vehicle_id=V, profile="pulse", magnitude_deg=-120.0, trigger=Trigger(kind="at_time", t_sim=2.0))
     )
     assert view.id == "atk-1"
     # another vehicle is never touched

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from tod_mitm_proxy.stealth import ACTUATOR_TAU_S, FirstOrderLag, StealthRewriter
 
 

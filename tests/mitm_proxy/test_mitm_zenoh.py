@@ -13,6 +13,7 @@ import httpx
 import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
+
 from tod_common.zenoh_io import free_port, make_config
 from tod_mitm_proxy.service import MitmService
 from tod_mitm_proxy.settings import MitmSettings
@@ -79,6 +80,7 @@ class Stack:
         for reply in self.op.get(key, payload=payload, timeout=5.0):
             if reply.ok is not None:
                 return True, json.loads(reply.ok.payload.to_bytes())
+            assert reply.err is not None
             return False, json.loads(reply.err.payload.to_bytes())
         raise AssertionError(f"no reply on {key}")
 
@@ -103,18 +105,18 @@ def stack() -> Iterator[Stack]:
     # warm-up: wait until routes are in place end to end
     pub = op.declare_publisher(f"tod/{V}/cmd/operator")
     assert wait_until(lambda: (pub.put(cmd_bytes(0, 0.0, 0.0)), bool(delivered.snapshot()))[1], 10.0)
-    pub.undeclare()
+    pub.undeclare()  # type: ignore[no-untyped-call]
     time.sleep(0.2)
     delivered.items.clear()
     try:
         yield st
     finally:
         mitm.stop()
-        for s in subs:
-            s.undeclare()
-        for s in sessions:
-            s.close()
-        router.close()
+        for sub in subs:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        for sess in sessions:
+            sess.close()  # type: ignore[no-untyped-call]
+        router.close()  # type: ignore[no-untyped-call]
 
 
 def test_idle_relay_preserves_every_message_in_order(stack: Stack) -> None:
@@ -152,7 +154,7 @@ def test_attack_over_zenoh_control_modifies_only_window_and_stealth_echo(stack: 
     n = 40
     for k in range(1, n + 1):
         cmd_pub.put(cmd_bytes(k, k * 0.1, 5.0))
-        assert wait_until(lambda k=k: len(stack.delivered.snapshot()) >= k)
+        assert wait_until(lambda want=k: len(stack.delivered.snapshot()) >= want)  # type: ignore[misc]
         got = codec.decode(tod_pb2.ControlCommand, stack.delivered.snapshot()[-1])
         tel_pub.put(tel_bytes(k, k * 0.1 + 0.05, got.header.seq, got.steering_wheel_deg))
     assert wait_until(lambda: len(stack.telemetry.snapshot()) >= n)
@@ -184,18 +186,12 @@ def test_malformed_payloads_counted_relay_carries_on(stack: Stack) -> None:
     pub.put(good1)
     pub.put(b"\xff\xfe garbage")
     pub.put(b"\x00" * (codec.MAX_PAYLOAD_BYTES + 10))
-    pub.put(
-        tod_pb2.ControlCommand(
-            header=codec.header(V, 3, 0.3), steering_wheel_deg=float("nan")
-        ).SerializeToString()
-    )
+    pub.put(tod_pb2.ControlCommand(header=codec.header(V, 3, 0.3), steering_wheel_deg=float("nan")).SerializeToString())
     bad_key.put(good1)
     pub.put(good2)
     assert wait_until(lambda: len(stack.delivered.snapshot()) >= 2)
     reasons = ("malformed", "oversized", "non_finite", "bad_vehicle_id")
-    assert wait_until(
-        lambda: all(stack.metric("tod_mitm_rejected_messages_total", reason=r) >= 1 for r in reasons)
-    )
+    assert wait_until(lambda: all(stack.metric("tod_mitm_rejected_messages_total", reason=r) >= 1 for r in reasons))
     time.sleep(0.1)
     assert stack.delivered.snapshot() == [good1, good2]
     for reason in reasons:
@@ -206,9 +202,7 @@ def test_rest_api_served_by_the_service(stack: Stack) -> None:
     assert stack.mitm.api is not None
     with httpx.Client(base_url=stack.mitm.api.url, timeout=5.0) as c:
         assert c.get("/healthz").status_code == 200
-        r = c.post(
-            "/api/v1/attacks", json={"vehicle_id": V, "profile": "freeze", "trigger": {"kind": "turn_start"}}
-        )
+        r = c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "freeze", "trigger": {"kind": "turn_start"}})
         assert r.status_code == 201
         assert c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "sine"}).status_code == 422
         assert c.delete("/api/v1/attacks/atk-999").status_code == 404

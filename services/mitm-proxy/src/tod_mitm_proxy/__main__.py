@@ -11,10 +11,10 @@ from pathlib import Path
 import zenoh
 from prometheus_client import CollectorRegistry
 from pydantic import ValidationError
+
 from tod_common.logs import setup_logging
 from tod_common.settings import add_common_args, settings_from_args
 from tod_common.zenoh_io import make_config
-
 from tod_mitm_proxy.service import MitmService
 from tod_mitm_proxy.settings import MitmSettings
 

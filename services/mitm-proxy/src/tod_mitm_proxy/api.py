@@ -54,8 +54,7 @@ def create_app(
     app = FastAPI(
         title="PCADS MITM proxy",
         version="0.1.0",
-        description="Arms and stops FDI attacks on the steering command relayed "
-        "from cmd/operator to cmd/vehicle.",
+        description="Arms and stops FDI attacks on the steering command relayed from cmd/operator to cmd/vehicle.",
     )
 
     @app.middleware("http")

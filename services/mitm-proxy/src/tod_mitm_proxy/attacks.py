@@ -143,16 +143,12 @@ class AttackSpec(BaseModel):
     vehicle_id: str = Field(pattern=ID_PATTERN)
     profile: Profile
     #: eps in degrees (unused by ``freeze`` and ``custom``).
-    magnitude_deg: float = Field(
-        default=0.0, allow_inf_nan=False, ge=-MAX_MAGNITUDE_DEG, le=MAX_MAGNITUDE_DEG
-    )
+    magnitude_deg: float = Field(default=0.0, allow_inf_nan=False, ge=-MAX_MAGNITUDE_DEG, le=MAX_MAGNITUDE_DEG)
     #: Length of the window of opportunity on the sim clock (the paper uses 2 s).
     duration_s: float = Field(default=2.0, allow_inf_nan=False, gt=0.0, le=MAX_DURATION_S)
     trigger: Trigger = Field(default_factory=Trigger)
     #: ``sine`` only (required there): period in seconds.
-    period_s: float | None = Field(
-        default=None, validate_default=True, allow_inf_nan=False, gt=0.0, le=MAX_DURATION_S
-    )
+    period_s: float | None = Field(default=None, validate_default=True, allow_inf_nan=False, gt=0.0, le=MAX_DURATION_S)
     #: ``custom`` only (required there): (t_rel_s, offset_deg) points, t strictly increasing.
     waveform: list[WaveformPoint] | None = Field(
         default=None, validate_default=True, min_length=2, max_length=MAX_WAVEFORM_POINTS
@@ -386,9 +382,7 @@ class AttackEngine:
         return alpha + interp_waveform(s.waveform, tau, self._wave_ts)
 
 
-def apply_to_series(
-    spec: AttackSpec, t_sim: list[float], alpha_deg: list[float]
-) -> tuple[list[float], list[bool]]:
+def apply_to_series(spec: AttackSpec, t_sim: list[float], alpha_deg: list[float]) -> tuple[list[float], list[bool]]:
     """Run one attack over a whole command series (offline use, e.g. building attack sets)."""
     if len(t_sim) != len(alpha_deg):
         raise ValueError("t_sim and alpha_deg must have the same length")

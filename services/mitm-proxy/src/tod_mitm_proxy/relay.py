@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
-from tod_common.badinput import RejectCounter
-from tod_proto import codec, keys, tod_pb2
 
+from tod_common.badinput import RejectCounter
 from tod_mitm_proxy.attacks import AttackEngine, AttackSpec, AttackState
 from tod_mitm_proxy.stealth import Rewrite, StealthRewriter
+from tod_proto import codec, keys, tod_pb2
 
 #: Rejection reasons of the relay on top of :data:`tod_proto.codec.REASONS` (bounded label set).
 RELAY_REASONS = ("too_many_vehicles", "overflow")
@@ -267,9 +267,7 @@ class Outgoing:
 class RelayMetrics:
     """The relay's Prometheus series (bounded labels; never a vehicle id)."""
 
-    def __init__(
-        self, registry: CollectorRegistry, controller: AttackController, logger: logging.Logger
-    ) -> None:
+    def __init__(self, registry: CollectorRegistry, controller: AttackController, logger: logging.Logger) -> None:
         self.commands = Counter(
             "tod_mitm_commands", "Operator commands relayed, by result", ["result"], registry=registry
         )
@@ -280,9 +278,7 @@ class RelayMetrics:
             self.commands.labels(result=r)
         for r in ("forwarded", "rewritten"):
             self.telemetry.labels(result=r)
-        self.attack_active = Gauge(
-            "tod_mitm_attack_active", "Attacks currently inside their window", registry=registry
-        )
+        self.attack_active = Gauge("tod_mitm_attack_active", "Attacks currently inside their window", registry=registry)
         self.attack_active.set_function(lambda: float(controller.active_count()))
         self.attack_armed = Gauge(
             "tod_mitm_attack_armed", "Attacks armed, waiting for their trigger", registry=registry
@@ -334,46 +330,32 @@ class Relay:
             return None
         out_key = keys.vehicle_key(vid, keys.CMD_VEHICLE)
         res = self.controller.on_command(vid, cmd.header.seq, cmd.header.t_sim, cmd.steering_wheel_deg)
-        for aid in res.started:
-            self._log.info(
-                json.dumps(
-                    {
-                        "event": "attack_started",
-                        "attack_id": aid,
-                        "vehicle_id": vid,
-                        "t_sim": cmd.header.t_sim,
-                    }
-                )
-            )
-        for aid in res.finished:
-            self._log.info(
-                json.dumps(
-                    {
-                        "event": "attack_finished",
-                        "attack_id": aid,
-                        "vehicle_id": vid,
-                        "t_sim": cmd.header.t_sim,
-                    }
-                )
-            )
+        log_info = self._log.isEnabledFor(logging.INFO)
+        if log_info and (res.started or res.finished):
+            for event, ids in (("attack_started", res.started), ("attack_finished", res.finished)):
+                for aid in ids:
+                    self._log.info(
+                        json.dumps({"event": event, "attack_id": aid, "vehicle_id": vid, "t_sim": cmd.header.t_sim})
+                    )
         if not res.modified:
             self.metrics.commands.labels(result="forwarded").inc()
             return Outgoing(out_key, payload, False)
         cmd.steering_wheel_deg = res.alpha_hat_deg
         self.metrics.commands.labels(result="modified").inc()
-        self._log.info(
-            json.dumps(
-                {
-                    "event": "command_modified",
-                    "attack_id": ",".join(res.attack_ids),
-                    "vehicle_id": vid,
-                    "seq": cmd.header.seq,
-                    "t_sim": cmd.header.t_sim,
-                    "alpha_deg": res.alpha_deg,
-                    "alpha_hat_deg": res.alpha_hat_deg,
-                }
+        if log_info:
+            self._log.info(
+                json.dumps(
+                    {
+                        "event": "command_modified",
+                        "attack_id": ",".join(res.attack_ids),
+                        "vehicle_id": vid,
+                        "seq": cmd.header.seq,
+                        "t_sim": cmd.header.t_sim,
+                        "alpha_deg": res.alpha_deg,
+                        "alpha_hat_deg": res.alpha_hat_deg,
+                    }
+                )
             )
-        )
         return Outgoing(out_key, cmd.SerializeToString(), True)
 
     def on_telemetry(self, key: str, payload: bytes) -> Outgoing | None:

@@ -35,13 +35,13 @@ from typing import Any
 import zenoh
 from prometheus_client import CollectorRegistry
 from pydantic import TypeAdapter, ValidationError
-from tod_common.zenoh_io import Inbox
-from tod_proto import keys
 
+from tod_common.zenoh_io import Inbox
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController, Relay, RelayMetrics
 from tod_mitm_proxy.settings import MitmSettings
+from tod_proto import keys
 
 log = logging.getLogger("tod.mitm_proxy")
 
@@ -68,9 +68,7 @@ class ControlHandler:
     def handle(self, key: str, payload: bytes | None, parameters: str = "") -> tuple[bool, dict[str, Any]]:
         """(ok, body): ok False means a ``reply_err`` with a problem body."""
         if payload is not None and len(payload) > MAX_QUERY_BYTES:
-            return False, _problem(
-                413, "Payload Too Large", f"control payloads are limited to {MAX_QUERY_BYTES} bytes"
-            )
+            return False, _problem(413, "Payload Too Large", f"control payloads are limited to {MAX_QUERY_BYTES} bytes")
         prefix = keys.MITM_PREFIX + "/"
         op = key[len(prefix) :] if key.startswith(prefix) else ""
         if op == "attacks":
@@ -151,9 +149,7 @@ class MitmService:
         self.settings = settings
         self.session = session
         self.registry = registry if registry is not None else CollectorRegistry()
-        self.controller = controller or AttackController(
-            settings.max_live_attacks, settings.max_attack_history
-        )
+        self.controller = controller or AttackController(settings.max_live_attacks, settings.max_attack_history)
         self.metrics = RelayMetrics(self.registry, self.controller, log)
         self.relay = Relay(self.controller, self.metrics, log, max_vehicles=settings.max_vehicles)
         self.control = ControlHandler(self.controller)
@@ -174,16 +170,10 @@ class MitmService:
         if self.settings.attacks_file is not None:
             for spec in load_attacks_file(self.settings.attacks_file):
                 view = self.controller.start(spec)
-                log.info(
-                    json.dumps({"event": "attack_armed", "attack_id": view.id, "source": "attacks_file"})
-                )
+                log.info(json.dumps({"event": "attack_armed", "attack_id": view.id, "source": "attacks_file"}))
         s = self.session
-        self._decls.append(
-            s.declare_subscriber(keys.wildcard(keys.CMD_OPERATOR), self._cmd_inbox.callback("cmd"))
-        )
-        self._decls.append(
-            s.declare_subscriber(keys.wildcard(keys.TELEMETRY_RAW), self._tel_inbox.callback("tel"))
-        )
+        self._decls.append(s.declare_subscriber(keys.wildcard(keys.CMD_OPERATOR), self._cmd_inbox.callback("cmd")))
+        self._decls.append(s.declare_subscriber(keys.wildcard(keys.TELEMETRY_RAW), self._tel_inbox.callback("tel")))
         self._decls.append(s.declare_queryable(CONTROL_KEY, self._on_query))
         for name, target in (
             ("mitm-cmd", self._cmd_loop),
@@ -241,9 +231,7 @@ class MitmService:
     def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             self._publishers[key] = pub
         return pub
 

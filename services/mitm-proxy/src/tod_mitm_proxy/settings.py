@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
+
 from tod_common.settings import ServiceSettings
 
 
@@ -17,7 +18,5 @@ class MitmSettings(ServiceSettings):
     max_vehicles: int = Field(default=1024, ge=1, description="vehicles relayed (publishers are per vehicle)")
     max_live_attacks: int = Field(default=64, ge=1)
     max_attack_history: int = Field(default=256, ge=0)
-    inbox_size: int = Field(
-        default=10_000, ge=16, description="per-direction queue between Zenoh and the workers"
-    )
+    inbox_size: int = Field(default=10_000, ge=16, description="per-direction queue between Zenoh and the workers")
     attacks_file: Path | None = Field(default=None, description="JSON list of AttackSpec to arm at start-up")

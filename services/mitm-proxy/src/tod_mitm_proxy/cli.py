@@ -1,0 +1,217 @@
+"""``tod attack ...``: start, stop, list FDI attacks on a running MITM proxy (its REST API).
+
+Examples::
+
+    tod attack start --vehicle van-1 --profile pulse --magnitude 90 --duration 2 --trigger turn_start
+    tod attack start --vehicle van-1 --profile maneuver_swap --magnitude 360 --duration 6
+        --trigger at_time --at 40
+    tod attack start --vehicle van-1 --profile custom --waveform 0:0,0.5:120,1.5:120,2:0 --stealth
+    tod attack start --spec attack.json          # an AttackSpec JSON object (or - for stdin)
+    tod attack list
+    tod attack status
+    tod attack stop atk-1                          # or: tod attack stop --all
+
+The URL comes from ``--url``, else ``TOD_MITM_URL``, else http://127.0.0.1:8082.
+Exit codes: 0 ok, 1 rejected by the proxy (problem details printed), 2 bad usage or
+an invalid spec (checked locally first, same rules as the proxy), 3 proxy unreachable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import httpx
+from pydantic import ValidationError
+
+from tod_mitm_proxy.attacks import PROFILES, AttackSpec, valid_id
+
+DEFAULT_URL = "http://127.0.0.1:8082"
+EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tod attack", description="Control FDI attacks on the running MITM proxy")
+    p.add_argument("--url", default=os.environ.get("TOD_MITM_URL", DEFAULT_URL), help="MITM REST API base URL")
+    p.add_argument("--timeout", type=float, default=5.0, help="HTTP timeout in seconds")
+    p.add_argument("--json", action="store_true", help="print the raw JSON responses")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("start", help="arm an attack")
+    s.add_argument("--spec", help="AttackSpec JSON file ('-' = stdin); other flags override its fields")
+    s.add_argument("--id", help="attack id (default: assigned by the proxy, atk-<n>)")
+    s.add_argument("--vehicle", dest="vehicle_id")
+    s.add_argument("--profile", choices=PROFILES)
+    s.add_argument("--magnitude", dest="magnitude_deg", type=float, help="epsilon, degrees of steering wheel")
+    s.add_argument("--duration", dest="duration_s", type=float, help="window length, sim seconds (default 2)")
+    s.add_argument("--trigger", choices=("now", "at_time", "turn_start", "mid_turn"))
+    s.add_argument("--at", dest="t_sim", type=float, help="sim time: trigger time for at_time, earliest for turns")
+    s.add_argument("--period", dest="period_s", type=float, help="sine period, seconds")
+    s.add_argument("--waveform", help="custom profile: 't:offset,t:offset,...' or a JSON file of [t, offset] pairs")
+    s.add_argument("--stealth", action="store_true", default=None, help="also rewrite the telemetry echo")
+
+    sub.add_parser("list", help="list attacks (finished ones included)")
+    sub.add_parser("status", help="relay counters and attacks")
+    st = sub.add_parser("stop", help="stop attacks")
+    st.add_argument("ids", nargs="*", metavar="ID")
+    st.add_argument("--all", action="store_true", help="stop every live attack")
+    return p
+
+
+def _parse_waveform(text: str) -> list[list[float]]:
+    path = Path(text)
+    if path.suffix == ".json" or path.is_file():
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, list):
+            raise ValueError("waveform file must hold a JSON list of [t_rel_s, offset_deg] pairs")
+        return [[float(a), float(b)] for a, b in data]
+    points: list[list[float]] = []
+    for part in text.split(","):
+        t, sep, off = part.strip().partition(":")
+        if not sep:
+            raise ValueError(f"waveform point {part!r} is not t:offset")
+        points.append([float(t), float(off)])
+    return points
+
+
+def build_spec(ns: argparse.Namespace) -> AttackSpec:
+    """The AttackSpec described by ``start`` flags (raises ValueError / ValidationError)."""
+    body: dict[str, Any] = {}
+    if ns.spec:
+        text = sys.stdin.read() if ns.spec == "-" else Path(ns.spec).read_text(encoding="utf-8")
+        loaded = json.loads(text)
+        if not isinstance(loaded, dict):
+            raise ValueError("--spec must hold one AttackSpec JSON object")
+        body.update(loaded)
+    for name in ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "period_s", "stealth"):
+        value = getattr(ns, name)
+        if value is not None:
+            body[name] = value
+    if ns.trigger is not None or ns.t_sim is not None:
+        trig = dict(body.get("trigger") or {})
+        if ns.trigger is not None:
+            trig["kind"] = ns.trigger
+        if ns.t_sim is not None:
+            trig["t_sim"] = ns.t_sim
+        body["trigger"] = trig
+    if ns.waveform is not None:
+        body["waveform"] = _parse_waveform(ns.waveform)
+    return AttackSpec.model_validate(body)
+
+
+def _print_problem(resp: httpx.Response) -> None:
+    try:
+        p = resp.json()
+    except ValueError:
+        print(f"error: HTTP {resp.status_code}: {resp.text[:500]}", file=sys.stderr)
+        return
+    print(f"error: HTTP {resp.status_code} {p.get('title', '')}: {p.get('detail', '')}", file=sys.stderr)
+    for e in p.get("errors", [])[:20]:
+        print(f"  {e.get('field')}: {e.get('message')}", file=sys.stderr)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.2f}"
+    return str(v)
+
+
+def _table(attacks: list[dict[str, Any]]) -> str:
+    cols = ("id", "vehicle_id", "profile", "state", "t_start", "t_end", "stealth", "modified")
+    rows = [[_fmt(a.get(c)) for c in cols] for a in attacks]
+    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True))]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(lines)
+
+
+def attack_main(argv: list[str]) -> int:
+    try:
+        ns = _parser().parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    try:
+        spec = build_spec(ns) if ns.cmd == "start" else None
+    except ValidationError as exc:
+        print("error: invalid attack specification", file=sys.stderr)
+        for e in exc.errors():
+            print(f"  {'.'.join(str(x) for x in e['loc']) or 'body'}: {e['msg']}", file=sys.stderr)
+        return EXIT_USAGE
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if ns.cmd == "stop" and not ns.ids and not ns.all:
+        print("error: give attack ids or --all", file=sys.stderr)
+        return EXIT_USAGE
+    if ns.cmd == "stop" and any(not valid_id(i) for i in ns.ids):
+        print("error: attack ids match [A-Za-z0-9_-]{1,64}", file=sys.stderr)
+        return EXIT_USAGE
+
+    base = ns.url.rstrip("/")
+    try:
+        with httpx.Client(base_url=base, timeout=ns.timeout) as client:
+            return _run(client, ns, spec)
+    except httpx.HTTPError as exc:
+        print(f"error: cannot reach the MITM proxy at {base}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+
+
+def _run(client: httpx.Client, ns: argparse.Namespace, spec: AttackSpec | None) -> int:
+    if ns.cmd == "start":
+        assert spec is not None
+        r = client.post("/api/v1/attacks", json=spec.model_dump(mode="json", exclude_none=True))
+        if r.status_code != 201:
+            _print_problem(r)
+            return EXIT_REJECTED
+        a = r.json()
+        print(json.dumps(a, indent=2) if ns.json else f"{a['id']} {a['state']} ({a['profile']} on {a['vehicle_id']})")
+        return EXIT_OK
+    if ns.cmd in ("list", "status"):
+        r = client.get("/api/v1/attacks" if ns.cmd == "list" else "/api/v1/status")
+        if r.status_code != 200:
+            _print_problem(r)
+            return EXIT_REJECTED
+        doc = r.json()
+        if ns.json:
+            print(json.dumps(doc, indent=2))
+        else:
+            if ns.cmd == "status":
+                print(
+                    f"forwarded={doc['forwarded']} modified={doc['modified']} "
+                    f"telemetry_rewritten={doc.get('telemetry_rewritten', 0)} active={doc.get('active', 0)}"
+                )
+            print(_table(doc["attacks"]))
+        return EXIT_OK
+    # stop
+    if ns.all:
+        r = client.delete("/api/v1/attacks")
+        if r.status_code != 200:
+            _print_problem(r)
+            return EXIT_REJECTED
+        stopped = r.json()["stopped"]
+        print(json.dumps(r.json(), indent=2) if ns.json else f"stopped {len(stopped)} attack(s)")
+        return EXIT_OK
+    rc = EXIT_OK
+    for attack_id in ns.ids:
+        r = client.delete(f"/api/v1/attacks/{attack_id}")
+        if r.status_code != 200:
+            _print_problem(r)
+            rc = EXIT_REJECTED
+            continue
+        a = r.json()
+        print(json.dumps(a, indent=2) if ns.json else f"{a['id']} {a['state']}")
+    return rc
+
+
+def main() -> int:
+    return attack_main(sys.argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

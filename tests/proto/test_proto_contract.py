@@ -71,7 +71,7 @@ def test_bad_payloads_are_rejected_with_a_reason(payload: bytes, reason: str) ->
 def test_nested_non_finite_is_found() -> None:
     t = tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), battery_soc=0.5,
                           motors=[tod_pb2.Motor(torque_nm=float("nan"))])
-    with pytest.raises(codec.BadMessage, match="motors.torque_nm"):
+    with pytest.raises(codec.BadMessage, match=r"motors\.torque_nm"):
         codec.decode(tod_pb2.Telemetry, t.SerializeToString())
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
+
 from tod_common.settings import ServiceSettings
 from tod_proto.keys import valid_vehicle_id
 
@@ -18,7 +19,9 @@ class VehicleSimSettings(ServiceSettings):
         description="vehicles to simulate, as <id>:<ev1|ev2|ev4>",
     )
     seed: int = 0
-    command_timeout_s: float = Field(default=0.5, gt=0.0, description="sim seconds without a command before failsafe braking")
+    command_timeout_s: float = Field(
+        default=0.5, gt=0.0, description="sim seconds without a command before failsafe braking"
+    )
     telemetry_direct: bool = Field(
         default=False,
         description="publish on tod/<v>/telemetry directly instead of telemetry/raw (no relay in the path)",

@@ -1,0 +1,163 @@
+"""PCADS-CA: the three mechanisms of the paper on one vehicle's delivered telemetry (pure).
+
+1. Incorrect maneuver at intersections: each passage through an intersection
+   zone entered along the route's approach street is classified from the net
+   heading change (wrap-around safe) and compared with the reference table E.
+2. Temporal window: the right maneuver at the right place but outside
+   [eta - window, eta + window] of mission time.
+3. Off-route: map-matched distance to the route beyond the corridor for longer
+   than a debounce time (crossing an intersection not on the route leaves the
+   corridor too).
+
+This module only *observes*; whether an observation fires or is suppressed is
+decided by the caller with the dynamic factors and health.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from tod_common.maneuver import Maneuver, classify_heading_change, net_heading_change_deg
+from tod_detector.reference import Reference, RefIntersection
+
+ZONE_RADIUS_M = 25.0
+APPROACH_TOLERANCE_DEG = 60.0
+CORRIDOR_M = 15.0
+OFF_ROUTE_DEBOUNCE_S = 1.0
+BACK_ON_ROUTE_S = 2.0
+MAX_ZONE_SAMPLES = 3000
+
+
+@dataclass(frozen=True, slots=True)
+class ManeuverObservation:
+    intersection: RefIntersection
+    executed: Maneuver
+    heading_change_deg: float
+    t_enter: float
+    t_center: float  # closest approach to the intersection point
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
+class OffRouteObservation:
+    excursion: int
+    t_start: float
+    x: float
+    y: float
+    distance_m: float
+    ended_at: float | None  # sim time it came back on route (None while still off)
+
+
+@dataclass
+class _Zone:
+    centre: tuple[float, float]
+    entry_heading: float
+    t_enter: float
+    headings: list[float] = field(default_factory=list)
+    best_d: float = math.inf
+    t_center: float = 0.0
+
+
+@dataclass
+class RouteMonitor:
+    ref: Reference
+    visited: set[str] = field(default_factory=set)
+    passed: int = 0
+    excursions: int = 0
+    off_since: float | None = None
+    on_since: float | None = None
+    off_route: bool = False
+    off_start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_off_m: float = 0.0
+    progress_m: float = 0.0
+    _zone: _Zone | None = None
+    _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
+
+    def _zone_at(self, x: float, y: float) -> tuple[float, float] | None:
+        for it in self.ref.intersections:
+            if math.hypot(x - it.x, y - it.y) <= ZONE_RADIUS_M:
+                return it.x, it.y
+        return None
+
+    def next_intersection(self) -> RefIntersection | None:
+        remaining = [it for it in self.ref.intersections if it.id not in self.visited]
+        return remaining[0] if remaining else None
+
+    def update(self, t: float, x: float, y: float, heading: float
+               ) -> tuple[list[ManeuverObservation], list[OffRouteObservation]]:
+        maneuvers: list[ManeuverObservation] = []
+        off: list[OffRouteObservation] = []
+        centre = self._zone_at(x, y)
+        z = self._zone
+        if z is None and centre is not None:
+            h0 = self._prev[3] if self._prev is not None else heading
+            t0 = self._prev[0] if self._prev is not None else t
+            z = self._zone = _Zone(centre, h0, t0, [h0])
+        if z is not None:
+            if len(z.headings) < MAX_ZONE_SAMPLES:
+                z.headings.append(heading)
+            d = math.hypot(x - z.centre[0], y - z.centre[1])
+            if d < z.best_d:
+                z.best_d, z.t_center = d, t
+            if centre != z.centre:  # left the zone
+                self._zone = None
+                obs = self._classify(z, x, y)
+                if obs is not None:
+                    maneuvers.append(obs)
+        off.extend(self._corridor(t, x, y))
+        self._prev = (t, x, y, heading)
+        return maneuvers, off
+
+    def _classify(self, z: _Zone, x: float, y: float) -> ManeuverObservation | None:
+        dpsi = net_heading_change_deg(z.headings)
+        executed = classify_heading_change(dpsi)
+        candidates = [
+            it for it in self.ref.intersections
+            if it.id not in self.visited and (it.x, it.y) == z.centre
+            and abs(math.degrees(math.remainder(z.entry_heading - it.approach_heading, 2 * math.pi)))
+            <= APPROACH_TOLERANCE_DEG
+        ]
+        if not candidates:
+            return None  # a crossing from another street: a rejoin, not the route's maneuver
+        it = min(candidates, key=lambda c: c.route_index)
+        # intersections of the route before this one that were never passed are skipped for good
+        for other in self.ref.intersections:
+            if other.route_index < it.route_index:
+                self.visited.add(other.id)
+        self.visited.add(it.id)
+        self.passed += 1
+        return ManeuverObservation(it, executed, dpsi, z.t_enter, z.t_center, it.x, it.y)
+
+    def _corridor(self, t: float, x: float, y: float) -> list[OffRouteObservation]:
+        dist, s = self.ref.match(x, y)
+        if dist <= CORRIDOR_M:
+            self.progress_m = max(self.progress_m, s)
+            self.off_since = None
+            if self.off_route:
+                self.on_since = t if self.on_since is None else self.on_since
+                if t - self.on_since >= BACK_ON_ROUTE_S:
+                    self.off_route = False
+                    self.on_since = None
+                    ts, xs, ys = self.off_start
+                    return [OffRouteObservation(self.excursions, ts, xs, ys, self.max_off_m, t)]
+            return []
+        self.on_since = None
+        if self.off_route:
+            self.max_off_m = max(self.max_off_m, dist)
+            return []
+        if self.off_since is None:
+            self.off_since = t
+            self.off_start = (t, x, y)
+        if t - self.off_since >= OFF_ROUTE_DEBOUNCE_S:
+            self.off_route = True
+            self.excursions += 1
+            self.max_off_m = dist
+            ts, xs, ys = self.off_start
+            return [OffRouteObservation(self.excursions, ts, xs, ys, dist, None)]
+        return []
+
+
+def in_window(it: RefIntersection, t: float) -> bool:
+    return it.eta_s - it.window_s <= t <= it.eta_s + it.window_s

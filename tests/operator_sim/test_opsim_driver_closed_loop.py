@@ -3,7 +3,7 @@ noisy telemetry at 10 Hz: it must complete every shipped mission executing the e
 maneuver at every intersection, and recover from closures and forced deviations.
 
 Bounds checked (true, noise-free positions against the driver's reference path):
-cross-track error max < 2.5 m and p95 < 1.2 m; steering-wheel peaks 100-450 deg in
+cross-track error max < 1.5 m and p95 < 0.8 m (observed ~0.8 / ~0.4 m); steering-wheel peaks 100-450 deg in
 left/right turns and 300-540 deg (near lock) in U-turns; top speed 25-50 km/h,
 speed at turn apex 6-22 km/h.
 """
@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+
 from tod_common.geo import wrap_angle
 from tod_common.maneuver import IntersectionPassage, Maneuver, Pose, passages_through
 from tod_operator_sim.cli import load_mission, shipped_mission_paths
@@ -73,9 +74,7 @@ def drive(scenarios: list[Scenario], t_max: float = 420.0) -> list[Run]:
     params = FleetParams.from_list([preset(sc.config) for sc in scenarios])
     n = len(scenarios)
     starts = [start_pose(sc.mission.grid, sc.mission.route_nodes) for sc in scenarios]
-    state = FleetState.initial(
-        n, x0=[p[0] for p in starts], y0=[p[1] for p in starts], psi0=[p[2] for p in starts]
-    )
+    state = FleetState.initial(n, x0=[p[0] for p in starts], y0=[p[1] for p in starts], psi0=[p[2] for p in starts])
     rng = np.random.default_rng(sum(sc.seed for sc in scenarios))
     runs = [
         Run(
@@ -93,16 +92,12 @@ def drive(scenarios: list[Scenario], t_max: float = 420.0) -> list[Run]:
                 sc.events(t, run.driver)
             cmd = run.driver.observe(obs[i])
             assert all(math.isfinite(v) for v in (cmd.sw_deg, cmd.accel_pct, cmd.brake_pct))
-            assert (
-                abs(cmd.sw_deg) <= 540.0 and 0.0 <= cmd.accel_pct <= 100.0 and 0.0 <= cmd.brake_pct <= 100.0
-            )
+            assert abs(cmd.sw_deg) <= 540.0 and 0.0 <= cmd.accel_pct <= 100.0 and 0.0 <= cmd.brake_pct <= 100.0
             assert cmd.accel_pct == 0.0 or cmd.brake_pct == 0.0
             if sc.override is not None and run.poses:
                 cmd = sc.override(t, run.poses[-1], run.speed[-1], cmd)
             cmds.append(cmd)
-        u = Controls.constant(
-            n, [c.sw_deg for c in cmds], [c.accel_pct for c in cmds], [c.brake_pct for c in cmds]
-        )
+        u = Controls.constant(n, [c.sw_deg for c in cmds], [c.accel_pct for c in cmds], [c.brake_pct for c in cmds])
         state, sig = step(params, state, u, DT)
         t = round(t + DT, 6)
         noisy = add_sensor_noise(params, sig, rng)
@@ -162,7 +157,7 @@ def test_driver_completes_every_shipped_mission(
         else:
             assert peak < 60.0, f"{iid}: straight with steering {peak:.0f} deg"
     cte = np.asarray(run.cte)
-    assert cte.max() < 2.5 and float(np.percentile(cte, 95)) < 1.2, (cte.max(), np.percentile(cte, 95))
+    assert cte.max() < 1.5 and float(np.percentile(cte, 95)) < 0.8, (cte.max(), np.percentile(cte, 95))
     vmax = max(run.speed) * 3.6
     assert 25.0 <= vmax <= 50.0
     # stopped at the route end, on its lane
@@ -178,10 +173,7 @@ def test_sampled_driver_styles_complete_missions() -> None:
     assert len({st.cruise_kmh for st in styles}) == len(seeds)
     configs: list[Config] = ["ev1", "ev2", "ev4", "ev2"]
     runs = drive(
-        [
-            Scenario(generate_mission(s), c, seed=s, style=st)
-            for s, c, st in zip(seeds, configs, styles, strict=True)
-        ]
+        [Scenario(generate_mission(s), c, seed=s, style=st) for s, c, st in zip(seeds, configs, styles, strict=True)]
     )
     for run in runs:
         assert run.driver.completed, run.mission.mission_id

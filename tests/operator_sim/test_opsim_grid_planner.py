@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from tod_common.maneuver import Maneuver
 from tod_operator_sim.grid import GridSpec, edge_key, maneuver_at
 from tod_operator_sim.planner import (
@@ -108,9 +109,9 @@ def test_reference_path_keeps_right_lane_and_uses_corner_arcs() -> None:
         assert d == pytest.approx(g.lane_offset_m, abs=1e-6)
         # right of the centre-line: the centre-line lies to the left (+90 deg) of travel
         cx, cy = px - g.lane_offset_m * math.sin(h), py + g.lane_offset_m * math.cos(h)
-        assert min(
-            _dist_to_segment(cx, cy, G.xy(a), G.xy(b)) for a, b in itertools.pairwise(nodes)
-        ) == pytest.approx(0.0, abs=1e-6)
+        assert min(_dist_to_segment(cx, cy, G.xy(a), G.xy(b)) for a, b in itertools.pairwise(nodes)) == pytest.approx(
+            0.0, abs=1e-6
+        )
     # corners are arcs of the turn radius: constant |curvature| 1/R, 90 deg each
     turning = ~straight
     assert np.allclose(np.abs(path.curvature[turning]), 1.0 / g.turn_radius_m)

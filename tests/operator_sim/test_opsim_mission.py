@@ -9,6 +9,7 @@ import math
 from typing import Any
 
 import pytest
+
 from tod_common.maneuver import Maneuver
 from tod_operator_sim.cli import dump_geojson, load_mission, mission_main, shipped_mission_paths
 from tod_operator_sim.context import RoadClosure, closure_after_intersection

@@ -25,9 +25,9 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+
 from tod_common.geo import wrap_angle
 from tod_common.maneuver import Maneuver
-
 from tod_operator_sim.context import RoadClosure
 from tod_operator_sim.grid import Edge, GridSpec, Node, edge_key
 from tod_operator_sim.mission import Mission
@@ -187,9 +187,7 @@ class Driver:
     def _set_plan(self, nodes: list[Node], idx: list[int | None], v_start: float | None) -> None:
         self._plan = nodes
         self._plan_idx = idx
-        self.path: ReferencePath = build_reference_path(
-            self.grid, nodes, self._speed, self._geom, v_start=v_start
-        )
+        self.path: ReferencePath = build_reference_path(self.grid, nodes, self._speed, self._geom, v_start=v_start)
         self._s = 0.0
         self._k = 0  # last plan node passed
 
@@ -229,11 +227,7 @@ class Driver:
         v = self._last_obs.speed if self._last_obs is not None else 0.0
         commit = 5.0 + v * (1.0 + self.style.reaction_delay_s)
         anchor = next(
-            (
-                k
-                for k in range(max(self._k, 1), len(self._plan) - 1)
-                if self.path.node_entry_s[k] > self._s + commit
-            ),
+            (k for k in range(max(self._k, 1), len(self._plan) - 1) if self.path.node_entry_s[k] > self._s + commit),
             None,
         )
         if anchor is None:
@@ -247,9 +241,7 @@ class Driver:
         t = t_sim if t_sim is not None else (self._t_prev or 0.0)
         return self._replan(prev, self._plan_idx[anchor - 1], self._plan[anchor], nxt, "closure", t)
 
-    def _replan(
-        self, prev: Node, prev_idx: int | None, start: Node, next_index: int, reason: str, t: float
-    ) -> bool:
+    def _replan(self, prev: Node, prev_idx: int | None, start: Node, next_index: int, reason: str, t: float) -> bool:
         try:
             nodes, idx = rejoin_route(self.grid, prev, start, self._route, next_index, self.closed)
         except PlanningError:
@@ -344,9 +336,7 @@ class Driver:
 
         herr = wrap_angle(o.heading - pr.heading)
         off = abs(pr.cte) > self.offpath_m or (
-            abs(pr.cte) > self.offpath_soft_m
-            and abs(herr) > math.radians(self.offpath_heading_deg)
-            and v > 1.0
+            abs(pr.cte) > self.offpath_soft_m and abs(herr) > math.radians(self.offpath_heading_deg) and v > 1.0
         )
         can_replan = o.t_sim - self._last_replan_t >= self.replan_cooldown_s
         if off and can_replan and self._replan_from_pose(o):

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin
 from tod_common.maneuver import Maneuver
-
 from tod_operator_sim.grid import GridSpec, Node, direction, edge_key, maneuver_at
 from tod_operator_sim.planner import PathGeometry, SpeedPlan, build_reference_path
 
@@ -133,9 +133,7 @@ def _check_route(grid: GridSpec, nodes: Sequence[Node]) -> None:
             raise ValueError(f"route node {k} {list(n)} is outside the {grid.nx}x{grid.ny} grid")
     for k in range(len(nodes) - 1):
         if not grid.is_edge(nodes[k], nodes[k + 1]):
-            raise ValueError(
-                f"route nodes {k} and {k + 1} ({list(nodes[k])} -> {list(nodes[k + 1])}) are not adjacent"
-            )
+            raise ValueError(f"route nodes {k} and {k + 1} ({list(nodes[k])} -> {list(nodes[k + 1])}) are not adjacent")
 
 
 def _check_id(v: object, rx: re.Pattern[str], name: str) -> str:
@@ -436,9 +434,7 @@ def _near(origin: GeoOrigin, lonlat: tuple[float, float], xy: tuple[float, float
     x, y = origin.to_xy(*lonlat)
     err = math.hypot(x - xy[0], y - xy[1])
     if not err <= COORD_TOLERANCE_M:
-        raise ValueError(
-            f"{where}: position is {err:.1f} m away from its grid node (tolerance {COORD_TOLERANCE_M} m)"
-        )
+        raise ValueError(f"{where}: position is {err:.1f} m away from its grid node (tolerance {COORD_TOLERANCE_M} m)")
 
 
 def route_edges(mission: Mission) -> list[tuple[Node, Node]]:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from tod_common.maneuver import Maneuver
 
+from tod_common.maneuver import Maneuver
 from tod_operator_sim.grid import Edge, GridSpec, Node, direction, edge_key, maneuver_at
 
 FloatArray = NDArray[np.float64]
@@ -146,9 +146,7 @@ def rejoin_route(
             best = _search(grid, cur, cur_prev, cl, allow_u)
             for r in range(r0, last + 1):
                 cands = [
-                    (c, st)
-                    for st, (c, _) in best.items()
-                    if st[0] == route[r] and (r == last or st[1] != route[r + 1])
+                    (c, st) for st, (c, _) in best.items() if st[0] == route[r] and (r == last or st[1] != route[r + 1])
                 ]
                 if cands:
                     found = (_reconstruct(best, min(cands)[1]), r)
@@ -329,9 +327,7 @@ def _cumulative_time(s: FloatArray, v: FloatArray) -> FloatArray:
     return np.concatenate([[0.0], np.cumsum(ds / vm)])
 
 
-def start_pose(
-    grid: GridSpec, nodes: Sequence[Node], g: PathGeometry | None = None
-) -> tuple[float, float, float]:
+def start_pose(grid: GridSpec, nodes: Sequence[Node], g: PathGeometry | None = None) -> tuple[float, float, float]:
     """(x, y, heading) at the start of the reference path: right lane of the first edge."""
     g = g or PathGeometry()
     d = direction(nodes[0], nodes[1])

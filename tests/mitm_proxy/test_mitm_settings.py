@@ -1,0 +1,53 @@
+"""Settings from env and flags, the start-up attacks file, and the Zenoh control handler (pure part)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from tod_common.settings import settings_from_args
+from tod_mitm_proxy.__main__ import parse_args
+from tod_mitm_proxy.relay import AttackController
+from tod_mitm_proxy.service import ControlHandler, load_attacks_file
+from tod_mitm_proxy.settings import MitmSettings
+
+
+def test_env_then_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TOD_MITM_API_PORT", "9100")
+    monkeypatch.setenv("TOD_MITM_MAX_VEHICLES", "7")
+    s = settings_from_args(MitmSettings, parse_args(["--connect", "tcp/127.0.0.1:7000"]))
+    assert (s.api_port, s.max_vehicles, s.zenoh_connect) == (9100, 7, ["tcp/127.0.0.1:7000"])
+    s = settings_from_args(MitmSettings, parse_args(["--api-port", "0"]))
+    assert s.api_port == 0
+    with pytest.raises(ValidationError):
+        settings_from_args(MitmSettings, parse_args(["--api-port", "70000"]))
+
+
+def test_attacks_file(tmp_path: Path) -> None:
+    f = tmp_path / "a.json"
+    f.write_text(json.dumps({"attacks": [{"vehicle_id": "v", "profile": "pulse", "magnitude_deg": 5}]}))
+    assert [s.profile for s in load_attacks_file(f)] == ["pulse"]
+    f.write_text(json.dumps([{"vehicle_id": "v/1", "profile": "pulse"}]))
+    with pytest.raises(ValidationError):
+        load_attacks_file(f)
+
+
+def test_control_handler_operations() -> None:
+    h = ControlHandler(AttackController())
+    ok, body = h.handle("tod/mitm/attacks/start", b'{"vehicle_id": "v", "profile": "ramp", "magnitude_deg": 40}')
+    assert ok and body["id"] == "atk-1"
+    ok, body = h.handle("tod/mitm/attacks/start", b"{not json")
+    assert not ok and body["status"] == 422
+    ok, body = h.handle("tod/mitm/attacks/start", None)
+    assert not ok and body["status"] == 422
+    ok, body = h.handle("tod/mitm/attacks/start", b"x" * (300 * 1024))
+    assert not ok and body["status"] == 413
+    ok, body = h.handle("tod/mitm/attacks/stop", None, "id=atk-1")
+    assert ok and body["stopped"][0]["state"] == "stopped"
+    ok, body = h.handle("tod/mitm/status", None)
+    assert ok and body["attacks"][0]["id"] == "atk-1"
+    ok, body = h.handle("tod/mitm/whatever", None)
+    assert not ok and body["status"] == 404

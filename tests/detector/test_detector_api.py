@@ -1,0 +1,410 @@
+"""The detector's REST API against a real uvicorn server on a free loopback port (real SQLite behind it).
+
+The only fake is at the named seam :class:`tod_detector.views.VehicleDirectory`
+(the detection core implements it).
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from prometheus_client import CollectorRegistry
+
+from tod_detector.api import create_app
+from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
+from tod_detector.repository import AlertQuery
+from tod_detector.server import ApiServer
+from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_detector.views import MissionProgress, VehicleState, VehicleSummary
+
+T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
+HOSTILE = "<script>alert(1)</script>"
+HOSTILE_SEGMENT = "<img src=x onerror=alert(1)>"  # no '/': stays one path segment
+
+
+class MemoryVehicles:
+    """In-memory VehicleDirectory (the seam the detection core implements)."""
+
+    def __init__(self) -> None:
+        self.states: dict[str, VehicleState] = {}
+
+    def list_vehicles(self) -> list[VehicleSummary]:
+        return [VehicleSummary(**s.model_dump(include=set(VehicleSummary.model_fields))) for s in self.states.values()]
+
+    def vehicle(self, vehicle_id: str) -> VehicleState | None:
+        return self.states.get(vehicle_id)
+
+
+@dataclass
+class Api:
+    client: httpx.Client
+    repo: SqliteAlertRepository
+    vehicles: MemoryVehicles
+    checks: dict[str, bool]
+    server: ApiServer
+    ids: list[str] = field(default_factory=list)  # seeded alerts, oldest first
+
+
+def seed_alert(n: int, vehicle_id: str, kind: AlertKind, severity: Severity, status: AlertStatus) -> NewAlert:
+    return NewAlert(
+        fingerprint=fingerprint(vehicle_id, kind, n),
+        vehicle_id=vehicle_id,
+        kind=kind,
+        severity=severity,
+        status=status,
+        starts_at_sim=float(n),
+        starts_at=T0 + timedelta(minutes=n),
+        location=Location(lat=48.0 + n / 1000, lon=11.0),
+        intersection_id=f"i{n}",
+        expected="lt",
+        observed="rt",
+        evidence={"log_p": [-0.1, -2.3]},
+        summary=f"{vehicle_id}: {kind.value} #{n}",
+        suppressed_reason="closure" if status is AlertStatus.SUPPRESSED else None,
+    )
+
+
+SEED = [
+    ("van-1", AlertKind.ROUTE_WRONG_MANEUVER, Severity.CRITICAL, AlertStatus.FIRING),
+    ("van-1", AlertKind.ROUTE_OFF_ROUTE, Severity.WARNING, AlertStatus.SUPPRESSED),
+    ("van-2", AlertKind.ROUTE_TIME_WINDOW, Severity.WARNING, AlertStatus.RESOLVED),
+    ("van-2", AlertKind.INTEGRITY_STREAM_GAP, Severity.INFO, AlertStatus.FIRING),
+    ("van-1", AlertKind.INTEGRITY_COMMAND_MISMATCH, Severity.CRITICAL, AlertStatus.FIRING),
+]
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[Api]:
+    repo = SqliteAlertRepository(tmp_path / "alerts.db")
+    vehicles = MemoryVehicles()
+    checks = {"zenoh": True, "database": True}
+    registry = CollectorRegistry()
+    app = create_app(repo=repo, vehicles=vehicles, readiness=lambda: dict(checks), registry=registry)
+    server = ApiServer(app, "127.0.0.1", 0)
+    server.start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=5.0) as client:
+            a = Api(client, repo, vehicles, checks, server)
+            a.ids = [repo.upsert(seed_alert(n, *spec))[0].id for n, spec in enumerate(SEED)]
+            yield a
+    finally:
+        server.stop()
+        repo.close()
+
+
+def ids_of(r: httpx.Response) -> list[str]:
+    assert r.status_code == 200, r.text
+    return [a["id"] for a in r.json()["items"]]
+
+
+def test_list_alerts_newest_first_with_filters(api: Api) -> None:
+    ids = api.ids
+    r = api.client.get("/api/v1/alerts")
+    assert r.headers["content-type"] == "application/json"
+    assert ids_of(r) == ids[::-1] and r.json()["next_cursor"] is None
+    get = api.client.get
+    assert ids_of(get("/api/v1/alerts", params={"vehicle_id": "van-2"})) == [ids[3], ids[2]]
+    assert ids_of(get("/api/v1/alerts", params={"kind": "route.off_route"})) == [ids[1]]
+    assert ids_of(get("/api/v1/alerts", params={"severity": "critical"})) == [ids[4], ids[0]]
+    assert ids_of(get("/api/v1/alerts", params={"status": "firing", "vehicle_id": "van-1"})) == [ids[4], ids[0]]
+    assert ids_of(get("/api/v1/alerts", params={"vehicle_id": "van-9"})) == []
+    window = {"since": (T0 + timedelta(minutes=1)).isoformat(), "until": "2026-05-01T14:03:00+02:00"}
+    assert ids_of(get("/api/v1/alerts", params=window)) == [ids[2], ids[1]]
+    assert ids_of(get("/api/v1/alerts", params={"since": "2026-05-01T12:03:00Z"})) == [ids[4], ids[3]]
+    assert ids_of(get("/api/v1/alerts", params={"until": "2026-05-01T12:01:00"})) == [ids[0]]  # naive = UTC
+
+
+def test_alert_json_shape(api: Api) -> None:
+    body = api.client.get("/api/v1/alerts", params={"limit": 1}).json()["items"][0]
+    assert Alert.model_validate(body) == api.repo.get(api.ids[-1])
+    assert body["kind"] == "integrity.command_mismatch" and body["status"] == "firing"
+    assert body["starts_at"].endswith("Z") or body["starts_at"].endswith("+00:00")
+    assert body["location"] == {"lat": 48.004, "lon": 11.0} and body["evidence"] == {"log_p": [-0.1, -2.3]}
+
+
+def test_pagination_follows_next_cursor(api: Api) -> None:
+    for n in range(5, 23):
+        api.repo.upsert(seed_alert(n, "van-3", AlertKind.ROUTE_WRONG_MANEUVER, Severity.CRITICAL, AlertStatus.FIRING))
+    expected = [a.id for a in api.repo.query(AlertQuery(), limit=1000).items]
+    assert len(expected) == 23
+    seen: list[str] = []
+    params: dict[str, Any] = {"limit": 5}
+    pages = 0
+    while True:
+        r = api.client.get("/api/v1/alerts", params=params)
+        seen.extend(ids_of(r))
+        pages += 1
+        if r.json()["next_cursor"] is None:
+            break
+        params["cursor"] = r.json()["next_cursor"]
+        # an alert raised while paging does not disturb the pages
+        api.repo.upsert(seed_alert(100 + pages, "van-4", AlertKind.ROUTE_OFF_ROUTE, Severity.INFO, AlertStatus.FIRING))
+    assert seen == expected and pages == 5
+    # the filters apply to every page
+    r = api.client.get("/api/v1/alerts", params={"vehicle_id": "van-1", "limit": 2})
+    r2 = api.client.get("/api/v1/alerts", params={"vehicle_id": "van-1", "limit": 2, "cursor": r.json()["next_cursor"]})
+    assert ids_of(r) + ids_of(r2) == [api.ids[4], api.ids[1], api.ids[0]] and r2.json()["next_cursor"] is None
+    assert len(ids_of(api.client.get("/api/v1/alerts", params={"limit": 1000}))) == 23 + pages - 1
+
+
+def test_one_alert_and_404(api: Api) -> None:
+    r = api.client.get(f"/api/v1/alerts/{api.ids[1]}")
+    assert r.status_code == 200 and Alert.model_validate(r.json()) == api.repo.get(api.ids[1])
+    assert r.json()["suppressed_reason"] == "closure"
+    r = api.client.get("/api/v1/alerts/alr-00000000000000000000000000")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    body = r.json()
+    assert body["type"] == "about:blank" and body["title"] == "Not Found" and body["status"] == 404
+    assert "alr-00000000000000000000000000" in body["detail"]
+    for path in ("/api/v1/nothing", "/api/v1/alerts/a/b"):
+        r = api.client.get(path)
+        assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    r = api.client.delete(f"/api/v1/alerts/{api.ids[0]}")
+    assert r.status_code == 405 and r.json()["status"] == 405 and r.headers["allow"] == "GET"
+
+
+@pytest.mark.parametrize(
+    ("path", "params", "name"),
+    [
+        ("/api/v1/alerts", {"limit": "0"}, "limit"),
+        ("/api/v1/alerts", {"limit": "1001"}, "limit"),
+        ("/api/v1/alerts", {"limit": "ten"}, "limit"),
+        ("/api/v1/alerts", {"kind": "route.teleport"}, "kind"),
+        ("/api/v1/alerts", {"severity": "apocalyptic"}, "severity"),
+        ("/api/v1/alerts", {"status": "pending"}, "status"),
+        ("/api/v1/alerts", {"since": "yesterday"}, "since"),
+        ("/api/v1/alerts", {"until": "2026-13-45T99:00:00Z"}, "until"),
+        ("/api/v1/alerts", {"since": "2026-05-02T00:00:00Z", "until": "2026-05-01T00:00:00Z"}, "until"),
+        ("/api/v1/alerts", {"cursor": "definitely-not-a-cursor"}, "cursor"),
+        ("/api/v1/alerts", {"cursor": HOSTILE}, "cursor"),
+        ("/api/v1/alerts", {"vehicle_id": HOSTILE}, "vehicle_id"),
+        ("/api/v1/alerts", {"vehicle_id": "v" * 65}, "vehicle_id"),
+        ("/api/v1/alerts", {"vehicle_id": ""}, "vehicle_id"),
+        (f"/api/v1/vehicles/{HOSTILE_SEGMENT}", {}, "vehicle_id"),
+        ("/api/v1/vehicles/" + "v" * 65, {}, "vehicle_id"),
+        ("/api/v1/vehicles/van%201", {}, "vehicle_id"),
+        (f"/api/v1/alerts/{HOSTILE_SEGMENT}", {}, "alert_id"),
+    ],
+)
+def test_bad_parameters_are_422_problems_naming_the_parameter(
+    api: Api, path: str, params: dict[str, str], name: str
+) -> None:
+    r = api.client.get(path, params=params)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    body = r.json()
+    assert body["type"] == "about:blank" and body["status"] == 422 and body["title"]
+    assert [e["name"] for e in body["errors"]] == [name] and body["errors"][0]["reason"]
+    assert f"'{name}'" in body["detail"]
+    assert HOSTILE not in r.text and "<script>" not in r.text and "<img" not in r.text  # never reflected
+
+
+def test_a_hostile_path_with_a_slash_is_an_unreflected_404(api: Api) -> None:
+    r = api.client.get(f"/api/v1/vehicles/{HOSTILE}")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    assert "<script>" not in r.text
+
+
+def test_several_bad_parameters_are_all_named(api: Api) -> None:
+    body = api.client.get("/api/v1/alerts", params={"limit": "0", "kind": "x"}).json()
+    assert {e["name"] for e in body["errors"]} == {"limit", "kind"}
+    assert "'limit'" in body["detail"] and "'kind'" in body["detail"]
+
+
+def test_vehicles_list_and_state(api: Api) -> None:
+    assert api.client.get("/api/v1/vehicles").json() == {"items": []}
+    latest = api.repo.query(AlertQuery(vehicle_id="van-1"), limit=10).items
+    api.vehicles.states["van-1"] = VehicleState(
+        vehicle_id="van-1",
+        config="ev2",
+        last_seen_sim=12.5,
+        last_seen=T0,
+        mission_id="m-1",
+        alerts_firing=2,
+        position=Location(lat=48.1, lon=11.6),
+        speed_mps=8.3,
+        heading_deg=91.0,
+        mission_progress=MissionProgress(
+            next_intersection_id="i4", intersections_passed=3, intersections_total=9, off_route=False
+        ),
+        health="ok",
+        latest_alerts=latest,
+    )
+    api.vehicles.states["van-2"] = VehicleState(vehicle_id="van-2")
+    r = api.client.get("/api/v1/vehicles")
+    assert r.status_code == 200
+    items = r.json()["items"]
+    assert [v["vehicle_id"] for v in items] == ["van-1", "van-2"]
+    assert items[0] == {
+        "vehicle_id": "van-1",
+        "config": "ev2",
+        "last_seen_sim": 12.5,
+        "last_seen": items[0]["last_seen"],
+        "mission_id": "m-1",
+        "alerts_firing": 2,
+    }
+    assert datetime.fromisoformat(items[0]["last_seen"]) == T0
+    r = api.client.get("/api/v1/vehicles/van-1")
+    assert r.status_code == 200
+    state = VehicleState.model_validate(r.json())
+    assert state == api.vehicles.states["van-1"]
+    assert r.json()["mission_progress"]["intersections_passed"] == 3
+    assert [a["id"] for a in r.json()["latest_alerts"]] == [api.ids[4], api.ids[1], api.ids[0]]
+    assert api.client.get("/api/v1/vehicles/van-2").json()["position"] is None
+    r = api.client.get("/api/v1/vehicles/van-7")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    assert r.json()["status"] == 404 and "van-7" in r.json()["detail"]
+
+
+def test_healthz_and_readyz(api: Api) -> None:
+    r = api.client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    r = api.client.get("/readyz")
+    assert r.status_code == 200 and r.json() == {"zenoh": True, "database": True}
+    api.checks["database"] = False
+    r = api.client.get("/readyz")
+    assert r.status_code == 503 and r.json() == {"zenoh": True, "database": False}
+    assert api.client.get("/healthz").status_code == 200  # liveness does not depend on readiness
+
+
+def test_readyz_reflects_a_real_database_lock(tmp_path: Path) -> None:
+    import sqlite3
+
+    repo = SqliteAlertRepository(tmp_path / "alerts.db", busy_timeout_s=0.05)
+    app = create_app(
+        repo=repo,
+        vehicles=MemoryVehicles(),
+        readiness=lambda: {"database": repo.writable()},
+        registry=CollectorRegistry(),
+    )
+    other = sqlite3.connect(tmp_path / "alerts.db", isolation_level=None)
+    try:
+        with ApiServer(app) as server, httpx.Client(base_url=server.url, timeout=5.0) as client:
+            assert client.get("/readyz").status_code == 200
+            other.execute("BEGIN IMMEDIATE")
+            r = client.get("/readyz")
+            assert r.status_code == 503 and r.json() == {"database": False}
+            other.execute("ROLLBACK")
+            assert client.get("/readyz").status_code == 200
+    finally:
+        other.close()
+        repo.close()
+
+
+def test_metrics_count_requests_by_route_template(api: Api) -> None:
+    api.client.get(f"/api/v1/alerts/{api.ids[0]}")
+    api.client.get("/api/v1/alerts/alr-unknown")
+    api.client.get("/api/v1/alerts", params={"limit": "0"})
+    api.client.get("/no/such/path/van-1")
+    api.client.request("BREW", "/api/v1/alerts")
+    r = api.client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    assert 'tod_detector_http_requests_total{method="GET",route="/api/v1/alerts/{alert_id}",status="200"} 1.0' in text
+    assert 'tod_detector_http_requests_total{method="GET",route="/api/v1/alerts/{alert_id}",status="404"} 1.0' in text
+    assert 'tod_detector_http_requests_total{method="GET",route="/api/v1/alerts",status="422"} 1.0' in text
+    assert 'tod_detector_http_requests_total{method="GET",route="unmatched",status="404"} 1.0' in text
+    assert 'tod_detector_http_requests_total{method="OTHER",route="/api/v1/alerts",status="405"} 1.0' in text
+    assert 'tod_detector_http_request_seconds_bucket{le="+Inf",route="/api/v1/alerts/{alert_id}"} 2.0' in text
+    assert api.ids[0] not in text and "alr-unknown" not in text and "van-1" not in text  # bounded labels
+
+
+def test_storage_failure_is_a_500_problem(api: Api) -> None:
+    api.repo.close()
+    r = api.client.get("/api/v1/alerts")
+    assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
+    assert r.json()["status"] == 500 and "closed" not in r.text  # no internals leaked
+    assert 'route="/api/v1/alerts",status="500"' in api.client.get("/metrics").text
+
+
+def test_docs_and_openapi(api: Api) -> None:
+    r = api.client.get("/docs")
+    assert r.status_code == 200 and "swagger" in r.text.lower()
+    spec = api.client.get("/openapi.json").json()
+    assert spec["info"]["title"] == "PCADS detector" and spec["info"]["version"] == "0.1.0"
+    assert spec["info"]["description"]
+    for path in (
+        "/api/v1/alerts",
+        "/api/v1/alerts/{alert_id}",
+        "/api/v1/vehicles",
+        "/api/v1/vehicles/{vehicle_id}",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+    ):
+        assert path in spec["paths"], path
+        assert spec["paths"][path]["get"]["summary"]
+    alerts = spec["paths"]["/api/v1/alerts"]["get"]
+    assert {p["name"] for p in alerts["parameters"]} == {
+        "vehicle_id",
+        "kind",
+        "severity",
+        "status",
+        "since",
+        "until",
+        "cursor",
+        "limit",
+    }
+    problem = alerts["responses"]["422"]["content"]
+    assert list(problem) == ["application/problem+json"]
+    assert problem["application/problem+json"]["schema"] == {"$ref": "#/components/schemas/Problem"}
+    assert (
+        "application/problem+json" in spec["paths"]["/api/v1/alerts/{alert_id}"]["get"]["responses"]["404"]["content"]
+    )
+
+
+def test_server_binds_a_free_port_and_stops() -> None:
+    app = create_app(repo=_NoRepo(), vehicles=MemoryVehicles(), readiness=lambda: {}, registry=CollectorRegistry())
+    server = ApiServer(app, "127.0.0.1", 0)
+    assert server.port == 0
+    server.start(timeout=10)
+    port = server.port
+    assert port > 0 and server.url == f"http://127.0.0.1:{port}"
+    assert httpx.get(f"{server.url}/healthz", timeout=5).json() == {"status": "ok"}
+    assert httpx.get(f"{server.url}/readyz", timeout=5).status_code == 200  # no checks: ready
+    with pytest.raises(RuntimeError, match="already started"):
+        server.start()
+    server.stop()
+    server.stop()  # idempotent
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_server_reports_a_taken_port() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        server = ApiServer(
+            create_app(repo=_NoRepo(), vehicles=MemoryVehicles(), readiness=dict, registry=CollectorRegistry()),
+            "127.0.0.1",
+            taken,
+        )
+        with pytest.raises(OSError):
+            server.start()
+
+
+class _NoRepo:
+    """An empty repository for the server lifecycle tests (no alerts are read)."""
+
+    def upsert(self, alert: NewAlert) -> tuple[Alert, bool]:
+        raise NotImplementedError
+
+    def get(self, alert_id: str) -> Alert | None:
+        return None
+
+    def query(self, q: AlertQuery, *, cursor: str | None = None, limit: int = 100) -> Any:
+        raise NotImplementedError
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass

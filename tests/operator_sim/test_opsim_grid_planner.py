@@ -158,3 +158,20 @@ def test_turn_speed_and_projection() -> None:
     assert pr.cte == pytest.approx(3.0)  # 3 m left of the lane at y=118
     assert pr.s == pytest.approx(60.0)  # s is measured from the start (120, 118)
     assert path.project(180.0, 115.0).cte == pytest.approx(-3.0)
+
+
+def test_rejoin_prefers_a_short_way_back_over_a_loop_to_an_earlier_node() -> None:
+    """The demo's closure: the street out of I04 is closed; rejoining at I05 would need a loop
+    through I06..I08 and back, so the detour rejoins at I06 and follows the route from there."""
+    from tod_operator_sim.mission import generate_mission
+    from tod_operator_sim.planner import rejoin_route
+
+    m = generate_mission(11, "van-1")
+    it = m.intersection("I04")
+    a, b = m.route_nodes[it.route_index], m.route_nodes[it.route_index + 1]
+    nodes, idx = rejoin_route(m.grid, m.route_nodes[it.route_index - 1], a, m.route_nodes, it.route_index,
+                              closed=[(a, b)])
+    assert (a, b) not in zip(nodes[:-1], nodes[1:], strict=True)
+    assert len(nodes) == len(set(nodes)), nodes  # no loop
+    assert nodes[-1] == m.route_nodes[-1]
+    assert idx[-1] == len(m.route_nodes) - 1

@@ -37,6 +37,10 @@ TURN_COST_M: dict[Maneuver, float] = {
 }
 
 
+#: Cost of skipping one route node when rejoining, in blocks of driving.
+SKIP_COST_BLOCKS = 1.0
+
+
 class PlanningError(ValueError):
     """No route satisfies the constraints (e.g. the goal is cut off by closures)."""
 
@@ -123,9 +127,10 @@ def rejoin_route(
 ) -> tuple[list[Node], list[int | None]]:
     """Plan from ``start`` (entered from ``prev``) back onto ``route`` and along it to the end.
 
-    The plan joins the route at the first remaining route node (index >= ``next_index``)
-    that can be reached without using a closed edge and without a U-turn (U-turns only
-    when nothing else works), then follows the route; a closed route edge further on
+    The plan joins the route at the remaining route node (index >= ``next_index``) that
+    minimises the way there plus one block per route node skipped (the earliest such node
+    on ties), reached without a closed edge and without a U-turn
+    (U-turns only when nothing else works), then follows the route; a closed route edge further on
     triggers another detour from there. Route nodes in between are skipped.
 
     Returns the node sequence (starting with ``start``) and, per node, the route index
@@ -144,14 +149,21 @@ def rejoin_route(
         found: tuple[list[Node], int] | None = None
         for allow_u in (False, True):
             best = _search(grid, cur, cur_prev, cl, allow_u)
+            # the rejoin node minimising the way there, the maneuver on arrival and one block
+            # per route node skipped (a delivery route is not to be cut short; earliest on ties)
+            choice: tuple[float, int, State] | None = None
             for r in range(r0, last + 1):
-                cands = [
-                    (c, st) for st, (c, _) in best.items() if st[0] == route[r] and (r == last or st[1] != route[r + 1])
-                ]
-                if cands:
-                    found = (_reconstruct(best, min(cands)[1]), r)
-                    break
-            if found is not None:
+                for st, (c, _) in best.items():
+                    if st[0] != route[r] or (r < last and st[1] == route[r + 1]):
+                        continue
+                    arrive = 0.0
+                    if r < last and st[1] is not None:
+                        arrive = TURN_COST_M[maneuver_at(st[1], route[r], route[r + 1])]
+                    total = c + arrive + SKIP_COST_BLOCKS * grid.block_m * (r - r0)
+                    if choice is None or total < choice[0] - 1e-9:
+                        choice = (total, r, st)
+            if choice is not None:
+                found = (_reconstruct(best, choice[2]), choice[1])
                 break
         if found is None:
             raise PlanningError(f"no route from {start} back to the mission route")

@@ -14,6 +14,7 @@ import importlib.util
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -51,6 +52,7 @@ class DemoOptions:
     log_dir: Path = Path("out/demo")
     live: bool = True
     max_wall_s: float = 900.0
+    port: int = 0  # router port; 0 = a free one
 
 
 def parse_args(argv: list[str]) -> DemoOptions:
@@ -61,12 +63,14 @@ def parse_args(argv: list[str]) -> DemoOptions:
     p.add_argument("--summary", type=Path, default=None, metavar="FILE", help="write the JSON summary here")
     p.add_argument("--log-dir", type=Path, default=Path("out/demo"), help="child process logs and missions")
     p.add_argument("--no-live", action="store_true", help="no live console table (periodic lines instead)")
+    p.add_argument("--port", type=int, default=0,
+                   help="loopback port of the embedded Zenoh router (default: a free port)")
     ns = p.parse_args(argv)
     if not (0 < ns.time_scale <= 100):
         p.error("--time-scale must be in (0, 100]")
     if ns.duration is not None and ns.duration <= 0:
         p.error("--duration must be positive")
-    return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live)
+    return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live, port=ns.port)
 
 
 def mission_completed(view: VehicleView) -> bool:
@@ -101,7 +105,7 @@ class Stack:
         self.opts = opts
         self.missions = missions
         self.configs = configs
-        self.port = free_port()
+        self.port = opts.port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.mitm_api_port = free_port()
         self.detector_api_port = free_port()
@@ -111,7 +115,7 @@ class Stack:
         self.http = httpx.Client(timeout=5.0)
         self.context_pubs: dict[str, Any] = {}
         self.context_seq = 0
-        self.has_detector = importlib.util.find_spec("tod_detector") is not None
+        self.has_detector = importlib.util.find_spec("tod_detector.__main__") is not None
 
     @property
     def mitm_url(self) -> str:
@@ -137,6 +141,9 @@ class Stack:
         self.procs.start("operator-sim", "tod_operator_sim", [*common, *mission_args])
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
         self.procs.start("vehicle-sim", "tod_vehicle_sim", [*common, *vehicle_args])
+        (self.opts.log_dir / "pids.json").write_text(json.dumps(
+            {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
+             "zenoh": self.endpoint, "mitm_api": self.mitm_url}))
         self.wait_ready()
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
@@ -261,6 +268,16 @@ def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors
     }
 
 
+def write_trajectories(stack: Stack, log_dir: Path) -> None:
+    """The delivered trajectory of each vehicle as CSV (t_sim, x, y, heading), for plots and post-mortems."""
+    if stack.observer is None:
+        return
+    for vid, view in stack.observer.vehicles.items():
+        lines = ["t_sim,x_m,y_m,heading_rad"] + [f"{p.t_sim:.2f},{p.x:.2f},{p.y:.2f},{p.heading:.4f}"
+                                                  for p in view.poses]
+        (log_dir / f"trajectory-{vid}.csv").write_text("\n".join(lines) + "\n")
+
+
 def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any]:
     console = console or Console(stderr=True)
     missions = {vid: generate_mission(seed, vid) for vid, _c, seed, _d in VEHICLES}
@@ -322,6 +339,7 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
         for s, h in previous.items():
             signal.signal(s, h)
     summary = build_summary(stack, time.monotonic() - t0, status, directors, alerts)
+    write_trajectories(stack, opts.log_dir)
     if opts.summary is not None:
         opts.summary.parent.mkdir(parents=True, exist_ok=True)
         opts.summary.write_text(json.dumps(summary, indent=2))

@@ -9,11 +9,11 @@ import threading
 
 import zenoh
 from prometheus_client import CollectorRegistry
+
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
 from tod_common.settings import add_common_args, settings_from_args
 from tod_common.zenoh_io import make_config
-
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
 

@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
 from tod_common.badinput import RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
 from tod_common.zenoh_io import Inbox, Received
 from tod_proto import codec, keys, tod_pb2
-
 from tod_vehicle_sim.params import FleetParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
 from tod_vehicle_sim.settings import VehicleSimSettings

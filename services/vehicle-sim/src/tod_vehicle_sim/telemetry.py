@@ -6,7 +6,6 @@ import math
 
 from tod_common.geo import GeoOrigin
 from tod_proto import codec, tod_pb2
-
 from tod_vehicle_sim.physics import Signals
 
 CONFIG_ENUM = {

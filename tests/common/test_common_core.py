@@ -123,3 +123,13 @@ def test_reject_counter_counts_every_message_but_logs_once(caplog: pytest.LogCap
     assert rc.count("malformed") == 100
     assert reg.get_sample_value("tod_test_rejected_messages_total", {"reason": "non_finite"}) == 1.0
     assert len(caplog.records) == 2
+
+
+def test_gps_noise_at_the_zone_boundary_does_not_split_a_passage() -> None:
+    poses = _arc_turn(True)
+    # a noisy fix that jumps just outside the radius while entering
+    k = next(i for i, p in enumerate(poses) if math.hypot(p.x, p.y) <= 25.0)
+    jumped = Pose(poses[k + 1].t_sim, -26.0, 0.0, 0.0)
+    noisy = [*poses[: k + 1], jumped, *poses[k + 2 :]]
+    ps = passages_through(noisy, 0.0, 0.0, 25.0)
+    assert [p.maneuver for p in ps] == [Maneuver.LEFT]

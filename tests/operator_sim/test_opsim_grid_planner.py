@@ -175,3 +175,11 @@ def test_rejoin_prefers_a_short_way_back_over_a_loop_to_an_earlier_node() -> Non
     assert len(nodes) == len(set(nodes)), nodes  # no loop
     assert nodes[-1] == m.route_nodes[-1]
     assert idx[-1] == len(m.route_nodes) - 1
+
+
+@pytest.mark.parametrize(("x", "y", "heading"), [(-20.0, 360.0, 0.0), (-2.0, 360.0, 0.1), (845.0, 360.0, math.pi),
+                                                  (360.0, -10.0, math.pi / 2), (360.0, 850.0, -math.pi / 2)])
+def test_heading_to_stays_inside_the_grid_at_its_edge(x: float, y: float, heading: float) -> None:
+    g = GridSpec()
+    prev, nxt = g.heading_to(x, y, heading)
+    assert g.contains(prev) and g.contains(nxt) and g.is_edge(prev, nxt)

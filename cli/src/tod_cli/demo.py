@@ -98,6 +98,13 @@ def executed_maneuvers(view: VehicleView) -> list[dict[str, Any]]:
     return out
 
 
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # the parent package is not installed
+        return False
+
+
 class Stack:
     """The running processes plus the launcher's own Zenoh session."""
 
@@ -115,7 +122,7 @@ class Stack:
         self.http = httpx.Client(timeout=5.0)
         self.context_pubs: dict[str, Any] = {}
         self.context_seq = 0
-        self.has_detector = importlib.util.find_spec("tod_detector.__main__") is not None
+        self.has_detector = _installed("tod_detector.__main__")
 
     @property
     def mitm_url(self) -> str:

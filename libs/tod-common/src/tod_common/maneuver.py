@@ -70,17 +70,24 @@ class IntersectionPassage:
     maneuver: Maneuver
 
 
+#: A passage ends only once the vehicle is this much beyond the zone radius, so GPS
+#: noise at the boundary does not split one passage into several.
+ZONE_HYSTERESIS_M = 3.0
+
+
 def passages_through(
-    poses: Sequence[Pose], cx: float, cy: float, radius_m: float
+    poses: Sequence[Pose], cx: float, cy: float, radius_m: float, hysteresis_m: float = ZONE_HYSTERESIS_M
 ) -> list[IntersectionPassage]:
     """Every passage of a trajectory through the disc (cx, cy, radius_m).
 
-    A passage is a maximal run of consecutive poses inside the disc; its maneuver is
-    classified from the heading change between the last pose before entering and
-    the first pose after leaving (so the whole turn is measured).
+    A passage starts at the first pose inside the disc and lasts while the poses stay
+    within ``radius_m + hysteresis_m``; its maneuver is classified from the heading
+    change between the last pose before entering and the first pose after leaving
+    (so the whole turn is measured).
     """
     out: list[IntersectionPassage] = []
     r2 = radius_m * radius_m
+    out2 = (radius_m + hysteresis_m) ** 2
     i, n = 0, len(poses)
     while i < n:
         p = poses[i]
@@ -88,7 +95,7 @@ def passages_through(
             i += 1
             continue
         j = i
-        while j + 1 < n and (poses[j + 1].x - cx) ** 2 + (poses[j + 1].y - cy) ** 2 <= r2:
+        while j + 1 < n and (poses[j + 1].x - cx) ** 2 + (poses[j + 1].y - cy) ** 2 <= out2:
             j += 1
         a = max(i - 1, 0)
         b = min(j + 1, n - 1)

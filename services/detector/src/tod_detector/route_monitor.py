@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from tod_common.maneuver import Maneuver, classify_heading_change, net_heading_change_deg
+from tod_common.maneuver import ZONE_HYSTERESIS_M, Maneuver, classify_heading_change, net_heading_change_deg
 from tod_detector.reference import Reference, RefIntersection
 
 ZONE_RADIUS_M = 25.0
@@ -76,6 +76,10 @@ class RouteMonitor:
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
 
     def _zone_at(self, x: float, y: float) -> tuple[float, float] | None:
+        """The zone the vehicle is in: entered within the radius, left only beyond radius + hysteresis."""
+        z = self._zone
+        if z is not None and math.hypot(x - z.centre[0], y - z.centre[1]) <= ZONE_RADIUS_M + ZONE_HYSTERESIS_M:
+            return z.centre
         for it in self.ref.intersections:
             if math.hypot(x - it.x, y - it.y) <= ZONE_RADIUS_M:
                 return it.x, it.y

@@ -119,8 +119,13 @@ class GridSpec:
             j = math.floor(v + c) + 1 if d[1] > 0 else math.ceil(v - c) - 1
             j = min(max(j, 0), self.ny - 1)
             nxt = (i, j)
-        # next is clamped into the grid, so prev (one step back) is inside it as well.
-        return (nxt[0] - d[0], nxt[1] - d[1]), nxt
+        prev: Node = (nxt[0] - d[0], nxt[1] - d[1])
+        if not self.contains(prev):
+            # at the edge of the grid, heading out of it (e.g. pushed there by an attacker):
+            # the street is the one from the edge node inwards, driven from next onwards
+            ahead: Node = (nxt[0] + d[0], nxt[1] + d[1])
+            prev, nxt = nxt, ahead if self.contains(ahead) else self.neighbours(nxt)[0]
+        return prev, nxt
 
     def distance_to_street(self, x: float, y: float) -> float:
         """Distance from a point to the nearest street centre-line."""

@@ -1,0 +1,68 @@
+"""``python -m tod_detector``: the detector service (composition root; flags only at the edge)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from tod_common.clock import SIM_DT
+from tod_common.logs import setup_logging
+from tod_common.settings import add_common_args, settings_from_args
+from tod_common.zenoh_io import make_config
+from tod_detector.api import create_app
+from tod_detector.core import CoreConfig, DetectorCore
+from tod_detector.directory import LiveVehicles
+from tod_detector.server import ApiServer
+from tod_detector.service import DetectorService
+from tod_detector.settings import DetectorSettings
+from tod_detector.store_sqlite import SqliteAlertRepository
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="tod-detector", description="PCADS detector: alerts over REST and Zenoh")
+    p.add_argument("--api-host")
+    p.add_argument("--api-port", type=int, help="REST port (default 8080; 0 = a free port)")
+    p.add_argument("--db", type=Path, help="SQLite file of the alert store")
+    p.add_argument("--max-vehicles", type=int)
+    p.add_argument("--idle-ttl-s", type=float)
+    add_common_args(p)
+    return p.parse_args(argv)
+
+
+def main(settings: DetectorSettings, stop: threading.Event) -> None:
+    registry = CollectorRegistry()
+    repo = SqliteAlertRepository(settings.db)
+    core = DetectorCore(CoreConfig(
+        max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
+        stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
+    ))
+    try:
+        with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
+            service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size)
+            app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
+                             readiness=lambda: {"zenoh": service.zenoh_ok, "database": repo.writable()},
+                             registry=registry)
+            with ApiServer(app, settings.api_host, settings.api_port):
+                service.run(stop)
+    finally:
+        repo.close()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    settings = settings_from_args(DetectorSettings, parse_args(argv))
+    setup_logging("detector", settings.log_level)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    main(settings, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

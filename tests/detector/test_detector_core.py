@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -13,7 +14,7 @@ from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.reference import parse_reference
 from tod_proto import codec, tod_pb2
 
-O = DEFAULT_ORIGIN
+ORIGIN = DEFAULT_ORIGIN
 ROUTE = [(0.0, 0.0), (120.0, 0.0), (120.0, 120.0), (240.0, 120.0)]
 # I01 at (120, 0): east then north = left; I02 at (120, 120): north then east = right
 INTERSECTIONS = [("I01", 1, "lt", 12.0, 6.0), ("I02", 2, "rt", 24.0, 6.0)]
@@ -21,10 +22,11 @@ INTERSECTIONS = [("I01", 1, "lt", 12.0, 6.0), ("I02", 2, "rt", 24.0, 6.0)]
 
 def mission_geojson(route: list[tuple[float, float]] = ROUTE) -> str:
     feats = [{"type": "Feature", "geometry": {"type": "LineString",
-                                              "coordinates": [list(O.to_lonlat(x, y)) for x, y in route]},
-              "properties": {"mission_id": "m-test", "origin": {"lon": O.lon, "lat": O.lat}}}]
+                                              "coordinates": [list(ORIGIN.to_lonlat(x, y)) for x, y in route]},
+              "properties": {"mission_id": "m-test", "origin": {"lon": ORIGIN.lon, "lat": ORIGIN.lat}}}]
     for iid, k, man, eta, win in INTERSECTIONS:
-        feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": list(O.to_lonlat(*route[k]))},
+        point = {"type": "Point", "coordinates": list(ORIGIN.to_lonlat(*route[k]))}
+        feats.append({"type": "Feature", "geometry": point,
                       "properties": {"id": iid, "maneuver": man, "eta_s": eta, "window_s": win, "route_index": k}})
     return json.dumps({"type": "FeatureCollection", "features": feats})
 
@@ -32,7 +34,7 @@ def mission_geojson(route: list[tuple[float, float]] = ROUTE) -> str:
 def drive(path: list[tuple[float, float]], speed: float = 10.0, dt: float = 0.1) -> list[tuple[float, float, float]]:
     """(x, y, heading) samples along a polyline at constant speed."""
     out: list[tuple[float, float, float]] = []
-    for (x0, y0), (x1, y1) in zip(path[:-1], path[1:], strict=True):
+    for (x0, y0), (x1, y1) in itertools.pairwise(path):
         n = max(1, int(math.hypot(x1 - x0, y1 - y0) / (speed * dt)))
         h = math.atan2(y1 - y0, x1 - x0)
         out += [(x0 + (x1 - x0) * i / n, y0 + (y1 - y0) * i / n, h) for i in range(n)]
@@ -50,7 +52,7 @@ class Run:
 
     def telemetry(self, x: float, y: float, h: float, *, health: int = tod_pb2.HEALTH_STATUS_OK,
                   echo: tuple[int, float] | None = None) -> None:
-        lon, lat = O.to_lonlat(x, y)
+        lon, lat = ORIGIN.to_lonlat(x, y)
         t = tod_pb2.Telemetry(header=codec.header(self.vid, self.seq, self.t, 1_000_000_000 + self.seq), health=health,
                               latitude_deg=lat, longitude_deg=lon, heading_rad=h, velocity_mps=10.0)
         if echo is not None:
@@ -64,7 +66,7 @@ class Run:
             self.telemetry(x, y, h, **kw)
 
     def context(self, intersection_id: str, x: float, y: float, radius: float = 150.0) -> None:
-        lon, lat = O.to_lonlat(x, y)
+        lon, lat = ORIGIN.to_lonlat(x, y)
         self.core.on_context(self.vid, tod_pb2.ContextEvent(
             header=codec.header(self.vid, 0, self.t), event_id=f"closure-{intersection_id}",
             kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=intersection_id, latitude_deg=lat,

@@ -171,7 +171,7 @@ def test_rejoin_prefers_a_short_way_back_over_a_loop_to_an_earlier_node() -> Non
     a, b = m.route_nodes[it.route_index], m.route_nodes[it.route_index + 1]
     nodes, idx = rejoin_route(m.grid, m.route_nodes[it.route_index - 1], a, m.route_nodes, it.route_index,
                               closed=[(a, b)])
-    assert (a, b) not in zip(nodes[:-1], nodes[1:], strict=True)
+    assert (a, b) not in itertools.pairwise(nodes)
     assert len(nodes) == len(set(nodes)), nodes  # no loop
     assert nodes[-1] == m.route_nodes[-1]
     assert idx[-1] == len(m.route_nodes) - 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from tod_vehicle_sim import bench
 
 

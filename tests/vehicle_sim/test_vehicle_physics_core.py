@@ -7,6 +7,7 @@ from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+
 from tod_vehicle_sim.params import Config, FleetParams, VehicleParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, Signals, pedal_neutral_pct, step
 

@@ -26,9 +26,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
+
 from tod_vehicle_sim.params import FleetParams, VehicleParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, Signals, pedal_neutral_pct, step
-from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
 
 G = 9.81
 

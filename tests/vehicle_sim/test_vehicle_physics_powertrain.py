@@ -8,6 +8,7 @@ from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+
 from tod_vehicle_sim.params import NOISE_FIELDS, Config, FleetParams, preset
 from tod_vehicle_sim.physics import (
     Controls,

@@ -177,7 +177,7 @@ class Stack:
         ev = tod_pb2.ContextEvent(
             header=codec.header(vehicle_id, self.context_seq, t_sim),
             event_id=f"closure-{it.id}", kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=it.id,
-            latitude_deg=lat, longitude_deg=lon, radius_m=m.grid.block_m * 1.5, t_start=t_sim, active=True,
+            latitude_deg=lat, longitude_deg=lon, radius_m=m.grid.block_m * 0.75, t_start=t_sim, active=True,
             closed_edges=[tod_pb2.GridEdge(from_node=node_id(a), to_node=node_id(b))],
             description=f"road closed after {it.id} (roadworks)",
         )

@@ -4,7 +4,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim services/mitm-proxy services/detector cli
+PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim services/mitm-proxy services/detector lab cli
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
 ARGS ?=
 

@@ -29,6 +29,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from tod_cli.metrics import histogram_summary
 from tod_cli.observer import Observer, VehicleView
 from tod_cli.processes import ProcessGroup
 from tod_cli.scenario import VEHICLES, Director, node_id, plan_for
@@ -205,6 +206,22 @@ class Stack:
         except httpx.HTTPError:
             return []
 
+    def detector_metrics(self) -> dict[str, Any]:
+        """Ingest lag and per-message processing cost, read off the detector's /metrics."""
+        if not self.has_detector:
+            return {}
+        try:
+            text = self.http.get(f"http://127.0.0.1:{self.detector_api_port}/metrics").text
+        except httpx.HTTPError:
+            return {}
+        out: dict[str, Any] = {}
+        for key, name in (("ingest_lag_s", "tod_detector_ingest_lag_seconds"),
+                          ("processing_s", "tod_detector_processing_seconds")):
+            summary = histogram_summary(text, name)
+            if summary is not None:
+                out[key] = {k: (round(v, 7) if isinstance(v, float) else v) for k, v in summary.items()}
+        return out
+
     def stop(self) -> None:
         self.procs.stop()
         if self.observer is not None:
@@ -219,6 +236,7 @@ def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Direct
     for col in ("vehicle", "config", "t_sim", "lat, lon", "speed km/h", "next intersection", "attack", "alerts"):
         t.add_column(col)
     attacks = status.get("attacks", [])
+    recent: list[tuple[int, tod_pb2.Alert]] = []
     assert stack.observer is not None
     with stack.observer.lock:
         for vid, view in stack.observer.vehicles.items():
@@ -236,12 +254,18 @@ def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Direct
                     nxt = f"{it.id} {it.maneuver} {math.hypot(p.x - it.x, p.y - it.y):.0f} m"
             mine = [a for a in attacks if a.get("vehicle_id") == vid and a.get("state") in ("armed", "active")]
             att = ", ".join(f"{a.get('profile')} {a.get('state')}" for a in mine) or "-"
-            if completed := mission_completed(view):
+            if mission_completed(view):
                 nxt = "mission completed"
+            firing = sum(a.status == tod_pb2.ALERT_STATUS_FIRING for a in view.alerts)
             t.add_row(vid, stack.configs[vid], f"{tl.header.t_sim:7.1f}",
                       f"{tl.latitude_deg:.5f}, {tl.longitude_deg:.5f}", f"{tl.velocity_mps * 3.6:5.1f}",
-                      nxt, att, str(len(view.alerts)))
-            _ = completed
+                      nxt, att, f"{firing} firing / {len(view.alerts)}")
+            recent.extend((a.header.t_wall_ns, a) for a in view.alerts[-3:])
+    if recent:
+        names = {tod_pb2.ALERT_STATUS_FIRING: "FIRING", tod_pb2.ALERT_STATUS_SUPPRESSED: "suppressed",
+                 tod_pb2.ALERT_STATUS_RESOLVED: "resolved"}
+        t.caption = "\n".join(f"{names.get(a.status, '?')} {a.kind}: {a.summary}"
+                               for _, a in sorted(recent, key=lambda r: r[0])[-4:])
     return t
 
 
@@ -295,6 +319,7 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
     t0 = time.monotonic()
     status: dict[str, Any] = {}
     alerts: list[dict[str, Any]] = []
+    detector_figures: dict[str, Any] = {}
     directors: dict[str, Director] = {}
     try:
         stack.start()
@@ -341,11 +366,13 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
                 live.stop()
         status = stack.mitm_status() or status
         alerts = stack.alerts()
+        detector_figures = stack.detector_metrics()
     finally:
         stack.stop()
         for s, h in previous.items():
             signal.signal(s, h)
     summary = build_summary(stack, time.monotonic() - t0, status, directors, alerts)
+    summary["detector"] = detector_figures
     write_trajectories(stack, opts.log_dir)
     if opts.summary is not None:
         opts.summary.parent.mkdir(parents=True, exist_ok=True)
@@ -369,6 +396,12 @@ def demo_main(argv: list[str]) -> int:
             mark = "" if it["executed"] == it["expected"] else "   <-- deviation"
             console.print(f"   {it['id']}: expected {it['expected']}, executed {it['executed']}{mark}")
     console.print(f"mitm: forwarded={summary['mitm']['forwarded']} modified={summary['mitm']['modified']}")
+    for a in summary["alerts"]:
+        why = f"  ({a['suppressed_reason']})" if a.get("suppressed_reason") else ""
+        console.print(f"alert {a['status']:<10} {a['kind']:<28} {a['summary']}{why}")
+    for key, fig in summary.get("detector", {}).items():
+        console.print(f"detector {key}: n={fig['count']} mean={fig['mean'] * 1e3:.3f} ms "
+                      f"p50={fig['p50'] * 1e3:.3f} ms p99={fig['p99'] * 1e3:.3f} ms")
     if opts.summary:
         console.print(f"summary written to {opts.summary}")
     return 0

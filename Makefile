@@ -13,6 +13,8 @@ ARGS ?=
 $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24"
+	# torch for training and its tests only (the detector never imports it); pinned to the CPU build
+	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -c requirements/constraints.txt -r requirements/dev.txt $(addprefix -e ,$(PARTS))
 	touch $(STAMP)
 
@@ -32,7 +34,9 @@ typecheck: $(STAMP)
 		services/vehicle-sim/src/tod_vehicle_sim/physics.py services/vehicle-sim/src/tod_vehicle_sim/params.py \
 		services/operator-sim/src/tod_operator_sim/grid.py services/operator-sim/src/tod_operator_sim/mission.py \
 		services/operator-sim/src/tod_operator_sim/planner.py services/operator-sim/src/tod_operator_sim/driver.py \
-		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py
+		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py \
+		services/mitm-proxy/src/tod_mitm_proxy/relay.py \
+		services/detector/src/tod_detector
 
 test: lint typecheck
 	$(BIN)/pytest

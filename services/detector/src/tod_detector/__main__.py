@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
@@ -18,10 +19,14 @@ from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.directory import LiveVehicles
+from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_detector.turn_model import shipped
+
+log = logging.getLogger("tod.detector")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -35,16 +40,28 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def load_turn_stage() -> TurnSignatureStage | None:
+    """The shipped turn classifiers (B, C, D: one per drivetrain); None when no model ships."""
+    classifiers = {}
+    for fs in ("B", "C", "D"):
+        try:
+            classifiers[fs] = shipped(fs)
+        except FileNotFoundError:
+            log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", fs)
+    return TurnSignatureStage(classifiers) if classifiers else None
+
+
 def main(settings: DetectorSettings, stop: threading.Event) -> None:
     registry = CollectorRegistry()
     repo = SqliteAlertRepository(settings.db)
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
-    ))
+    ), turn_stage=load_turn_stage())
     try:
         with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
-            service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size)
+            service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
+                                      tick_s=SIM_DT / settings.time_scale)
             app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
                              readiness=lambda: {"zenoh": service.zenoh_ok, "database": repo.writable()},
                              registry=registry)

@@ -20,6 +20,7 @@ from tod_common.seq import SeqTracker
 from tod_detector.factors import Factor, Factors, suppression_reason
 from tod_detector.integrity import CommandIntegrity, MismatchEpisode
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
+from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.reference import Reference, parse_reference
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
 from tod_proto import tod_pb2
@@ -79,9 +80,10 @@ class CoreConfig:
 
 
 class DetectorCore:
-    def __init__(self, config: CoreConfig | None = None) -> None:
+    def __init__(self, config: CoreConfig | None = None, turn_stage: TurnSignatureStage | None = None) -> None:
         self.config = config or CoreConfig()
         self.tracks: dict[str, VehicleTrack] = {}
+        self.turn_stage = turn_stage
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -159,9 +161,13 @@ class DetectorCore:
                                      t.echo.accelerator_pct, t.echo.brake_pct)
             if ep is not None:
                 alerts.append(self._mismatch_alert(tr, ep, t))
+        if self.turn_stage is not None:
+            self.turn_stage.on_telemetry(vid, tr.last.config, t)
         if tr.monitor is not None:
             maneuvers, offs = tr.monitor.update(t.header.t_sim, x, y, t.heading_rad)
             for m in maneuvers:
+                if self.turn_stage is not None:
+                    self.turn_stage.schedule(vid, m.intersection, m.t_center)
                 if (a := self._maneuver_alert(tr, m, t)) is not None:
                     alerts.append(a)
             alerts.extend(self._off_route_alert(tr, o, t) for o in offs)
@@ -173,6 +179,8 @@ class DetectorCore:
         evicted = [vid for vid, tr in self.tracks.items() if now_mono - tr.last_seen_mono > self.config.idle_ttl_s]
         for vid in evicted:
             del self.tracks[vid]
+            if self.turn_stage is not None:
+                self.turn_stage.forget(vid)
         for tr in self.tracks.values():
             if tr.last is None or tr.stale or now_mono - tr.last_seen_mono < self.config.stale_after_s:
                 continue
@@ -186,6 +194,33 @@ class DetectorCore:
                 summary=f"{tr.vehicle_id}: telemetry stale since t_sim={tr.last.t_sim:.1f}s",
             ))
         return alerts, evicted
+
+    def flush_physics(self) -> list[NewAlert]:
+        """Classify the turn windows waiting across all vehicles (one model call per feature set)."""
+        if self.turn_stage is None:
+            return []
+        out = []
+        for v in self.turn_stage.flush():
+            tr = self.tracks.get(v.vehicle_id)
+            if tr is None or tr.ref is None or not v.anomalous:
+                continue
+            it = v.intersection
+            status, reason = self._decide(tr, it.x, it.y, v.t_center, it.id)
+            t_wall = tr.last.t_wall_ns if tr.last is not None else 0
+            out.append(NewAlert(
+                fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_TURN_SIGNATURE, tr.ref.mission_id, it.id),
+                vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_TURN_SIGNATURE, severity=Severity.CRITICAL,
+                status=status, starts_at_sim=v.t_center, starts_at=wall(t_wall),
+                location=Location(lat=it.lat, lon=it.lon), intersection_id=it.id, expected=str(it.maneuver),
+                observed=v.predicted,
+                evidence={"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
+                          "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)},
+                summary=(f"{tr.vehicle_id}: the physical signature at {it.id} looks like a "
+                         f"{MANEUVER_WORDS[Maneuver(v.predicted)]}, not the expected "
+                         f"{MANEUVER_WORDS[it.maneuver]}"),
+                suppressed_reason=reason,
+            ))
+        return out
 
     # -- alert construction --------------------------------------------------------------------------
     def _decide(self, tr: VehicleTrack, x: float, y: float, t_sim: float, iid: str | None

@@ -54,7 +54,8 @@ class Metrics:
 
 class DetectorService:
     def __init__(self, session: zenoh.Session, core: DetectorCore, repo: AlertRepository,
-                 registry: CollectorRegistry, *, queue_size: int = 50_000) -> None:
+                 registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1) -> None:
+        self.tick_s = tick_s
         self.session = session
         self.core = core
         self.repo = repo
@@ -159,16 +160,33 @@ class DetectorService:
                 pub.undeclare()
         self.raise_alerts(new)
 
+    def flush(self) -> list[Alert]:
+        """The physics stage's batched model call for every window that became ready this tick."""
+        t0 = time.perf_counter()
+        with self.lock:
+            new = self.core.flush_physics()
+        if new:
+            self.metrics.processing.observe(time.perf_counter() - t0)
+        return self.raise_alerts(new)
+
     def run(self, stop: threading.Event) -> None:
         self.declare()
         next_sweep = time.monotonic() + 0.5
+        next_flush = time.monotonic() + self.tick_s
         while not stop.is_set():
-            item = self.inbox.get(timeout=0.1)
+            item = self.inbox.get(timeout=min(0.1, self.tick_s))
             if item is not None:
                 try:
                     self.handle(item)
                 except Exception as exc:  # never let one message take the detector down
                     log.exception("internal error on %s", item.key[:80])
+                    self.metrics.rejected.reject("internal_error", repr(exc))
+            if time.monotonic() >= next_flush:
+                next_flush = time.monotonic() + self.tick_s
+                try:
+                    self.flush()
+                except Exception as exc:
+                    log.exception("internal error in the physics stage")
                     self.metrics.rejected.reject("internal_error", repr(exc))
             if time.monotonic() >= next_sweep:
                 self.metrics.queue.set(self.inbox.qsize())

@@ -1,0 +1,176 @@
+"""PCADS-PI, the paper's rule: does the physical signature of the turn match the expected one?
+
+Per vehicle, a ring buffer keeps the feature rows of its drivetrain's feature set
+(ev1 -> B, ev2 -> C, ev4 -> D). When the CA stage reports a passage through an
+intersection whose expected maneuver is a turn (lt, rt, ut), a decision is
+scheduled for the window centred on the passage's closest approach (the way the
+training windows are cut); once that window is complete it waits in a queue, and
+:meth:`TurnSignatureStage.flush` classifies every waiting window of every
+vehicle in one onnxruntime call per model. The anomaly rule is the paper's:
+``log P(expected) < log P(other)`` for some other turn class.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from tod_common.clock import SIM_DT
+from tod_common.maneuver import Maneuver
+from tod_detector.features import CONFIG_FEATURE_SET, feature_names, telemetry_features
+from tod_detector.reference import RefIntersection
+from tod_proto import tod_pb2
+
+TURNS = (Maneuver.LEFT, Maneuver.RIGHT, Maneuver.UTURN)
+
+
+class Classifier(Protocol):
+    """The seam to the ONNX model (:class:`tod_detector.turn_model.TurnClassifier` implements it)."""
+
+    @property
+    def classes(self) -> list[str]: ...
+
+    @property
+    def window(self) -> int: ...
+
+    def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]: ...
+
+
+class RowRing:
+    """The last ``capacity`` feature rows of one vehicle with their sim times (bounded)."""
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self.rows = np.zeros((capacity, width), dtype=np.float32)
+        self.t = np.full(capacity, -np.inf)
+        self.n = 0  # rows written so far
+
+    def append(self, t_sim: float, row: npt.NDArray[np.float32]) -> None:
+        i = self.n % len(self.t)
+        self.rows[i] = row
+        self.t[i] = t_sim
+        self.n += 1
+
+    @property
+    def last_t(self) -> float:
+        return float(self.t[(self.n - 1) % len(self.t)]) if self.n else -np.inf
+
+    def window_ending_at(self, t_end: float, length: int) -> npt.NDArray[np.float32] | None:
+        """``length`` consecutive rows, the last at or before ``t_end``; None if not (or no longer) held."""
+        cap = len(self.t)
+        if self.n < length:
+            return None
+        newest = self.n - 1
+        # walk back from the newest row to the last one not after t_end
+        k = newest
+        while k >= 0 and newest - k < cap and self.t[k % cap] > t_end + 1e-9:
+            k -= 1
+        if k < 0 or newest - k >= cap or k - length + 1 < max(0, self.n - cap):
+            return None
+        idx = np.arange(k - length + 1, k + 1) % cap
+        return self.rows[idx]
+
+
+@dataclass(frozen=True, slots=True)
+class TurnVerdict:
+    vehicle_id: str
+    intersection: RefIntersection
+    t_center: float
+    t_decided: float
+    log_proba: dict[str, float]
+    anomalous: bool  # the paper's rule
+
+    @property
+    def predicted(self) -> str:
+        return max(self.log_proba, key=lambda c: self.log_proba[c])
+
+
+@dataclass
+class _Pending:
+    intersection: RefIntersection
+    t_center: float
+    t_due: float
+
+
+@dataclass
+class _Vehicle:
+    feature_set: str
+    ring: RowRing
+    pending: list[_Pending] = field(default_factory=list)
+
+
+class TurnSignatureStage:
+    MAX_PENDING = 8
+
+    def __init__(self, classifiers: Mapping[str, Classifier]) -> None:
+        self.classifiers = dict(classifiers)
+        self.vehicles: dict[str, _Vehicle] = {}
+        self._ready: list[tuple[str, _Pending, npt.NDArray[np.float32]]] = []
+
+    def _vehicle(self, vid: str, config: str) -> _Vehicle | None:
+        v = self.vehicles.get(vid)
+        fs = CONFIG_FEATURE_SET.get(config)
+        if fs is None or fs not in self.classifiers:
+            return None
+        if v is None or v.feature_set != fs:
+            clf = self.classifiers[fs]
+            width = len(feature_names(fs))
+            v = self.vehicles[vid] = _Vehicle(fs, RowRing(2 * clf.window + 20, width))
+        return v
+
+    def on_telemetry(self, vid: str, config: str, msg: tod_pb2.Telemetry) -> None:
+        v = self._vehicle(vid, config)
+        if v is None:
+            return
+        try:
+            row = telemetry_features(msg, v.feature_set)
+        except ValueError:
+            return  # e.g. fewer motors than the set needs: no physics verdict for this vehicle
+        v.ring.append(msg.header.t_sim, row)
+        t = msg.header.t_sim
+        clf = self.classifiers[v.feature_set]
+        still: list[_Pending] = []
+        for p in v.pending:
+            if t + 1e-9 < p.t_due:
+                still.append(p)
+                continue
+            w = v.ring.window_ending_at(p.t_due, clf.window)
+            if w is not None:
+                self._ready.append((vid, p, w.copy()))
+        v.pending = still
+
+    def schedule(self, vid: str, intersection: RefIntersection, t_center: float) -> None:
+        """A turn was passed at ``t_center``: decide on the window centred there."""
+        v = self.vehicles.get(vid)
+        if v is None or intersection.maneuver not in TURNS:
+            return
+        clf = self.classifiers[v.feature_set]
+        half = (clf.window // 2) * SIM_DT
+        if len(v.pending) < self.MAX_PENDING:
+            v.pending.append(_Pending(intersection, t_center, t_center + half - SIM_DT / 2))
+
+    def forget(self, vid: str) -> None:
+        self.vehicles.pop(vid, None)
+        self._ready = [r for r in self._ready if r[0] != vid]
+
+    def flush(self) -> list[TurnVerdict]:
+        """Classify every waiting window: one batched model call per feature set."""
+        ready, self._ready = self._ready, []
+        out: list[TurnVerdict] = []
+        by_set: dict[str, list[tuple[str, _Pending, npt.NDArray[np.float32]]]] = {}
+        for item in ready:
+            v = self.vehicles.get(item[0])
+            if v is not None:
+                by_set.setdefault(v.feature_set, []).append(item)
+        for fs, items in by_set.items():
+            clf = self.classifiers[fs]
+            lp = clf.log_proba(np.stack([w for _, _, w in items]))
+            for (vid, p, _), row in zip(items, lp, strict=True):
+                probs = {c: float(x) for c, x in zip(clf.classes, row, strict=True)}
+                expected = probs[str(p.intersection.maneuver)]
+                anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
+                out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
+        return out

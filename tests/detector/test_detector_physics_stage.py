@@ -1,0 +1,102 @@
+"""The turn-signature stage: ring buffers, window scheduling, batching and the paper's rule.
+
+The ONNX model sits behind the ``Classifier`` seam; here a fake that records its
+calls stands in for it (the real models are exercised in tests/lab and tests/e2e).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from tod_common.maneuver import Maneuver
+from tod_detector.features import feature_names
+from tod_detector.physics_stage import RowRing, TurnSignatureStage
+from tod_detector.reference import RefIntersection
+from tod_proto import codec, tod_pb2
+
+
+class RecordingClassifier:
+    """Says 'lt' with log-prob -0.1 when the mean yaw rate is positive, 'rt' otherwise."""
+
+    def __init__(self) -> None:
+        self.classes = ["lt", "rt", "ut"]
+        self.window = 20
+        self.calls: list[tuple[int, ...]] = []
+
+    def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        w = np.asarray(windows)
+        self.calls.append(w.shape)
+        yaw = w[:, :, feature_names("D").index("yaw_rate_radps")].mean(axis=1)
+        lt = np.where(yaw > 0, -0.1, -3.0)
+        rt = np.where(yaw > 0, -3.0, -0.1)
+        return np.stack([lt, rt, np.full_like(lt, -5.0)], axis=1).astype(np.float32)
+
+
+def _tlm(vid: str, seq: int, yaw: float) -> tod_pb2.Telemetry:
+    t = tod_pb2.Telemetry(header=codec.header(vid, seq, round(0.1 * (seq + 1), 3)), yaw_rate_radps=yaw,
+                          config=tod_pb2.DRIVETRAIN_CONFIG_EV4)
+    for _ in range(4):
+        t.motors.add()
+    return t
+
+
+def _it(man: Maneuver) -> RefIntersection:
+    return RefIntersection("I01", 0.0, 0.0, 48.0, 11.0, man, 10.0, 5.0, 1, 0.0)
+
+
+def test_ring_windows() -> None:
+    r = RowRing(capacity=10, width=1)
+    for k in range(25):
+        r.append(k * 0.1, np.array([k], dtype=np.float32))
+    w = r.window_ending_at(2.0, 5)
+    assert w is not None and w[:, 0].tolist() == [16, 17, 18, 19, 20]
+    assert r.window_ending_at(0.9, 5) is None  # overwritten already
+    assert r.window_ending_at(2.4, 11) is None  # longer than the ring
+
+
+@pytest.mark.parametrize(("expected", "yaw", "anomalous"), [(Maneuver.LEFT, 0.3, False), (Maneuver.LEFT, -0.3, True),
+                                                             (Maneuver.RIGHT, -0.3, False)])
+def test_paper_rule_on_a_window_centred_on_the_turn(expected: Maneuver, yaw: float, anomalous: bool) -> None:
+    clf = RecordingClassifier()
+    st = TurnSignatureStage({"D": clf})
+    seq = 0
+    for _ in range(30):
+        st.on_telemetry("v1", "ev4", _tlm("v1", seq, yaw))
+        seq += 1
+    st.schedule("v1", _it(expected), t_center=3.0)
+    assert st.flush() == []  # the window around t=3.0 is not complete yet
+    for _ in range(10):
+        st.on_telemetry("v1", "ev4", _tlm("v1", seq, yaw))
+        seq += 1
+    (v,) = st.flush()
+    assert v.anomalous is anomalous
+    assert clf.calls == [(1, 20, len(feature_names("D")))]
+
+
+def test_windows_of_all_vehicles_go_in_one_batch() -> None:
+    clf = RecordingClassifier()
+    st = TurnSignatureStage({"D": clf})
+    for vid in ("a", "b", "c"):
+        for seq in range(30):
+            st.on_telemetry(vid, "ev4", _tlm(vid, seq, 0.2))
+        st.schedule(vid, _it(Maneuver.LEFT), t_center=1.5)
+        for seq in range(30, 40):
+            st.on_telemetry(vid, "ev4", _tlm(vid, seq, 0.2))
+    verdicts = st.flush()
+    assert sorted(v.vehicle_id for v in verdicts) == ["a", "b", "c"]
+    assert len(clf.calls) == 1 and clf.calls[0][0] == 3
+
+
+def test_straight_intersections_and_unknown_configs_are_not_classified() -> None:
+    clf = RecordingClassifier()
+    st = TurnSignatureStage({"D": clf})
+    for seq in range(40):
+        st.on_telemetry("v1", "ev4", _tlm("v1", seq, 0.0))
+        st.on_telemetry("v2", "ev1", _tlm("v2", seq, 0.0))  # no model B loaded
+    st.schedule("v1", _it(Maneuver.STRAIGHT), t_center=2.0)
+    st.schedule("v2", _it(Maneuver.LEFT), t_center=2.0)
+    for seq in range(40, 60):
+        st.on_telemetry("v1", "ev4", _tlm("v1", seq, 0.0))
+    assert st.flush() == [] and clf.calls == []

@@ -1,0 +1,72 @@
+"""operator-sim's Zenoh shell on real sessions: mission put + queryable, commands per telemetry, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from typing import Any
+
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from tod_common.zenoh_io import make_config
+from tod_operator_sim.mission import from_geojson, generate_mission
+from tod_operator_sim.service import OperatorSimService
+from tod_operator_sim.settings import OperatorSimSettings
+from tod_proto import codec, keys, tod_pb2
+
+
+def _telemetry(vid: str, seq: int, x: float, y: float, origin: Any, **kw: float) -> bytes:
+    lon, lat = origin.to_lonlat(x, y)
+    return tod_pb2.Telemetry(header=codec.header(vid, seq, 0.1 * (seq + 1)), latitude_deg=lat, longitude_deg=lon,
+                             battery_soc=0.9, **kw).SerializeToString()
+
+
+def test_operator_station_over_zenoh(zenoh_endpoint: str, zenoh_client: Any) -> None:
+    m = generate_mission(5, "van-7")
+    settings = OperatorSimSettings(missions=["van-7=seed:5"], zenoh_connect=[zenoh_endpoint])
+    registry = CollectorRegistry()
+    cmds: list[tod_pb2.ControlCommand] = []
+    sub = zenoh_client.declare_subscriber(
+        keys.vehicle_key("van-7", keys.CMD_OPERATOR),
+        lambda s: cmds.append(codec.decode(tod_pb2.ControlCommand, s.payload.to_bytes(), key_vehicle="van-7")))
+    stop = threading.Event()
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+        svc = OperatorSimService(settings, session, registry, {"van-7": m})
+        th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            time.sleep(0.5)
+            # the mission queryable answers with the generated mission
+            replies = list(zenoh_client.get(keys.vehicle_key("van-7", keys.MISSION), timeout=3.0))
+            msg = codec.decode(tod_pb2.Mission, replies[0].ok.payload.to_bytes(), key_vehicle="van-7")
+            assert from_geojson(json.loads(msg.geojson)) == m
+            tkey = keys.vehicle_key("van-7", keys.TELEMETRY)
+            # bad input first
+            zenoh_client.put(tkey, os.urandom(40))
+            zenoh_client.put(tkey, _telemetry("van-7", 0, 0, 0, m.origin, velocity_mps=math.inf))
+            zenoh_client.put("tod/" + "y" * 80 + "/telemetry", b"\x01")
+            zenoh_client.put(keys.vehicle_key("van-7", keys.CONTEXT), tod_pb2.ContextEvent(
+                header=codec.header("van-7", 0, 1.0), kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, active=True,
+                closed_edges=[tod_pb2.GridEdge(from_node="zz", to_node="1_1")]).SerializeToString())
+            # then good telemetry: one command per sample
+            x, y = m.route[0]
+            for seq in range(1, 21):
+                zenoh_client.put(tkey, _telemetry("van-7", seq, x, y, m.origin))
+                time.sleep(0.01)
+            deadline = time.monotonic() + 5
+            while len(cmds) < 20 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            th.join(timeout=10)
+            sub.undeclare()
+    assert len(cmds) == 20
+    assert [c.header.seq for c in cmds] == list(range(20))
+    assert all(0.0 <= c.accelerator_pct <= 100.0 and abs(c.steering_wheel_deg) <= 540.0 for c in cmds)
+    for reason in ("malformed", "non_finite", "bad_vehicle_id"):
+        assert registry.get_sample_value("tod_operator_sim_rejected_messages_total", {"reason": reason}) >= 1, reason
+    assert registry.get_sample_value("tod_operator_sim_commands_published_total") == 20

@@ -1,0 +1,97 @@
+"""vehicle-sim's Zenoh shell on real sessions: joins on its mission, 10 Hz telemetry, echo, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from tod_common.zenoh_io import make_config
+from tod_operator_sim.mission import generate_mission, to_geojson
+from tod_proto import codec, keys, tod_pb2
+from tod_vehicle_sim.service import VehicleSimService, start_pose
+from tod_vehicle_sim.settings import VehicleSimSettings
+
+
+@pytest.fixture
+def running(zenoh_endpoint: str, zenoh_client: Any) -> Iterator[tuple[VehicleSimService, CollectorRegistry, Any]]:
+    settings = VehicleSimSettings(vehicles=["van-1:ev2"], time_scale=10.0, zenoh_connect=[zenoh_endpoint])
+    registry = CollectorRegistry()
+    stop = threading.Event()
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+        svc = VehicleSimService(settings, session, registry)
+        th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            yield svc, registry, zenoh_client
+        finally:
+            stop.set()
+            th.join(timeout=10)
+
+
+def _collect(client: Any, key: str) -> tuple[list[tod_pb2.Telemetry], Any]:
+    got: list[tod_pb2.Telemetry] = []
+    lock = threading.Lock()
+
+    def cb(sample: Any) -> None:
+        with lock:
+            got.append(codec.decode(tod_pb2.Telemetry, sample.payload.to_bytes(), key_vehicle="van-1"))
+
+    return got, client.declare_subscriber(key, cb)
+
+
+def test_start_pose_is_on_the_right_hand_lane_of_the_route_start() -> None:
+    m = generate_mission(3, "van-1")
+    _origin, x, y, heading = start_pose(json.dumps(to_geojson(m)))
+    (x0, y0), (x1, y1) = m.route[0], m.route[1]
+    assert heading == pytest.approx(math.atan2(y1 - y0, x1 - x0), abs=1e-4)
+    # 2 m to the right of the direction of travel (GeoJSON keeps coordinates to ~1 mm)
+    assert (x - x0) * -math.sin(heading) + (y - y0) * math.cos(heading) == pytest.approx(-2.0, abs=0.01)
+
+
+def test_joins_publishes_echoes_and_survives_bad_input(running: tuple[VehicleSimService, CollectorRegistry, Any]
+                                                       ) -> None:
+    _svc, registry, client = running
+    got, sub = _collect(client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
+    m = generate_mission(3, "van-1")
+    client.put(keys.vehicle_key("van-1", keys.MISSION),
+               tod_pb2.Mission(header=codec.header("van-1", 0, 0.0), mission_id=m.mission_id,
+                               geojson=json.dumps(to_geojson(m))).SerializeToString())
+    cmd_key = keys.vehicle_key("van-1", keys.CMD_VEHICLE)
+    deadline = time.monotonic() + 10
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert got, "no telemetry after the mission was put"
+    # a flood of bad commands
+    client.put(cmd_key, os.urandom(50))
+    client.put(cmd_key, os.urandom(70_000))
+    client.put(cmd_key, tod_pb2.ControlCommand(header=codec.header("van-1", 5, 1.0),
+                                               steering_wheel_deg=math.nan).SerializeToString())
+    client.put("tod/" + "x" * 70 + "/cmd/vehicle", b"\x00")
+    client.put(keys.vehicle_key("van-2", keys.CMD_VEHICLE),
+               tod_pb2.ControlCommand(header=codec.header("van-1", 5, 1.0)).SerializeToString())  # key mismatch
+    # then good commands
+    for seq in range(10, 40):
+        client.put(cmd_key, tod_pb2.ControlCommand(header=codec.header("van-1", seq, 1.0), steering_wheel_deg=30.0,
+                                                   accelerator_pct=20.0).SerializeToString())
+        time.sleep(0.01)
+    time.sleep(0.5)
+    sub.undeclare()
+    seqs = [t.header.seq for t in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "telemetry seq has gaps"
+    last = got[-1]
+    assert last.echo.seq == 39 and last.echo.steering_wheel_deg == 30.0
+    assert last.config == tod_pb2.DRIVETRAIN_CONFIG_EV2 and len(last.motors) == 2
+    for reason in ("malformed", "oversized", "non_finite", "bad_vehicle_id"):
+        assert registry.get_sample_value("tod_vehicle_sim_rejected_messages_total", {"reason": reason}) >= 1, reason
+    assert registry.get_sample_value("tod_vehicle_sim_commands_total", {"result": "accepted"}) == 30
+    rate = (len(got) - 1) / (got[-1].header.t_sim - got[0].header.t_sim)
+    assert rate == pytest.approx(10.0, rel=0.01)

@@ -1,0 +1,410 @@
+"""Physics residual detector (pure): the operator's SENT command through the single-track model.
+
+Why: a stealth man-in-the-middle rewrites the command echo and the steering
+feedback, so the cyber integrity check sees nothing. It cannot rewrite physics
+without also faking yaw rate, lateral acceleration and wheel speeds coherently;
+this module predicts those from what the operator really sent and scores how far
+the vehicle's measured response is from the prediction.
+
+Model (per vehicle, advanced once per telemetry sample, sub-steps of 20 ms):
+
+* the command the vehicle reports executing is identified by ``echo.seq`` (the seq
+  is genuine even under stealth, only the values are rewritten); its *sent*
+  steering wheel angle, from a ring of the operator's commands, drives
+* the steering actuator: ``delta_cmd = sw / ratio``, first-order lag ``tau`` with a
+  rate limit and the lock;
+* the dynamic single-track (bicycle) model with linear tyres, slip linearised at the
+  actual steering angle, the ev4 torque-vectoring yaw moment, at the *measured*
+  speed (linearly interpolated inside the sample period), blended into the
+  kinematic single-track model at walking pace (which alone holds at standstill);
+  its steady state is the textbook ``r = v delta / (L + K v^2)`` with understeer
+  gradient ``K``;
+* predicted outputs: yaw rate ``r``, lateral acceleration ``ay = vx r + dvy/dt`` and
+  the left/right wheel speed differential ``(w_R - w_L) = r * track / rw`` (rear axle;
+  ``cos delta`` on the front axle), used as a second yaw-rate sensor.
+
+Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
+with the size of the predicted response and with the actuator rate (model error
+scales with excitation); the calibration stores them. The score is capped so one
+glitch cannot raise an alarm alone. The thresholding is a separate object:
+:class:`Cusum` (one-sided, on the score) or :class:`WindowedChiSquare`.
+
+Unknown seqs (the operator stream not seen yet, or lost) hold the last known
+command and score 0 for a few samples; standstill and low speed are NaN-free
+(the dynamic model is evaluated at ``max(v, 0.5)`` and blended out below 3 m/s).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from tod_detector.vehicle_spec import SPECS, VehicleSpec
+
+#: Bumped whenever the model or the score changes in a way that invalidates a calibration.
+MODEL_VERSION = "residual/1"
+SUBSTEP_S = 0.02
+_V_DYN_MIN = 0.5
+_EPS = 1e-9
+#: Samples scored 0 after an unknown seq or a time jump (the predictor re-converges).
+RESYNC_SAMPLES = 5
+#: A gap in telemetry longer than this re-initialises the predictor from the measurement.
+MAX_GAP_S = 1.0
+DEFAULT_PATH = Path(__file__).parent / "models" / "residual.json"
+CHANNELS = ("yaw", "ay", "wheel")
+
+
+def smoothstep(x: float, lo: float, hi: float) -> float:
+    t = min(1.0, max(0.0, (x - lo) / (hi - lo)))
+    return t * t * (3.0 - 2.0 * t)
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """One telemetry sample joined with the operator command it reports executing.
+
+    ``sent_*`` are None when ``echo.seq`` was not found among the sent commands.
+    ``wheel_speed_radps`` is FL, FR, RL, RR (may be empty: the channel is skipped).
+    """
+
+    t_sim: float
+    sent_sw_deg: float | None
+    velocity_mps: float
+    yaw_rate_radps: float
+    ay_mps2: float
+    wheel_speed_radps: tuple[float, ...] = ()
+    sent_accel_pct: float | None = None
+    sent_brake_pct: float | None = None
+    config: str = "ev1"
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelSigma:
+    """``sigma = sqrt(floor^2 + (gain * |predicted|)^2 + (rate_gain * |d delta/dt|)^2)``.
+
+    ``predicted`` is the channel's predicted value (yaw rate for the wheel channel);
+    ``d delta/dt`` is the predicted road-wheel rate in rad/s (actuator transients are
+    where the nominal model is least exact).
+    """
+
+    floor: float
+    gain: float = 0.0
+    rate_gain: float = 0.0
+
+    def sigma(self, predicted: float, delta_rate: float) -> float:
+        return math.sqrt(self.floor * self.floor + (self.gain * predicted) ** 2 + (self.rate_gain * delta_rate) ** 2)
+
+
+def _default_sigmas() -> dict[str, ChannelSigma]:
+    return {"yaw": ChannelSigma(0.01, 0.1, 0.05), "ay": ChannelSigma(0.1, 0.1, 0.5),
+            "wheel": ChannelSigma(0.02, 0.1, 0.05)}
+
+
+@dataclass(frozen=True)
+class ResidualCalibration:
+    """Everything the residual detector needs besides the spec sheet (JSON file)."""
+
+    sigmas: dict[str, ChannelSigma] = field(default_factory=_default_sigmas)
+    #: per-sample score cap (one sample alone cannot exceed it)
+    score_cap: float = 50.0
+    #: CUSUM reference value (allowance per sample) and decision threshold
+    cusum_k: float = 3.0
+    cusum_h: float = 60.0
+    #: the design false-alarm rate the threshold was chosen for
+    target_false_alarms_per_hour: float = 0.1
+    #: what the numbers were estimated on (configs, seeds, hours, per-maneuver FPR …)
+    calibrated_on: dict[str, Any] = field(default_factory=dict)
+    model_version: str = MODEL_VERSION
+    code_version: str = "unknown"
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["sigmas"] = {k: asdict(v) for k, v in self.sigmas.items()}
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ResidualCalibration:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown calibration fields: {sorted(unknown)}")
+        kw = dict(d)
+        sig = kw.get("sigmas", {})
+        if set(sig) != set(CHANNELS):
+            raise ValueError(f"calibration sigmas must be exactly {CHANNELS}, got {sorted(sig)}")
+        kw["sigmas"] = {k: ChannelSigma(**v) for k, v in sig.items()}
+        cal = cls(**kw)
+        for name in ("score_cap", "cusum_k", "cusum_h"):
+            v = getattr(cal, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f"calibration {name} must be a positive finite number, got {v!r}")
+        return cal
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_PATH) -> ResidualCalibration:
+        return cls.from_json(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+@dataclass(frozen=True, slots=True)
+class Residual:
+    """The last scored sample: measured, predicted, normalized residuals, score."""
+
+    t_sim: float
+    score: float
+    yaw_pred: float
+    yaw_meas: float
+    ay_pred: float
+    ay_meas: float
+    wheel_yaw_meas: float  # yaw rate implied by the wheel speed differential (nan if absent)
+    z: tuple[float, float, float]  # normalized residuals (yaw, ay, wheel); 0 where skipped
+    delta_pred_rad: float
+    delta_rate_radps: float  # peak predicted road-wheel rate during the sample period
+    valid: bool  # False while re-synchronising (unknown seq, gap, start)
+
+
+class ResidualModel:
+    """Per-vehicle predictor and scorer. Call :meth:`score_one` once per telemetry sample, in order."""
+
+    def __init__(self, spec: VehicleSpec, calibration: ResidualCalibration | None = None) -> None:
+        self.spec = spec
+        self.cal = calibration or ResidualCalibration()
+        self._sig = [self.cal.sigmas[c] for c in CHANNELS]
+        self.last: Residual | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        self._t: float | None = None
+        self._v = 0.0
+        self._u_rad: float | None = None  # last known commanded road-wheel angle
+        self.delta = 0.0
+        self.vy = 0.0
+        self.r = 0.0
+        self.ay = 0.0
+        self._resync = RESYNC_SAMPLES
+
+    # -- prediction ----------------------------------------------------------------------------------
+    def _substep(self, u: float, vx0: float, vx1: float, h: float) -> float:
+        """Advance (delta, vy, r) by ``h`` with commanded road-wheel angle ``u``; returns d delta/dt."""
+        s = self.spec
+        lf, lr, m, iz = s.lf_m, s.lr_m, s.mass_kg, s.yaw_inertia_kgm2
+        lock = s.road_wheel_lock_rad
+        rate = s.road_wheel_rate_max_radps
+        delta, vy, r = self.delta, self.vy, self.r
+        ddelta = min(rate, max(-rate, (u - delta) / s.steer_tau_s))
+        w0 = smoothstep(vx0, s.kinematic_below_mps, s.dynamic_above_mps)
+        vxe = max(vx0, _V_DYN_MIN)
+        sd, cd = math.sin(delta), math.cos(delta)
+        cd2 = cd * cd
+        cf, cr = s.cornering_stiffness_front_npr, s.cornering_stiffness_rear_npr
+        kf = cf * cd2 * cd
+        k0 = cf * cd2 * sd
+        a11 = -(kf + cr) / (m * vxe)
+        a12 = -(kf * lf - cr * lr) / (m * vxe) - vxe
+        a21 = -(kf * lf - cr * lr) / (iz * vxe)
+        a22 = -(kf * lf * lf + cr * lr * lr) / (iz * vxe)
+        b1 = k0 / m
+        b2 = (lf * k0 + s.tv_gain_nm_per_rad * delta * w0) / iz
+        k = 0.5 * h
+        rhs1 = vy + k * (a11 * vy + a12 * r) + h * b1
+        rhs2 = r + k * (a21 * vy + a22 * r) + h * b2
+        m11, m22 = 1.0 - k * a11, 1.0 - k * a22
+        det = m11 * m22 - k * k * a12 * a21
+        vy_dyn = (m22 * rhs1 + k * a12 * rhs2) / det
+        r_dyn = (m11 * rhs2 + k * a21 * rhs1) / det
+        delta = min(lock, max(-lock, delta + h * ddelta))
+        w = smoothstep(vx1, s.kinematic_below_mps, s.dynamic_above_mps)
+        r_kin = vx1 * math.tan(delta) / s.wheelbase_m
+        vy_new = w * vy_dyn + (1.0 - w) * lr * r_kin
+        r_new = w * r_dyn + (1.0 - w) * r_kin
+        self.ay = vx1 * r_new + (vy_new - vy) / h
+        self.delta, self.vy, self.r = delta, vy_new, r_new
+        return ddelta
+
+    def _advance(self, u: float, v0: float, v1: float, dt: float) -> float:
+        n = max(1, math.ceil(dt / SUBSTEP_S - 1e-9))
+        h = dt / n
+        peak_rate = 0.0
+        for i in range(n):
+            va = v0 + (v1 - v0) * i / n
+            vb = v0 + (v1 - v0) * (i + 1) / n
+            peak_rate = max(peak_rate, abs(self._substep(u, va, vb, h)))
+        return peak_rate
+
+    # -- scoring -------------------------------------------------------------------------------------
+    def score_one(self, obs: Observation) -> float:
+        """Advance the prediction to ``obs.t_sim`` and return the capped chi-square-like score (>= 0)."""
+        s = self.spec
+        v = obs.velocity_mps if math.isfinite(obs.velocity_mps) else self._v
+        v = max(0.0, v)
+        known = obs.sent_sw_deg is not None and math.isfinite(obs.sent_sw_deg)
+        if known:
+            assert obs.sent_sw_deg is not None
+            sw = min(s.sw_lock_deg, max(-s.sw_lock_deg, obs.sent_sw_deg))
+            self._u_rad = math.radians(sw) / s.steering_ratio
+        else:
+            self._resync = RESYNC_SAMPLES
+        dt = obs.t_sim - self._t if self._t is not None else math.nan
+        if not (math.isfinite(dt) and 0.0 < dt <= MAX_GAP_S) or self._u_rad is None:
+            # start, time jump or nothing known yet: adopt the measured state, wait a few samples
+            if self._u_rad is not None:
+                self.delta = self._u_rad
+            self.r = obs.yaw_rate_radps if math.isfinite(obs.yaw_rate_radps) else 0.0
+            self.vy = s.lr_m * self.r
+            self._resync = RESYNC_SAMPLES
+            rate = 0.0
+        else:
+            rate = self._advance(self._u_rad, self._v, v, dt)
+        if math.isfinite(obs.t_sim):
+            self._t = obs.t_sim
+        self._v = v
+        return self._score(obs, rate)
+
+    def _score(self, obs: Observation, rate: float) -> float:
+        s = self.spec
+        ws = obs.wheel_speed_radps
+        wheel_yaw = math.nan
+        if len(ws) == 4 and all(math.isfinite(x) for x in ws):
+            fl, fr, rl, rr = ws
+            cd = max(math.cos(self.delta), 0.3)
+            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_radius_m / s.track_m
+        meas = (obs.yaw_rate_radps, obs.ay_mps2, wheel_yaw)
+        pred = (self.r, self.ay, self.r)
+        z = [0.0, 0.0, 0.0]
+        total = 0.0
+        for i, (y, yhat, sg) in enumerate(zip(meas, pred, self._sig, strict=True)):
+            if not math.isfinite(y):
+                continue
+            z[i] = (y - yhat) / max(sg.sigma(yhat, rate), _EPS)
+            total += z[i] * z[i]
+        valid = self._resync <= 0
+        if not valid:
+            self._resync -= 1
+            total = 0.0
+        score = min(total, self.cal.score_cap)
+        self.last = Residual(obs.t_sim, score, self.r, obs.yaw_rate_radps, self.ay, obs.ay_mps2, wheel_yaw,
+                             (z[0], z[1], z[2]), self.delta, rate, valid)
+        return score
+
+
+class Cusum:
+    """One-sided CUSUM on a non-negative score: ``S = max(0, S + x - k)``, alarm when ``S >= h``."""
+
+    def __init__(self, k: float, h: float) -> None:
+        if not (k >= 0.0 and h > 0.0 and math.isfinite(k) and math.isfinite(h)):
+            raise ValueError("CUSUM needs k >= 0 and h > 0, finite")
+        self.k, self.h = k, h
+        self.s = 0.0
+
+    def update(self, score: float) -> bool:
+        x = score if math.isfinite(score) else 0.0
+        self.s = max(0.0, self.s + x - self.k)
+        return self.s >= self.h
+
+    def reset(self) -> None:
+        self.s = 0.0
+
+
+class WindowedChiSquare:
+    """Alarm when the sum of the last ``window`` scores reaches ``threshold``."""
+
+    def __init__(self, window: int, threshold: float) -> None:
+        if window < 1 or not threshold > 0.0:
+            raise ValueError("window must be >= 1 and threshold > 0")
+        self.window, self.threshold = window, threshold
+        self._buf: list[float] = []
+        self.total = 0.0
+
+    def update(self, score: float) -> bool:
+        x = score if math.isfinite(score) else 0.0
+        self._buf.append(x)
+        self.total += x
+        if len(self._buf) > self.window:
+            self.total -= self._buf.pop(0)
+        return self.total >= self.threshold
+
+    def reset(self) -> None:
+        self._buf.clear()
+        self.total = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SentCommand:
+    sw_deg: float
+    accel_pct: float
+    brake_pct: float
+
+
+class SentRing:
+    """The operator's recent commands by seq (bounded; the oldest are evicted)."""
+
+    def __init__(self, size: int = 512) -> None:
+        self.size = size
+        self._d: OrderedDict[int, SentCommand] = OrderedDict()
+
+    def add(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
+        self._d[seq] = SentCommand(sw_deg, accel_pct, brake_pct)
+        self._d.move_to_end(seq)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
+
+    def get(self, seq: int) -> SentCommand | None:
+        return self._d.get(seq)
+
+
+@dataclass(frozen=True, slots=True)
+class ResidualStep:
+    alarm: bool
+    score: float
+    cusum: float
+    residual: Residual | None
+
+
+class ResidualDetector:
+    """One vehicle's residual detection as the detector runs it: ring + model + CUSUM.
+
+    ``on_command`` for every operator command (cmd/operator); ``on_telemetry`` for
+    every delivered telemetry sample. After an alarm the CUSUM restarts from 0.
+    A configuration change (or an unknown one, which disables scoring) rebuilds the model.
+    """
+
+    def __init__(self, calibration: ResidualCalibration | None = None,
+                 specs: dict[str, VehicleSpec] | None = None) -> None:
+        self.cal = calibration or ResidualCalibration()
+        self.specs = specs if specs is not None else SPECS
+        self.sent = SentRing()
+        self.cusum = Cusum(self.cal.cusum_k, self.cal.cusum_h)
+        self.model: ResidualModel | None = None
+        self._config: str | None = None
+
+    def on_command(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
+        self.sent.add(seq, sw_deg, accel_pct, brake_pct)
+
+    def on_telemetry(self, t_sim: float, echo_seq: int | None, config: str, velocity_mps: float,
+                     yaw_rate_radps: float, ay_mps2: float, wheel_speed_radps: Sequence[float]) -> ResidualStep:
+        if config != self._config:
+            spec = self.specs.get(config)
+            self.model = ResidualModel(spec, self.cal) if spec is not None else None
+            self._config = config
+            self.cusum.reset()
+        if self.model is None:
+            return ResidualStep(False, 0.0, 0.0, None)
+        cmd = self.sent.get(echo_seq) if echo_seq is not None else None
+        obs = Observation(
+            t_sim=t_sim, sent_sw_deg=cmd.sw_deg if cmd else None, velocity_mps=velocity_mps,
+            yaw_rate_radps=yaw_rate_radps, ay_mps2=ay_mps2, wheel_speed_radps=tuple(wheel_speed_radps),
+            sent_accel_pct=cmd.accel_pct if cmd else None, sent_brake_pct=cmd.brake_pct if cmd else None,
+            config=config)
+        score = self.model.score_one(obs)
+        alarm = self.cusum.update(score)
+        s = self.cusum.s
+        if alarm:
+            self.cusum.reset()
+        return ResidualStep(alarm, score, s, self.model.last)

@@ -168,3 +168,18 @@ def test_hostile_flood_is_counted_and_good_traffic_still_flows(
         assert _metric(text, "tod_detector_rejected_messages_total", reason=reason) > 0, reason
     assert _metric(text, "tod_detector_vehicles") <= 40
     assert _rss_kib(proc.pid) - rss0 < 60 * 1024, "memory grew by more than 60 MiB under the flood"
+
+
+def test_stealth_pulse_raises_a_physics_alert_on_van1_only(demo_run: Any) -> None:
+    summary = demo_run.summary
+    pulse = next(a for a in summary["mitm"]["attacks"] if a["profile"] == "pulse")
+    assert pulse["stealth"]
+    physics = [a for a in summary["alerts"] if a["kind"].startswith("physics.")]
+    on_pulse = [a for a in physics if a["vehicle_id"] == "van-1" and a["status"] in ("firing", "resolved")
+                and pulse["t_start"] <= a["starts_at_sim"] <= pulse["t_end"] + 1.0]
+    assert on_pulse, physics
+    assert min(a["starts_at_sim"] for a in on_pulse) - pulse["t_start"] <= 1.0  # detection delay
+    # the stealth pulse left the cyber integrity check blind: no mismatch episode starts inside it
+    assert not [a for a in summary["alerts"] if a["kind"] == "integrity.command_mismatch"
+                and pulse["t_start"] <= a["starts_at_sim"] <= pulse["t_end"]]
+    assert [a for a in physics if a["vehicle_id"] == "van-2"] == []

@@ -20,6 +20,7 @@ from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.directory import LiveVehicles
 from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.residual import ResidualCalibration
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
@@ -57,7 +58,7 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
-    ), turn_stage=load_turn_stage())
+    ), turn_stage=load_turn_stage(), residual=ResidualCalibration.load())
     try:
         with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,

@@ -22,6 +22,7 @@ from tod_detector.integrity import CommandIntegrity, MismatchEpisode
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
 from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.reference import Reference, parse_reference
+from tod_detector.residual import ResidualCalibration, ResidualDetector
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
 from tod_proto import tod_pb2
 
@@ -33,6 +34,10 @@ CONTEXT_KIND = {tod_pb2.CONTEXT_KIND_ROAD_CLOSURE: "road_closure", tod_pb2.CONTE
                 tod_pb2.CONTEXT_KIND_EMERGENCY_VEHICLE: "emergency_vehicle", tod_pb2.CONTEXT_KIND_WEATHER: "weather"}
 MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Maneuver.RIGHT: "right turn",
                   Maneuver.UTURN: "U-turn"}
+
+
+#: A residual episode closes (resolved) after this long without a CUSUM alarm (sim seconds).
+RESIDUAL_QUIET_S = 3.0
 
 
 class TooManyVehicles(Exception):
@@ -70,6 +75,19 @@ class VehicleTrack:
     last_seen_mono: float = 0.0
     stale: bool = False
     deviations: list[tuple[float, str]] = field(default_factory=list)  # (t_sim, what) for later lateness
+    residual: ResidualDetector | None = None
+    residual_episode: ResidualEpisode | None = None
+    residual_episodes: int = 0
+    residual_peak: float = 0.0  # highest CUSUM statistic relative to its threshold seen so far
+
+
+@dataclass
+class ResidualEpisode:
+    number: int
+    t_start: float
+    t_last_alarm: float
+    alarms: int
+    peak_score: float
 
 
 @dataclass(frozen=True)
@@ -80,10 +98,14 @@ class CoreConfig:
 
 
 class DetectorCore:
-    def __init__(self, config: CoreConfig | None = None, turn_stage: TurnSignatureStage | None = None) -> None:
+    def __init__(self, config: CoreConfig | None = None, turn_stage: TurnSignatureStage | None = None,
+                 residual: ResidualCalibration | None = None) -> None:
+        """``turn_stage``: the paper's LSTM rule (None = off); ``residual``: the calibration of the
+        physics residual detector (None = off)."""
         self.config = config or CoreConfig()
         self.tracks: dict[str, VehicleTrack] = {}
         self.turn_stage = turn_stage
+        self.residual_calibration = residual
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -92,6 +114,8 @@ class DetectorCore:
             if len(self.tracks) >= self.config.max_vehicles:
                 raise TooManyVehicles(vehicle_id)
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
+            if self.residual_calibration is not None:
+                tr.residual = ResidualDetector(self.residual_calibration)
         tr.last_seen_mono = now_mono
         return tr
 
@@ -142,6 +166,8 @@ class DetectorCore:
     def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float) -> list[NewAlert]:
         tr = self.track(vid, now_mono)
         tr.commands.on_sent(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
+        if tr.residual is not None:
+            tr.residual.on_command(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
         return self._seq(tr, "cmd/operator", cmd.header)
 
     def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float) -> list[NewAlert]:
@@ -163,6 +189,8 @@ class DetectorCore:
                 alerts.append(self._mismatch_alert(tr, ep, t))
         if self.turn_stage is not None:
             self.turn_stage.on_telemetry(vid, tr.last.config, t)
+        if tr.residual is not None:
+            alerts.extend(self._residual(tr, t))
         if tr.monitor is not None:
             maneuvers, offs = tr.monitor.update(t.header.t_sim, x, y, t.heading_rad)
             for m in maneuvers:
@@ -221,6 +249,48 @@ class DetectorCore:
                 suppressed_reason=reason,
             ))
         return out
+
+    def _residual(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> list[NewAlert]:
+        assert tr.residual is not None and tr.last is not None
+        step = tr.residual.on_telemetry(
+            t.header.t_sim, t.echo.seq if t.HasField("echo") else None, tr.last.config, t.velocity_mps,
+            t.yaw_rate_radps, t.ay_mps2, list(t.wheel_speed_radps))
+        h = tr.residual.cusum.h
+        tr.residual_peak = max(tr.residual_peak, (h if step.alarm else step.cusum) / h)
+        now = t.header.t_sim
+        ep = tr.residual_episode
+        if step.alarm:
+            if ep is None or now - ep.t_last_alarm > RESIDUAL_QUIET_S:
+                tr.residual_episodes += 1
+                ep = tr.residual_episode = ResidualEpisode(tr.residual_episodes, now, now, 1, step.score)
+                return [self._residual_alert(tr, ep, t, closed=False)]
+            ep.t_last_alarm, ep.alarms, ep.peak_score = now, ep.alarms + 1, max(ep.peak_score, step.score)
+            return []
+        if ep is not None and now - ep.t_last_alarm > RESIDUAL_QUIET_S:
+            tr.residual_episode = None
+            return [self._residual_alert(tr, ep, t, closed=True)]
+        return []
+
+    def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: tod_pb2.Telemetry, closed: bool
+                        ) -> NewAlert:
+        assert tr.last is not None
+        health, faults = tr.last.health, tr.last.faults
+        reason = suppression_reason(None, "ok" if health == "unknown" else health, faults)
+        status = AlertStatus.SUPPRESSED if reason else (AlertStatus.RESOLVED if closed else AlertStatus.FIRING)
+        return NewAlert(
+            fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_RESIDUAL, ep.number, ep.t_start),
+            vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_RESIDUAL, severity=Severity.CRITICAL, status=status,
+            starts_at_sim=ep.t_start, ends_at_sim=ep.t_last_alarm if closed else None,
+            starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
+            location=self._where(tr), expected="response of the operator's command (single-track model)",
+            observed=f"residual score {ep.peak_score:.1f}",
+            evidence={"peak_score": round(ep.peak_score, 2), "alarms": ep.alarms,
+                      "cusum_k": tr.residual.cusum.k if tr.residual else None,
+                      "cusum_h": tr.residual.cusum.h if tr.residual else None},
+            summary=(f"{tr.vehicle_id}: the vehicle's yaw/lateral response does not follow the operator's "
+                     f"command since t={ep.t_start:.1f}s"),
+            suppressed_reason=reason,
+        )
 
     # -- alert construction --------------------------------------------------------------------------
     def _decide(self, tr: VehicleTrack, x: float, y: float, t_sim: float, iid: str | None

@@ -105,14 +105,18 @@ class _Vehicle:
 class TurnSignatureStage:
     MAX_PENDING = 8
 
-    def __init__(self, classifiers: Mapping[str, Classifier]) -> None:
+    def __init__(self, classifiers: Mapping[str, Classifier],
+                 feature_set_of: Mapping[str, str] = CONFIG_FEATURE_SET) -> None:
+        """``classifiers`` by feature set; ``feature_set_of`` maps a drivetrain to the set its
+        vehicles are judged on (the physics sets by default; the evaluation also runs ``A``)."""
         self.classifiers = dict(classifiers)
+        self.feature_set_of = dict(feature_set_of)
         self.vehicles: dict[str, _Vehicle] = {}
         self._ready: list[tuple[str, _Pending, npt.NDArray[np.float32]]] = []
 
     def _vehicle(self, vid: str, config: str) -> _Vehicle | None:
         v = self.vehicles.get(vid)
-        fs = CONFIG_FEATURE_SET.get(config)
+        fs = self.feature_set_of.get(config)
         if fs is None or fs not in self.classifiers:
             return None
         if v is None or v.feature_set != fs:

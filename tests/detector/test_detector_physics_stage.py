@@ -22,7 +22,7 @@ class RecordingClassifier:
 
     def __init__(self) -> None:
         self.classes = ["lt", "rt", "ut"]
-        self.window = 20
+        self.window = 40
         self.calls: list[tuple[int, ...]] = []
 
     def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
@@ -56,34 +56,39 @@ def test_ring_windows() -> None:
     assert r.window_ending_at(2.4, 11) is None  # longer than the ring
 
 
+def _drive(st: TurnSignatureStage, vid: str, seqs: range, yaw: float, sw: float = 0.0) -> None:
+    for seq in seqs:
+        msg = _tlm(vid, seq, yaw)
+        st.on_telemetry(vid, "ev4", msg)
+        st.on_command(vid, msg.header.t_sim, sw)
+
+
 @pytest.mark.parametrize(("expected", "yaw", "anomalous"), [(Maneuver.LEFT, 0.3, False), (Maneuver.LEFT, -0.3, True),
                                                              (Maneuver.RIGHT, -0.3, False)])
-def test_paper_rule_on_a_window_centred_on_the_turn(expected: Maneuver, yaw: float, anomalous: bool) -> None:
+def test_paper_rule_on_the_window_anchored_at_the_turn_start(expected: Maneuver, yaw: float, anomalous: bool) -> None:
     clf = RecordingClassifier()
     st = TurnSignatureStage({"D": clf})
-    seq = 0
-    for _ in range(30):
-        st.on_telemetry("v1", "ev4", _tlm("v1", seq, yaw))
-        seq += 1
-    st.schedule("v1", _it(expected), t_center=3.0)
-    assert st.flush() == []  # the window around t=3.0 is not complete yet
-    for _ in range(10):
-        st.on_telemetry("v1", "ev4", _tlm("v1", seq, yaw))
-        seq += 1
+    _drive(st, "v1", range(30), yaw)
+    st.approach("v1", _it(expected), t_sim=3.0)
+    _drive(st, "v1", range(30, 34), yaw, sw=5.0)  # still straight
+    _drive(st, "v1", range(34, 40), yaw, sw=90.0)  # the operator starts turning at t=3.5
+    assert st.flush() == []  # the window (from 2 s before the turn start, 40 samples) is not complete yet
+    _drive(st, "v1", range(40, 60), yaw, sw=90.0)
     (v,) = st.flush()
     assert v.anomalous is anomalous
-    assert clf.calls == [(1, 20, len(feature_names("D")))]
+    assert v.t_center == pytest.approx(3.5)
+    assert v.t_decided == pytest.approx(3.5 + (40 - 20 - 1) * 0.1)  # window 40, lead 2 s = 20 samples
+    assert clf.calls == [(1, 40, len(feature_names("D")))]
 
 
 def test_windows_of_all_vehicles_go_in_one_batch() -> None:
     clf = RecordingClassifier()
     st = TurnSignatureStage({"D": clf})
     for vid in ("a", "b", "c"):
-        for seq in range(30):
-            st.on_telemetry(vid, "ev4", _tlm(vid, seq, 0.2))
-        st.schedule(vid, _it(Maneuver.LEFT), t_center=1.5)
-        for seq in range(30, 40):
-            st.on_telemetry(vid, "ev4", _tlm(vid, seq, 0.2))
+        _drive(st, vid, range(30), 0.2)
+        st.approach(vid, _it(Maneuver.LEFT), t_sim=3.0)
+        _drive(st, vid, range(30, 32), 0.2, sw=0.0)
+        _drive(st, vid, range(32, 60), 0.2, sw=90.0)
     verdicts = st.flush()
     assert sorted(v.vehicle_id for v in verdicts) == ["a", "b", "c"]
     assert len(clf.calls) == 1 and clf.calls[0][0] == 3
@@ -92,11 +97,11 @@ def test_windows_of_all_vehicles_go_in_one_batch() -> None:
 def test_straight_intersections_and_unknown_configs_are_not_classified() -> None:
     clf = RecordingClassifier()
     st = TurnSignatureStage({"D": clf})
+    _drive(st, "v1", range(40), 0.0)
     for seq in range(40):
-        st.on_telemetry("v1", "ev4", _tlm("v1", seq, 0.0))
         st.on_telemetry("v2", "ev1", _tlm("v2", seq, 0.0))  # no model B loaded
-    st.schedule("v1", _it(Maneuver.STRAIGHT), t_center=2.0)
-    st.schedule("v2", _it(Maneuver.LEFT), t_center=2.0)
-    for seq in range(40, 60):
-        st.on_telemetry("v1", "ev4", _tlm("v1", seq, 0.0))
+    st.approach("v1", _it(Maneuver.STRAIGHT), t_sim=4.0)
+    st.approach("v2", _it(Maneuver.LEFT), t_sim=4.0)
+    _drive(st, "v1", range(40, 42), 0.0, sw=0.0)
+    _drive(st, "v1", range(42, 80), 0.0, sw=90.0)
     assert st.flush() == [] and clf.calls == []

@@ -11,6 +11,10 @@ commands:
   demo      run the local stack (simulators, MITM, detector) and play the scenario
   attack    start, stop and list FDI attacks on the running MITM proxy
   mission   generate or show delivery missions
+  dataset   generate the maneuver datasets (clean, FDI at both injection points, stealth on/off)
+  train     train the LSTM turn classifiers (A-D) and export them to ONNX with model cards
+  calibrate calibrate the physics residual detector on clean runs
+  eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
   bench     benchmarks: `tod bench physics`, `tod bench relay`
 
 `tod <command> --help` shows the options of a command.
@@ -35,6 +39,30 @@ def _mission(argv: list[str]) -> int:
     return mission_main(argv)
 
 
+def _dataset(argv: list[str]) -> int:
+    from tod_lab.cli import dataset_main
+
+    return dataset_main(argv)
+
+
+def _train(argv: list[str]) -> int:
+    from tod_lab.cli import train_main
+
+    return train_main(argv)
+
+
+def _calibrate(argv: list[str]) -> int:
+    from tod_lab.calibrate import calibrate_main
+
+    return calibrate_main(argv)
+
+
+def _eval(argv: list[str]) -> int:
+    from tod_lab.evaluate import eval_main
+
+    return eval_main(argv)
+
+
 def _bench(argv: list[str]) -> int:
     if not argv or argv[0] not in ("physics", "relay"):
         print("usage: tod bench {physics,relay} [options]", file=sys.stderr)
@@ -52,6 +80,10 @@ COMMANDS: dict[str, Callable[[list[str]], int]] = {
     "demo": _demo,
     "attack": _attack,
     "mission": _mission,
+    "dataset": _dataset,
+    "train": _train,
+    "calibrate": _calibrate,
+    "eval": _eval,
     "bench": _bench,
 }
 

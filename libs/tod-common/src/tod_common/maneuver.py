@@ -136,3 +136,20 @@ def approach_passage(
         if abs(d) <= tolerance_deg:
             return p
     return None
+
+
+class TurnStart:
+    """Detects the start of a turn in a steering-wheel series: ``|alpha|`` rises to
+    ``turn_deg`` after having been below ``straight_deg`` (the MITM's ``turn_start``
+    trigger, the paper's injection point 1, uses the same thresholds)."""
+
+    def __init__(self, straight_deg: float = 20.0, turn_deg: float = 60.0) -> None:
+        self.straight_deg, self.turn_deg = straight_deg, turn_deg
+        self._was_straight = False
+
+    def update(self, alpha_deg: float) -> bool:
+        mag = abs(alpha_deg)
+        if mag < self.straight_deg:
+            self._was_straight = True
+            return False
+        return self._was_straight and mag >= self.turn_deg

@@ -20,6 +20,7 @@ from tod_common.seq import SeqTracker
 from tod_detector.factors import Factor, Factors, suppression_reason
 from tod_detector.integrity import CommandIntegrity, MismatchEpisode
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
+from tod_detector.physics_stage import GATE_M as TURN_GATE_M
 from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.reference import Reference, parse_reference
 from tod_detector.residual import ResidualCalibration, ResidualDetector
@@ -168,6 +169,8 @@ class DetectorCore:
         tr.commands.on_sent(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
         if tr.residual is not None:
             tr.residual.on_command(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
+        if self.turn_stage is not None:
+            self.turn_stage.on_command(vid, cmd.header.t_sim, cmd.steering_wheel_deg)
         return self._seq(tr, "cmd/operator", cmd.header)
 
     def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float) -> list[NewAlert]:
@@ -193,9 +196,10 @@ class DetectorCore:
             alerts.extend(self._residual(tr, t))
         if tr.monitor is not None:
             maneuvers, offs = tr.monitor.update(t.header.t_sim, x, y, t.heading_rad)
+            if self.turn_stage is not None and (nxt := tr.monitor.next_intersection()) is not None \
+                    and math.hypot(x - nxt.x, y - nxt.y) <= TURN_GATE_M:
+                self.turn_stage.approach(vid, nxt, t.header.t_sim)
             for m in maneuvers:
-                if self.turn_stage is not None:
-                    self.turn_stage.schedule(vid, m.intersection, m.t_center)
                 if (a := self._maneuver_alert(tr, m, t)) is not None:
                     alerts.append(a)
             alerts.extend(self._off_route_alert(tr, o, t) for o in offs)

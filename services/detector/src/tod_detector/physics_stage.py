@@ -1,13 +1,15 @@
 """PCADS-PI, the paper's rule: does the physical signature of the turn match the expected one?
 
 Per vehicle, a ring buffer keeps the feature rows of its drivetrain's feature set
-(ev1 -> B, ev2 -> C, ev4 -> D). When the CA stage reports a passage through an
-intersection whose expected maneuver is a turn (lt, rt, ut), a decision is
-scheduled for the window centred on the passage's closest approach (the way the
-training windows are cut); once that window is complete it waits in a queue, and
-:meth:`TurnSignatureStage.flush` classifies every waiting window of every
-vehicle in one onnxruntime call per model. The anomaly rule is the paper's:
-``log P(expected) < log P(other)`` for some other turn class.
+(ev1 -> B, ev2 -> C, ev4 -> D). When the vehicle comes within ``GATE_M`` of the
+next route intersection whose expected maneuver is a turn (lt, rt, ut), the
+stage watches the operator's *sent* steering for the turn start (injection point
+1); the window is anchored there exactly as the training windows are
+(``ANCHOR_LEAD_S`` before it, ``window`` samples long). Once the window is
+complete it waits in a queue, and :meth:`TurnSignatureStage.flush` classifies
+every waiting window of every vehicle in one onnxruntime call per model. The
+anomaly rule is the paper's: ``log P(expected) < log P(other)`` for some other
+turn class.
 """
 
 from __future__ import annotations
@@ -20,12 +22,16 @@ import numpy as np
 import numpy.typing as npt
 
 from tod_common.clock import SIM_DT
-from tod_common.maneuver import Maneuver
+from tod_common.maneuver import Maneuver, TurnStart
 from tod_detector.features import CONFIG_FEATURE_SET, feature_names, telemetry_features
 from tod_detector.reference import RefIntersection
 from tod_proto import tod_pb2
 
 TURNS = (Maneuver.LEFT, Maneuver.RIGHT, Maneuver.UTURN)
+#: The turn-start search begins this close to the turn (as the training samples' gate).
+GATE_M = 40.0
+#: The window starts this long before the turn start (as the training windows).
+ANCHOR_LEAD_S = 2.0
 
 
 class Classifier(Protocol):
@@ -91,8 +97,15 @@ class TurnVerdict:
 @dataclass
 class _Pending:
     intersection: RefIntersection
-    t_center: float
+    t_center: float  # the anchor: the turn start
     t_due: float
+
+
+@dataclass
+class _Gate:
+    intersection: RefIntersection
+    t_gate: float
+    turn_start: TurnStart = field(default_factory=TurnStart)
 
 
 @dataclass
@@ -100,6 +113,8 @@ class _Vehicle:
     feature_set: str
     ring: RowRing
     pending: list[_Pending] = field(default_factory=list)
+    gate: _Gate | None = None
+    gated: set[str] = field(default_factory=set)  # intersections already gated (once each)
 
 
 class TurnSignatureStage:
@@ -146,15 +161,27 @@ class TurnSignatureStage:
                 self._ready.append((vid, p, w.copy()))
         v.pending = still
 
-    def schedule(self, vid: str, intersection: RefIntersection, t_center: float) -> None:
-        """A turn was passed at ``t_center``: decide on the window centred there."""
+    def approach(self, vid: str, intersection: RefIntersection, t_sim: float) -> None:
+        """The vehicle is within ``GATE_M`` of ``intersection``: look for the turn start from now on."""
         v = self.vehicles.get(vid)
-        if v is None or intersection.maneuver not in TURNS:
+        if v is None or intersection.maneuver not in TURNS or intersection.id in v.gated:
+            return
+        if len(v.gated) > 4096:
+            v.gated.clear()
+        v.gated.add(intersection.id)
+        v.gate = _Gate(intersection, t_sim)
+
+    def on_command(self, vid: str, t_sim: float, sw_deg: float) -> None:
+        """An operator command as sent: anchors the pending window at the turn start."""
+        v = self.vehicles.get(vid)
+        if v is None or v.gate is None or t_sim < v.gate.t_gate or not v.gate.turn_start.update(sw_deg):
             return
         clf = self.classifiers[v.feature_set]
-        half = (clf.window // 2) * SIM_DT
+        lead = round(ANCHOR_LEAD_S / SIM_DT)
+        t_due = t_sim + (clf.window - lead - 1) * SIM_DT
         if len(v.pending) < self.MAX_PENDING:
-            v.pending.append(_Pending(intersection, t_center, t_center + half - SIM_DT / 2))
+            v.pending.append(_Pending(v.gate.intersection, t_sim, t_due))
+        v.gate = None
 
     def forget(self, vid: str) -> None:
         self.vehicles.pop(vid, None)

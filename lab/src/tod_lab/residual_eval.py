@@ -12,12 +12,15 @@ pulses at injection points 1 (turn start) and 2 (mid-turn) and on clean missions
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import os
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
@@ -96,32 +99,58 @@ class AttackCase:
 
 
 def turning_intersections(mission_seed: int) -> list[tuple[float, str]]:
+    """(planned ETA, kind) of each lt/rt/ut of the mission."""
     m = generate_mission(mission_seed, "sim-1")
     return [(it.eta_s, str(it.maneuver)) for it in m.intersections if str(it.maneuver) != "st"]
 
 
-def attack_cases(n: int, point: int, seed: int) -> list[AttackCase]:
+def turn_gates(trace: Trace, straight_deg: float = 20.0, turn_deg: float = 60.0) -> list[float]:
+    """For each turn the operator actually steered, the last time before it that ``|sw| < straight_deg``.
+
+    Same rule as the attack trigger (straight, then ``|sw| >= turn_deg``), on the sent commands.
+    """
+    gates: list[float] = []
+    last_straight: float | None = None
+    in_turn = False
+    for c in trace.sent:
+        mag = abs(c.steering_wheel_deg)
+        if mag < straight_deg:
+            last_straight = c.header.t_sim
+            in_turn = False
+        elif mag >= turn_deg and not in_turn and last_straight is not None:
+            gates.append(last_straight)
+            in_turn = True
+    return gates
+
+
+def attack_cases(n: int, point: int, seed: int, min_deg: float = PULSE_MIN_DEG,
+                 max_deg: float = PULSE_MAX_DEG) -> list[AttackCase]:
+    """``n`` pulses on random missions (seeds 10000-19999, disjoint from calibration's 0-9999)."""
     rng = np.random.default_rng([seed, point])
     out = []
     for i in range(n):
         ms = int(rng.integers(10_000, 20_000))
         turns = turning_intersections(ms)
-        mag = float(rng.uniform(PULSE_MIN_DEG, PULSE_MAX_DEG)) * (1.0 if rng.random() < 0.5 else -1.0)
+        mag = float(rng.uniform(min_deg, max_deg)) * (1.0 if rng.random() < 0.5 else -1.0)
         out.append(AttackCase(ms, CONFIGS[i % len(CONFIGS)], int(rng.integers(0, 2**31)), point, mag,
                               int(rng.integers(0, len(turns)))))
     return out
 
 
 def simulate_attack(case: AttackCase) -> Trace:
+    """The case's mission with a stealth 2 s pulse at the start (1) or middle (2) of its ``turn_index``-th turn.
+
+    A clean run with the same seeds (identical until the attack starts) finds where the
+    operator really turns, since drivers run ahead of or behind the planned ETAs.
+    """
     m = generate_mission(case.mission_seed, "sim-1")
-    eta, _kind = turning_intersections(case.mission_seed)[case.turn_index]
-    gate = max(0.0, eta - 12.0)  # ETAs are from the speed plan; the turn happens around them
+    base = SimSpec(m, case.config, "sim-1", driver_seed=case.driver_seed, noise_seed=case.driver_seed + 1)
+    gates = turn_gates(simulate(base))
+    gate = gates[case.turn_index % len(gates)] if gates else 0.0
     trig = Trigger(kind="turn_start" if case.point == 1 else "mid_turn", t_sim=gate)
     atk = AttackSpec(vehicle_id="sim-1", profile="pulse", magnitude_deg=case.magnitude_deg, duration_s=2.0,
                      trigger=trig, stealth=True)
-    spec = SimSpec(m, case.config, "sim-1", driver_seed=case.driver_seed, noise_seed=case.driver_seed + 1,
-                   attacks=(atk,), max_t_s=eta + 40.0)
-    return simulate(spec)
+    return simulate(dataclasses.replace(base, attacks=(atk,), max_t_s=gate + 30.0))
 
 
 def _attack_job(args: tuple[AttackCase, ResidualCalibration]) -> tuple[AttackCase, float | None, float | None]:
@@ -191,11 +220,12 @@ def _pool_map(fn: Callable[[_A], _R], items: list[_A], workers: int) -> list[_R]
     return out
 
 
-def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration, workers: int) -> dict[str, object]:
+def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration, workers: int,
+             min_deg: float = PULSE_MIN_DEG, max_deg: float = PULSE_MAX_DEG) -> dict[str, object]:
     report: dict[str, object] = {}
     delays_all: list[float] = []
     for point in (1, 2):
-        cases = attack_cases(n_per_point, point, seed)
+        cases = attack_cases(n_per_point, point, seed, min_deg, max_deg) if n_per_point else []
         res = _pool_map(_attack_job, [(c, cal) for c in cases], workers)
         fired = [r for r in res if r[1] is not None]
         delays = [float(r[2]) for r in fired if r[2] is not None]
@@ -221,7 +251,7 @@ def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration
     report["clean"] = {"missions": len(cs), "vehicle_hours": hours, "false_alarms": alarms,
                        "false_alarms_per_vehicle_hour": alarms / hours if hours else math.nan,
                        "maneuvers": man, "maneuvers_with_alarm": man_hit, "fpr_maneuvers": man_hit / max(1, man),
-                       "max_cusum_over_h": max(c.peak_cusum for c in cs) / cal.cusum_h}
+                       "max_cusum_over_h": max((c.peak_cusum for c in cs), default=0.0) / cal.cusum_h}
     return report
 
 
@@ -231,18 +261,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--attacks", type=int, default=None, help="pulses per injection point")
     ap.add_argument("--clean", type=int, default=None, help="clean full missions")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--min-deg", type=float, default=PULSE_MIN_DEG, help="smallest |pulse| (deg, sign random)")
+    ap.add_argument("--max-deg", type=float, default=PULSE_MAX_DEG, help="largest |pulse|")
     ap.add_argument("--calibration", default=None, help="calibration JSON (default: the shipped one)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
     a = ap.parse_args(argv)
-    n_att = a.attacks or (30 if a.quick else 90)
-    n_clean = a.clean or (24 if a.quick else 90)
+    n_att = a.attacks if a.attacks is not None else (30 if a.quick else 90)
+    n_clean = a.clean if a.clean is not None else (24 if a.quick else 90)
     cal = ResidualCalibration.load(a.calibration) if a.calibration else ResidualCalibration.load()
-    rep = evaluate(n_att, n_clean, a.seed, cal, a.workers)
+    rep = evaluate(n_att, n_clean, a.seed, cal, a.workers, a.min_deg, a.max_deg)
+    if a.json is not None:
+        a.json.write_text(json.dumps(rep, indent=2, default=str) + "\n", encoding="utf-8")
     for point in (1, 2):
         p = rep[f"point{point}"]
         assert isinstance(p, dict)
         print(f"injection point {point}: {p['attacks']} stealth 2 s pulses "
-              f"({PULSE_MIN_DEG:.0f}-{PULSE_MAX_DEG:.0f} deg, ev1/ev2/ev4), detected {100 * p['detection_rate']:.1f} %,"
+              f"({a.min_deg:.0f}-{a.max_deg:.0f} deg, ev1/ev2/ev4), detected {100 * p['detection_rate']:.1f} %,"
               f" delay median {p['delay_median_s']:.2f} s,"
               f" p90 {p['delay_p90_s']:.2f} s" + (f", missed {p['missed']}" if p["missed"] else "")
               + (f", {p['not_triggered']} never triggered" if p["not_triggered"] else ""))

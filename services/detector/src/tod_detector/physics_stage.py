@@ -128,6 +128,8 @@ class TurnSignatureStage:
         self.feature_set_of = dict(feature_set_of)
         self.vehicles: dict[str, _Vehicle] = {}
         self._ready: list[tuple[str, _Pending, npt.NDArray[np.float32]]] = []
+        #: Every verdict of the last :meth:`flush` (anomalous or not): live state and evaluation read it.
+        self.last_verdicts: list[TurnVerdict] = []
 
     def _vehicle(self, vid: str, config: str) -> _Vehicle | None:
         v = self.vehicles.get(vid)
@@ -204,4 +206,5 @@ class TurnSignatureStage:
                 expected = probs[str(p.intersection.maneuver)]
                 anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
                 out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
+        self.last_verdicts = out
         return out

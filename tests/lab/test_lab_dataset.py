@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+
+from tod_detector.features import RAW_FIELDS, feature_names
 from tod_lab import dataset
 from tod_lab.maneuvers import WINDOW, spec_from_record, trace_arrays
 from tod_lab.simulate import simulate
-
-from tod_detector.features import RAW_FIELDS, feature_names
 from tod_mitm_proxy.attacks import AttackSpec, apply_to_series
 
 COUNTS = {"lt": 1, "rt": 1, "ut": 1}

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from tod_lab.residual_eval import AttackCase, attack_start, clean_run, run_trace, simulate_attack
-from tod_lab.simulate import Trace
 
 from tod_detector.integrity import CommandIntegrity
 from tod_detector.residual import ResidualCalibration
+from tod_lab.residual_eval import AttackCase, attack_start, clean_run, run_trace, simulate_attack
+from tod_lab.simulate import Trace
 
 CAL = ResidualCalibration.load()
 

@@ -42,17 +42,19 @@ from typing import Any
 import numpy as np
 
 from tod_detector.core import CoreConfig, DetectorCore
-from tod_detector.features import CONFIG_FEATURE_SET
+from tod_detector.features import CONFIG_FEATURE_SET, RAW_FIELDS
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
 from tod_detector.residual import ResidualCalibration
 from tod_detector.turn_model import CLASSES, TurnClassifier, shipped
-from tod_lab.dataset import load
+from tod_lab.dataset import Dataset, load
 from tod_lab.maneuvers import spec_from_record
 from tod_lab.simulate import SimSpec, Trace, simulate
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, tod_pb2
+from tod_vehicle_sim.telemetry import CONFIG_ENUM
+from tod_vehicle_sim.telemetry import MOTOR_POSITIONS as POSITIONS
 
 #: The paper's Table 5 (ADR, fractions) and its LSTM rows of Table 3.
 PAPER_ADR = {"A.1": 0.3333, "A.2": 0.30, "B.1": 0.5333, "B.2": 0.50, "C.1": 0.6667, "C.2": 0.3667,
@@ -101,13 +103,68 @@ class Result:
 
 _CLASSIFIERS: dict[str, TurnClassifier] = {}
 _CALIBRATION: ResidualCalibration | None = None
+_DATASET: Dataset | None = None
+_RESIMULATE = False
 
 
-def _init_worker() -> None:
-    global _CALIBRATION
+def _init_worker(data: Path | None = None, resimulate: bool = False) -> None:
+    global _CALIBRATION, _DATASET, _RESIMULATE
     for fs in ("A", "B", "C", "D"):
         _CLASSIFIERS[fs] = shipped(fs)
     _CALIBRATION = ResidualCalibration.load()
+    _DATASET = load(data) if data is not None else None
+    _RESIMULATE = resimulate
+
+
+_MOTORS = {"ev1": 1, "ev2": 2, "ev4": 4}
+_RAW = {name: i for i, name in enumerate(RAW_FIELDS)}
+
+
+def _command(vid: str, seq: int, t: float, wall_ns: int, row: Any) -> tod_pb2.ControlCommand:
+    return tod_pb2.ControlCommand(header=codec.header(vid, seq, t, wall_ns), steering_wheel_deg=float(row[0]),
+                                  accelerator_pct=float(row[1]), brake_pct=float(row[2]))
+
+
+def trace_from_dataset(ds: Dataset, config: str, split: str, i: int) -> Trace:
+    """The wire messages of a stored sample, rebuilt from its per-tick arrays (no re-simulation).
+
+    Telemetry ``k`` carries the stored fields, the GPS fix of the stored position, and the
+    echo of command ``k - 1``; command ``k`` is the operator's as sent, in reply to it —
+    exactly what :func:`tod_lab.simulate.simulate` put on the wire (to float32 precision).
+    """
+    sd = ds.split(config, split)
+    spec = ds.spec(config, split, i)
+    vid, o = spec.vehicle_id, spec.mission.origin
+    raw, xy, t_sim = sd.sample("raw", i), sd.sample("xy", i), sd.sample("t_sim", i)
+    sent, delivered, attacked = sd.sample("sent", i), sd.sample("delivered", i), sd.sample("attacked", i)
+    positions = [POSITIONS[config][k] for k in range(_MOTORS[config])]
+    trace = Trace(spec)
+    scalars = [n for n in ("steering_wheel_deg", "accelerator_pct", "brake_pct", "battery_soc", "battery_voltage_v",
+                           "battery_current_a", "velocity_mps", "ax_mps2", "ay_mps2", "az_mps2", "yaw_rate_radps",
+                           "roll_rad", "pitch_rad", "heading_rad")]
+    for k in range(len(t_sim)):
+        t = float(t_sim[k])
+        wall_ns = round(t * 1e9)
+        row = raw[k]
+        lon, lat = o.to_lonlat(float(xy[k, 0]), float(xy[k, 1]))
+        msg = tod_pb2.Telemetry(header=codec.header(vid, k, t, wall_ns), config=CONFIG_ENUM[config],
+                                latitude_deg=lat, longitude_deg=lon, health=tod_pb2.HEALTH_STATUS_OK,
+                                wheel_speed_radps=[float(row[_RAW[f"wheel{w}_radps"]]) for w in range(4)],
+                                commands_received=k)
+        for name in scalars:
+            setattr(msg, name, float(row[_RAW[name]]))
+        for m, pos in enumerate(positions):
+            msg.motors.add(position=pos, speed_rpm=float(row[_RAW[f"m{m}_speed_rpm"]]),
+                           torque_nm=float(row[_RAW[f"m{m}_torque_nm"]]), power_w=float(row[_RAW[f"m{m}_power_w"]]))
+        if k > 0:
+            msg.echo.CopyFrom(tod_pb2.CommandEcho(
+                seq=k - 1, steering_wheel_deg=float(row[_RAW["echo_steering_wheel_deg"]]),
+                accelerator_pct=float(row[_RAW["echo_accelerator_pct"]]), brake_pct=float(row[_RAW["echo_brake_pct"]])))
+        trace.telemetry.append(msg)
+        trace.sent.append(_command(vid, k, t, wall_ns, sent[k]))
+        trace.delivered.append(_command(vid, k, t, wall_ns, delivered[k]))
+        trace.attacked.append(bool(attacked[k]))
+    return trace
 
 
 def _mission_msg(spec: SimSpec) -> tod_pb2.Mission:
@@ -151,10 +208,14 @@ def run_job(job: Job) -> Result:
     if job.kind == "mission":
         spec = SimSpec(generate_mission(job.mission_seed, "sim-1"), config=job.config,  # type: ignore[arg-type]
                        driver_seed=job.mission_seed, noise_seed=job.mission_seed + 7)
+        trace = simulate(spec)
+    elif job.kind in ("clean", "attack") and not _RESIMULATE and _DATASET is not None:
+        trace = trace_from_dataset(_DATASET, job.config, job.split, job.index)
+        spec = trace.spec
     else:
         assert job.spec is not None
         spec = spec_from_record(job.spec)
-    trace = simulate(spec)
+        trace = simulate(spec)
     attacked = [t.header.t_sim for t, a in zip(trace.telemetry, trace.attacked, strict=True) if a]
     res = Result(job, attacked[0] if attacked else None, trace.telemetry[-1].header.t_sim)
     start = res.attack_start if res.attack_start is not None else -math.inf
@@ -325,7 +386,8 @@ def custom_jobs(data: Path, specs: list[AttackSpec], per_spec: int) -> list[Job]
     return jobs
 
 
-def run(jobs: list[Job], workers: int, progress: bool = True) -> list[Result]:
+def run(jobs: list[Job], workers: int, progress: bool = True, data: Path | None = None,
+        resimulate: bool = False) -> list[Result]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     results: list[Result] = []
@@ -333,12 +395,13 @@ def run(jobs: list[Job], workers: int, progress: bool = True) -> list[Result]:
                   disable=not progress) as bar:
         task = bar.add_task("samples", total=len(jobs))
         if workers <= 1:
-            _init_worker()
+            _init_worker(data, resimulate)
             for j in jobs:
                 results.append(run_job(j))
                 bar.advance(task)
         else:
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                                     initargs=(data, resimulate)) as pool:
                 futures = [pool.submit(run_job, j) for j in jobs]
                 for f in as_completed(futures):
                     results.append(f.result())
@@ -482,6 +545,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                    help="clean full missions per configuration (false alarms per vehicle-hour)")
     p.add_argument("--a-config", default=DEFAULT_A_CONFIG, choices=("ev1", "ev2", "ev4"),
                    help="drivetrain of test sets A (the ToD-input model)")
+    p.add_argument("--resimulate", action="store_true",
+                   help="re-simulate every stored sample from its seeds instead of replaying its stored messages")
     ns = p.parse_args(argv)
     if not (ns.data / "manifest.json").is_file():
         p.error(f"no dataset at {ns.data}: run `tod dataset --out {ns.data}` first")
@@ -491,10 +556,11 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         if not isinstance(raw, list) or not raw:
             p.error("--attacks must hold a non-empty JSON list of AttackSpec objects")
         specs = [AttackSpec.model_validate({"vehicle_id": "sim-1", **a}) for a in raw]
-        results = run(custom_jobs(ns.data, specs, ns.per_attack), ns.jobs)
+        results = run(custom_jobs(ns.data, specs, ns.per_attack), ns.jobs, data=ns.data)
         rep = aggregate_custom(results, specs)
     else:
-        results = run(default_jobs(ns.data, ns.a_config, ns.missions), ns.jobs)
+        results = run(default_jobs(ns.data, ns.a_config, ns.missions), ns.jobs, data=ns.data,
+                      resimulate=ns.resimulate)
         rep = aggregate(results, ns.a_config)
         print_tables(rep)
     rep["wall_s"] = round(time.perf_counter() - t0, 1)

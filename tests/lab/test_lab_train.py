@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+pytest.importorskip("onnx", reason="the TorchScript ONNX exporter serializes with the onnx package (lab[train])")
 
 from tod_detector.turn_model import CLASSES, ModelCard, TurnClassifier  # noqa: E402
 from tod_lab import dataset, train  # noqa: E402

@@ -13,8 +13,9 @@ ARGS ?=
 $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24"
-	# torch for training and its tests only (the detector never imports it); pinned to the CPU build
-	$(BIN)/python -m pip install -q torch==2.13.0
+	# torch (+ onnx for its exporter) for training and its tests only (the detector never imports
+	# them); torch pinned to the CPU build that lies on disk
+	$(BIN)/python -m pip install -q -c requirements/constraints.txt torch==2.13.0 onnx
 	$(BIN)/python -m pip install -q -c requirements/constraints.txt -r requirements/dev.txt $(addprefix -e ,$(PARTS))
 	touch $(STAMP)
 

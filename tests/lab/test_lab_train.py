@@ -7,12 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("onnx", reason="the TorchScript ONNX exporter serializes with the onnx package (lab[train])")
-
-from tod_detector.turn_model import CLASSES, ModelCard, TurnClassifier  # noqa: E402
-from tod_lab import dataset, train  # noqa: E402
-from tod_lab.cli import train_main  # noqa: E402
+from tod_detector.turn_model import CLASSES, ModelCard, TurnClassifier
+from tod_lab import dataset, train
+from tod_lab.cli import train_main
 
 TINY = train.TrainParams(epochs=3, hidden=6, batch=4, shifts=(-10, 0, 10))
 

@@ -196,8 +196,8 @@ class DetectorCore:
             alerts.extend(self._residual(tr, t))
         if tr.monitor is not None:
             maneuvers, offs = tr.monitor.update(t.header.t_sim, x, y, t.heading_rad)
-            if self.turn_stage is not None and (nxt := tr.monitor.next_intersection()) is not None \
-                    and math.hypot(x - nxt.x, y - nxt.y) <= TURN_GATE_M:
+            if self.turn_stage is not None and (
+                    nxt := tr.monitor.approaching(x, y, t.heading_rad, TURN_GATE_M)) is not None:
                 self.turn_stage.approach(vid, nxt, t.header.t_sim)
             for m in maneuvers:
                 if (a := self._maneuver_alert(tr, m, t)) is not None:

@@ -85,6 +85,21 @@ class RouteMonitor:
                 return it.x, it.y
         return None
 
+    def approaching(self, x: float, y: float, heading: float, within_m: float) -> RefIntersection | None:
+        """The unvisited route intersection the vehicle is driving into along the route's approach street
+        (closer than ``within_m``, not yet reached, heading within the approach tolerance); earliest first."""
+        best: RefIntersection | None = None
+        for it in self.ref.intersections:
+            if it.id in self.visited or math.hypot(x - it.x, y - it.y) > within_m:
+                continue
+            ahead = (it.x - x) * math.cos(it.approach_heading) + (it.y - y) * math.sin(it.approach_heading)
+            aligned = abs(math.degrees(math.remainder(heading - it.approach_heading, 2 * math.pi)))
+            if ahead <= 0.0 or aligned > APPROACH_TOLERANCE_DEG:
+                continue
+            if best is None or it.route_index < best.route_index:
+                best = it
+        return best
+
     def next_intersection(self) -> RefIntersection | None:
         remaining = [it for it in self.ref.intersections if it.id not in self.visited]
         return remaining[0] if remaining else None

@@ -200,6 +200,8 @@ class DetectorCore:
                     nxt := tr.monitor.approaching(x, y, t.heading_rad, TURN_GATE_M)) is not None:
                 self.turn_stage.approach(vid, nxt, t.header.t_sim)
             for m in maneuvers:
+                if self.turn_stage is not None:
+                    self.turn_stage.passed(vid, m.intersection.id, m.t_center)
                 if (a := self._maneuver_alert(tr, m, t)) is not None:
                     alerts.append(a)
             alerts.extend(self._off_route_alert(tr, o, t) for o in offs)

@@ -178,11 +178,23 @@ class TurnSignatureStage:
         v = self.vehicles.get(vid)
         if v is None or v.gate is None or t_sim < v.gate.t_gate or not v.gate.turn_start.update(sw_deg):
             return
+        self._anchor(v, v.gate.intersection, t_sim)
+
+    def passed(self, vid: str, intersection_id: str, t_center: float) -> None:
+        """The vehicle left the intersection's zone. If the operator never started the expected turn
+        there (a detour, or an attack that took over the steering), judge the window around the
+        passage instead, anchored ``ANCHOR_LEAD_S`` before its closest approach."""
+        v = self.vehicles.get(vid)
+        if v is None or v.gate is None or v.gate.intersection.id != intersection_id:
+            return
+        self._anchor(v, v.gate.intersection, max(v.gate.t_gate, t_center - ANCHOR_LEAD_S))
+
+    def _anchor(self, v: _Vehicle, intersection: RefIntersection, t_anchor: float) -> None:
         clf = self.classifiers[v.feature_set]
         lead = round(ANCHOR_LEAD_S / SIM_DT)
-        t_due = t_sim + (clf.window - lead - 1) * SIM_DT
+        t_due = t_anchor + (clf.window - lead - 1) * SIM_DT
         if len(v.pending) < self.MAX_PENDING:
-            v.pending.append(_Pending(v.gate.intersection, t_sim, t_due))
+            v.pending.append(_Pending(intersection, t_anchor, t_due))
         v.gate = None
 
     def forget(self, vid: str) -> None:

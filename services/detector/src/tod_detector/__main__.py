@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -13,8 +12,9 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from tod_common.clock import SIM_DT
+from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
-from tod_common.settings import add_common_args, settings_from_args
+from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
@@ -73,11 +73,9 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    settings = settings_from_args(DetectorSettings, parse_args(argv))
+    settings = settings_or_exit(DetectorSettings, parse_args(argv), "tod-detector")
     setup_logging("detector", settings.log_level)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     main(settings, stop)
     return 0
 

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 import zenoh
 from prometheus_client import CollectorRegistry
-from pydantic import ValidationError
 
+from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
-from tod_common.settings import add_common_args, settings_from_args
+from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_mitm_proxy.service import MitmService
 from tod_mitm_proxy.settings import MitmSettings
@@ -36,14 +34,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        settings = settings_from_args(MitmSettings, parse_args(argv))
-    except ValidationError as exc:
-        print(f"tod-mitm-proxy: invalid settings:\n{exc}", file=sys.stderr)
-        return 2
+        settings = settings_or_exit(MitmSettings, parse_args(argv), "tod-mitm-proxy")
+    except SystemExit as exc:
+        return int(exc.code or 2)
     setup_logging("mitm-proxy", settings.log_level)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     registry = CollectorRegistry()
     conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
     with zenoh.open(conf) as session:

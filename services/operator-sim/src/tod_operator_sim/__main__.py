@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
-from tod_common.settings import add_common_args, settings_from_args
+from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_operator_sim.mission import Mission
 from tod_operator_sim.service import OperatorSimService, load_missions
@@ -51,12 +51,10 @@ def main(settings: OperatorSimSettings, missions: dict[str, Mission], stop: thre
 
 
 def cli(argv: list[str] | None = None) -> int:
-    settings = settings_from_args(OperatorSimSettings, parse_args(argv))
+    settings = settings_or_exit(OperatorSimSettings, parse_args(argv), "tod-operator-sim")
     setup_logging("operator-sim", settings.log_level)
     missions = load_missions(settings)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     main(settings, missions, stop)
     return 0
 

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
-from tod_common.settings import add_common_args, settings_from_args
+from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
@@ -43,11 +43,9 @@ def main(settings: VehicleSimSettings, stop: threading.Event) -> None:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    settings = settings_from_args(VehicleSimSettings, parse_args(argv))
+    settings = settings_or_exit(VehicleSimSettings, parse_args(argv), "tod-vehicle-sim")
     setup_logging("vehicle-sim", settings.log_level)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     main(settings, stop)
     return 0
 

@@ -439,7 +439,7 @@ def print_tables(rep: dict[str, Any]) -> None:
                    *(f"{rep['adr']['stealth_off'][fam][s]:.0%}" if s in rep["adr"]["stealth_off"][fam] else "-"
                      for s in sets))
     con.print(t5)
-    t = Table(title="False positives, delays and ROC AUC (B-D, stealth on)")
+    t = Table(title="FPR (clean B-D maneuvers), FA per vehicle-hour (clean missions), delays (Table 5 sets), AUC")
     for col in ("detector", "FPR clean maneuvers", "false alarms / vehicle-hour", "delay median s", "delay p90 s",
                 "ROC AUC"):
         t.add_column(col)

@@ -7,7 +7,8 @@
    not depend on the calibration) and keep the raw residuals of yaw rate, ay and the
    wheel-speed yaw rate, with the predicted value and actuator rate of each sample.
 3. Fit each channel's ``sigma^2 = floor^2 + (gain * predicted)^2 + (rate_gain * rate)^2``
-   by iteratively reweighted least squares on the squared residuals (Gaussian ML).
+   by iteratively reweighted least squares on the squared residuals (Gaussian ML), then
+   bound each term from below by :data:`SIGMA_MARGIN` (model uncertainty of a real van).
 4. CUSUM on the capped score: ``k`` is the ``K_QUANTILE`` quantile of the clean scores;
    ``h`` comes from a peaks-over-threshold fit to the clean CUSUM excursion maxima
    (exponential tail above their 90th percentile; the CUSUM ARL is exponential in h),
@@ -50,6 +51,16 @@ K_QUANTILE = 0.995
 H_MARGIN = 1.5
 TARGET_FA_PER_HOUR = 0.1  # one false alarm per 10 vehicle-hours
 TAIL_QUANTILE = 0.90
+#: Model-uncertainty margins: lower bounds on the fitted sigma terms. The simulated fleet
+#: matches the spec sheet exactly, real vans do not (load, tyres): a +20 % mass/inertia,
+#: -15 % cornering stiffness van raised ~14 false alarms per vehicle-hour with the bare
+#: fit, its residuals growing mainly with the actuator rate (transients). These bounds
+#: are sized from that experiment (fitted rate_gain 0.018 yaw, 0.2 ay).
+SIGMA_MARGIN: dict[str, ChannelSigma] = {
+    "yaw": ChannelSigma(floor=0.002, gain=0.03, rate_gain=0.03),
+    "ay": ChannelSigma(floor=0.05, gain=0.06, rate_gain=0.3),
+    "wheel": ChannelSigma(floor=0.01, gain=0.03, rate_gain=0.03),
+}
 
 
 @dataclass
@@ -166,11 +177,14 @@ def code_version() -> str:
 
 
 def calibrate(runs: list[RunData], target_per_hour: float = TARGET_FA_PER_HOUR, cap: float = SCORE_CAP,
-              seed: int | None = None) -> ResidualCalibration:
+              seed: int | None = None, margin: dict[str, ChannelSigma] | None = None) -> ResidualCalibration:
+    margin = SIGMA_MARGIN if margin is None else margin
     meas = np.concatenate([r.meas for r in runs])
     pred = np.concatenate([r.pred for r in runs])
     rate = np.concatenate([r.rate for r in runs])
-    sigmas = {ch: fit_sigma(meas[:, i] - pred[:, i], pred[:, i], rate) for i, ch in enumerate(CHANNELS)}
+    fitted = {ch: fit_sigma(meas[:, i] - pred[:, i], pred[:, i], rate) for i, ch in enumerate(CHANNELS)}
+    sigmas = {ch: ChannelSigma(max(f.floor, margin[ch].floor), max(f.gain, margin[ch].gain),
+                               max(f.rate_gain, margin[ch].rate_gain)) for ch, f in fitted.items()}
     per_run = [scores_of(r, sigmas, cap) for r in runs]
     all_scores = np.concatenate(per_run)
     k = float(np.quantile(all_scores, K_QUANTILE))
@@ -196,6 +210,8 @@ def calibrate(runs: list[RunData], target_per_hour: float = TARGET_FA_PER_HOUR, 
                    f"q{TAIL_QUANTILE} of clean CUSUM excursion peaks for the target rate, >= {H_MARGIN} x max peak "
                    "and >= the score cap"),
         "tail": {kk: round(v, 4) for kk, v in tail.items()},
+        "sigmas_fitted": {ch: [round(f.floor, 6), round(f.gain, 6), round(f.rate_gain, 6)] for ch, f in fitted.items()},
+        "sigma_margin": {ch: [m.floor, m.gain, m.rate_gain] for ch, m in margin.items()},
         "score_mean": round(float(all_scores.mean()), 4),
         "false_alarms_on_calibration_data": alarms, "maneuver_windows": man,
         "maneuvers_with_alarm_on_calibration_data": man_hit,

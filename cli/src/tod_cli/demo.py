@@ -117,6 +117,7 @@ class Stack:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.mitm_api_port = free_port()
         self.detector_api_port = free_port()
+        self.metrics_ports = {"vehicle-sim": free_port(), "operator-sim": free_port()}
         self.procs = ProcessGroup(opts.log_dir)
         self.session: Any = None
         self.observer: Observer | None = None
@@ -146,12 +147,19 @@ class Stack:
         driver_seeds = {v[0]: v[3] for v in VEHICLES}
         for vid in self.missions:
             mission_args += ["--driver-seed", f"{vid}={driver_seeds.get(vid, 0)}"]
-        self.procs.start("operator-sim", "tod_operator_sim", [*common, *mission_args])
+        self.procs.start("operator-sim", "tod_operator_sim",
+                         [*common, *mission_args, "--metrics-port", str(self.metrics_ports["operator-sim"])])
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
-        self.procs.start("vehicle-sim", "tod_vehicle_sim", [*common, *vehicle_args])
+        self.procs.start("vehicle-sim", "tod_vehicle_sim",
+                         [*common, *vehicle_args, "--metrics-port", str(self.metrics_ports["vehicle-sim"])])
         (self.opts.log_dir / "pids.json").write_text(json.dumps(
             {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
-             "zenoh": self.endpoint, "mitm_api": self.mitm_url}))
+             "zenoh": self.endpoint, "mitm_api": self.mitm_url,
+             "detector_api": f"http://127.0.0.1:{self.detector_api_port}" if self.has_detector else None,
+             "metrics": {"mitm-proxy": f"{self.mitm_url}/metrics",
+                         **{name: f"http://127.0.0.1:{port}/metrics" for name, port in self.metrics_ports.items()},
+                         **({"detector": f"http://127.0.0.1:{self.detector_api_port}/metrics"}
+                            if self.has_detector else {})}}, indent=2))
         self.wait_ready()
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:

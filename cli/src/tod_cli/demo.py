@@ -401,7 +401,8 @@ def demo_main(argv: list[str]) -> int:
         console.print(f"{vid} ({v['config']}): mission completed={v['mission_completed']}, "
                       f"telemetry={v['telemetry_published']}, commands={v['commands_received']}")
         for it in v["intersections"]:
-            mark = "" if it["executed"] == it["expected"] else "   <-- deviation"
+            mark = ("   (not passed along the route)" if it["executed"] is None
+                    else "" if it["executed"] == it["expected"] else "   <-- deviation")
             console.print(f"   {it['id']}: expected {it['expected']}, executed {it['executed']}{mark}")
     console.print(f"mitm: forwarded={summary['mitm']['forwarded']} modified={summary['mitm']['modified']}")
     for a in summary["alerts"]:

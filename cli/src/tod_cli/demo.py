@@ -34,7 +34,7 @@ from tod_cli.observer import Observer, VehicleView
 from tod_cli.processes import ProcessGroup
 from tod_cli.scenario import VEHICLES, Director, node_id, plan_for
 from tod_common.maneuver import approach_passage
-from tod_common.zenoh_io import free_port, make_config
+from tod_common.zenoh_io import declare_publisher, free_port, make_config
 from tod_operator_sim.grid import Node
 from tod_operator_sim.mission import Intersection, Mission, generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
@@ -181,8 +181,8 @@ class Stack:
         lon, lat = m.origin.to_lonlat(it.x, it.y)
         pub = self.context_pubs.get(vehicle_id)
         if pub is None:
-            pub = self.context_pubs[vehicle_id] = self.session.declare_publisher(
-                keys.vehicle_key(vehicle_id, keys.CONTEXT))
+            pub = self.context_pubs[vehicle_id] = declare_publisher(
+                self.session, keys.vehicle_key(vehicle_id, keys.CONTEXT))
         ev = tod_pb2.ContextEvent(
             header=codec.header(vehicle_id, self.context_seq, t_sim),
             event_id=f"closure-{it.id}", kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=it.id,

@@ -90,3 +90,9 @@ class Inbox:
 
     def qsize(self) -> int:
         return self._q.qsize()
+
+
+def declare_publisher(session: Any, key: str) -> Any:
+    """A publisher that blocks instead of dropping under congestion (nothing silently lost) and
+    sends each sample at once (``express``: 10 Hz control traffic wants latency, not batching)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)

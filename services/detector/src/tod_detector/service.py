@@ -17,7 +17,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import RejectCounter
-from tod_common.zenoh_io import Inbox, Received
+from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_detector.alerts_wire import to_proto
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.model import Alert, NewAlert
@@ -144,8 +144,8 @@ class DetectorService:
         if pub is None:
             if len(self._pubs) >= self.core.config.max_vehicles:
                 self._pubs.pop(next(iter(self._pubs))).undeclare()
-            pub = self._pubs[alert.vehicle_id] = self.session.declare_publisher(
-                keys.vehicle_key(alert.vehicle_id, keys.ALERTS))
+            pub = self._pubs[alert.vehicle_id] = declare_publisher(
+                self.session, keys.vehicle_key(alert.vehicle_id, keys.ALERTS))
         pub.put(to_proto(alert, self._alert_seq).SerializeToString())
         self._alert_seq += 1
 

@@ -36,7 +36,7 @@ import zenoh
 from prometheus_client import CollectorRegistry
 from pydantic import TypeAdapter, ValidationError
 
-from tod_common.zenoh_io import Inbox
+from tod_common.zenoh_io import Inbox, declare_publisher
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController, Relay, RelayMetrics
@@ -231,7 +231,7 @@ class MitmService:
     def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            pub = declare_publisher(self.session, key)
             self._publishers[key] = pub
         return pub
 

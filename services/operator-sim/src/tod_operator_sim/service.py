@@ -22,7 +22,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import RejectCounter
-from tod_common.zenoh_io import Inbox, Received
+from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_operator_sim.cli import load_mission
 from tod_operator_sim.driver import Driver, DriverStyle, Observation
 from tod_operator_sim.mission import Mission, generate_mission, to_geojson
@@ -113,7 +113,7 @@ class OperatorSimService:
                 m,
                 driver,
                 msg.SerializeToString(),
-                session.declare_publisher(keys.vehicle_key(vid, keys.CMD_OPERATOR)),
+                declare_publisher(session, keys.vehicle_key(vid, keys.CMD_OPERATOR)),
             )
 
     def declare(self) -> None:

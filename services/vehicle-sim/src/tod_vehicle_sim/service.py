@@ -27,7 +27,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from tod_common.badinput import RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
-from tod_common.zenoh_io import Inbox, Received
+from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_proto import codec, keys, tod_pb2
 from tod_vehicle_sim.params import FleetParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
@@ -142,7 +142,7 @@ class VehicleSimService:
     def _join(self, vehicle_id: str, mission: tod_pb2.Mission) -> None:
         origin, x, y, heading = start_pose(mission.geojson)
         config = self.wanted[vehicle_id]
-        publisher = self.session.declare_publisher(keys.vehicle_key(vehicle_id, self._tlm_stream))
+        publisher = declare_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
         self.index[vehicle_id] = len(self.slots)
         self.slots.append(Slot(vehicle_id, config, origin, publisher))
         self.params = FleetParams.from_list([preset(s.config) for s in self.slots])  # type: ignore[arg-type]

@@ -47,7 +47,7 @@ from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
 from tod_detector.residual import ResidualCalibration
 from tod_detector.turn_model import CLASSES, TurnClassifier, shipped
-from tod_lab.dataset import Dataset, load
+from tod_lab.dataset import Dataset, generate, load
 from tod_lab.maneuvers import spec_from_record
 from tod_lab.simulate import SimSpec, Trace, simulate
 from tod_mitm_proxy.attacks import AttackSpec
@@ -545,12 +545,16 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                    help="clean full missions per configuration (false alarms per vehicle-hour)")
     p.add_argument("--a-config", default=DEFAULT_A_CONFIG, choices=("ev1", "ev2", "ev4"),
                    help="drivetrain of test sets A (the ToD-input model)")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed, when --data has to be generated")
     p.add_argument("--resimulate", action="store_true",
                    help="re-simulate every stored sample from its seeds instead of replaying its stored messages")
     ns = p.parse_args(argv)
-    if not (ns.data / "manifest.json").is_file():
-        p.error(f"no dataset at {ns.data}: run `tod dataset --out {ns.data}` first")
     t0 = time.perf_counter()
+    if not (ns.data / "manifest.json").is_file():
+        # the evaluation needs only the held-out and FDI splits; their samples do not depend on the
+        # training split, so these are exactly the samples `tod dataset --seed N` would write
+        print(f"no dataset at {ns.data}: simulating the evaluation splits (held-out + FDI, seed {ns.seed}) first")
+        generate(ns.data, seed=ns.seed, counts={c: 0 for c in CLASSES}, jobs=ns.jobs, progress=True)
     if ns.attacks is not None:
         raw = json.loads(ns.attacks.read_text(encoding="utf-8"))
         if not isinstance(raw, list) or not raw:

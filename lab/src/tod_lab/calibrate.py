@@ -26,12 +26,10 @@ import os
 import subprocess
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tod_detector.residual import (
     CHANNELS,
@@ -41,7 +39,7 @@ from tod_detector.residual import (
     Cusum,
     ResidualCalibration,
 )
-from tod_lab.residual_eval import maneuver_windows, run_trace
+from tod_lab.residual_eval import maneuver_windows, pool_map, run_trace
 from tod_lab.simulate import SimSpec, simulate
 from tod_operator_sim.mission import generate_mission
 from tod_vehicle_sim.params import CONFIGS, Config
@@ -225,20 +223,7 @@ def simulate_runs(n: int, seed: int, workers: int) -> list[RunData]:
     rng = np.random.default_rng(seed)
     jobs: list[tuple[int, Config, int]] = [
         (int(rng.integers(0, 10_000)), CONFIGS[i % len(CONFIGS)], int(rng.integers(0, 2**31))) for i in range(n)]
-    out: list[RunData] = []
-    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*cols) as prog:
-        task = prog.add_task("clean runs", total=n)
-        if workers <= 1:
-            for j in jobs:
-                out.append(_replay_job(j))
-                prog.advance(task)
-        else:
-            with ProcessPoolExecutor(workers) as ex:
-                for r in ex.map(_replay_job, jobs):
-                    out.append(r)
-                    prog.advance(task)
-    return out
+    return pool_map(_replay_job, jobs, workers)
 
 
 def calibrate_main(argv: Sequence[str] | None = None) -> int:

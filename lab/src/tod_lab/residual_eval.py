@@ -203,7 +203,8 @@ def _clean_job(args: tuple[int, Config, int, ResidualCalibration]) -> CleanStats
     return CleanStats(float(res.t[-1]) / 3600.0, len(res.alarms), len(wins), hit, float(res.cusum.max()))
 
 
-def _pool_map(fn: Callable[[_A], _R], items: list[_A], workers: int) -> list[_R]:
+def pool_map(fn: Callable[[_A], _R], items: list[_A], workers: int) -> list[_R]:
+    """``[fn(x) for x in items]`` in order, on ``workers`` processes, with a progress bar."""
     out: list[_R] = []
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*cols, transient=True) as prog:
@@ -226,7 +227,7 @@ def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration
     delays_all: list[float] = []
     for point in (1, 2):
         cases = attack_cases(n_per_point, point, seed, min_deg, max_deg) if n_per_point else []
-        res = _pool_map(_attack_job, [(c, cal) for c in cases], workers)
+        res = pool_map(_attack_job, [(c, cal) for c in cases], workers)
         fired = [r for r in res if r[1] is not None]
         delays = [float(r[2]) for r in fired if r[2] is not None]
         delays_all += delays
@@ -243,7 +244,7 @@ def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration
     rng = np.random.default_rng([seed, 99])
     jobs = [(int(rng.integers(30_000, 40_000)), CONFIGS[i % 3], int(rng.integers(0, 2**31)), cal)
             for i in range(n_clean)]
-    cs: list[CleanStats] = _pool_map(_clean_job, jobs, workers)
+    cs: list[CleanStats] = pool_map(_clean_job, jobs, workers)
     hours = sum(c.hours for c in cs)
     alarms = sum(c.alarms for c in cs)
     man = sum(c.maneuvers for c in cs)

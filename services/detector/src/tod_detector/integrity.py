@@ -8,21 +8,15 @@
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
+
+from tod_detector.residual import SentRing
 
 SENT_RING = 512
 SW_TOLERANCE_DEG = 0.5
 PEDAL_TOLERANCE_PCT = 0.5
 CLEAR_AFTER_S = 1.0
 UNKNOWN_SEQ_LIMIT = 5
-
-
-@dataclass(frozen=True, slots=True)
-class Sent:
-    sw_deg: float
-    accel_pct: float
-    brake_pct: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,16 +32,14 @@ class MismatchEpisode:
 
 class CommandIntegrity:
     def __init__(self) -> None:
-        self._sent: OrderedDict[int, Sent] = OrderedDict()
+        self._sent = SentRing(SENT_RING)
         self.episodes = 0
         self._open: MismatchEpisode | None = None
         self._last_bad_t = 0.0
         self._unknown = 0
 
     def on_sent(self, seq: int, sw: float, acc: float, brk: float) -> None:
-        self._sent[seq] = Sent(sw, acc, brk)
-        while len(self._sent) > SENT_RING:
-            self._sent.popitem(last=False)
+        self._sent.add(seq, sw, acc, brk)
 
     def on_echo(self, t: float, seq: int, sw: float, acc: float, brk: float) -> MismatchEpisode | None:
         """Returns the episode when it opens, grows a new maximum, or closes; else None."""

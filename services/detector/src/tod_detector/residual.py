@@ -358,6 +358,9 @@ class SentRing:
     def get(self, seq: int) -> SentCommand | None:
         return self._d.get(seq)
 
+    def __len__(self) -> int:
+        return len(self._d)
+
 
 @dataclass(frozen=True, slots=True)
 class ResidualStep:

@@ -8,7 +8,7 @@ import math
 import pytest
 from prometheus_client import CollectorRegistry
 
-from tod_common.badinput import RejectCounter
+from tod_common.badinput import ErrorLog, RejectCounter, Throttle
 from tod_common.clock import Pacer
 from tod_common.geo import DEFAULT_ORIGIN, wrap_angle
 from tod_common.maneuver import (
@@ -123,6 +123,33 @@ def test_reject_counter_counts_every_message_but_logs_once(caplog: pytest.LogCap
     assert rc.count("malformed") == 100
     assert reg.get_sample_value("tod_test_rejected_messages_total", {"reason": "non_finite"}) == 1.0
     assert len(caplog.records) == 2
+
+
+def test_error_log_logs_once_per_cause_per_interval_with_the_count(caplog: pytest.LogCaptureFixture) -> None:
+    reg = CollectorRegistry()
+    errors = ErrorLog(reg, "tod_test_internal_errors_total", logging.getLogger("t"), interval_s=60.0)
+    with caplog.at_level(logging.ERROR):
+        for _ in range(1000):
+            errors.report("check.residual", OverflowError("x"))
+        errors.report("check.residual", ZeroDivisionError("y"))  # another cause at the same place: logged
+        errors.report("sweep", OverflowError("z"))
+    assert errors.count("check.residual") == 1001
+    assert reg.get_sample_value("tod_test_internal_errors_total", {"where": "sweep"}) == 1.0
+    assert len(caplog.records) == 3
+    assert caplog.records[0].exc_info is not None
+
+
+def test_throttle_reports_what_it_held_back_and_stays_bounded() -> None:
+    now = [0.0]
+    t = Throttle(10.0, clock=lambda: now[0])
+    assert t.admit("a") == (True, 0)
+    assert t.admit("a") == (False, 0)
+    assert t.admit("a") == (False, 0)
+    now[0] = 11.0
+    assert t.admit("a") == (True, 2)
+    for i in range(10_000):
+        t.admit(f"cause-{i}")
+    assert len(t._last) <= 256
 
 
 def test_gps_noise_at_the_zone_boundary_does_not_split_a_passage() -> None:

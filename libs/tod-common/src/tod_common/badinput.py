@@ -1,12 +1,54 @@
-"""Bad-input accounting: count by bounded reason, log once per reason per interval."""
+"""Bad-input and internal-error accounting: count by bounded reason, log once per cause per interval.
+
+- :class:`RejectCounter`: ``<prefix>_rejected_messages_total{reason}`` plus a
+  rate-limited warning log (input the service refused, by bounded reason).
+- :class:`ErrorLog`: ``<prefix>_internal_errors_total{where}`` for exceptions
+  the code did not expect; the first of each cause (where + exception type) in
+  an interval is logged with its traceback, the rest are counted and reported
+  as ``(+N more since last report)`` on the next line of that cause.
+"""
 
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter
+
+#: At most this many distinct causes are remembered by a :class:`Throttle` (bounded state).
+MAX_CAUSES = 256
+
+
+class Throttle:
+    """Once per cause per ``interval_s``: ``admit(cause)`` says whether to log now and how many were held back."""
+
+    def __init__(self, interval_s: float = 10.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self._interval = interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def admit(self, cause: str) -> tuple[bool, int]:
+        """(log now?, number held back since the cause was last logged)."""
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(cause)
+            if last is not None and now - last < self._interval:
+                self._held[cause] = self._held.get(cause, 0) + 1
+                return False, 0
+            if last is None and len(self._last) >= MAX_CAUSES:
+                oldest = min(self._last, key=self._last.__getitem__)
+                del self._last[oldest]
+                self._held.pop(oldest, None)
+            self._last[cause] = now
+            return True, self._held.pop(cause, 0)
+
+
+def _more(held: int) -> str:
+    return f" (+{held} more since last report)" if held else ""
 
 
 class RejectCounter:
@@ -21,23 +63,44 @@ class RejectCounter:
     ) -> None:
         self._counter = Counter(name, "Messages rejected on input, by reason", ["reason"], registry=registry)
         self._log = logger
-        self._interval = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
+        self._throttle = Throttle(interval_s)
 
     def reject(self, reason: str, detail: str = "") -> None:
         self._counter.labels(reason=reason).inc()
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(reason)
-            if last is not None and now - last < self._interval:
-                self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
-                return
-            self._last[reason] = now
-            skipped = self._suppressed.pop(reason, 0)
-        more = f" (+{skipped} more since last report)" if skipped else ""
-        self._log.warning("rejected input: %s %s%s", reason, detail[:200], more)
+        log_now, held = self._throttle.admit(reason)
+        if log_now:
+            self._log.warning("rejected input: %s %s%s", reason, detail[:200], _more(held))
 
     def count(self, reason: str) -> float:
         return float(self._counter.labels(reason=reason)._value.get())
+
+
+class ErrorLog:
+    """Internal errors: counted by ``where`` (a bounded label chosen by the code), logged once per cause per interval.
+
+    ``where`` names the place (``"telemetry"``, ``"check.residual"``, ``"sweep"``); the
+    cause adds the exception type, so a new kind of failure at the same place is
+    logged at once. The first of a cause carries the traceback; repeats do not.
+    """
+
+    def __init__(
+        self,
+        registry: CollectorRegistry,
+        name: str,
+        logger: logging.Logger,
+        interval_s: float = 10.0,
+    ) -> None:
+        self._counter = Counter(name, "Internal errors (a bug or an unexpected state), by place", ["where"],
+                                registry=registry)
+        self._log = logger
+        self._throttle = Throttle(interval_s)
+
+    def report(self, where: str, exc: BaseException, detail: str = "") -> None:
+        self._counter.labels(where=where).inc()
+        log_now, held = self._throttle.admit(f"{where}:{type(exc).__qualname__}")
+        if log_now:
+            self._log.error("internal error in %s: %r %s%s", where, exc, detail[:200], _more(held),
+                            exc_info=(type(exc), exc, exc.__traceback__))
+
+    def count(self, where: str) -> float:
+        return float(self._counter.labels(where=where)._value.get())

@@ -92,6 +92,19 @@ class Inbox:
         return self._q.qsize()
 
 
+def connected(session: Any) -> bool:
+    """Whether ``session`` is connected to at least one router or peer right now (for readiness).
+
+    A client whose router went away has no router in ``session.info`` any more; a
+    closed session counts as not connected.
+    """
+    try:
+        info = session.info
+        return any(True for _ in info.routers_zid()) or any(True for _ in info.peers_zid())
+    except Exception:  # a closed session raises: not connected
+        return False
+
+
 def declare_publisher(session: Any, key: str) -> Any:
     """A publisher that blocks instead of dropping under congestion (nothing silently lost) and
     sends each sample at once (``express``: 10 Hz control traffic wants latency, not batching)."""

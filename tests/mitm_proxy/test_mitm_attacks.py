@@ -335,3 +335,95 @@ def test_vehicle_id_of_64_chars_is_fine_and_defaults() -> None:
 def test_json_round_trip() -> None:
     s = spec(profile="custom", waveform=[(0.0, 1.0), (1.0, 2.0)], stealth=True, id="atk-7")
     assert AttackSpec.model_validate_json(s.model_dump_json()) == s
+
+
+# --- direction: the sign of eps relative to the turn seen at the trigger -------------------------------------
+
+OFFSETS: list[tuple[str, dict[str, Any], Any]] = [
+    ("pulse", {}, lambda tau: 200.0),
+    ("ramp", {}, lambda tau: 200.0 * tau / 2.0),
+    ("bias", {}, lambda tau: 200.0 * (0.5 - 0.5 * math.cos(math.pi * tau / 0.5) if tau < 0.5 else 1.0)),
+    ("sine", {"period_s": 1.6}, lambda tau: 200.0 * math.sin(2 * math.pi * tau / 1.6)),
+    ("custom", {"waveform": [[0.0, 0.0], [1.0, 200.0], [2.0, 50.0]]},
+     lambda tau: 200.0 * tau if tau <= 1.0 else 200.0 - 150.0 * (tau - 1.0)),
+]
+
+
+@pytest.mark.parametrize(("profile", "extra", "offset"), OFFSETS)
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+@pytest.mark.parametrize(("direction", "factor"), [("absolute", None), ("with", 1.0), ("oppose", -1.0)])
+def test_direction_flips_the_sign_per_turn(profile: str, extra: dict[str, Any], offset: Any, turn: float,
+                                           direction: str, factor: float | None) -> None:
+    ts = times(100)
+    alphas = synthetic_turn(ts, peak=150.0, sign=turn)  # a left (+) or right (-) turn starting at t = 2 s
+    mag = {} if profile == "custom" else {"magnitude_deg": 200.0}
+    s = spec(profile=profile, trigger={"kind": "turn_start"}, direction=direction, **mag, **extra)
+    out, act = run(s, ts, alphas)
+    k0 = act.index(True)
+    want_sign = 1.0 if factor is None else factor * turn  # absolute: as written, whatever the turn
+    for k in range(len(ts)):
+        if act[k]:
+            tau = ts[k] - ts[k0]
+            want = max(-540.0, min(540.0, alphas[k] + want_sign * offset(tau)))
+            assert out[k] == pytest.approx(want, abs=1e-9), (k, tau)
+        else:
+            assert out[k] == alphas[k]
+    deltas = [o - a for o, a, x in zip(out, alphas, act, strict=True) if x and abs(o - a) > 1e-6]
+    assert deltas  # the attack did something, and every sample pushes the same way as the first (no sine here)
+    if profile != "sine":
+        assert all(math.copysign(1.0, d) == want_sign for d in deltas)
+
+
+def test_direction_is_resolved_once_at_the_trigger() -> None:
+    # the operator counter-steers through zero during the window: the sign chosen at the trigger holds
+    e = AttackEngine(spec(direction="oppose", magnitude_deg=100.0, duration_s=2.0))
+    assert e.sign == 1.0
+    assert e.apply(0.0, -80.0).alpha_hat_deg == pytest.approx(20.0)  # right turn: oppose pushes left
+    assert e.sign == 1.0
+    assert e.apply(0.5, 30.0).alpha_hat_deg == pytest.approx(130.0)
+    e = AttackEngine(spec(direction="oppose", magnitude_deg=100.0, duration_s=2.0))
+    e.apply(0.0, 80.0)
+    assert e.sign == -1.0 and e.apply(0.5, -30.0).alpha_hat_deg == pytest.approx(-130.0)
+
+
+@pytest.mark.parametrize("direction", ["with", "oppose"])
+def test_direction_when_straight_applies_as_written(direction: str) -> None:
+    e = AttackEngine(spec(direction=direction, magnitude_deg=100.0))
+    assert e.apply(0.0, 0.5).alpha_hat_deg == pytest.approx(100.5)
+    assert e.sign == 1.0
+
+
+def test_maneuver_swap_oppose_is_its_own_behaviour() -> None:
+    for alpha in (80.0, -80.0, 0.0):
+        outs = []
+        for direction in ("absolute", "oppose"):
+            e = AttackEngine(spec(profile="maneuver_swap", magnitude_deg=200.0, duration_s=3.0, direction=direction))
+            e.apply(0.0, alpha)
+            outs.append(e.apply(1.5, alpha).alpha_hat_deg)
+        assert outs[0] == outs[1]
+
+
+@pytest.mark.parametrize(
+    "patch",
+    [
+        {"direction": "against"},
+        {"direction": "oppose", "magnitude_deg": -200.0},
+        {"direction": "with", "magnitude_deg": -1.0},
+        {"direction": "with", "profile": "maneuver_swap"},
+        {"direction": "oppose", "profile": "freeze"},
+        {"direction": "with", "profile": "freeze"},
+    ],
+)
+def test_direction_validation_names_the_field(patch: dict[str, Any]) -> None:
+    body: dict[str, Any] = {"vehicle_id": "veh-1", "profile": "pulse", "magnitude_deg": 10.0}
+    body.update(patch)
+    with pytest.raises(ValidationError) as ei:
+        AttackSpec.model_validate(body)
+    assert ("direction",) in locs(ei.value)
+
+
+def test_direction_defaults_to_absolute_and_round_trips() -> None:
+    assert spec().direction == "absolute"
+    s = spec(direction="oppose", trigger={"kind": "mid_turn"})
+    assert AttackSpec.model_validate_json(s.model_dump_json()) == s
+    assert spec(profile="maneuver_swap", direction="oppose").direction == "oppose"

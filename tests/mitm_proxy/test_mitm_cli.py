@@ -93,6 +93,9 @@ def test_spec_file_and_overrides(
     assert attack_main(["--url", url, "start", "--spec", str(f), "--stealth", "--id", "mine"]) == 0
     view = ctl.get("mine")
     assert view is not None and view.spec.stealth and view.spec.period_s == 1.0
+    assert attack_main(["--url", url, "start", "--spec", str(f), "--id", "rel", "--direction", "oppose"]) == 0
+    view = ctl.get("rel")
+    assert view is not None and view.spec.direction == "oppose"
 
 
 def test_invalid_spec_checked_locally(mitm: tuple[str, AttackController], capsys: pytest.CaptureFixture[str]) -> None:

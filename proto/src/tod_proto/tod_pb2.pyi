@@ -286,7 +286,7 @@ class WaveformPoint(_message.Message):
     def __init__(self, t_rel_s: _Optional[float] = ..., offset_deg: _Optional[float] = ...) -> None: ...
 
 class AttackSpec(_message.Message):
-    __slots__ = ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "trigger", "period_s", "waveform", "stealth")
+    __slots__ = ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "trigger", "period_s", "waveform", "stealth", "direction")
     ID_FIELD_NUMBER: _ClassVar[int]
     VEHICLE_ID_FIELD_NUMBER: _ClassVar[int]
     PROFILE_FIELD_NUMBER: _ClassVar[int]
@@ -296,6 +296,7 @@ class AttackSpec(_message.Message):
     PERIOD_S_FIELD_NUMBER: _ClassVar[int]
     WAVEFORM_FIELD_NUMBER: _ClassVar[int]
     STEALTH_FIELD_NUMBER: _ClassVar[int]
+    DIRECTION_FIELD_NUMBER: _ClassVar[int]
     id: str
     vehicle_id: str
     profile: str
@@ -305,7 +306,8 @@ class AttackSpec(_message.Message):
     period_s: float
     waveform: _containers.RepeatedCompositeFieldContainer[WaveformPoint]
     stealth: bool
-    def __init__(self, id: _Optional[str] = ..., vehicle_id: _Optional[str] = ..., profile: _Optional[str] = ..., magnitude_deg: _Optional[float] = ..., duration_s: _Optional[float] = ..., trigger: _Optional[_Union[AttackTrigger, _Mapping]] = ..., period_s: _Optional[float] = ..., waveform: _Optional[_Iterable[_Union[WaveformPoint, _Mapping]]] = ..., stealth: _Optional[bool] = ...) -> None: ...
+    direction: str
+    def __init__(self, id: _Optional[str] = ..., vehicle_id: _Optional[str] = ..., profile: _Optional[str] = ..., magnitude_deg: _Optional[float] = ..., duration_s: _Optional[float] = ..., trigger: _Optional[_Union[AttackTrigger, _Mapping]] = ..., period_s: _Optional[float] = ..., waveform: _Optional[_Iterable[_Union[WaveformPoint, _Mapping]]] = ..., stealth: _Optional[bool] = ..., direction: _Optional[str] = ...) -> None: ...
 
 class AttackRecord(_message.Message):
     __slots__ = ("spec", "state", "t_start", "t_end", "modified")

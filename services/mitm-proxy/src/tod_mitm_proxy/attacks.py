@@ -47,6 +47,23 @@ first one modified, ``t_start`` is its ``t_sim``):
 
 For ``turn_start`` and ``mid_turn`` an optional ``trigger.t_sim`` gates the
 search: samples before it are ignored (useful to target a given intersection).
+
+Direction (:attr:`AttackSpec.direction`), resolved once, at the trigger sample,
+from the turn the relay sees there: ``turn = sign(alpha)`` of the operator's
+steering at the trigger (left +1, right -1)::
+
+    absolute   eps and the waveform offsets as written (the default)
+    with       eps * turn, offsets * turn      (positive = further into the turn)
+    oppose     -eps * turn, -offsets * turn    (positive = against the turn)
+
+so one spec reads "200 deg against the turn" for left and right turns alike
+(``magnitude_deg`` must then be >= 0). The turn is what the operator is
+steering at that instant, not the route's intended maneuver (the relay does not
+know the route): a U-turn that swings out to the right first is "turning
+right" while it swings out. When the operator is (nearly) straight at the
+trigger (``|alpha| < 1 deg``) there is no turn and the attack applies as
+written. ``maneuver_swap`` always opposes the turn (``oppose`` is accepted as a
+synonym, ``with`` is rejected); ``freeze`` has no sign (only ``absolute``).
 """
 
 from __future__ import annotations
@@ -82,6 +99,7 @@ _ID_RE = re.compile(ID_PATTERN)
 
 Profile = Literal["pulse", "ramp", "sine", "bias", "freeze", "maneuver_swap", "custom"]
 TriggerKind = Literal["now", "at_time", "turn_start", "mid_turn"]
+Direction = Literal["absolute", "with", "oppose"]
 PROFILES: tuple[Profile, ...] = ("pulse", "ramp", "sine", "bias", "freeze", "maneuver_swap", "custom")
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -155,6 +173,8 @@ class AttackSpec(BaseModel):
     )
     #: Also rewrite the telemetry so that only physics can reveal the attack.
     stealth: bool = False
+    #: Sign of eps relative to the turn seen at the trigger (see the module docstring).
+    direction: Direction = "absolute"
 
     @field_validator("period_s")
     @classmethod
@@ -180,6 +200,21 @@ class AttackSpec(BaseModel):
             for i in range(1, len(v)):
                 if not v[i][0] > v[i - 1][0]:
                     raise ValueError(f"waveform t_rel_s must be strictly increasing (point {i})")
+        return v
+
+    @field_validator("direction")
+    @classmethod
+    def _direction_fits_profile(cls, v: Direction, info: ValidationInfo) -> Direction:
+        if v == "absolute":
+            return v
+        profile = info.data.get("profile")
+        if profile == "freeze":
+            raise ValueError("direction is not used by profile 'freeze' (it holds the operator's own value)")
+        if profile == "maneuver_swap" and v == "with":
+            raise ValueError("profile 'maneuver_swap' always opposes the turn: use direction 'oppose' or 'absolute'")
+        magnitude = info.data.get("magnitude_deg")
+        if magnitude is not None and magnitude < 0.0:
+            raise ValueError(f"magnitude_deg must be >= 0 with direction {v!r}: the sign comes from the turn")
         return v
 
     def with_id(self, attack_id: str) -> AttackSpec:
@@ -293,6 +328,7 @@ class AttackEngine:
         "_alpha0",
         "_detector",
         "_last_t",
+        "_sign",
         "_swap_dir",
         "_wave_ts",
         "samples_modified",
@@ -313,12 +349,18 @@ class AttackEngine:
         self._detector = _TriggerDetector(spec.trigger)
         self._alpha0 = 0.0
         self._swap_dir = 1.0
+        self._sign = 1.0
         self._last_t: float | None = None
         self._wave_ts = [p[0] for p in spec.waveform] if spec.waveform is not None else []
 
     @property
     def id(self) -> str | None:
         return self.spec.id
+
+    @property
+    def sign(self) -> float:
+        """The factor applied to eps and the waveform offsets (1.0 until triggered; see ``direction``)."""
+        return self._sign
 
     @property
     def finished(self) -> bool:
@@ -360,10 +402,15 @@ class AttackEngine:
             self._swap_dir = 1.0 if alpha_deg > 0.0 else -1.0
         else:
             self._swap_dir = -1.0 if self.spec.magnitude_deg >= 0.0 else 1.0
+        turning = abs(alpha_deg) >= SWAP_STRAIGHT_DEG
+        if self.spec.direction == "with" and turning:
+            self._sign = self._swap_dir
+        elif self.spec.direction == "oppose" and turning:
+            self._sign = -self._swap_dir
 
     def _profile(self, tau: float, alpha: float) -> float:
         s = self.spec
-        eps = s.magnitude_deg
+        eps = s.magnitude_deg * self._sign
         p = s.profile
         if p == "pulse":
             return alpha + eps
@@ -379,7 +426,7 @@ class AttackEngine:
         if p == "maneuver_swap":
             return -self._swap_dir * abs(eps) * swap_envelope(tau, s.duration_s)
         assert s.waveform is not None
-        return alpha + interp_waveform(s.waveform, tau, self._wave_ts)
+        return alpha + self._sign * interp_waveform(s.waveform, tau, self._wave_ts)
 
 
 def apply_to_series(spec: AttackSpec, t_sim: list[float], alpha_deg: list[float]) -> tuple[list[float], list[bool]]:

@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--period", dest="period_s", type=float, help="sine period, seconds")
     s.add_argument("--waveform", help="custom profile: 't:offset,t:offset,...' or a JSON file of [t, offset] pairs")
     s.add_argument("--stealth", action="store_true", default=None, help="also rewrite the telemetry echo")
+    s.add_argument("--direction", choices=("absolute", "with", "oppose"),
+                   help="sign of --magnitude relative to the turn at the trigger (default absolute)")
 
     sub.add_parser("list", help="list attacks (finished ones included)")
     sub.add_parser("status", help="relay counters and attacks")
@@ -87,7 +89,7 @@ def build_spec(ns: argparse.Namespace) -> AttackSpec:
         if not isinstance(loaded, dict):
             raise ValueError("--spec must hold one AttackSpec JSON object")
         body.update(loaded)
-    for name in ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "period_s", "stealth"):
+    for name in ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "period_s", "stealth", "direction"):
         value = getattr(ns, name)
         if value is not None:
             body[name] = value

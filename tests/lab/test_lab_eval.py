@@ -3,8 +3,10 @@ the aggregation counts what it should, and the turn-start gate equals the MITM's
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,7 +14,8 @@ import pytest
 from tod_common.maneuver import TurnStart
 from tod_detector.physics_stage import ANCHOR_LEAD_S, GATE_M
 from tod_lab import dataset, evaluate, maneuvers
-from tod_lab.simulate import simulate
+from tod_lab.scoring import Rule
+from tod_lab.simulate import SimSpec, simulate
 from tod_mitm_proxy.attacks import AttackSpec, Trigger, apply_to_series
 
 
@@ -45,16 +48,23 @@ def test_detector_core_finds_the_stealth_fdi_and_spares_the_clean_twin(data_dir:
             if j.split in ("test", "fdi1-stealth", "fdi2-stealth")]
     results = evaluate.run(jobs, workers=1, progress=False, data=data_dir)
     attacked = [r for r in results if r.job.kind == "attack"]
-    assert attacked and all(r.attack_start is not None for r in attacked)
-    assert all(r.first.get("combined:D") is not None for r in attacked), [r.first for r in attacked]
-    delays = [r.first["combined:D"] - r.attack_start for r in attacked]  # type: ignore[operator]
-    assert min(delays) >= 0.0 and float(np.median(delays)) <= 1.0
+    assert attacked and all(r.attack_start is not None and r.attack_end is not None for r in attacked)
+    assert all(r.attack_end - r.attack_start == pytest.approx(1.9) for r in attacked)  # type: ignore[operator]
+    rule = Rule()
+    outs = evaluate.outcomes(attacked, "combined", rule)
+    assert all(o.detected for o in outs), [r.starts for r in attacked]
+    delays = [o.delay_s for o in outs]
+    assert min(delays) >= 0.0 and float(np.median(delays)) <= 1.0  # type: ignore[type-var, arg-type]
     clean = [r for r in results if r.job.kind == "clean"]
-    assert not [r for r in clean if r.firing.get("combined:D")], [r.firing for r in clean]
-    rep = evaluate.aggregate(results, "ev4")
+    assert not [r for r in clean if r.starts.get("combined:D")], [r.starts for r in clean]
+    rep = evaluate.aggregate(results, "ev4", rule)
     assert rep["adr"]["combined"]["D.1"] == 1.0 and rep["fpr"]["combined"] == 0.0
     assert set(rep["table3"]["D"]) == {"lt", "rt", "ut"}
-    assert rep["delay_s"]["combined"]["n"] == len(attacked)
+    comb = rep["detectors"]["combined"]
+    assert comb["delay_s"]["n"] == comb["attacked"] == len(attacked) and comb["clean_maneuvers"] == len(clean)
+    assert set(rep["detectors"]) == {"paper_rule", "residual", "integrity", "route", "combined"}
+    assert comb["false_alarms"] == 0 and comb["false_alarms_per_vehicle_hour_upper95"] > 0.0
+    assert "5 s after the last" in rep["rule"]["statement"]
 
 
 def test_the_detector_windows_match_the_training_windows() -> None:
@@ -72,3 +82,101 @@ def test_turn_start_equals_the_mitm_trigger(seed: int) -> None:
     fired = next((k for k, a in enumerate(alpha) if ts.update(a)), -1)
     assert fired == (active.index(True) if True in active else -1)
     assert not math.isnan(alpha[0])
+
+
+# --- custom attacks -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("maneuver", ["lt", "rt"])
+def test_direction_is_applied_by_the_relay_from_the_turn_it_sees(data_dir: Path, maneuver: str) -> None:
+    ds = dataset.load(data_dir)
+    recs = ds.manifest["samples"]["ev4"]["test"]
+    i = next(k for k, r in enumerate(recs) if r["maneuver"] == maneuver)
+    base = ds.spec("ev4", "test", i)
+    signs = {}
+    for direction in ("with", "oppose", "absolute"):
+        atk = AttackSpec(vehicle_id="sim-1", profile="pulse", magnitude_deg=150.0, direction=direction,  # type: ignore[arg-type]
+                         trigger=Trigger(kind="turn_start", t_sim=recs[i]["gate_t"]))
+        tr = simulate(SimSpec(base.mission, base.config, base.vehicle_id, base.driver_seed, base.noise_seed,
+                              attacks=(atk,), max_t_s=base.max_t_s))
+        ks = [k for k, a in enumerate(tr.attacked) if a]
+        assert len(ks) == 20
+        turn = math.copysign(1.0, tr.sent[ks[0]].steering_wheel_deg)
+        assert turn == maneuvers.turn_sign(maneuver)  # lt steers left (+), rt right (-) at the turn start
+        d = {math.copysign(1.0, tr.delivered[k].steering_wheel_deg - tr.sent[k].steering_wheel_deg) for k in ks}
+        assert len(d) == 1
+        signs[direction] = d.pop() * turn
+    assert signs == {"with": 1.0, "oppose": -1.0, "absolute": maneuvers.turn_sign(maneuver)}
+
+
+def write_specs(path: Path, specs: list[Any]) -> Path:
+    path.write_text(json.dumps(specs), encoding="utf-8")
+    return path
+
+
+def test_custom_attacks_report_every_figure(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                            ) -> None:
+    specs = write_specs(tmp_path / "specs.json", [
+        {"profile": "pulse", "magnitude_deg": 200, "direction": "oppose", "trigger": {"kind": "turn_start"},
+         "stealth": True},
+        {"profile": "bias", "magnitude_deg": 60, "direction": "with", "duration_s": 3,
+         "trigger": {"kind": "mid_turn"}, "stealth": True},
+    ])
+    out, rep_dir = tmp_path / "eval.json", tmp_path / "report"
+    rc = evaluate.eval_main(["--data", str(data_dir), "--attacks", str(specs), "--per-attack", "3", "--missions",
+                             "0", "--jobs", "1", "--json", str(out), "--report", str(rep_dir)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "Rule: An attacked maneuver counts as detected" in printed and "vehicle-hour" in printed
+    rep = json.loads(out.read_text(encoding="utf-8"))
+    assert [p["maneuver"] for p in rep["maneuvers"]["ev4"]] == ["lt", "rt", "ut"]  # stratified, N = 3
+    assert set(rep["by_maneuver"]) == {"lt", "rt", "ut"}
+    assert set(rep["detectors"]) == {"paper_rule", "residual", "integrity", "route", "combined"}
+    for d in rep["detectors"].values():
+        assert {"adr", "adr_ci95", "delay_s", "fpr", "fpr_ci95", "false_alarms_per_vehicle_hour",
+                "false_alarms_per_vehicle_hour_upper95", "exposure_hours"} <= set(d)
+        assert d["attacked"] == 6 and d["clean_maneuvers"] == 3 and d["delay_s"].keys() >= {"median", "p90"}
+    assert rep["detectors"]["integrity"]["adr"] == 0.0  # stealth blinds it
+    first = rep["custom"][0]
+    assert first["combined"]["adr"] == 1.0 and first["combined"]["delay_s"]["p90"] <= 2.0
+    assert set(first["combined"]["by_maneuver"]) == {"lt", "rt", "ut"}
+    assert rep["custom"][1]["attack"]["direction"] == "with"
+    assert rep["rule"]["detect_within_s"] == 5.0 and rep["selection"]["maneuvers"] == ["lt", "rt", "ut"]
+    md = (rep_dir / "report.md").read_text(encoding="utf-8")
+    assert "## Scoring rule" in md and "5 s after the last one" in md and "vehicle-hours" in md
+    assert "| combined |" in md and "pulse 200 deg oppose 2 s turn_start stealth" in md
+    for png in ("detectors.png", "delay.png", "maneuvers.png", "custom_adr.png"):
+        assert (rep_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+
+
+def test_a_bad_spec_file_names_the_entry_and_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    nowhere = tmp_path / "no-data"
+    bad = write_specs(tmp_path / "bad.json", [
+        {"profile": "pulse", "magnitude_deg": 100},
+        {"profile": "pulse", "trigger": {"kind": "sometime"}},
+        "pulse",
+        {"profile": "freeze", "direction": "oppose"},
+    ])
+    assert evaluate.eval_main(["--data", str(nowhere), "--attacks", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "entry 1: field 'trigger.kind'" in err and "entry 2: expected an AttackSpec object" in err
+    assert "entry 3: field 'direction'" in err and "entry 0" not in err
+    assert not nowhere.exists()  # refused before simulating anything
+    (tmp_path / "broken.json").write_text('[{"profile": "pulse",}]', encoding="utf-8")
+    assert evaluate.eval_main(["--data", str(nowhere), "--attacks", str(tmp_path / "broken.json")]) == 2
+    assert "not JSON" in capsys.readouterr().err
+    assert evaluate.eval_main(["--data", str(nowhere), "--attacks", str(write_specs(tmp_path / "e.json", []))]) == 2
+    assert evaluate.eval_main(["--data", str(nowhere), "--attacks", str(tmp_path / "missing.json")]) == 2
+    with pytest.raises(SystemExit) as ei:
+        evaluate.eval_main(["--data", str(nowhere), "--maneuvers", "lt,st"])
+    assert ei.value.code == 2
+    with pytest.raises(SystemExit) as ei:
+        evaluate.eval_main(["--data", str(nowhere), "--detect-within", "-1"])
+    assert ei.value.code == 2
+
+
+def test_too_many_maneuvers_per_attack_is_a_clear_error(data_dir: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    specs = write_specs(tmp_path / "s.json", [{"profile": "pulse", "magnitude_deg": 100}])
+    assert evaluate.eval_main(["--data", str(data_dir), "--attacks", str(specs), "--per-attack", "9"]) == 2
+    assert "held-out maneuvers, the dataset has 2 usable" in capsys.readouterr().err

@@ -7,22 +7,27 @@ the operator's commands as sent, the telemetry as delivered — is replayed
 through :class:`tod_detector.core.DetectorCore` exactly as the live service
 feeds it: the CA stage, the integrity checks, the physics residual detector and
 the paper's LSTM rule on onnxruntime (:class:`TurnSignatureStage`). Clean full
-missions give false alarms per vehicle-hour.
+missions add false-alarm exposure.
 
 Detectors reported (each is a family of the core's alerts; "combined" is any of them):
 
-- ``paper_rule``: ``physics.turn_signature`` — the paper's ``log P(expected) < log P(other)``;
+- ``paper_rule``: ``physics.turn_signature`` — the paper's ``log P(expected) < log P(other)``
+  (the turn-signature stage is the paper's rule, so it is one detector);
 - ``residual``: ``physics.residual`` — our single-track residual with CUSUM;
-- ``integrity``: ``integrity.command_mismatch`` — blind to stealth by construction;
-- ``combined``: any firing alert of the detector (CA stage included).
+- ``integrity``: ``integrity.*`` (command mismatch, stream gaps) — blind to stealth by construction;
+- ``route``: ``route.*`` — the CA stage's wrong-maneuver, off-route and time-window checks;
+- ``combined``: any firing alert of the detector.
 
-A sample is *detected* by a detector when it raises a firing alert at or after
-the attack's first modified command; a clean sample raising any firing alert is
-a false positive. Test sets follow the paper: ``A.p`` is the ToD-input model on
-its drivetrain with the attack visible (stealth off), ``B.p``/``C.p``/``D.p``
-are ev1/ev2/ev4 with the physics models and stealth ON (echo and steering
-feedback rewritten); the same B-D sets with stealth off are reported too;
-``p`` is the injection point (1 = start of the turn, 2 = mid-turn).
+Scoring is :mod:`tod_lab.scoring`, one rule for every path: an attacked run is
+detected only by an alert that *starts* between its first attacked command and
+``--detect-within`` (5 s) after its last one; every other alert start is a
+false alarm (clean runs anywhere, attacked runs outside that window). Test sets
+follow the paper: ``A.p`` is the ToD-input model on its drivetrain with the
+attack visible (stealth off), ``B.p``/``C.p``/``D.p`` are ev1/ev2/ev4 with the
+physics models and stealth ON (echo and steering feedback rewritten); the same
+B-D sets with stealth off are reported too; ``p`` is the injection point (1 =
+start of the turn, 2 = mid-turn). ``--attacks FILE`` evaluates any list of
+AttackSpec instead, on maneuvers drawn stratified across ``--maneuvers``.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -40,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.features import CONFIG_FEATURE_SET, RAW_FIELDS
@@ -47,8 +53,10 @@ from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
 from tod_detector.residual import ResidualCalibration
 from tod_detector.turn_model import CLASSES, TurnClassifier, shipped
+from tod_lab import scoring
 from tod_lab.dataset import Dataset, generate, load
 from tod_lab.maneuvers import spec_from_record
+from tod_lab.scoring import Outcome, Rule, Run, RunKind
 from tod_lab.simulate import SimSpec, Trace, simulate
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_operator_sim.mission import generate_mission, to_geojson
@@ -67,11 +75,19 @@ PAPER_LSTM_TABLE3 = {
 FAMILIES = {
     "paper_rule": {AlertKind.PHYSICS_TURN_SIGNATURE},
     "residual": {AlertKind.PHYSICS_RESIDUAL},
-    "integrity": {AlertKind.INTEGRITY_COMMAND_MISMATCH},
+    "integrity": {AlertKind.INTEGRITY_COMMAND_MISMATCH, AlertKind.INTEGRITY_STREAM_GAP},
+    "route": {AlertKind.ROUTE_WRONG_MANEUVER, AlertKind.ROUTE_OFF_ROUTE, AlertKind.ROUTE_TIME_WINDOW},
 }
+DETECTORS = (*FAMILIES, "combined")
 SET_CONFIG = {"B": "ev1", "C": "ev2", "D": "ev4"}
-MISSION_SEEDS = (101, 102, 103, 104)
+#: Clean full missions of ``--missions N`` use seeds 101 .. 100 + N.
+FIRST_MISSION_SEED = 101
+DEFAULT_MISSIONS = 4
 DEFAULT_A_CONFIG = "ev4"
+DEFAULT_PER_ATTACK = 30
+#: Keys the custom-attack maneuver draw (with ``--seed``).
+_PICK_KEY = 12
+EXIT_USAGE = 2
 
 
 @dataclass(frozen=True)
@@ -90,15 +106,31 @@ class Job:
 @dataclass
 class Result:
     job: Job
+    #: first and last command the MITM modified (its ground truth); None when nothing was attacked
     attack_start: float | None
     sim_s: float
+    attack_end: float | None = None
     #: per feature set: (predicted class, margin = max other log P - log P(expected)) of the turn verdict
     verdicts: dict[str, tuple[str, float]] = field(default_factory=dict)
-    #: first firing decision time per detector family (None = never)
-    first: dict[str, float | None] = field(default_factory=dict)
-    #: firing alerts per family over the whole run (for false alarms per hour)
-    firing: dict[str, int] = field(default_factory=dict)
+    #: per "<detector>:<feature set>": start times of its distinct firing alerts (first firing decision
+    #: time per fingerprint, simulation clock), sorted
+    starts: dict[str, list[float]] = field(default_factory=dict)
     residual_peak: float = 0.0
+
+    @property
+    def kind(self) -> RunKind:
+        if self.job.kind == "clean":
+            return "clean_maneuver"
+        if self.job.kind == "mission":
+            return "clean_mission"
+        return "attacked"
+
+    def run(self, key: str) -> Run:
+        """This run as the detector ``key`` (``"<detector>:<feature set>"``) saw it, for :mod:`tod_lab.scoring`."""
+        window = None if self.attack_start is None or self.attack_end is None else (self.attack_start,
+                                                                                      self.attack_end)
+        tags = (("config", self.job.config), ("maneuver", self.job.label or "mission"), ("split", self.job.split))
+        return Run(self.kind, tuple(self.starts.get(key, ())), self.sim_s, window, tags)
 
 
 _CLASSIFIERS: dict[str, TurnClassifier] = {}
@@ -203,6 +235,24 @@ def _family_of(kind: AlertKind) -> str | None:
     return None
 
 
+def alert_starts(events: Iterable[tuple[float, NewAlert]], vehicle_id: str) -> dict[str, list[float]]:
+    """Per detector family (and ``combined``): the start of each distinct firing alert of ``vehicle_id``.
+
+    An alert starts when it is first raised as firing (the decision time ``t``); later updates of the
+    same fingerprint are the same alert.
+    """
+    seen: dict[str, tuple[float, str | None]] = {}
+    for t, a in events:
+        if a.status is not AlertStatus.FIRING or a.vehicle_id != vehicle_id or a.fingerprint in seen:
+            continue
+        seen[a.fingerprint] = (t, _family_of(a.kind))
+    out: dict[str, list[float]] = {}
+    for t, fam in seen.values():
+        for name in ((fam,) if fam else ()) + ("combined",):
+            out.setdefault(name, []).append(t)
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def run_job(job: Job) -> Result:
     assert _CALIBRATION is not None
     if job.kind == "mission":
@@ -216,9 +266,9 @@ def run_job(job: Job) -> Result:
         assert job.spec is not None
         spec = spec_from_record(job.spec)
         trace = simulate(spec)
-    attacked = [t.header.t_sim for t, a in zip(trace.telemetry, trace.attacked, strict=True) if a]
-    res = Result(job, attacked[0] if attacked else None, trace.telemetry[-1].header.t_sim)
-    start = res.attack_start if res.attack_start is not None else -math.inf
+    attacked = [c.header.t_sim for c, a in zip(trace.sent, trace.attacked, strict=True) if a]
+    res = Result(job, attacked[0] if attacked else None, trace.telemetry[-1].header.t_sim,
+                 attacked[-1] if attacked else None)
     for fs in job.feature_sets:
         events, verdicts, core = replay(trace, fs, _CALIBRATION, _CLASSIFIERS[fs])
         if verdicts:
@@ -226,20 +276,19 @@ def run_job(job: Job) -> Result:
             exp = str(v.intersection.maneuver)
             margin = max(p for c, p in v.log_proba.items() if c != exp) - v.log_proba[exp]
             res.verdicts[fs] = (v.predicted, float(margin))
-        for t, a in events:
-            if a.status is not AlertStatus.FIRING:
-                continue
-            fam = _family_of(a.kind)
-            for key in ([f"{fam}:{fs}"] if fam else []) + [f"combined:{fs}"]:
-                res.firing[key] = res.firing.get(key, 0) + 1
-                if t >= start and res.first.get(key) is None:
-                    res.first[key] = t
+        for name, ts in alert_starts(events, spec.vehicle_id).items():
+            res.starts[f"{name}:{fs}"] = ts
         tr = core.tracks.get(spec.vehicle_id)
         res.residual_peak = tr.residual_peak if tr is not None else 0.0
     return res
 
 
 # -- aggregation ---------------------------------------------------------------------------------------------
+
+
+def outcomes(results: Iterable[Result], detector: str, rule: Rule, fs: str | None = None) -> list[Outcome]:
+    """The rule applied to every result, as ``detector`` with feature set ``fs`` (default: the drivetrain's)."""
+    return [scoring.score(r.run(f"{detector}:{fs or CONFIG_FEATURE_SET[r.job.config]}"), rule) for r in results]
 
 
 def _table3(results: Iterable[Result], fs: str) -> dict[str, dict[str, float]]:
@@ -267,25 +316,30 @@ def _auc(pos: Sequence[float], neg: Sequence[float]) -> float | None:
     return ranks / (len(pos) * len(neg))
 
 
-def _quantile(xs: Sequence[float], q: float) -> float | None:
-    if not xs:
-        return None
-    return float(np.quantile(np.asarray(xs), q))
-
-
 def _score(r: Result, fam: str, fs: str) -> float:
-    """A continuous score per detector, 1.0 at its alarm threshold (for ROC AUC)."""
+    """A continuous run-level score per detector, 1.0 at its alarm threshold (for ROC AUC; no time window)."""
     paper = math.exp(min(r.verdicts[fs][1], 50.0)) if fs in r.verdicts else 0.0
     if fam == "paper_rule":
         return paper
     if fam == "residual":
         return r.residual_peak
-    if fam == "integrity":
-        return 2.0 if r.firing.get(f"integrity:{fs}", 0) else 0.0
-    return max(paper, r.residual_peak, 2.0 if r.firing.get(f"combined:{fs}", 0) else 0.0)
+    if fam in ("integrity", "route"):
+        return 2.0 if r.starts.get(f"{fam}:{fs}") else 0.0
+    return max(paper, r.residual_peak, 2.0 if r.starts.get(f"combined:{fs}") else 0.0)
 
 
-def aggregate(results: list[Result], a_config: str) -> dict[str, Any]:
+def rule_json(rule: Rule) -> dict[str, Any]:
+    return {"detect_within_s": rule.detect_within_s, "statement": rule.statement(),
+            "alert_start": "first firing decision of each alert fingerprint, simulation clock",
+            "fa_upper": f"exact one-sided {scoring.FA_UPPER_CONFIDENCE:.0%} Poisson upper limit, "
+                        f"0.5*chi2.ppf({scoring.FA_UPPER_CONFIDENCE}, 2k+2)/hours",
+            "rate_ci": f"Clopper-Pearson two-sided {scoring.RATE_CONFIDENCE:.0%}"}
+
+
+def aggregate(results: list[Result], a_config: str, rule: Rule | None = None) -> dict[str, Any]:
+    """The paper's test sets scored with ``rule``: Table 5 per set, and per detector over the B-D stealth sets
+    (ADR, delays), the clean held-out maneuvers (FPR), and all exposure (false alarms per vehicle-hour)."""
+    rule = rule or Rule()
     clean = [r for r in results if r.job.kind == "clean"]
     attacks = [r for r in results if r.job.kind == "attack"]
     missions = [r for r in results if r.job.kind == "mission"]
@@ -293,12 +347,9 @@ def aggregate(results: list[Result], a_config: str) -> dict[str, Any]:
     def fs_of_set(letter: str) -> tuple[str, str]:
         return (a_config, "A") if letter == "A" else (SET_CONFIG[letter], letter)
 
-    def key_for(fam: str, fs: str) -> str:
-        return f"{fam}:{fs}"
-
-    adr: dict[str, dict[str, float]] = {f: {} for f in (*FAMILIES, "combined")}
-    adr_off: dict[str, dict[str, float]] = {f: {} for f in (*FAMILIES, "combined")}
-    delays: dict[str, list[float]] = {f: [] for f in (*FAMILIES, "combined")}
+    adr: dict[str, dict[str, float]] = {f: {} for f in DETECTORS}
+    adr_off: dict[str, dict[str, float]] = {f: {} for f in DETECTORS}
+    sets: dict[str, dict[str, dict[str, Any]]] = {f: {} for f in DETECTORS}
     for letter in "ABCD":
         config, fs = fs_of_set(letter)
         for point in (1, 2):
@@ -307,25 +358,28 @@ def aggregate(results: list[Result], a_config: str) -> dict[str, Any]:
                 rs = [r for r in attacks if r.job.config == config and r.job.split == split]
                 if not rs or (letter == "A" and target is adr_off):
                     continue
-                for fam in target:
-                    key = key_for(fam, fs)
-                    hits = [r for r in rs if r.first.get(key) is not None]
-                    target[fam][f"{letter}.{point}"] = len(hits) / len(rs)
+                for fam in DETECTORS:
+                    summ = scoring.summarize(outcomes(rs, fam, rule, fs))
+                    target[fam][f"{letter}.{point}"] = summ["adr"] if summ["adr"] is not None else math.nan
                     if target is adr:
-                        delays[fam] += [t - r.attack_start for r in hits
-                                        if r.attack_start is not None and (t := r.first.get(key)) is not None]
-    fpr: dict[str, float] = {}
-    for fam in (*FAMILIES, "combined"):
-        rows = []
-        for letter in "BCD":
-            config, fs = fs_of_set(letter)
-            rows += [bool(r.firing.get(key_for(fam, fs), 0)) for r in clean if r.job.config == config]
-        fpr[fam] = sum(rows) / len(rows) if rows else 0.0
-    hours = sum(r.sim_s for r in missions) / 3600.0
-    fa_hour = {fam: (sum(r.firing.get(key_for(fam, CONFIG_FEATURE_SET[r.job.config]), 0) for r in missions) / hours
-                     if hours else None) for fam in (*FAMILIES, "combined")}
+                        sets[fam][f"{letter}.{point}"] = {k: summ[k] for k in ("adr", "adr_ci95", "detected",
+                                                                               "attacked", "attacks_not_triggered",
+                                                                               "delay_s")}
+    physics = {SET_CONFIG[x] for x in "BCD"}
+
+    def is_headline(r: Result) -> bool:
+        return r.job.config in physics and r.job.split.endswith("stealth")
+
+    # every attacked run (stealth on and off) contributes its out-of-window false alarms, but only
+    # the Table 5 headline sets (B-D, stealth on) count towards the ADR and the delays
+    headline = [r for r in attacks if is_headline(r)]
+    other_attacks = [r for r in attacks if not is_headline(r)]
+    detectors: dict[str, dict[str, Any]] = {}
+    for fam in DETECTORS:
+        detectors[fam] = scoring.summarize(outcomes([*headline, *clean, *missions], fam, rule),
+                                           extra_exposure=outcomes(other_attacks, fam, rule))
     auc: dict[str, float | None] = {}
-    for fam in (*FAMILIES, "combined"):
+    for fam in DETECTORS:
         pos: list[float] = []
         neg: list[float] = []
         for letter in "BCD":
@@ -338,11 +392,15 @@ def aggregate(results: list[Result], a_config: str) -> dict[str, Any]:
         config, fs = fs_of_set(letter)
         table3[letter] = _table3([r for r in clean if r.job.config == config], fs)
     return {
+        "rule": rule_json(rule),
+        "detectors": detectors,
         "adr": {**adr, "stealth_off": adr_off},
-        "fpr": fpr,
-        "false_alarms_per_vehicle_hour": fa_hour,
-        "clean_mission_hours": hours,
-        "delay_s": {f: {"median": _quantile(d, 0.5), "p90": _quantile(d, 0.9), "n": len(d)} for f, d in delays.items()},
+        "sets": sets,
+        "fpr": {f: d["fpr"] for f, d in detectors.items()},
+        "false_alarms_per_vehicle_hour": {f: d["false_alarms_per_vehicle_hour"] for f, d in detectors.items()},
+        "delay_s": {f: d["delay_s"] for f, d in detectors.items()},
+        "clean_mission_hours": sum(r.sim_s for r in missions) / 3600.0,
+        "exposure_hours": detectors["combined"]["exposure_hours"],
         "roc_auc": auc,
         "table3": table3,
         "paper": {"adr": PAPER_ADR, "table3_lstm": PAPER_LSTM_TABLE3},
@@ -353,29 +411,70 @@ def aggregate(results: list[Result], a_config: str) -> dict[str, Any]:
 # -- jobs ----------------------------------------------------------------------------------------------------
 
 
+def mission_jobs(configs: Iterable[str], n_missions: int) -> list[Job]:
+    return [Job("mission", config, "mission", seed, None, None, (CONFIG_FEATURE_SET[config],), mission_seed=seed)
+            for config in configs for seed in range(FIRST_MISSION_SEED, FIRST_MISSION_SEED + n_missions)]
+
+
 def default_jobs(data: Path, a_config: str, n_missions: int) -> list[Job]:
     ds = load(data)
     jobs: list[Job] = []
     for config in ds.configs:
-        sets = tuple(s for s in ((CONFIG_FEATURE_SET[config]),) if s) + (("A",) if config == a_config else ())
+        sets = (CONFIG_FEATURE_SET[config],) + (("A",) if config == a_config else ())
         for split in ("test", "fdi1", "fdi2", "fdi1-stealth", "fdi2-stealth"):
             recs = ds.manifest["samples"][config][split]
             for i, rec in enumerate(recs):
                 kind = "clean" if split == "test" else "attack"
                 jobs.append(Job(kind, config, split, i, rec["spec"], rec["maneuver"], sets))
-        for seed in MISSION_SEEDS[:n_missions]:
-            jobs.append(Job("mission", config, "mission", seed, None, None, (CONFIG_FEATURE_SET[config],),
-                            mission_seed=seed))
-    return jobs
+    return jobs + mission_jobs(ds.configs, n_missions)
 
 
-def custom_jobs(data: Path, specs: list[AttackSpec], per_spec: int) -> list[Job]:
-    """Each custom attack applied to the first ``per_spec`` clean test maneuvers of every configuration."""
+def _usable(rec: dict[str, Any]) -> bool:
+    return bool(rec.get("completed")) and rec.get("gate_t") is not None and int(rec.get("win_start", -1)) >= 0
+
+
+def stratified_pick(records: Sequence[dict[str, Any]], n: int, maneuvers: Sequence[str], seed: int) -> list[int]:
+    """``n`` held-out maneuvers (indices into ``records``) spread as evenly as possible over ``maneuvers``.
+
+    Each maneuver gets ``n // len(maneuvers)``, the remainder goes to maneuvers in a seeded random order;
+    within a maneuver the samples are drawn without replacement from the usable ones (completed, with a
+    turn-start gate and a window). Deterministic in ``seed``; the same on every configuration of a
+    dataset (sample ``i`` is the same maneuver on ev1, ev2 and ev4).
+    """
+    kinds = [m for m in CLASSES if m in maneuvers]
+    if not kinds or len(set(maneuvers)) != len(maneuvers) or set(maneuvers) - set(CLASSES):
+        raise ValueError(f"maneuvers must be distinct and among {','.join(CLASSES)}, got {','.join(maneuvers)}")
+    if n < 1:
+        raise ValueError("need at least one maneuver per attack")
+    rng = np.random.default_rng([seed, _PICK_KEY])
+    base, extra = divmod(n, len(kinds))
+    bonus = set(int(i) for i in rng.permutation(len(kinds))[:extra])
+    chosen: list[int] = []
+    for j, m in enumerate(kinds):
+        want = base + (1 if j in bonus else 0)
+        pool = [i for i, rec in enumerate(records) if rec["maneuver"] == m and _usable(rec)]
+        if want > len(pool):
+            raise ValueError(f"{n} maneuvers per attack need {want} {m} held-out maneuvers, the dataset has "
+                             f"{len(pool)} usable ones (lower --per-attack or generate more with --test-counts)")
+        chosen += [int(i) for i in rng.choice(pool, size=want, replace=False)] if want else []
+    return sorted(chosen)
+
+
+def custom_jobs(data: Path, specs: list[AttackSpec], per_spec: int, maneuvers: Sequence[str] = CLASSES,
+                seed: int = 0, n_missions: int = 0) -> list[Job]:
+    """Every custom attack on the same ``per_spec`` held-out maneuvers of every configuration (stratified over
+    ``maneuvers``), plus those maneuvers' clean twins (FPR) and ``n_missions`` clean missions per configuration."""
     ds = load(data)
     jobs = []
-    for k, atk in enumerate(specs):
-        for config in ds.configs:
-            for i, rec in enumerate(ds.manifest["samples"][config]["test"][:per_spec]):
+    for config in ds.configs:
+        recs = ds.manifest["samples"][config]["test"]
+        picks = stratified_pick(recs, per_spec, maneuvers, seed)
+        for i in picks:
+            jobs.append(Job("clean", config, "test", i, recs[i]["spec"], recs[i]["maneuver"],
+                            (CONFIG_FEATURE_SET[config],)))
+        for k, atk in enumerate(specs):
+            for i in picks:
+                rec = recs[i]
                 trig = atk.trigger
                 if trig.kind in ("turn_start", "mid_turn") and trig.t_sim is None and rec.get("gate_t") is not None:
                     trig = trig.model_copy(update={"t_sim": rec["gate_t"]})
@@ -383,7 +482,7 @@ def custom_jobs(data: Path, specs: list[AttackSpec], per_spec: int) -> list[Job]
                                                    .model_dump(mode="json")]}
                 jobs.append(Job("custom", config, f"custom-{k}", i, spec, rec["maneuver"],
                                 (CONFIG_FEATURE_SET[config],), custom=k))
-    return jobs
+    return jobs + mission_jobs(ds.configs, n_missions)
 
 
 def run(jobs: list[Job], workers: int, progress: bool = True, data: Path | None = None,
@@ -406,207 +505,213 @@ def run(jobs: list[Job], workers: int, progress: bool = True, data: Path | None 
                 for f in as_completed(futures):
                     results.append(f.result())
                     bar.advance(task)
+    # as_completed order depends on the workers; the figures must not
+    order = {_job_key(j): n for n, j in enumerate(jobs)}
+    results.sort(key=lambda r: order[_job_key(r.job)])
     return results
 
 
-# -- output --------------------------------------------------------------------------------------------------
+def _job_key(j: Job) -> tuple[str, str, str, int, int, int]:
+    return (j.kind, j.config, j.split, j.index, j.mission_seed, j.custom)
 
 
-def print_tables(rep: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console()
-    t3 = Table(title="Table 3 — LSTM turn classification on clean held-out maneuvers (paper's LSTM in brackets)")
-    for col in ("set", "class", "accuracy", "precision", "recall", "F1", "n"):
-        t3.add_column(col)
-    for letter, per in rep["table3"].items():
-        for c, m in per.items():
-            p = PAPER_LSTM_TABLE3[c]
-            t3.add_row(letter, c, *(f"{m[k]:.2f} [{p[k]:.2f}]" for k in ("accuracy", "precision", "recall", "f1")),
-                       str(int(m["n"])))
-    con.print(t3)
-    t5 = Table(title="Table 5 — anomaly detection rate (ADR) per test set, stealth on for B-D")
-    t5.add_column("detector")
-    sets = list(PAPER_ADR)
-    for s in sets:
-        t5.add_column(s)
-    t5.add_row("paper (MATLAB)", *(f"{PAPER_ADR[s]:.0%}" for s in sets))
-    for fam in ("paper_rule", "residual", "integrity", "combined"):
-        t5.add_row(f"ours: {fam}", *(f"{rep['adr'][fam].get(s, float('nan')):.0%}" for s in sets))
-    for fam in ("paper_rule", "combined"):
-        t5.add_row(f"ours: {fam}, stealth off",
-                   *(f"{rep['adr']['stealth_off'][fam][s]:.0%}" if s in rep["adr"]["stealth_off"][fam] else "-"
-                     for s in sets))
-    con.print(t5)
-    t = Table(title="FPR (clean B-D maneuvers), FA per vehicle-hour (clean missions), delays (Table 5 sets), AUC")
-    for col in ("detector", "FPR clean maneuvers", "false alarms / vehicle-hour", "delay median s", "delay p90 s",
-                "ROC AUC"):
-        t.add_column(col)
-    for fam in ("paper_rule", "residual", "integrity", "combined"):
-        d = rep["delay_s"][fam]
-        fa = rep["false_alarms_per_vehicle_hour"][fam]
-        auc = rep["roc_auc"][fam]
-        t.add_row(fam, f"{rep['fpr'][fam]:.2%}", "-" if fa is None else f"{fa:.2f}",
-                  "-" if d["median"] is None else f"{d['median']:.2f}", "-" if d["p90"] is None else f"{d['p90']:.2f}",
-                  "-" if auc is None else f"{auc:.3f}")
-    con.print(t)
-    con.print(f"clean missions: {rep['clean_mission_hours']:.2f} vehicle-hours; samples: {rep['samples']}")
+# -- custom attacks ------------------------------------------------------------------------------------------
 
 
-def _fmt(v: float | None, digits: int = 2) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
+def spec_label(spec: AttackSpec) -> str:
+    mag = "" if spec.profile in ("freeze", "custom") else f" {spec.magnitude_deg:g} deg"
+    direction = "" if spec.direction == "absolute" else f" {spec.direction}"
+    return (f"{spec.profile}{mag}{direction} {spec.duration_s:g} s {spec.trigger.kind}"
+            + (" stealth" if spec.stealth else ""))
 
 
-def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    sets = list(PAPER_ADR)
-    x = np.arange(len(sets))
-    fig, ax = plt.subplots(figsize=(9, 4))
-    ax.bar(x - 0.3, [PAPER_ADR[s] for s in sets], 0.2, label="paper")
-    ax.bar(x - 0.1, [rep["adr"]["paper_rule"].get(s, 0) for s in sets], 0.2, label="ours: paper rule")
-    ax.bar(x + 0.1, [rep["adr"]["residual"].get(s, 0) for s in sets], 0.2, label="ours: residual")
-    ax.bar(x + 0.3, [rep["adr"]["combined"].get(s, 0) for s in sets], 0.2, label="ours: combined")
-    ax.set_xticks(x, sets)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("ADR")
-    ax.legend(fontsize=8)
-    ax.set_title("Anomaly detection rate per test set (B-D stealth on)")
-    fig.tight_layout()
-    fig.savefig(out / "adr.png", dpi=110)
-    plt.close(fig)
-    attack_delays = [t - r.attack_start for r in results if r.job.kind == "attack" and r.attack_start is not None
-                     and r.job.split.endswith("stealth")
-                     and (t := r.first.get(f"combined:{CONFIG_FEATURE_SET[r.job.config]}")) is not None]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.hist(attack_delays, bins=30)
-    ax.set_xlabel("detection delay after attack start, s (combined)")
-    ax.set_ylabel("samples")
-    fig.tight_layout()
-    fig.savefig(out / "delay.png", dpi=110)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.5))
+def aggregate_custom(results: list[Result], specs: list[AttackSpec], rule: Rule | None = None) -> dict[str, Any]:
+    """Custom attacks scored with ``rule``: per detector over every custom run (ADR, delays), the clean twins
+    (FPR) and all exposure (false alarms per vehicle-hour); per attack and configuration; per maneuver."""
+    rule = rule or Rule()
+    attacked = [r for r in results if r.job.kind == "custom"]
     clean = [r for r in results if r.job.kind == "clean"]
-    for ax, letter in zip(axes, "ABCD", strict=True):
-        fs = letter
-        rs = [r for r in clean if fs in r.verdicts and r.job.label]
-        m = np.zeros((3, 3), dtype=int)
-        for r in rs:
-            m[CLASSES.index(r.job.label or ""), CLASSES.index(r.verdicts[fs][0])] += 1
-        ax.imshow(m, cmap="Blues")
-        for i in range(3):
-            for j in range(3):
-                ax.text(j, i, str(m[i, j]), ha="center", va="center")
-        ax.set_xticks(range(3), CLASSES)
-        ax.set_yticks(range(3), CLASSES)
-        ax.set_title(f"set {letter}")
-        ax.set_xlabel("predicted")
-        ax.set_ylabel("true")
-    fig.tight_layout()
-    fig.savefig(out / "confusion.png", dpi=110)
-    plt.close(fig)
-    lines = ["# PCADS evaluation", "", "## Table 5 — ADR per test set (B–D stealth on)", "",
-             "| detector | " + " | ".join(sets) + " |", "|---" * (len(sets) + 1) + "|",
-             "| paper | " + " | ".join(f"{PAPER_ADR[s]:.0%}" for s in sets) + " |"]
-    for fam in ("paper_rule", "residual", "integrity", "combined"):
-        lines.append(f"| ours: {fam} | " + " | ".join(f"{rep['adr'][fam].get(s, 0):.0%}" for s in sets) + " |")
-    lines += ["", "![ADR](adr.png)", "", "## False positives and delays", "",
-              "| detector | FPR | FA / vehicle-hour | delay median s | delay p90 s | ROC AUC |",
-              "|---|---|---|---|---|---|"]
-    for fam in ("paper_rule", "residual", "integrity", "combined"):
-        d = rep["delay_s"][fam]
-        cells = [f"{rep['fpr'][fam]:.2%}", _fmt(rep["false_alarms_per_vehicle_hour"][fam]), _fmt(d["median"]),
-                 _fmt(d["p90"]), _fmt(rep["roc_auc"][fam], 3)]
-        lines.append(f"| {fam} | " + " | ".join(cells) + " |")
-    lines += ["", "![delay](delay.png)", "", "## Table 3 — turn classification", "",
-              "| set | class | accuracy | precision | recall | F1 |", "|---|---|---|---|---|---|"]
-    for letter, per in rep["table3"].items():
-        for c, mm in per.items():
-            lines.append(f"| {letter} | {c} | {mm['accuracy']:.2f} | {mm['precision']:.2f} | {mm['recall']:.2f} | "
-                         f"{mm['f1']:.2f} |")
-    lines += ["", "![confusion](confusion.png)", ""]
-    (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
+    missions = [r for r in results if r.job.kind == "mission"]
+    configs = sorted({r.job.config for r in results})
+    detectors = {fam: scoring.summarize(outcomes([*attacked, *clean, *missions], fam, rule)) for fam in DETECTORS}
+    by_maneuver: dict[str, dict[str, Any]] = {}
+    for m in CLASSES:
+        rows = [r for r in attacked if r.job.label == m]
+        if rows:
+            by_maneuver[m] = {fam: _adr_only(outcomes(rows, fam, rule)) for fam in DETECTORS}
+    per_attack: list[dict[str, Any]] = []
+    for k, spec in enumerate(specs):
+        for config in configs:
+            rs = [r for r in attacked if r.job.custom == k and r.job.config == config]
+            if not rs:
+                continue
+            row: dict[str, Any] = {"index": k, "label": spec_label(spec), "attack": spec.model_dump(mode="json"),
+                                   "config": config, "runs": len(rs),
+                                   "not_triggered": sum(1 for r in rs if r.attack_start is None)}
+            for fam in DETECTORS:
+                outs = outcomes(rs, fam, rule)
+                row[fam] = _adr_only(outs)
+                row[fam]["by_maneuver"] = {m: _adr_only([o for o in outs if o.run.tag("maneuver") == m])["adr"]
+                                           for m in CLASSES if any(o.run.tag("maneuver") == m for o in outs)}
+            per_attack.append(row)
+    return {
+        "rule": rule_json(rule),
+        "detectors": detectors,
+        "by_maneuver": by_maneuver,
+        "custom": per_attack,
+        "maneuvers": {c: [{"index": r.job.index, "maneuver": r.job.label} for r in clean if r.job.config == c]
+                      for c in configs},
+        "exposure_hours": detectors["combined"]["exposure_hours"],
+        "samples": {"custom": len(attacked), "clean_twins": len(clean), "missions": len(missions),
+                    "attacks": len(specs)},
+    }
+
+
+def _adr_only(outs: list[Outcome]) -> dict[str, Any]:
+    s = scoring.summarize(outs)
+    return {k: s[k] for k in ("adr", "adr_ci95", "detected", "attacked", "attacks_not_triggered", "delay_s",
+                              "false_alarms")}
+
+
+class SpecFileError(ValueError):
+    """A bad ``--attacks`` file; the message names the entry and the field."""
+
+
+def load_specs(path: Path) -> list[AttackSpec]:
+    """The AttackSpec list of an ``--attacks`` file (``vehicle_id`` may be left out: the evaluation sets it)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecFileError(f"--attacks {path}: cannot read it: {exc}") from None
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SpecFileError(f"--attacks {path}: not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    if not isinstance(raw, list) or not raw:
+        raise SpecFileError(f"--attacks {path}: expected a non-empty JSON list of AttackSpec objects, "
+                            f"got {type(raw).__name__ if raw else 'an empty value'}")
+    specs = []
+    problems: list[str] = []
+    for i, entry in enumerate(raw):
+        if not isinstance(entry, dict):
+            problems.append(f"entry {i}: expected an AttackSpec object, got {type(entry).__name__}")
+            continue
+        try:
+            specs.append(AttackSpec.model_validate({"vehicle_id": "sim-1", **entry}))
+        except ValidationError as exc:
+            for err in exc.errors():
+                loc = ".".join(str(x) for x in err["loc"])
+                where = f"field '{loc}'" if loc else "the object"
+                problems.append(f"entry {i}: {where}: {err['msg']}")
+    if problems:
+        head = f"--attacks {path}: {len(problems)} problem(s) (entries count from 0):"
+        raise SpecFileError("\n  ".join([head, *problems[:50]]) + ("\n  ..." if len(problems) > 50 else ""))
+    return specs
+
+
+# -- command line --------------------------------------------------------------------------------------------
+
+
+def _maneuvers(text: str) -> tuple[str, ...]:
+    out = tuple(m.strip() for m in text.split(",") if m.strip())
+    if not out or len(set(out)) != len(out) or set(out) - set(CLASSES):
+        raise argparse.ArgumentTypeError(f"expected distinct maneuvers among {','.join(CLASSES)} (got {text!r})")
+    return out
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise argparse.ArgumentTypeError("must be finite and >= 0")
+    return v
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError("must be >= 1")
+    return v
+
+
+def _nonnegative(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return v
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
+    from tod_lab import eval_report
+
     p = argparse.ArgumentParser(prog="tod eval", description=__doc__.split("\n\n")[0] if __doc__ else None)
     p.add_argument("--data", type=Path, default=Path("data"), help="dataset directory (tod dataset --out ...)")
     p.add_argument("--json", type=Path, help="write every figure as JSON here")
     p.add_argument("--report", type=Path, help="write report.md and PNG plots into this directory")
     p.add_argument("--attacks", type=Path, help="JSON list of AttackSpec (the MITM's schema) to evaluate instead")
-    p.add_argument("--per-attack", type=int, default=30, help="maneuvers per custom attack and configuration")
-    p.add_argument("--jobs", type=int, default=2, help="worker processes")
-    p.add_argument("--missions", type=int, default=len(MISSION_SEEDS),
-                   help="clean full missions per configuration (false alarms per vehicle-hour)")
+    p.add_argument("--per-attack", type=_positive, default=DEFAULT_PER_ATTACK,
+                   help="held-out maneuvers per custom attack and configuration, stratified over --maneuvers")
+    p.add_argument("--maneuvers", type=_maneuvers, default=CLASSES,
+                   help="maneuvers the custom attacks are drawn from, e.g. lt,rt (default lt,rt,ut)")
+    p.add_argument("--detect-within", type=_seconds, default=scoring.DEFAULT_DETECT_WITHIN_S, metavar="S",
+                   help="an alert detects an attack only when it starts between the first attacked command and "
+                        "S seconds after the last one (default 5)")
+    p.add_argument("--jobs", type=_positive, default=2, help="worker processes")
+    p.add_argument("--missions", type=_nonnegative, default=DEFAULT_MISSIONS,
+                   help="clean full missions per configuration (false-alarm exposure)")
     p.add_argument("--a-config", default=DEFAULT_A_CONFIG, choices=("ev1", "ev2", "ev4"),
                    help="drivetrain of test sets A (the ToD-input model)")
-    p.add_argument("--seed", type=int, default=0, help="dataset seed, when --data has to be generated")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the dataset (when --data has to be generated) and of the custom-attack maneuver draw")
     p.add_argument("--resimulate", action="store_true",
                    help="re-simulate every stored sample from its seeds instead of replaying its stored messages")
     ns = p.parse_args(argv)
+    rule = Rule(ns.detect_within)
+    specs: list[AttackSpec] | None = None
+    if ns.attacks is not None:
+        try:
+            specs = load_specs(ns.attacks)
+        except SpecFileError as exc:
+            print(f"tod eval: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     t0 = time.perf_counter()
     if not (ns.data / "manifest.json").is_file():
         # the evaluation needs only the held-out and FDI splits; their samples do not depend on the
         # training split, so these are exactly the samples `tod dataset --seed N` would write
         print(f"no dataset at {ns.data}: simulating the evaluation splits (held-out + FDI, seed {ns.seed}) first")
         generate(ns.data, seed=ns.seed, counts={c: 0 for c in CLASSES}, jobs=ns.jobs, progress=True)
-    if ns.attacks is not None:
-        raw = json.loads(ns.attacks.read_text(encoding="utf-8"))
-        if not isinstance(raw, list) or not raw:
-            p.error("--attacks must hold a non-empty JSON list of AttackSpec objects")
-        specs = [AttackSpec.model_validate({"vehicle_id": "sim-1", **a}) for a in raw]
-        results = run(custom_jobs(ns.data, specs, ns.per_attack), ns.jobs, data=ns.data)
-        rep = aggregate_custom(results, specs)
+    if specs is not None:
+        try:
+            jobs = custom_jobs(ns.data, specs, ns.per_attack, ns.maneuvers, ns.seed, ns.missions)
+        except ValueError as exc:
+            print(f"tod eval: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        results = run(jobs, ns.jobs, data=ns.data)
+        rep = aggregate_custom(results, specs, rule)
+        rep["selection"] = {"per_attack": ns.per_attack, "maneuvers": list(ns.maneuvers), "seed": ns.seed}
+        eval_report.print_custom(rep)
     else:
         results = run(default_jobs(ns.data, ns.a_config, ns.missions), ns.jobs, data=ns.data,
                       resimulate=ns.resimulate)
-        rep = aggregate(results, ns.a_config)
-        print_tables(rep)
+        rep = aggregate(results, ns.a_config, rule)
+        eval_report.print_tables(rep)
     rep["wall_s"] = round(time.perf_counter() - t0, 1)
     if ns.json is not None:
         ns.json.parent.mkdir(parents=True, exist_ok=True)
         ns.json.write_text(json.dumps(rep, indent=2, default=str), encoding="utf-8")
-    if ns.report is not None and ns.attacks is None:
-        write_report(rep, ns.report, results)
+    if ns.report is not None:
+        if specs is not None:
+            eval_report.write_custom_report(rep, ns.report, results)
+        else:
+            eval_report.write_report(rep, ns.report, results)
+        print(f"report: {ns.report / 'report.md'}")
     print(f"eval took {rep['wall_s']:.0f} s")
     return 0
-
-
-def aggregate_custom(results: list[Result], specs: list[AttackSpec]) -> dict[str, Any]:
-    from rich.console import Console
-    from rich.table import Table
-
-    out: dict[str, Any] = {"custom": []}
-    table = Table(title="Custom attacks — detection rate and delay (combined detector)")
-    for col in ("#", "attack", "config", "ADR", "ADR residual", "ADR paper rule", "delay median s"):
-        table.add_column(col)
-    for k, spec in enumerate(specs):
-        for config in sorted({r.job.config for r in results}):
-            rs = [r for r in results if r.job.custom == k and r.job.config == config and r.attack_start is not None]
-            if not rs:
-                continue
-            fs = CONFIG_FEATURE_SET[config]
-
-            def rate(fam: str, rows: list[Result] = rs, fs: str = fs) -> float:
-                return sum(1 for r in rows if r.first.get(f"{fam}:{fs}") is not None) / len(rows)
-
-            d = [t - r.attack_start for r in rs
-                 if r.attack_start is not None and (t := r.first.get(f"combined:{fs}")) is not None]
-            row = {"attack": spec.model_dump(mode="json"), "config": config, "n": len(rs),
-                   "adr_combined": rate("combined"), "adr_residual": rate("residual"),
-                   "adr_paper_rule": rate("paper_rule"),
-                   "delay_s_median": statistics.median(d) if d else None}
-            out["custom"].append(row)
-            table.add_row(str(k), f"{spec.profile} {spec.magnitude_deg:g} deg {spec.duration_s:g} s {spec.trigger.kind}"
-                      + (" stealth" if spec.stealth else ""), config, f"{row['adr_combined']:.0%}",
-                      f"{row['adr_residual']:.0%}", f"{row['adr_paper_rule']:.0%}",
-                      "-" if row["delay_s_median"] is None else f"{row['delay_s_median']:.2f}")
-    Console().print(table)
-    return out
-
-

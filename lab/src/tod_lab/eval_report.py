@@ -1,0 +1,333 @@
+"""``tod eval`` output: console tables, ``report.md`` and its PNG plots, for both evaluation paths.
+
+Everything printed comes from the report dict that ``--json`` writes, so the
+console, the markdown and the JSON carry the same figures.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tod_detector.turn_model import CLASSES
+from tod_lab.evaluate import DETECTORS, PAPER_ADR, PAPER_LSTM_TABLE3, Result, outcomes
+from tod_lab.scoring import FA_UPPER_CONFIDENCE, Rule
+
+DETECTOR_NAMES = {"paper_rule": "paper rule (turn signature)", "residual": "residual", "integrity": "integrity",
+                  "route": "route checks", "combined": "combined"}
+SUMMARY_COLUMNS = ("detector", "ADR", "ADR 95% CI", "delay median s", "delay p90 s", "FPR clean twins",
+                   "false alarms", "FA / vehicle-hour", f"FA / v-h upper {FA_UPPER_CONFIDENCE:.0%}")
+
+
+def _fmt(v: float | None, digits: int = 2) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None or v != v else f"{v:.0%}"
+
+
+def _ci(ci: list[float] | None) -> str:
+    return "-" if ci is None else f"{ci[0]:.0%}-{ci[1]:.0%}"
+
+
+def summary_rows(rep: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for fam in DETECTORS:
+        d = rep["detectors"][fam]
+        rows.append([DETECTOR_NAMES[fam], f"{_pct(d['adr'])} ({d['detected']}/{d['attacked']})", _ci(d["adr_ci95"]),
+                     _fmt(d["delay_s"]["median"]), _fmt(d["delay_s"]["p90"]),
+                     f"{_pct(d['fpr'])} ({d['clean_maneuvers_alarmed']}/{d['clean_maneuvers']})",
+                     str(d["false_alarms"]), _fmt(d["false_alarms_per_vehicle_hour"]),
+                     _fmt(d["false_alarms_per_vehicle_hour_upper95"])])
+    return rows
+
+
+def exposure_text(rep: dict[str, Any]) -> str:
+    e = rep["detectors"]["combined"]["exposure"]
+    d = rep["detectors"]["combined"]
+    names = {"clean_mission": "clean missions", "clean_maneuver": "clean maneuvers",
+             "attacked": "attacked runs outside their windows"}
+    parts = [f"{names[k]} {v['hours']:.3f} h ({v['runs']} runs)" for k, v in e.items() if v["runs"]]
+    nt = d["attacks_not_triggered"]
+    return (f"Exposure {rep['exposure_hours']:.3f} vehicle-hours: " + ", ".join(parts) + "."
+            + (f" {nt} attacked run(s) whose trigger never fired are left out of the ADR." if nt else ""))
+
+
+def _console() -> Any:
+    from rich.console import Console
+
+    con = Console()
+    if not con.is_terminal:
+        con = Console(width=max(con.width, 160))
+    return con
+
+
+def _summary_table(rep: dict[str, Any], title: str) -> Any:
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in SUMMARY_COLUMNS:
+        t.add_column(col)
+    for row in summary_rows(rep):
+        t.add_row(*row)
+    return t
+
+
+def print_tables(rep: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    con = _console()
+    t3 = Table(title="Table 3 — LSTM turn classification on clean held-out maneuvers (paper's LSTM in brackets)")
+    for col in ("set", "class", "accuracy", "precision", "recall", "F1", "n"):
+        t3.add_column(col)
+    for letter, per in rep["table3"].items():
+        for c, m in per.items():
+            p = PAPER_LSTM_TABLE3[c]
+            t3.add_row(letter, c, *(f"{m[k]:.2f} [{p[k]:.2f}]" for k in ("accuracy", "precision", "recall", "f1")),
+                       str(int(m["n"])))
+    con.print(t3)
+    t5 = Table(title=f"Table 5 — anomaly detection rate (ADR) per test set, stealth on for B-D, "
+                     f"detection within {rep['rule']['detect_within_s']:g} s of the attack")
+    t5.add_column("detector")
+    sets = list(PAPER_ADR)
+    for s in sets:
+        t5.add_column(s)
+    t5.add_row("paper (MATLAB)", *(f"{PAPER_ADR[s]:.0%}" for s in sets))
+    for fam in DETECTORS:
+        t5.add_row(f"ours: {fam}", *(_pct(rep["adr"][fam].get(s)) for s in sets))
+    for fam in ("paper_rule", "combined"):
+        t5.add_row(f"ours: {fam}, stealth off", *(_pct(rep["adr"]["stealth_off"][fam].get(s)) for s in sets))
+    con.print(t5)
+    con.print(_summary_table(rep, "Per detector — ADR and delays over the B-D stealth sets, FPR on the clean held-out "
+                                  "maneuvers, false alarms over all exposure"))
+    auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
+    con.print(f"ROC AUC (run-level scores, B-D stealth vs clean, no time window): {auc}")
+    con.print(exposure_text(rep))
+    con.print(f"Rule: {rep['rule']['statement']}")
+    con.print(f"samples: {rep['samples']}")
+
+
+def print_custom(rep: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    con = _console()
+    t = Table(title="Custom attacks — ADR per attack and configuration (and per maneuver, combined)")
+    for col in ("#", "attack", "config", "n", *(DETECTOR_NAMES[f] for f in DETECTORS), "combined lt/rt/ut",
+                "delay median / p90 s", "FA outside window"):
+        t.add_column(col)
+    for row in rep["custom"]:
+        c = row["combined"]
+        bm = "/".join(_pct(c["by_maneuver"].get(m)) for m in CLASSES)
+        t.add_row(str(row["index"]), row["label"], row["config"], str(row["runs"] - row["not_triggered"])
+                  + (f" (+{row['not_triggered']} not triggered)" if row["not_triggered"] else ""),
+                  *(_pct(row[f]["adr"]) for f in DETECTORS), bm,
+                  f"{_fmt(c['delay_s']['median'])} / {_fmt(c['delay_s']['p90'])}", str(c["false_alarms"]))
+    con.print(t)
+    tm = Table(title="Custom attacks — ADR per maneuver (all attacks pooled)")
+    tm.add_column("maneuver")
+    for f in DETECTORS:
+        tm.add_column(DETECTOR_NAMES[f])
+    for m, per in rep["by_maneuver"].items():
+        tm.add_row(f"{m} (n={per['combined']['attacked']})", *(_pct(per[f]["adr"]) for f in DETECTORS))
+    con.print(tm)
+    con.print(_summary_table(rep, "Per detector — all custom attacks pooled, FPR on their clean twins, false alarms "
+                                  "over all exposure"))
+    con.print(exposure_text(rep))
+    picked = {c: _maneuver_counts(v) for c, v in rep["maneuvers"].items()}
+    con.print(f"Maneuvers per attack and configuration: {picked}")
+    con.print(f"Rule: {rep['rule']['statement']}")
+    con.print(f"samples: {rep['samples']}")
+
+
+def _maneuver_counts(picks: list[dict[str, Any]]) -> dict[str, int]:
+    return {m: sum(1 for p in picks if p["maneuver"] == m) for m in CLASSES}
+
+
+# -- markdown and plots --------------------------------------------------------------------------------------
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _md_table(header: list[str] | tuple[str, ...], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _detectors_png(rep: dict[str, Any], path: Path) -> None:
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    x = np.arange(len(DETECTORS))
+    d = [rep["detectors"][f] for f in DETECTORS]
+    adr = [v["adr"] or 0.0 for v in d]
+    lo = [v["adr"] - v["adr_ci95"][0] if v["adr_ci95"] else 0.0 for v in d]
+    hi = [v["adr_ci95"][1] - v["adr"] if v["adr_ci95"] else 0.0 for v in d]
+    a1.bar(x, adr, yerr=[lo, hi], capsize=4, color="tab:blue")
+    a1.set_xticks(x, [DETECTOR_NAMES[f].split(" (")[0] for f in DETECTORS], fontsize=8)
+    a1.set_ylim(0, 1.05)
+    a1.set_ylabel("ADR (95 % CI)")
+    a1.set_title(f"detection within {rep['rule']['detect_within_s']:g} s of the attack")
+    fa = [v["false_alarms_per_vehicle_hour"] or 0.0 for v in d]
+    up = [v["false_alarms_per_vehicle_hour_upper95"] or 0.0 for v in d]
+    a2.bar(x - 0.2, fa, 0.4, label="observed", color="tab:red")
+    a2.bar(x + 0.2, up, 0.4, label=f"upper {FA_UPPER_CONFIDENCE:.0%} (one-sided)", color="tab:gray")
+    a2.set_xticks(x, [DETECTOR_NAMES[f].split(" (")[0] for f in DETECTORS], fontsize=8)
+    a2.set_ylabel("false alarms / vehicle-hour")
+    a2.set_title(f"exposure {rep['exposure_hours']:.2f} vehicle-hours")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _delays_png(delays: dict[str, list[float]], path: Path, title: str) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    names = [f for f in DETECTORS if delays.get(f)]
+    if names:
+        ax.boxplot([delays[f] for f in names], orientation="horizontal", whis=(0, 100))
+        ax.set_yticks(range(1, len(names) + 1), [DETECTOR_NAMES[f].split(" (")[0] for f in names])
+    ax.set_xlabel("detection delay after the first attacked command, s")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _run_delays(results: list[Result], rep: dict[str, Any], keep: Any) -> dict[str, list[float]]:
+    rule = Rule(rep["rule"]["detect_within_s"])
+    rs = [r for r in results if keep(r)]
+    return {f: [o.delay_s for o in outcomes(rs, f, rule) if o.delay_s is not None] for f in DETECTORS}
+
+
+def _rule_section(rep: dict[str, Any]) -> list[str]:
+    return ["## Scoring rule", "", rep["rule"]["statement"], "", exposure_text(rep), ""]
+
+
+def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
+    plt = _plt()
+    out.mkdir(parents=True, exist_ok=True)
+    sets = list(PAPER_ADR)
+    x = np.arange(len(sets))
+    fig, ax = plt.subplots(figsize=(10, 4))
+    bars = [("paper", PAPER_ADR), *((f"ours: {f}", rep["adr"][f]) for f in ("paper_rule", "residual", "combined"))]
+    for j, (name, vals) in enumerate(bars):
+        ax.bar(x + (j - 1.5) * 0.2, [vals.get(s, 0) or 0 for s in sets], 0.2, label=name)
+    ax.set_xticks(x, sets)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("ADR")
+    ax.legend(fontsize=8)
+    ax.set_title(f"ADR per test set (B-D stealth on), detection within {rep['rule']['detect_within_s']:g} s")
+    fig.tight_layout()
+    fig.savefig(out / "adr.png", dpi=110)
+    plt.close(fig)
+    physics = {"ev1", "ev2", "ev4"}
+    _delays_png(_run_delays(results, rep, lambda r: r.job.kind == "attack" and r.job.config in physics
+                            and r.job.split.endswith("stealth")), out / "delay.png",
+                "B-D stealth sets, drivetrain models")
+    _detectors_png(rep, out / "detectors.png")
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.5))
+    clean = [r for r in results if r.job.kind == "clean"]
+    for ax, letter in zip(axes, "ABCD", strict=True):
+        rs = [r for r in clean if letter in r.verdicts and r.job.label]
+        m = np.zeros((3, 3), dtype=int)
+        for r in rs:
+            m[CLASSES.index(r.job.label or ""), CLASSES.index(r.verdicts[letter][0])] += 1
+        ax.imshow(m, cmap="Blues")
+        for i in range(3):
+            for j in range(3):
+                ax.text(j, i, str(m[i, j]), ha="center", va="center")
+        ax.set_xticks(range(3), CLASSES)
+        ax.set_yticks(range(3), CLASSES)
+        ax.set_title(f"set {letter}")
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=110)
+    plt.close(fig)
+    lines = ["# PCADS evaluation", "", *_rule_section(rep), "## Table 5 — ADR per test set (B–D stealth on)", ""]
+    rows = [["paper", *(f"{PAPER_ADR[s]:.0%}" for s in sets)]]
+    rows += [[f"ours: {f}", *(_pct(rep["adr"][f].get(s)) for s in sets)] for f in DETECTORS]
+    rows += [[f"ours: {f}, stealth off", *(_pct(rep["adr"]["stealth_off"][f].get(s)) for s in sets)]
+             for f in ("paper_rule", "combined")]
+    lines += _md_table(["detector", *sets], rows)
+    lines += ["", "![ADR](adr.png)", "", "## Per detector", "",
+              "ADR and delays over the B–D stealth sets; FPR on the clean held-out maneuvers (every attacked "
+              "maneuver's clean twin among them); false alarms over all exposure.", ""]
+    lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
+    lines += ["", f"ROC AUC (run-level scores, B–D stealth vs clean, no time window): {auc}.", "",
+              "![detectors](detectors.png)", "", "![delay](delay.png)", "", "## Table 3 — turn classification", ""]
+    t3 = [[letter, c, *(f"{mm[k]:.2f}" for k in ("accuracy", "precision", "recall", "f1"))]
+          for letter, per in rep["table3"].items() for c, mm in per.items()]
+    lines += _md_table(["set", "class", "accuracy", "precision", "recall", "F1"], t3)
+    lines += ["", "![confusion](confusion.png)", ""]
+    (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
+
+
+def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
+    plt = _plt()
+    out.mkdir(parents=True, exist_ok=True)
+    _detectors_png(rep, out / "detectors.png")
+    _delays_png(_run_delays(results, rep, lambda r: r.job.kind == "custom"), out / "delay.png",
+                "custom attacks, drivetrain models")
+    rows = rep["custom"]
+    m = np.array([[r[f]["adr"] if r[f]["adr"] is not None else np.nan for f in DETECTORS] for r in rows]
+                 ).reshape(len(rows), len(DETECTORS))
+    fig, ax = plt.subplots(figsize=(9, 0.9 + 0.32 * max(1, len(rows))))
+    ax.imshow(m, cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            ax.text(j, i, _pct(m[i, j]), ha="center", va="center", fontsize=7)
+    ax.set_xticks(range(len(DETECTORS)), [DETECTOR_NAMES[f].split(" (")[0] for f in DETECTORS], fontsize=8)
+    ax.set_yticks(range(len(rows)), [f"{r['index']} {r['label']} {r['config']}" for r in rows], fontsize=7)
+    ax.set_title("ADR per custom attack")
+    fig.tight_layout()
+    fig.savefig(out / "custom_adr.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    x = np.arange(len(DETECTORS))
+    man = list(rep["by_maneuver"])
+    for j, mname in enumerate(man):
+        ax.bar(x + (j - (len(man) - 1) / 2) * 0.25, [rep["by_maneuver"][mname][f]["adr"] or 0 for f in DETECTORS],
+               0.25, label=f"{mname} (n={rep['by_maneuver'][mname]['combined']['attacked']})")
+    ax.set_xticks(x, [DETECTOR_NAMES[f].split(" (")[0] for f in DETECTORS], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("ADR")
+    ax.legend(fontsize=8)
+    ax.set_title("ADR per maneuver, all custom attacks pooled")
+    fig.tight_layout()
+    fig.savefig(out / "maneuvers.png", dpi=110)
+    plt.close(fig)
+    sel = rep.get("selection", {})
+    picked = {c: _maneuver_counts(v) for c, v in rep["maneuvers"].items()}
+    lines = ["# PCADS evaluation — custom attacks", "", *_rule_section(rep),
+             f"{rep['samples']['attacks']} attacks, each on the same held-out maneuvers per configuration, drawn "
+             f"stratified over {', '.join(sel.get('maneuvers', CLASSES))} with seed {sel.get('seed', 0)}: {picked}. "
+             "Their clean twins give the FPR.", "", "## Per detector", ""]
+    lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    lines += ["", "![detectors](detectors.png)", "", "![delay](delay.png)", "", "## Per maneuver", ""]
+    lines += _md_table(["maneuver", "n", *(DETECTOR_NAMES[f] for f in DETECTORS)],
+                       [[mname, str(per["combined"]["attacked"]), *(_pct(per[f]["adr"]) for f in DETECTORS)]
+                        for mname, per in rep["by_maneuver"].items()])
+    lines += ["", "![maneuvers](maneuvers.png)", "", "## Per attack and configuration", ""]
+    table = []
+    for r in rows:
+        c = r["combined"]
+        table.append([str(r["index"]), r["label"], r["config"], str(r["runs"] - r["not_triggered"]),
+                      *(_pct(r[f]["adr"]) for f in DETECTORS),
+                      "/".join(_pct(c["by_maneuver"].get(mm)) for mm in CLASSES),
+                      f"{_fmt(c['delay_s']['median'])} / {_fmt(c['delay_s']['p90'])}", str(c["false_alarms"])])
+    lines += _md_table(["#", "attack", "config", "n", *(DETECTOR_NAMES[f] for f in DETECTORS),
+                        "combined lt/rt/ut", "delay median / p90 s (combined)", "FA outside window (combined)"],
+                       table)
+    lines += ["", "![custom ADR](custom_adr.png)", ""]
+    (out / "report.md").write_text("\n".join(lines), encoding="utf-8")

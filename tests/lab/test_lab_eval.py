@@ -142,8 +142,11 @@ def test_custom_attacks_report_every_figure(data_dir: Path, tmp_path: Path, caps
     assert set(first["combined"]["by_maneuver"]) == {"lt", "rt", "ut"}
     assert rep["custom"][1]["attack"]["direction"] == "with"
     assert rep["rule"]["detect_within_s"] == 5.0 and rep["selection"]["maneuvers"] == ["lt", "rt", "ut"]
+    assert [r["detect_within_s"] for r in rep["sensitivity"] if r["chosen"]] == [5.0]
+    assert rep["detectors"]["combined"]["clean_only"]["hours"] > 0.0
     md = (rep_dir / "report.md").read_text(encoding="utf-8")
     assert "## Scoring rule" in md and "5 s after the last one" in md and "vehicle-hours" in md
+    assert "Sensitivity to --detect-within" in md and "5 s (chosen)" in md
     assert "| combined |" in md and "pulse 200 deg oppose 2 s turn_start stealth" in md
     for png in ("detectors.png", "delay.png", "maneuvers.png", "custom_adr.png"):
         assert (rep_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png

@@ -187,3 +187,23 @@ def test_stratification_skips_unusable_samples_and_says_when_too_few() -> None:
         evaluate.stratified_pick(recs, 9, ("lt", "rt", "ut"), seed=0)
     with pytest.raises(ValueError):
         evaluate.stratified_pick(recs, 3, ("lt", "xx"), seed=0)
+
+
+def test_clean_only_rate_leaves_out_attacked_runs_and_sensitivity_covers_the_chosen_window() -> None:
+    runs = [attacked([20.5]), attacked([30.0]), attacked([40.0])]
+    clean = [Run("clean_mission", (), 3600.0)]
+
+    def score_with(rule: Rule) -> dict[str, tuple[list[scoring.Outcome], list[scoring.Outcome]]]:
+        return {"combined": ([scoring.score(r, rule) for r in [*runs, *clean]], [])}
+
+    s = scoring.summarize(score_with(RULE)["combined"][0])
+    assert s["false_alarms"] == 2 and s["clean_only"]["false_alarms"] == 0
+    assert s["clean_only"]["hours"] == pytest.approx(1.0)
+    assert s["clean_only"]["per_vehicle_hour_upper95"] == pytest.approx(scoring.poisson_upper(0))
+    rows = scoring.sensitivity(score_with, Rule(7.0))
+    assert [r["detect_within_s"] for r in rows] == [1.0, 2.0, 5.0, 7.0, 10.0, 20.0]
+    assert [r["chosen"] for r in rows].count(True) == 1 and rows[3]["chosen"]
+    adrs = [r["detectors"]["combined"]["adr"] for r in rows]
+    fas = [r["detectors"]["combined"]["false_alarms"] for r in rows]
+    assert adrs == sorted(adrs) and adrs[0] == pytest.approx(1 / 3) and adrs[-1] == 1.0  # 40 s - 21.9 s < 20 s
+    assert fas == sorted(fas, reverse=True) and fas[-1] == 0

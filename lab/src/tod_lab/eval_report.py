@@ -18,7 +18,8 @@ from tod_lab.scoring import FA_UPPER_CONFIDENCE, Rule
 DETECTOR_NAMES = {"paper_rule": "paper rule (turn signature)", "residual": "residual", "integrity": "integrity",
                   "route": "route checks", "combined": "combined"}
 SUMMARY_COLUMNS = ("detector", "ADR", "ADR 95% CI", "delay median s", "delay p90 s", "FPR clean twins",
-                   "false alarms", "FA / vehicle-hour", f"FA / v-h upper {FA_UPPER_CONFIDENCE:.0%}")
+                   "false alarms", "FA / vehicle-hour", f"FA / v-h upper {FA_UPPER_CONFIDENCE:.0%}",
+                   f"clean runs only: FA / v-h (upper {FA_UPPER_CONFIDENCE:.0%})")
 
 
 def _fmt(v: float | None, digits: int = 2) -> str:
@@ -37,12 +38,26 @@ def summary_rows(rep: dict[str, Any]) -> list[list[str]]:
     rows = []
     for fam in DETECTORS:
         d = rep["detectors"][fam]
+        c = d["clean_only"]
         rows.append([DETECTOR_NAMES[fam], f"{_pct(d['adr'])} ({d['detected']}/{d['attacked']})", _ci(d["adr_ci95"]),
                      _fmt(d["delay_s"]["median"]), _fmt(d["delay_s"]["p90"]),
                      f"{_pct(d['fpr'])} ({d['clean_maneuvers_alarmed']}/{d['clean_maneuvers']})",
                      str(d["false_alarms"]), _fmt(d["false_alarms_per_vehicle_hour"]),
-                     _fmt(d["false_alarms_per_vehicle_hour_upper95"])])
+                     _fmt(d["false_alarms_per_vehicle_hour_upper95"]),
+                     f"{_fmt(c['per_vehicle_hour'])} ({_fmt(c['per_vehicle_hour_upper95'])})"])
     return rows
+
+
+def sensitivity_rows(rep: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for row in rep["sensitivity"]:
+        w = f"{row['detect_within_s']:g} s" + (" (chosen)" if row["chosen"] else "")
+        rows.append([w, *(f"{_pct(row['detectors'][f]['adr'])} / {row['detectors'][f]['false_alarms']}"
+                          for f in DETECTORS)])
+    return rows
+
+
+SENSITIVITY_TITLE = "Sensitivity to --detect-within: ADR / false alarms per detector"
 
 
 def exposure_text(rep: dict[str, Any]) -> str:
@@ -50,7 +65,8 @@ def exposure_text(rep: dict[str, Any]) -> str:
     d = rep["detectors"]["combined"]
     names = {"clean_mission": "clean missions", "clean_maneuver": "clean maneuvers",
              "attacked": "attacked runs outside their windows"}
-    parts = [f"{names[k]} {v['hours']:.3f} h ({v['runs']} runs)" for k, v in e.items() if v["runs"]]
+    parts = [f"{names[k]} {v['hours']:.3f} h ({v['runs']} runs, {int(v['false_alarms'])} false alarms of the "
+             f"combined detector)" for k, v in e.items() if v["runs"]]
     nt = d["attacks_not_triggered"]
     return (f"Exposure {rep['exposure_hours']:.3f} vehicle-hours: " + ", ".join(parts) + "."
             + (f" {nt} attacked run(s) whose trigger never fired are left out of the ADR." if nt else ""))
@@ -72,6 +88,17 @@ def _summary_table(rep: dict[str, Any], title: str) -> Any:
     for col in SUMMARY_COLUMNS:
         t.add_column(col)
     for row in summary_rows(rep):
+        t.add_row(*row)
+    return t
+
+
+def _sensitivity_table(rep: dict[str, Any]) -> Any:
+    from rich.table import Table
+
+    t = Table(title=SENSITIVITY_TITLE)
+    for col in ("detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)):
+        t.add_column(col)
+    for row in sensitivity_rows(rep):
         t.add_row(*row)
     return t
 
@@ -103,6 +130,7 @@ def print_tables(rep: dict[str, Any]) -> None:
     con.print(t5)
     con.print(_summary_table(rep, "Per detector — ADR and delays over the B-D stealth sets, FPR on the clean held-out "
                                   "maneuvers, false alarms over all exposure"))
+    con.print(_sensitivity_table(rep))
     auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
     con.print(f"ROC AUC (run-level scores, B-D stealth vs clean, no time window): {auc}")
     con.print(exposure_text(rep))
@@ -135,6 +163,7 @@ def print_custom(rep: dict[str, Any]) -> None:
     con.print(tm)
     con.print(_summary_table(rep, "Per detector — all custom attacks pooled, FPR on their clean twins, false alarms "
                                   "over all exposure"))
+    con.print(_sensitivity_table(rep))
     con.print(exposure_text(rep))
     picked = {c: _maneuver_counts(v) for c, v in rep["maneuvers"].items()}
     con.print(f"Maneuvers per attack and configuration: {picked}")
@@ -263,6 +292,8 @@ def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
               "ADR and delays over the B–D stealth sets; FPR on the clean held-out maneuvers (every attacked "
               "maneuver's clean twin among them); false alarms over all exposure.", ""]
     lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    lines += ["", f"{SENSITIVITY_TITLE}:", ""]
+    lines += _md_table(["detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)], sensitivity_rows(rep))
     auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
     lines += ["", f"ROC AUC (run-level scores, B–D stealth vs clean, no time window): {auc}.", "",
               "![detectors](detectors.png)", "", "![delay](delay.png)", "", "## Table 3 — turn classification", ""]
@@ -314,6 +345,8 @@ def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -
              f"stratified over {', '.join(sel.get('maneuvers', CLASSES))} with seed {sel.get('seed', 0)}: {picked}. "
              "Their clean twins give the FPR.", "", "## Per detector", ""]
     lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    lines += ["", f"{SENSITIVITY_TITLE}:", ""]
+    lines += _md_table(["detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)], sensitivity_rows(rep))
     lines += ["", "![detectors](detectors.png)", "", "![delay](delay.png)", "", "## Per maneuver", ""]
     lines += _md_table(["maneuver", "n", *(DETECTOR_NAMES[f] for f in DETECTORS)],
                        [[mname, str(per["combined"]["attacked"]), *(_pct(per[f]["adr"]) for f in DETECTORS)]

@@ -374,10 +374,11 @@ def aggregate(results: list[Result], a_config: str, rule: Rule | None = None) ->
     # the Table 5 headline sets (B-D, stealth on) count towards the ADR and the delays
     headline = [r for r in attacks if is_headline(r)]
     other_attacks = [r for r in attacks if not is_headline(r)]
-    detectors: dict[str, dict[str, Any]] = {}
-    for fam in DETECTORS:
-        detectors[fam] = scoring.summarize(outcomes([*headline, *clean, *missions], fam, rule),
-                                           extra_exposure=outcomes(other_attacks, fam, rule))
+    def score_with(rl: Rule) -> dict[str, tuple[list[Outcome], list[Outcome]]]:
+        return {fam: (outcomes([*headline, *clean, *missions], fam, rl), outcomes(other_attacks, fam, rl))
+                for fam in DETECTORS}
+
+    detectors = {fam: scoring.summarize(*pair) for fam, pair in score_with(rule).items()}
     auc: dict[str, float | None] = {}
     for fam in DETECTORS:
         pos: list[float] = []
@@ -394,6 +395,7 @@ def aggregate(results: list[Result], a_config: str, rule: Rule | None = None) ->
     return {
         "rule": rule_json(rule),
         "detectors": detectors,
+        "sensitivity": scoring.sensitivity(score_with, rule),
         "adr": {**adr, "stealth_off": adr_off},
         "sets": sets,
         "fpr": {f: d["fpr"] for f, d in detectors.items()},
@@ -533,7 +535,11 @@ def aggregate_custom(results: list[Result], specs: list[AttackSpec], rule: Rule 
     clean = [r for r in results if r.job.kind == "clean"]
     missions = [r for r in results if r.job.kind == "mission"]
     configs = sorted({r.job.config for r in results})
-    detectors = {fam: scoring.summarize(outcomes([*attacked, *clean, *missions], fam, rule)) for fam in DETECTORS}
+
+    def score_with(rl: Rule) -> dict[str, tuple[list[Outcome], list[Outcome]]]:
+        return {fam: (outcomes([*attacked, *clean, *missions], fam, rl), []) for fam in DETECTORS}
+
+    detectors = {fam: scoring.summarize(*pair) for fam, pair in score_with(rule).items()}
     by_maneuver: dict[str, dict[str, Any]] = {}
     for m in CLASSES:
         rows = [r for r in attacked if r.job.label == m]
@@ -557,6 +563,7 @@ def aggregate_custom(results: list[Result], specs: list[AttackSpec], rule: Rule 
     return {
         "rule": rule_json(rule),
         "detectors": detectors,
+        "sensitivity": scoring.sensitivity(score_with, rule),
         "by_maneuver": by_maneuver,
         "custom": per_attack,
         "maneuvers": {c: [{"index": r.job.index, "maneuver": r.job.label} for r in clean if r.job.config == c]

@@ -28,7 +28,7 @@ one-sided 95 % Poisson upper limit ``0.5 * chi2.ppf(0.95, 2k + 2) / hours``
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -101,7 +101,7 @@ def score(run: Run, rule: Rule) -> Outcome:
     hi = last + rule.detect_within_s
     inside = sorted(s for s in run.starts if lo <= s <= hi)
     window = max(0.0, min(hi, run.duration_s) - lo)
-    return Outcome(run, bool(inside), (inside[0] - lo) if inside else None, len(run.starts) - len(inside),
+    return Outcome(run, bool(inside), round(inside[0] - lo, 6) if inside else None, len(run.starts) - len(inside),
                    max(0.0, run.duration_s - window))
 
 
@@ -148,6 +148,8 @@ def summarize(outcomes: Iterable[Outcome], extra_exposure: Iterable[Outcome] = (
                           "hours": sum(o.exposure_s for o in rows) / 3600.0}
     k = sum(o.false_alarms for o in (*outs, *extra))
     hours = sum(o.exposure_s for o in (*outs, *extra)) / 3600.0
+    k_clean = sum(exposure[c]["false_alarms"] for c in ("clean_maneuver", "clean_mission"))
+    h_clean = sum(exposure[c]["hours"] for c in ("clean_maneuver", "clean_mission"))
     adr = _rate(sum(1 for o in attacked if o.detected), len(attacked))
     fpr = _rate(sum(1 for o in maneuvers if o.false_alarms), len(maneuvers))
     return {
@@ -159,4 +161,27 @@ def summarize(outcomes: Iterable[Outcome], extra_exposure: Iterable[Outcome] = (
         "false_alarms_per_vehicle_hour": (k / hours) if hours > 0 else None,
         "false_alarms_per_vehicle_hour_upper95": (poisson_upper(k) / hours) if hours > 0 else None,
         "exposure": exposure,
+        # the classic figure: clean runs only (attacked runs' alerts outside their windows left out)
+        "clean_only": {"false_alarms": int(k_clean), "hours": h_clean,
+                       "per_vehicle_hour": (k_clean / h_clean) if h_clean > 0 else None,
+                       "per_vehicle_hour_upper95": (poisson_upper(int(k_clean)) / h_clean) if h_clean > 0 else None},
     }
+
+
+#: ``--detect-within`` values of the sensitivity table (the chosen one is added).
+SENSITIVITY_S = (1.0, 2.0, 5.0, 10.0, 20.0)
+
+
+def sensitivity(score_with: Callable[[Rule], dict[str, tuple[list[Outcome], list[Outcome]]]], chosen: Rule
+                ) -> list[dict[str, Any]]:
+    """ADR and false alarms per detector under other windows. ``score_with(rule)`` gives, per detector, the
+    ``(outcomes, extra_exposure)`` of :func:`summarize` under ``rule``."""
+    rows = []
+    for w in sorted({*SENSITIVITY_S, chosen.detect_within_s}):
+        per = {}
+        for fam, (outs, extra) in score_with(Rule(w)).items():
+            s = summarize(outs, extra)
+            per[fam] = {"adr": s["adr"], "false_alarms": s["false_alarms"],
+                        "false_alarms_per_vehicle_hour": s["false_alarms_per_vehicle_hour"]}
+        rows.append({"detect_within_s": w, "chosen": w == chosen.detect_within_s, "detectors": per})
+    return rows

@@ -17,7 +17,7 @@ from tod_lab.scoring import FA_UPPER_CONFIDENCE, Rule
 
 DETECTOR_NAMES = {"paper_rule": "paper rule (turn signature)", "residual": "residual", "integrity": "integrity",
                   "route": "route checks", "combined": "combined"}
-SUMMARY_COLUMNS = ("detector", "ADR", "ADR 95% CI", "delay median s", "delay p90 s", "FPR clean twins",
+SUMMARY_COLUMNS = ("detector", "ADR", "ADR 95% CI", "delay median s", "delay p90 s", "FPR clean",
                    "false alarms", "FA / vehicle-hour", f"FA / v-h upper {FA_UPPER_CONFIDENCE:.0%}",
                    f"clean runs only: FA / v-h (upper {FA_UPPER_CONFIDENCE:.0%})")
 
@@ -313,7 +313,7 @@ def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -
     rows = rep["custom"]
     m = np.array([[r[f]["adr"] if r[f]["adr"] is not None else np.nan for f in DETECTORS] for r in rows]
                  ).reshape(len(rows), len(DETECTORS))
-    fig, ax = plt.subplots(figsize=(9, 0.9 + 0.32 * max(1, len(rows))))
+    fig, ax = plt.subplots(figsize=(12, 0.9 + 0.32 * max(1, len(rows))))
     ax.imshow(m, cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
     for i in range(m.shape[0]):
         for j in range(m.shape[1]):

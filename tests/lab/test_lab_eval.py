@@ -3,6 +3,7 @@ the aggregation counts what it should, and the turn-start gate equals the MITM's
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -15,7 +16,7 @@ from tod_common.maneuver import TurnStart
 from tod_detector.physics_stage import ANCHOR_LEAD_S, GATE_M
 from tod_lab import dataset, evaluate, maneuvers
 from tod_lab.scoring import Rule
-from tod_lab.simulate import SimSpec, simulate
+from tod_lab.simulate import simulate
 from tod_mitm_proxy.attacks import AttackSpec, Trigger, apply_to_series
 
 
@@ -97,8 +98,7 @@ def test_direction_is_applied_by_the_relay_from_the_turn_it_sees(data_dir: Path,
     for direction in ("with", "oppose", "absolute"):
         atk = AttackSpec(vehicle_id="sim-1", profile="pulse", magnitude_deg=150.0, direction=direction,  # type: ignore[arg-type]
                          trigger=Trigger(kind="turn_start", t_sim=recs[i]["gate_t"]))
-        tr = simulate(SimSpec(base.mission, base.config, base.vehicle_id, base.driver_seed, base.noise_seed,
-                              attacks=(atk,), max_t_s=base.max_t_s))
+        tr = simulate(dataclasses.replace(base, attacks=(atk,)))
         ks = [k for k, a in enumerate(tr.attacked) if a]
         assert len(ks) == 20
         turn = math.copysign(1.0, tr.sent[ks[0]].steering_wheel_deg)

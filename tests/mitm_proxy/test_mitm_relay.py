@@ -167,11 +167,13 @@ def test_bad_input_counted_and_relay_carries_on(key: str, payload: bytes, reason
     assert out is not None and out.payload is good
 
 
-def test_vehicle_bound_and_no_vehicle_label() -> None:
+def test_vehicle_bound_evicts_least_recent_never_refuses_and_no_vehicle_label() -> None:
     relay, _, reg = make(max_vehicles=2)
     for vid in ("a", "b", "c"):
-        relay.on_command(f"tod/{vid}/cmd/operator", cmd_bytes(0, 0.0, 0.0, vid=vid))
-    assert sample(reg, "tod_mitm_rejected_messages_total", reason="too_many_vehicles") == 1
+        assert relay.on_command(f"tod/{vid}/cmd/operator", cmd_bytes(0, 0.0, 0.0, vid=vid)) is not None
+    assert sample(reg, "tod_mitm_vehicles_evicted_total", reason="capacity") == 1
+    assert sample(reg, "tod_mitm_vehicles") == 2
+    assert not relay.known("a") and relay.known("b") and relay.known("c")
     from prometheus_client import generate_latest
 
     text = generate_latest(reg).decode()

@@ -6,13 +6,17 @@ import json
 from pathlib import Path
 
 import pytest
+from google.protobuf import json_format
 from pydantic import ValidationError
 
 from tod_common.settings import settings_from_args
-from tod_mitm_proxy.__main__ import parse_args
+from tod_mitm_proxy.__main__ import main, parse_args
+from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackController
 from tod_mitm_proxy.service import ControlHandler, load_attacks_file
 from tod_mitm_proxy.settings import MitmSettings
+from tod_mitm_proxy.specwire import SpecError, to_proto
+from tod_proto import tod_pb2
 
 
 def test_env_then_flags(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -30,8 +34,19 @@ def test_attacks_file(tmp_path: Path) -> None:
     f = tmp_path / "a.json"
     f.write_text(json.dumps({"attacks": [{"vehicle_id": "v", "profile": "pulse", "magnitude_deg": 5}]}))
     assert [s.profile for s in load_attacks_file(f)] == ["pulse"]
-    f.write_text(json.dumps([{"vehicle_id": "v/1", "profile": "pulse"}]))
-    with pytest.raises(ValidationError):
+    f.write_text(json.dumps([{"vehicle_id": "v", "profile": "pulse"}, {"vehicle_id": "v/1", "profile": "pulse"}]))
+    with pytest.raises(SpecError, match=r"attacks\.1\.vehicle_id"):
+        load_attacks_file(f)
+    # the proto3 JSON mapping and the binary AttackList are attacks files too
+    specs = [AttackSpec(vehicle_id="v", profile="sine", magnitude_deg=3.0, period_s=2.0),
+             AttackSpec(vehicle_id="w", profile="pulse", trigger=Trigger(kind="at_time", t_sim=0.0))]
+    lst = tod_pb2.AttackList(attacks=[to_proto(s) for s in specs])
+    f.write_text(json_format.MessageToJson(lst))
+    assert load_attacks_file(f) == specs
+    f.write_bytes(lst.SerializeToString())
+    assert load_attacks_file(f) == specs
+    f.write_bytes(b"\xff\x00 neither")
+    with pytest.raises(SpecError, match="AttackList"):
         load_attacks_file(f)
 
 
@@ -51,3 +66,10 @@ def test_control_handler_operations() -> None:
     assert ok and body["attacks"][0]["id"] == "atk-1"
     ok, body = h.handle("tod/mitm/whatever", None)
     assert not ok and body["status"] == 404
+
+
+def test_bad_attacks_file_exits_2_naming_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "a.json"
+    f.write_text(json.dumps([{"vehicleId": "v", "profile": "pulse", "durationS": -1}]))
+    assert main(["--attacks-file", str(f), "--api-port", "0"]) == 2
+    assert "attacks.0.duration_s" in capsys.readouterr().err

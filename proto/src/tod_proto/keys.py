@@ -15,18 +15,26 @@ TELEMETRY = "telemetry"
 MISSION = "mission"
 CONTEXT = "context"
 ALERTS = "alerts"
+#: Liveliness token ``tod/<vehicle>/alive``: declared by the vehicle while it is simulated/online.
+ALIVE = "alive"
 
-MITM_PREFIX = f"{ROOT}/mitm"
+MITM_CHUNK = "mitm"
+MITM_PREFIX = f"{ROOT}/{MITM_CHUNK}"
+#: Ids that would collide with a service namespace under ``tod/`` (``tod/mitm/**`` is attack control).
+RESERVED_VEHICLE_IDS = frozenset({MITM_CHUNK})
 
 
 def valid_vehicle_id(vehicle_id: str) -> bool:
-    return VEHICLE_ID_RE.fullmatch(vehicle_id) is not None
+    """``[A-Za-z0-9_-]{1,64}`` and not reserved (``mitm``)."""
+    return VEHICLE_ID_RE.fullmatch(vehicle_id) is not None and vehicle_id not in RESERVED_VEHICLE_IDS
 
 
 def vehicle_key(vehicle_id: str, stream: str) -> str:
     """``tod/<vehicle>/<stream>``; raises ValueError on an invalid vehicle id."""
     if not valid_vehicle_id(vehicle_id):
-        raise ValueError(f"invalid vehicle id {vehicle_id[:80]!r}: must match [A-Za-z0-9_-]{{1,64}}")
+        raise ValueError(
+            f"invalid vehicle id {vehicle_id[:80]!r}: must match [A-Za-z0-9_-]{{1,64}} and not be 'mitm'"
+        )
     return f"{ROOT}/{vehicle_id}/{stream}"
 
 
@@ -42,3 +50,13 @@ def parse_vehicle_key(key: str, stream: str) -> str | None:
         return None
     vid = key[len(prefix) : len(key) - len(suffix)]
     return vid if valid_vehicle_id(vid) else None
+
+
+def alive_key(vehicle_id: str) -> str:
+    """``tod/<vehicle>/alive``, the vehicle's liveliness token; raises ValueError on an invalid id."""
+    return vehicle_key(vehicle_id, ALIVE)
+
+
+def parse_alive_key(key: str) -> str | None:
+    """The vehicle id of a liveliness token key ``tod/<vehicle>/alive``, or None."""
+    return parse_vehicle_key(key, ALIVE)

@@ -270,12 +270,18 @@ class Alert(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., id: _Optional[str] = ..., fingerprint: _Optional[str] = ..., kind: _Optional[str] = ..., severity: _Optional[_Union[Severity, str]] = ..., status: _Optional[_Union[AlertStatus, str]] = ..., starts_at_sim: _Optional[float] = ..., ends_at_sim: _Optional[float] = ..., starts_at_wall_ns: _Optional[int] = ..., ends_at_wall_ns: _Optional[int] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., intersection_id: _Optional[str] = ..., expected: _Optional[str] = ..., observed: _Optional[str] = ..., summary: _Optional[str] = ..., evidence_json: _Optional[str] = ..., suppressed_reason: _Optional[str] = ...) -> None: ...
 
 class AttackTrigger(_message.Message):
-    __slots__ = ("kind", "t_sim")
+    __slots__ = ("kind", "t_sim", "turn_threshold_deg", "straight_threshold_deg", "peak_drop_frac")
     KIND_FIELD_NUMBER: _ClassVar[int]
     T_SIM_FIELD_NUMBER: _ClassVar[int]
+    TURN_THRESHOLD_DEG_FIELD_NUMBER: _ClassVar[int]
+    STRAIGHT_THRESHOLD_DEG_FIELD_NUMBER: _ClassVar[int]
+    PEAK_DROP_FRAC_FIELD_NUMBER: _ClassVar[int]
     kind: str
     t_sim: float
-    def __init__(self, kind: _Optional[str] = ..., t_sim: _Optional[float] = ...) -> None: ...
+    turn_threshold_deg: float
+    straight_threshold_deg: float
+    peak_drop_frac: float
+    def __init__(self, kind: _Optional[str] = ..., t_sim: _Optional[float] = ..., turn_threshold_deg: _Optional[float] = ..., straight_threshold_deg: _Optional[float] = ..., peak_drop_frac: _Optional[float] = ...) -> None: ...
 
 class WaveformPoint(_message.Message):
     __slots__ = ("t_rel_s", "offset_deg")
@@ -307,6 +313,12 @@ class AttackSpec(_message.Message):
     stealth: bool
     def __init__(self, id: _Optional[str] = ..., vehicle_id: _Optional[str] = ..., profile: _Optional[str] = ..., magnitude_deg: _Optional[float] = ..., duration_s: _Optional[float] = ..., trigger: _Optional[_Union[AttackTrigger, _Mapping]] = ..., period_s: _Optional[float] = ..., waveform: _Optional[_Iterable[_Union[WaveformPoint, _Mapping]]] = ..., stealth: _Optional[bool] = ...) -> None: ...
 
+class AttackList(_message.Message):
+    __slots__ = ("attacks",)
+    ATTACKS_FIELD_NUMBER: _ClassVar[int]
+    attacks: _containers.RepeatedCompositeFieldContainer[AttackSpec]
+    def __init__(self, attacks: _Optional[_Iterable[_Union[AttackSpec, _Mapping]]] = ...) -> None: ...
+
 class AttackRecord(_message.Message):
     __slots__ = ("spec", "state", "t_start", "t_end", "modified")
     SPEC_FIELD_NUMBER: _ClassVar[int]
@@ -322,11 +334,15 @@ class AttackRecord(_message.Message):
     def __init__(self, spec: _Optional[_Union[AttackSpec, _Mapping]] = ..., state: _Optional[str] = ..., t_start: _Optional[float] = ..., t_end: _Optional[float] = ..., modified: _Optional[int] = ...) -> None: ...
 
 class AttackStatus(_message.Message):
-    __slots__ = ("forwarded", "modified", "attacks")
+    __slots__ = ("forwarded", "modified", "attacks", "telemetry_rewritten", "active")
     FORWARDED_FIELD_NUMBER: _ClassVar[int]
     MODIFIED_FIELD_NUMBER: _ClassVar[int]
     ATTACKS_FIELD_NUMBER: _ClassVar[int]
+    TELEMETRY_REWRITTEN_FIELD_NUMBER: _ClassVar[int]
+    ACTIVE_FIELD_NUMBER: _ClassVar[int]
     forwarded: int
     modified: int
     attacks: _containers.RepeatedCompositeFieldContainer[AttackRecord]
-    def __init__(self, forwarded: _Optional[int] = ..., modified: _Optional[int] = ..., attacks: _Optional[_Iterable[_Union[AttackRecord, _Mapping]]] = ...) -> None: ...
+    telemetry_rewritten: int
+    active: int
+    def __init__(self, forwarded: _Optional[int] = ..., modified: _Optional[int] = ..., attacks: _Optional[_Iterable[_Union[AttackRecord, _Mapping]]] = ..., telemetry_rewritten: _Optional[int] = ..., active: _Optional[int] = ...) -> None: ...

@@ -13,8 +13,9 @@ from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
-from tod_mitm_proxy.service import MitmService
+from tod_mitm_proxy.service import MitmService, load_attacks_file
 from tod_mitm_proxy.settings import MitmSettings
+from tod_mitm_proxy.specwire import SpecError
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -25,9 +26,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--api-host", help="REST API bind address (default 127.0.0.1)")
     p.add_argument("--api-port", type=int, help="REST API port (default 8082, 0 = free port)")
-    p.add_argument("--max-vehicles", type=int)
+    p.add_argument("--max-vehicles", type=int, help="per-vehicle state kept (default 1024; least recent forgotten)")
+    p.add_argument("--vehicle-idle-s", type=float, help="forget a vehicle not heard from for this long (default 60)")
     p.add_argument("--max-live-attacks", type=int)
-    p.add_argument("--attacks-file", type=Path, help="JSON list of AttackSpec to arm at start-up")
+    p.add_argument(
+        "--attacks-file",
+        type=Path,
+        help='AttackSpec to arm at start-up: JSON list or {"attacks": [...]} (snake_case or proto JSON), '
+        "or a binary tod.v1.AttackList",
+    )
     add_common_args(p)
     return p.parse_args(argv)
 
@@ -38,6 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 2)
     setup_logging("mitm-proxy", settings.log_level)
+    if settings.attacks_file is not None:
+        try:
+            load_attacks_file(settings.attacks_file)
+        except (OSError, SpecError) as exc:
+            print(f"tod-mitm-proxy: invalid --attacks-file {settings.attacks_file}: {exc}", file=sys.stderr)
+            return 2
     stop = stop_on_signals()
     registry = CollectorRegistry()
     conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)

@@ -1,21 +1,31 @@
 """REST API of the MITM (FastAPI): the same operations as the Zenoh queryable.
 
-- ``POST /api/v1/attacks`` (body: :class:`~tod_mitm_proxy.attacks.AttackSpec`) -> 201 + the attack
+- ``POST /api/v1/attacks`` -> 201 + the attack. Body: an AttackSpec as snake_case JSON,
+  as the proto3 JSON mapping of ``tod.v1.AttackSpec`` (both ``application/json``), or
+  binary ``tod.v1.AttackSpec`` (``application/x-protobuf``); see :mod:`tod_mitm_proxy.specwire`
 - ``GET /api/v1/attacks`` -> ``{"attacks": [...]}``; ``GET /api/v1/attacks/{id}``
 - ``DELETE /api/v1/attacks/{id}`` -> the stopped attack (404 if unknown);
   ``DELETE /api/v1/attacks`` stops every live attack
-- ``GET /api/v1/status``, ``GET /metrics``, ``GET /healthz``
+- ``GET /api/v1/status``, ``GET /metrics``
+- ``GET /healthz``: liveness (200 while the process serves and its workers run);
+  ``GET /readyz``: readiness, 200 iff every check is true (started, Zenoh connected
+  to a router or peer right now), else 503; the body maps each check to its result
 
 Errors are RFC 9457 problem details (``application/problem+json``); a 422 lists
-the offending fields as dotted paths (e.g. ``trigger.t_sim``).
+the offending fields as dotted paths (e.g. ``trigger.t_sim``) in ``errors``. Every
+request body is limited to :data:`MAX_BODY_BYTES` on the bytes actually received
+(``Content-Length`` or chunked alike): 413. An unexpected exception answers a 500
+problem and is counted in ``tod_mitm_internal_errors_total{where="api"}``.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import socket
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 import uvicorn
@@ -25,11 +35,22 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from tod_common.badinput import ErrorLog
+from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController
 
 PROBLEM = "application/problem+json"
+PROTOBUF = "application/x-protobuf"
 MAX_BODY_BYTES = 256 * 1024
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+_log = logging.getLogger("tod.mitm_proxy.api")
 
 
 def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
@@ -38,81 +59,221 @@ def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
     return JSONResponse(body, status_code=status, media_type=PROBLEM)
 
 
-def _field(loc: tuple[Any, ...] | list[Any]) -> str:
-    parts = [str(p) for p in loc]
-    if parts and parts[0] in ("body", "query", "path"):
-        parts = parts[1:]
-    return ".".join(parts) or "body"
+async def _send_problem(send: Send, status: int, title: str, detail: str) -> None:
+    body = json.dumps({"type": "about:blank", "title": title, "status": status, "detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", PROBLEM.encode()),
+                (b"content-length", str(len(body)).encode()),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body, "more_body": False})
+
+
+class BodyLimit:
+    """Pure ASGI middleware: refuse a request body over ``limit`` bytes with a 413 problem.
+
+    The limit holds on the bytes actually received, however the body is sent: a
+    ``Content-Length`` over the limit is refused before reading; a chunked (or lying)
+    body is read up to the limit and refused as soon as it passes it. The body is
+    buffered (at most ``limit`` bytes) and replayed to the app.
+    """
+
+    def __init__(self, app: ASGIApp, limit: int = MAX_BODY_BYTES) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        too_large = f"request bodies are limited to {self.limit} bytes"
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and (not value.isdigit() or int(value) > self.limit):
+                await _send_problem(send, 413, "Payload Too Large", too_large)
+                return
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # http.disconnect: nobody to answer
+                return
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > self.limit:
+                await _send_problem(send, 413, "Payload Too Large", too_large)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replay: list[Message] = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
+
+        async def replayed() -> Message:
+            return replay.pop() if replay else await receive()
+
+        await self.app(scope, replayed, send)
+
+
+class InternalErrors:
+    """Pure ASGI middleware: an unexpected exception -> 500 problem, counted and logged by :class:`ErrorLog`
+    (once per cause per interval, not a traceback per request)."""
+
+    def __init__(self, app: ASGIApp, errors: ErrorLog) -> None:
+        self.app = app
+        self.errors = errors
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking)
+        except Exception as exc:
+            self.errors.report("api", exc, f"{scope.get('method', '')} {str(scope.get('path', ''))[:100]}")
+            if not started:
+                await _send_problem(send, 500, "Internal Server Error", "unexpected error; it was logged and counted")
+
+
+def _problem_schema() -> dict[str, Any]:
+    return {
+        "type": "object",
+        "required": ["type", "title", "status", "detail"],
+        "properties": {
+            "type": {"type": "string"},
+            "title": {"type": "string"},
+            "status": {"type": "integer"},
+            "detail": {"type": "string"},
+            "errors": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "field": {"type": "string"},
+                        "message": {"type": "string"},
+                        "type": {"type": "string"},
+                    },
+                },
+            },
+        },
+    }
+
+
+def _problems(*codes: int) -> dict[int | str, dict[str, Any]]:
+    content = {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    return {c: {"description": "problem details", "content": content} for c in codes}
+
+
+_START_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "An AttackSpec: snake_case JSON (this schema), the proto3 JSON mapping of "
+        "tod.v1.AttackSpec (lowerCamelCase, as json_format.MessageToJson writes it; also application/json), "
+        "or binary tod.v1.AttackSpec (application/x-protobuf). See proto/README.md.",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/AttackSpec"}},
+            PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
 
 
 def create_app(
     controller: AttackController,
     registry: CollectorRegistry,
-    ready: Callable[[], bool] | None = None,
+    ready: Callable[[], dict[str, bool]] | None = None,
+    *,
+    live: Callable[[], bool] | None = None,
+    errors: ErrorLog | None = None,
 ) -> FastAPI:
-    """The REST app over ``controller``; ``/metrics`` exposes ``registry``."""
+    """The REST app over ``controller``; ``/metrics`` exposes ``registry``.
+
+    ``ready`` returns the readiness checks (``/readyz``), ``live`` the liveness
+    (``/healthz``); ``errors`` counts internal errors (a private one when None).
+    """
+    errs = errors if errors is not None else ErrorLog(CollectorRegistry(), "tod_mitm_internal_errors", _log)
     app = FastAPI(
         title="PCADS MITM proxy",
-        version="0.1.0",
+        version="0.2.0",
         description="Arms and stops FDI attacks on the steering command relayed from cmd/operator to cmd/vehicle.",
     )
-
-    @app.middleware("http")
-    async def limit_body(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        length = request.headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
-            return problem(413, "Payload Too Large", f"request bodies are limited to {MAX_BODY_BYTES} bytes")
-        return await call_next(request)
+    app.add_middleware(InternalErrors, errors=errs)
+    app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
 
     @app.exception_handler(RequestValidationError)
     async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [
             {
-                "field": _field(e.get("loc", ())),
+                "field": ".".join(str(p) for p in e.get("loc", ())[1:]) or "body",
                 "message": str(e.get("msg", "")),
                 "type": str(e.get("type", "")),
             }
             for e in exc.errors()
         ]
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:10])
-        return problem(422, "Invalid attack specification", detail, errors=errors)
+        return problem(422, "Invalid request", detail, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def on_http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return problem(exc.status_code, str(exc.detail), str(exc.detail))
 
-    @app.post("/api/v1/attacks", status_code=201)
-    def start_attack(spec: AttackSpec, response: Response) -> Any:
+    @app.post(
+        "/api/v1/attacks",
+        status_code=201,
+        summary="Arm an attack",
+        openapi_extra=_START_BODY,
+        responses=_problems(409, 413, 415, 422),
+    )
+    async def start_attack(request: Request) -> Any:
+        data = await request.body()
+        media = specwire.media_type(request.headers.get("content-type"))
+        if media and media not in specwire.PROTOBUF_MEDIA_TYPES and media not in specwire.JSON_MEDIA_TYPES \
+                and not media.endswith("+json"):
+            return problem(415, "Unsupported Media Type", f"use application/json or {PROTOBUF}, not {media[:80]!r}")
+        try:
+            spec = specwire.from_payload(data, media or "application/json")
+        except specwire.SpecError as exc:
+            return problem(422, exc.title, exc.detail, errors=exc.errors)
         try:
             view = controller.start(spec)
         except AttackConflict as exc:
             return problem(409, "Conflict", str(exc))
-        response.headers["Location"] = f"/api/v1/attacks/{view.id}"
-        return view.to_json()
+        return JSONResponse(view.to_json(), status_code=201, headers={"Location": f"/api/v1/attacks/{view.id}"})
 
-    @app.get("/api/v1/attacks")
+    @app.get("/api/v1/attacks", summary="List attacks (finished ones included)")
     def list_attacks() -> dict[str, Any]:
         return {"attacks": [a.to_json() for a in controller.list()]}
 
-    @app.get("/api/v1/attacks/{attack_id}")
+    @app.get("/api/v1/attacks/{attack_id}", summary="One attack", responses=_problems(404))
     def get_attack(attack_id: str) -> Any:
         view = controller.get(attack_id)
         if view is None:
             return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks/{attack_id}")
+    @app.delete("/api/v1/attacks/{attack_id}", summary="Stop one attack", responses=_problems(404))
     def stop_attack(attack_id: str) -> Any:
         view = controller.stop(attack_id)
         if view is None:
             return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks")
+    @app.delete("/api/v1/attacks", summary="Stop every live attack")
     def stop_all() -> dict[str, Any]:
         return {"stopped": [a.to_json() for a in controller.stop_all()]}
 
-    @app.get("/api/v1/status")
+    @app.get("/api/v1/status", summary="Relay counters and attacks")
     def status() -> dict[str, Any]:
         return controller.status().to_json()
 
@@ -120,12 +281,47 @@ def create_app(
     def metrics() -> Response:
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/healthz")
+    @app.get("/healthz", summary="Liveness", responses=_problems(503))
     def healthz() -> Any:
-        if ready is not None and not ready():
-            return problem(503, "Service Unavailable", "relay not connected to Zenoh yet")
+        if live is not None and not live():
+            return problem(503, "Service Unavailable", "a relay worker thread has stopped")
         return {"status": "ok"}
 
+    @app.get(
+        "/readyz",
+        summary="Readiness",
+        description="200 when every check is true (started; Zenoh session connected to a router or peer now), "
+        "else 503; the body maps each check to its result.",
+        responses={
+            200: {"content": {"application/json": {"example": {"started": True, "zenoh": True}}}},
+            503: {
+                "description": "Not ready",
+                "content": {"application/json": {"example": {"started": True, "zenoh": False}}},
+            },
+        },
+    )
+    def readyz() -> JSONResponse:
+        try:
+            checks = {str(k): bool(v) for k, v in (ready() if ready is not None else {}).items()}
+        except Exception as exc:  # a failing check means not ready, never a 500
+            errs.report("readiness", exc)
+            checks = {"readiness": False}
+        return JSONResponse(checks, status_code=200 if all(checks.values()) else 503)
+
+    base_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = base_openapi()
+            schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+            spec_schema = AttackSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+            schemas.update(spec_schema.pop("$defs", {}))
+            schemas["AttackSpec"] = spec_schema
+            schemas["Problem"] = _problem_schema()
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

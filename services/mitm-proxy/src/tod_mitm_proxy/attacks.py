@@ -60,6 +60,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from tod_proto.keys import RESERVED_VEHICLE_IDS
+
 #: Steering lock: the delivered command is clamped to +/- this many degrees.
 STEERING_LOCK_DEG = 540.0
 #: Largest accepted |magnitude_deg| and |waveform offset|.
@@ -155,6 +157,13 @@ class AttackSpec(BaseModel):
     )
     #: Also rewrite the telemetry so that only physics can reveal the attack.
     stealth: bool = False
+
+    @field_validator("vehicle_id")
+    @classmethod
+    def _not_reserved(cls, v: str) -> str:
+        if v in RESERVED_VEHICLE_IDS:
+            raise ValueError(f"vehicle id {v!r} is reserved (tod/{v}/** is a service namespace)")
+        return v
 
     @field_validator("period_s")
     @classmethod

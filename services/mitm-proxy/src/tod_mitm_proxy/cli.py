@@ -6,7 +6,8 @@ Examples::
     tod attack start --vehicle van-1 --profile maneuver_swap --magnitude 360 --duration 6
         --trigger at_time --at 40
     tod attack start --vehicle van-1 --profile custom --waveform 0:0,0.5:120,1.5:120,2:0 --stealth
-    tod attack start --spec attack.json          # an AttackSpec JSON object (or - for stdin)
+    tod attack start --spec attack.json          # an AttackSpec (or - for stdin): snake_case JSON,
+                                                 # the proto3 JSON mapping, or binary tod.v1.AttackSpec
     tod attack list
     tod attack status
     tod attack stop atk-1                          # or: tod attack stop --all
@@ -28,7 +29,9 @@ from typing import Any
 import httpx
 from pydantic import ValidationError
 
+from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import PROFILES, AttackSpec, valid_id
+from tod_mitm_proxy.specwire import SpecError
 
 DEFAULT_URL = "http://127.0.0.1:8082"
 EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
@@ -42,7 +45,11 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("start", help="arm an attack")
-    s.add_argument("--spec", help="AttackSpec JSON file ('-' = stdin); other flags override its fields")
+    s.add_argument(
+        "--spec",
+        help="AttackSpec file ('-' = stdin): snake_case JSON, proto3 JSON mapping or binary tod.v1.AttackSpec; "
+        "other flags override its fields",
+    )
     s.add_argument("--id", help="attack id (default: assigned by the proxy, atk-<n>)")
     s.add_argument("--vehicle", dest="vehicle_id")
     s.add_argument("--profile", choices=PROFILES)
@@ -82,11 +89,8 @@ def build_spec(ns: argparse.Namespace) -> AttackSpec:
     """The AttackSpec described by ``start`` flags (raises ValueError / ValidationError)."""
     body: dict[str, Any] = {}
     if ns.spec:
-        text = sys.stdin.read() if ns.spec == "-" else Path(ns.spec).read_text(encoding="utf-8")
-        loaded = json.loads(text)
-        if not isinstance(loaded, dict):
-            raise ValueError("--spec must hold one AttackSpec JSON object")
-        body.update(loaded)
+        data = sys.stdin.buffer.read() if ns.spec == "-" else Path(ns.spec).read_bytes()
+        body.update(specwire.body_from_bytes(data))
     for name in ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "period_s", "stealth"):
         value = getattr(ns, name)
         if value is not None:
@@ -142,6 +146,11 @@ def attack_main(argv: list[str]) -> int:
         print("error: invalid attack specification", file=sys.stderr)
         for e in exc.errors():
             print(f"  {'.'.join(str(x) for x in e['loc']) or 'body'}: {e['msg']}", file=sys.stderr)
+        return EXIT_USAGE
+    except SpecError as exc:
+        print("error: invalid attack specification", file=sys.stderr)
+        for err in exc.errors:
+            print(f"  {err['field']}: {err['message']}", file=sys.stderr)
         return EXIT_USAGE
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

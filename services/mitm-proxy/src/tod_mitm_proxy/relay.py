@@ -9,6 +9,13 @@ use it.
 published (key + bytes) or nothing (rejected and counted). When no attack is
 armed for the vehicle the original bytes are forwarded unchanged; a message is
 re-encoded only when it is modified.
+
+Per-vehicle state is bounded and never locks a vehicle out: a vehicle is recorded
+only after one of its payloads decoded and validated (garbage never takes a slot),
+in an :class:`IdleLru` (last-seen time, least recently seen evicted first when the
+table is full, idle ones evicted after ``idle_s``). Eviction only forgets the
+relay's bookkeeping (and an idle stealth rewriter); live attacks belong to the
+controller and are kept, so an evicted vehicle that comes back is attacked as armed.
 """
 
 from __future__ import annotations
@@ -16,19 +23,116 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
-from tod_common.badinput import RejectCounter
+from tod_common.badinput import ErrorLog, RejectCounter
 from tod_mitm_proxy.attacks import AttackEngine, AttackSpec, AttackState
 from tod_mitm_proxy.stealth import Rewrite, StealthRewriter
 from tod_proto import codec, keys, tod_pb2
 
 #: Rejection reasons of the relay on top of :data:`tod_proto.codec.REASONS` (bounded label set).
-RELAY_REASONS = ("too_many_vehicles", "overflow")
+RELAY_REASONS = ("overflow",)
+#: Why a vehicle left the relay's table (label values of ``tod_mitm_vehicles_evicted_total``).
+EVICTION_REASONS = ("idle", "capacity")
+#: A vehicle not heard from for this long (monotonic wall seconds) is forgotten.
+DEFAULT_IDLE_S = 60.0
+
+K = TypeVar("K", bound=Hashable)
+V = TypeVar("V")
+
+
+@dataclass(slots=True)
+class _Entry(Generic[V]):
+    value: V
+    last_seen: float
+
+
+@dataclass(frozen=True, slots=True)
+class Evicted(Generic[K, V]):
+    key: K
+    value: V
+    reason: str  # one of EVICTION_REASONS
+
+
+class IdleLru(Generic[K, V]):
+    """Bounded per-key state with a last-seen time (not thread-safe: callers hold their lock).
+
+    :meth:`touch` returns the key's value (made on first sight) and what it evicted:
+    entries idle for ``idle_s`` or more (reason ``idle``), then, when the table is
+    full, the least recently seen (reason ``capacity``), so a new key is always
+    admitted: the cap bounds memory, it never locks a newcomer out.
+    """
+
+    def __init__(self, max_items: int, idle_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if max_items < 1 or not idle_s > 0.0:
+            raise ValueError("max_items must be >= 1 and idle_s > 0")
+        self.max_items = max_items
+        self.idle_s = idle_s
+        self._clock = clock
+        self._d: OrderedDict[K, _Entry[V]] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._d
+
+    def get(self, key: K) -> V | None:
+        e = self._d.get(key)
+        return None if e is None else e.value
+
+    def last_seen(self, key: K) -> float | None:
+        e = self._d.get(key)
+        return None if e is None else e.last_seen
+
+    def keys(self) -> list[K]:
+        """Least recently seen first."""
+        return list(self._d)
+
+    def touch(self, key: K, make: Callable[[], V]) -> tuple[V, list[Evicted[K, V]]]:
+        now = self._clock()
+        evicted = self._expire(now)
+        e = self._d.get(key)
+        if e is not None:
+            e.last_seen = now
+            self._d.move_to_end(key)
+            return e.value, evicted
+        while len(self._d) >= self.max_items:
+            k, old = self._d.popitem(last=False)
+            evicted.append(Evicted(k, old.value, "capacity"))
+        value = make()
+        self._d[key] = _Entry(value, now)
+        return value, evicted
+
+    def expire(self) -> list[Evicted[K, V]]:
+        """Evict the entries idle for ``idle_s`` or more (cheap: stops at the first fresh one)."""
+        return self._expire(self._clock())
+
+    def clear(self) -> list[V]:
+        """Remove everything; returns the values (e.g. to release them)."""
+        values = [e.value for e in self._d.values()]
+        self._d.clear()
+        return values
+
+    def pop(self, key: K) -> V | None:
+        e = self._d.pop(key, None)
+        return None if e is None else e.value
+
+    def _expire(self, now: float) -> list[Evicted[K, V]]:
+        out: list[Evicted[K, V]] = []
+        while self._d:
+            k, e = next(iter(self._d.items()))
+            if now - e.last_seen < self.idle_s:
+                break
+            del self._d[k]
+            out.append(Evicted(k, e.value, "idle"))
+        return out
 
 
 class AttackConflict(Exception):
@@ -186,6 +290,18 @@ class AttackController:
     def has_stealth_state(self, vehicle_id: str) -> bool:
         return vehicle_id in self._stealth
 
+    def stealth_vehicles(self) -> int:
+        return len(self._stealth)
+
+    def forget_vehicle(self, vehicle_id: str) -> None:
+        """The relay forgot an idle vehicle: drop its stealth state unless a live stealth attack needs it.
+
+        Live attacks (armed or active) are kept whatever happens to the vehicle.
+        """
+        with self._lock:
+            if vehicle_id in self._stealth and not any(e.spec.stealth for e in self._by_vehicle.get(vehicle_id, ())):
+                del self._stealth[vehicle_id]
+
     # -- data path ------------------------------------------------------------
 
     def on_command(self, vehicle_id: str, seq: int, t_sim: float, alpha_deg: float) -> CommandResult:
@@ -285,10 +401,18 @@ class RelayMetrics:
         )
         self.attack_armed.set_function(lambda: float(controller.armed_count()))
         self.rejected = RejectCounter(registry, "tod_mitm_rejected_messages", logger)
+        self.errors = ErrorLog(registry, "tod_mitm_internal_errors", logger)
+        self.evictions = Counter(
+            "tod_mitm_vehicles_evicted", "Vehicles forgotten by the relay, by reason", ["reason"], registry=registry
+        )
+        for r in EVICTION_REASONS:
+            self.evictions.labels(reason=r)
+        self.vehicles = Gauge("tod_mitm_vehicles", "Vehicles in the relay's table (heard from recently)",
+                              registry=registry)
 
 
 class Relay:
-    """Per-sample relay decisions for both directions (vehicle bookkeeping bounded)."""
+    """Per-sample relay decisions for both directions (vehicle bookkeeping bounded, see the module doc)."""
 
     def __init__(
         self,
@@ -296,31 +420,50 @@ class Relay:
         metrics: RelayMetrics,
         logger: logging.Logger,
         max_vehicles: int = 1024,
+        idle_s: float = DEFAULT_IDLE_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.controller = controller
         self.metrics = metrics
         self._log = logger
-        self._max_vehicles = max_vehicles
-        self._vehicles: set[str] = set()
+        self._vehicles: IdleLru[str, None] = IdleLru(max_vehicles, idle_s, clock)
         self._vlock = threading.Lock()
+        metrics.vehicles.set_function(lambda: float(len(self._vehicles)))
 
-    def _admit(self, key: str, stream: str) -> str | None:
+    def _parse(self, key: str, stream: str) -> str | None:
         vid = keys.parse_vehicle_key(key, stream)
         if vid is None:
             self.metrics.rejected.reject("bad_vehicle_id", "key is not tod/<vehicle>/" + stream)
-            return None
-        if vid not in self._vehicles:
-            with self._vlock:
-                if vid not in self._vehicles:
-                    if len(self._vehicles) >= self._max_vehicles:
-                        self.metrics.rejected.reject("too_many_vehicles", f"max {self._max_vehicles}")
-                        return None
-                    self._vehicles.add(vid)
         return vid
+
+    def _seen(self, vid: str) -> None:
+        """Record a vehicle whose payload decoded and validated (evicting idle / least recent ones)."""
+        with self._vlock:
+            _, evicted = self._vehicles.touch(vid, lambda: None)
+        self._forget(evicted)
+
+    def _forget(self, evicted: list[Evicted[str, None]]) -> None:
+        for ev in evicted:
+            self.metrics.evictions.labels(reason=ev.reason).inc()
+            self.controller.forget_vehicle(ev.key)
+
+    def known(self, vehicle_id: str) -> bool:
+        """Whether the vehicle is in the relay's table (heard from recently)."""
+        return vehicle_id in self._vehicles
+
+    def vehicle_count(self) -> int:
+        return len(self._vehicles)
+
+    def sweep(self) -> int:
+        """Forget idle vehicles when no traffic arrives (the shell calls it periodically)."""
+        with self._vlock:
+            evicted = self._vehicles.expire()
+        self._forget(evicted)
+        return len(evicted)
 
     def on_command(self, key: str, payload: bytes) -> Outgoing | None:
         """``tod/<v>/cmd/operator`` -> ``tod/<v>/cmd/vehicle``; None when rejected."""
-        vid = self._admit(key, keys.CMD_OPERATOR)
+        vid = self._parse(key, keys.CMD_OPERATOR)
         if vid is None:
             return None
         try:
@@ -328,6 +471,7 @@ class Relay:
         except codec.BadMessage as exc:
             self.metrics.rejected.reject(exc.reason, exc.detail)
             return None
+        self._seen(vid)
         out_key = keys.vehicle_key(vid, keys.CMD_VEHICLE)
         res = self.controller.on_command(vid, cmd.header.seq, cmd.header.t_sim, cmd.steering_wheel_deg)
         log_info = self._log.isEnabledFor(logging.INFO)
@@ -360,7 +504,7 @@ class Relay:
 
     def on_telemetry(self, key: str, payload: bytes) -> Outgoing | None:
         """``tod/<v>/telemetry/raw`` -> ``tod/<v>/telemetry``; None when rejected."""
-        vid = self._admit(key, keys.TELEMETRY_RAW)
+        vid = self._parse(key, keys.TELEMETRY_RAW)
         if vid is None:
             return None
         try:
@@ -368,6 +512,7 @@ class Relay:
         except codec.BadMessage as exc:
             self.metrics.rejected.reject(exc.reason, exc.detail)
             return None
+        self._seen(vid)
         out_key = keys.vehicle_key(vid, keys.TELEMETRY)
         rw = None
         if self.controller.has_stealth_state(vid):

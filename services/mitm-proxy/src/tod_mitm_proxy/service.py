@@ -14,12 +14,22 @@ Threads:
   key                       payload                reply
   ========================  =====================  ===========================================
   tod/mitm/attacks          -                      ``{"attacks": [...]}``
-  tod/mitm/attacks/start    AttackSpec JSON        the attack (``reply_err`` 422/409 problem)
+  tod/mitm/attacks/start    AttackSpec (any form)  the attack (``reply_err`` 422/409/413 problem)
   tod/mitm/attacks/stop     ``{"id": ...}`` or -   ``{"stopped": [...]}`` (all when no id; 404)
   tod/mitm/status           -                      status (forwarded, modified, attacks)
   ========================  =====================  ===========================================
 
+  Only queries whose key expression is *included* in ``tod/mitm/**`` are answered;
+  a query that merely intersects it (``tod/*/mission``, ``tod/**``) is someone
+  else's: no reply at all (counted as ``ignored``). Any other key under
+  ``tod/mitm/`` gets a 404 problem.
+
 - uvicorn serves :func:`tod_mitm_proxy.api.create_app` in its own thread.
+
+Each worker keeps its own publishers in a bounded :class:`~tod_mitm_proxy.relay.IdleLru`
+(undeclared when idle or least recently used), so per-vehicle Zenoh state stays
+bounded. An exception in a worker is counted and logged once per cause per interval
+(``tod_mitm_internal_errors_total{where}``); the worker carries on.
 """
 
 from __future__ import annotations
@@ -29,34 +39,38 @@ import json
 import logging
 import queue
 import threading
+import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import zenoh
-from prometheus_client import CollectorRegistry
-from pydantic import TypeAdapter, ValidationError
+from prometheus_client import CollectorRegistry, Counter
 
-from tod_common.zenoh_io import Inbox, declare_publisher
+from tod_common.zenoh_io import Inbox, connected, declare_publisher
+from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.attacks import AttackSpec
-from tod_mitm_proxy.relay import AttackConflict, AttackController, Relay, RelayMetrics
+from tod_mitm_proxy.relay import AttackConflict, AttackController, IdleLru, Relay, RelayMetrics
 from tod_mitm_proxy.settings import MitmSettings
 from tod_proto import keys
 
 log = logging.getLogger("tod.mitm_proxy")
 
 CONTROL_KEY = f"{keys.MITM_PREFIX}/**"
+#: The exact control keys (anything else under tod/mitm/ gets a 404 problem).
+CONTROL_KEYS = tuple(f"{keys.MITM_PREFIX}/{op}" for op in ("attacks", "attacks/start", "attacks/stop", "status"))
 MAX_QUERY_BYTES = 256 * 1024
+#: Labels of ``tod_mitm_control_queries_total{result}``.
+QUERY_RESULTS = ("ok", "error", "ignored", "overflow")
 _POLL_S = 0.2
-_SPEC_LIST = TypeAdapter(list[AttackSpec])
+_SWEEP_S = 1.0
 
 
 def load_attacks_file(path: Path) -> list[AttackSpec]:
-    """A JSON list of AttackSpec (or ``{"attacks": [...]}``); raises ValidationError/ValueError."""
-    raw = json.loads(path.read_text(encoding="utf-8"))
-    if isinstance(raw, dict) and "attacks" in raw:
-        raw = raw["attacks"]
-    return _SPEC_LIST.validate_python(raw)
+    """The specs of an ``--attacks-file`` (JSON list, ``{"attacks": [...]}``, or binary ``tod.v1.AttackList``;
+    each spec in any JSON form, see :mod:`tod_mitm_proxy.specwire`); raises OSError or SpecError."""
+    return specwire.specs_from_file(path.read_bytes())
 
 
 class ControlHandler:
@@ -65,8 +79,15 @@ class ControlHandler:
     def __init__(self, controller: AttackController) -> None:
         self.controller = controller
 
-    def handle(self, key: str, payload: bytes | None, parameters: str = "") -> tuple[bool, dict[str, Any]]:
-        """(ok, body): ok False means a ``reply_err`` with a problem body."""
+    def handle(
+        self, key: str, payload: bytes | None, parameters: str = "", encoding: str | None = None
+    ) -> tuple[bool, dict[str, Any]]:
+        """(ok, body): ok False means a ``reply_err`` with a problem body.
+
+        ``encoding`` is the query's payload encoding: ``application/protobuf`` (or
+        ``application/x-protobuf``) = binary AttackSpec, ``application/json`` = JSON,
+        anything else = JSON when it parses as JSON, else binary.
+        """
         if payload is not None and len(payload) > MAX_QUERY_BYTES:
             return False, _problem(413, "Payload Too Large", f"control payloads are limited to {MAX_QUERY_BYTES} bytes")
         prefix = keys.MITM_PREFIX + "/"
@@ -81,18 +102,9 @@ class ControlHandler:
                     422, "Invalid attack specification", "body: an AttackSpec JSON object is required"
                 )
             try:
-                spec = AttackSpec.model_validate_json(payload)
-            except ValidationError as exc:
-                errors = [
-                    {
-                        "field": ".".join(str(p) for p in e["loc"]) or "body",
-                        "message": e["msg"],
-                        "type": e["type"],
-                    }
-                    for e in exc.errors()
-                ]
-                detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:10])
-                return False, _problem(422, "Invalid attack specification", detail, errors=errors)
+                spec = specwire.from_payload(payload, encoding)
+            except specwire.SpecError as exc:
+                return False, _problem(422, exc.title, exc.detail, errors=exc.errors)
             try:
                 return True, self.controller.start(spec).to_json()
             except AttackConflict as exc:
@@ -105,11 +117,7 @@ class ControlHandler:
             if view is None:
                 return False, _problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
             return True, {"stopped": [view.to_json()]}
-        return False, _problem(
-            404,
-            "Not Found",
-            "use tod/mitm/attacks, tod/mitm/attacks/start, tod/mitm/attacks/stop or tod/mitm/status",
-        )
+        return False, _problem(404, "Not Found", "use " + ", ".join(CONTROL_KEYS))
 
 
 def _problem(status: int, title: str, detail: str, **extra: Any) -> dict[str, Any]:
@@ -151,7 +159,15 @@ class MitmService:
         self.registry = registry if registry is not None else CollectorRegistry()
         self.controller = controller or AttackController(settings.max_live_attacks, settings.max_attack_history)
         self.metrics = RelayMetrics(self.registry, self.controller, log)
-        self.relay = Relay(self.controller, self.metrics, log, max_vehicles=settings.max_vehicles)
+        self.relay = Relay(
+            self.controller, self.metrics, log, max_vehicles=settings.max_vehicles, idle_s=settings.vehicle_idle_s
+        )
+        self.queries = Counter(
+            "tod_mitm_control_queries", "Zenoh control queries, by result", ["result"], registry=self.registry
+        )
+        for r in QUERY_RESULTS:
+            self.queries.labels(result=r)
+        self._control_ke = zenoh.KeyExpr(CONTROL_KEY)
         self.control = ControlHandler(self.controller)
         self._cmd_inbox = Inbox(settings.inbox_size, on_overflow=self.relay.reject_overflow)
         self._tel_inbox = Inbox(settings.inbox_size, on_overflow=self.relay.reject_overflow)
@@ -159,10 +175,20 @@ class MitmService:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._decls: list[Any] = []
-        self._publishers: dict[str, Any] = {}
+        self._caches: list[IdleLru[str, Any]] = []
         self.api: ApiServer | None = None
         self._serve_api = serve_api
-        self._ready = False
+        self._started = False
+
+    # -- health -----------------------------------------------------------------
+
+    def readiness(self) -> dict[str, bool]:
+        """The /readyz checks: started, and the Zenoh session connected to a router or peer right now."""
+        return {"started": self._started, "zenoh": connected(self.session)}
+
+    def alive(self) -> bool:
+        """Liveness: every worker thread runs (before start: nothing to run yet, alive)."""
+        return all(t.is_alive() for t in self._threads) or self._stop.is_set()
 
     # -- lifecycle ------------------------------------------------------------
 
@@ -185,13 +211,14 @@ class MitmService:
             self._threads.append(t)
         if self._serve_api:
             self.api = ApiServer(
-                create_app(self.controller, self.registry, ready=lambda: self._ready),
+                create_app(self.controller, self.registry, self.readiness, live=self.alive,
+                           errors=self.metrics.errors),
                 self.settings.api_host,
                 self.settings.api_port,
             )
             self.api.start()
             log.info("REST API on %s", self.api.url)
-        self._ready = True
+        self._started = True
         log.info(
             "relaying %s -> cmd/vehicle and %s -> telemetry",
             keys.wildcard(keys.CMD_OPERATOR),
@@ -199,17 +226,18 @@ class MitmService:
         )
 
     def stop(self) -> None:
-        self._ready = False
+        self._started = False
         self._stop.set()
         for t in self._threads:
             t.join(timeout=5.0)
         if self.api is not None:
             self.api.stop()
-        for d in (*self._decls, *self._publishers.values()):
+        pubs = [pub for cache in self._caches for pub in cache.clear()]
+        for d in (*self._decls, *pubs):
             with contextlib.suppress(Exception):  # best effort on shutdown (session may be closed)
                 d.undeclare()
         self._decls.clear()
-        self._publishers.clear()
+        self._caches.clear()
 
     def run(self, stop: threading.Event) -> None:
         self.start()
@@ -221,37 +249,62 @@ class MitmService:
     # -- Zenoh callbacks (never block, never call Zenoh) ----------------------
 
     def _on_query(self, query: Any) -> None:
+        # Only queries *included* in tod/mitm/** are ours; tod/*/mission or tod/** merely intersect
+        # it (a pure key-expression test, no Zenoh I/O). Not keeping the query = no reply from us.
+        try:
+            ours = self._control_ke.includes(query.key_expr)
+        except Exception:
+            ours = False
+        if not ours:
+            self.queries.labels(result="ignored").inc()
+            return
         try:
             self._queries.put_nowait(query)
         except queue.Full:
+            self.queries.labels(result="overflow").inc()
             self.relay.reject_overflow("control")
 
     # -- workers --------------------------------------------------------------
 
-    def _publisher(self, key: str) -> Any:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = declare_publisher(self.session, key)
-            self._publishers[key] = pub
-        return pub
+    def _new_cache(self) -> IdleLru[str, Any]:
+        cache: IdleLru[str, Any] = IdleLru(self.settings.max_vehicles, self.settings.vehicle_idle_s)
+        self._caches.append(cache)
+        return cache
 
     def _cmd_loop(self) -> None:
-        self._drain(self._cmd_inbox, self.relay.on_command)
+        self._drain(self._cmd_inbox, self.relay.on_command, "command", sweep=True)
 
     def _tel_loop(self) -> None:
-        self._drain(self._tel_inbox, self.relay.on_telemetry)
+        self._drain(self._tel_inbox, self.relay.on_telemetry, "telemetry", sweep=False)
 
-    def _drain(self, inbox: Inbox, handle: Any) -> None:
+    def _drain(self, inbox: Inbox, handle: Any, where: str, sweep: bool) -> None:
+        """One direction: relay every sample; this thread owns its publishers (bounded, idle ones undeclared)."""
+        publishers = self._new_cache()
+        next_sweep = time.monotonic() + _SWEEP_S
         while not self._stop.is_set():
             item = inbox.get(_POLL_S)
+            if time.monotonic() >= next_sweep:
+                next_sweep = time.monotonic() + _SWEEP_S
+                self._undeclare(publishers.expire(), where)
+                if sweep:
+                    self.relay.sweep()
             if item is None:
                 continue
             try:
                 out = handle(item.key, item.payload)
                 if out is not None:
-                    self._publisher(out.key).put(out.payload)
-            except Exception:  # one bad sample must not stop the relay
-                log.exception("relay failed on a sample of %s", item.stream)
+                    pub, evicted = publishers.touch(out.key, partial(declare_publisher, self.session, out.key))
+                    self._undeclare(evicted, where)
+                    pub.put(out.payload)
+            except Exception as exc:  # one bad sample must not stop the relay
+                self.metrics.errors.report(where, exc, item.key[:80])
+
+    def _undeclare(self, evicted: list[Any], where: str) -> None:
+        for ev in evicted:
+            try:
+                ev.value.undeclare()
+            except Exception as exc:
+                self.metrics.errors.report(f"{where}.undeclare", exc)
 
     def _ctl_loop(self) -> None:
         while not self._stop.is_set():
@@ -262,14 +315,16 @@ class MitmService:
             try:
                 key = str(query.key_expr)
                 payload = query.payload.to_bytes() if query.payload is not None else None
-                ok, body = self.control.handle(key, payload, str(query.parameters))
+                encoding = str(query.encoding) if query.encoding is not None else None
+                ok, body = self.control.handle(key, payload, str(query.parameters), encoding)
                 data = json.dumps(body).encode()
                 if ok:
                     query.reply(key, data, encoding=zenoh.Encoding.APPLICATION_JSON)
                 else:
                     query.reply_err(data, encoding=zenoh.Encoding.APPLICATION_JSON)
-            except Exception:  # a bad query must not stop the control loop
-                log.exception("control query failed")
+                self.queries.labels(result="ok" if ok else "error").inc()
+            except Exception as exc:  # a bad query must not stop the control loop
+                self.metrics.errors.report("control", exc)
             finally:
                 with contextlib.suppress(Exception):
                     query.drop()

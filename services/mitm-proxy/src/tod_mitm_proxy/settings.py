@@ -15,8 +15,20 @@ class MitmSettings(ServiceSettings):
 
     api_host: str = Field(default="127.0.0.1", description="bind address of the REST API")
     api_port: int = Field(default=8082, ge=0, le=65535, description="REST API port (0 picks a free port)")
-    max_vehicles: int = Field(default=1024, ge=1, description="vehicles relayed (publishers are per vehicle)")
+    max_vehicles: int = Field(
+        default=1024,
+        ge=1,
+        description="per-vehicle state kept (table and publishers); beyond it the least recently seen vehicle "
+        "is forgotten, never a new one refused",
+    )
+    vehicle_idle_s: float = Field(
+        default=60.0, gt=0.0, allow_inf_nan=False, description="a vehicle not heard from for this long is forgotten"
+    )
     max_live_attacks: int = Field(default=64, ge=1)
     max_attack_history: int = Field(default=256, ge=0)
     inbox_size: int = Field(default=10_000, ge=16, description="per-direction queue between Zenoh and the workers")
-    attacks_file: Path | None = Field(default=None, description="JSON list of AttackSpec to arm at start-up")
+    attacks_file: Path | None = Field(
+        default=None,
+        description="AttackSpec to arm at start-up: a JSON list (snake_case or proto JSON mapping), "
+        '{"attacks": [...]}, or a binary tod.v1.AttackList',
+    )

@@ -3,6 +3,13 @@
 ``decode(kind, payload, key_vehicle=...)`` returns the message or raises
 :class:`BadMessage` whose ``reason`` is one of the bounded label values in
 :data:`REASONS` (services count rejections by reason, never by vehicle).
+
+Every numeric field of every message has a bounded physical range
+(:data:`RANGES`): generous for real delivery vans, but finite, so that whatever
+a receiver computes from a decoded message (squares, products, float32 casts,
+datetimes, SQLite integers) cannot overflow. Repeated fields and strings have
+bounded lengths (:data:`MAX_COUNT`, :data:`MAX_STR`). A value outside is
+rejected as ``out_of_range``; NaN and infinities as ``non_finite``.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ import math
 import time
 from typing import Final, TypeVar
 
+from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 
 from tod_proto import SCHEMA_VERSION, tod_pb2
@@ -29,7 +37,70 @@ REASONS: Final = (
     "out_of_range",
 )
 
+#: Largest simulation time accepted (s): ~31.7 years of continuous operation.
+T_SIM_MAX: Final = 1e9
+#: Largest wall-clock time accepted (ns since the Unix epoch): 2200-01-01T00:00:00Z
+#: (every datetime, an int64 of nanoseconds and SQLite's INTEGER hold it).
+T_WALL_NS_MAX: Final = 7_258_118_400 * 1_000_000_000
+#: Largest sequence number / counter accepted (fits a signed 64-bit integer).
+SEQ_MAX: Final = 2**63 - 1
+STEERING_MAX_DEG: Final = 720.0
+
+_PCT = (0.0, 100.0)
+_SW = (-STEERING_MAX_DEG, STEERING_MAX_DEG)
+_T_SIM = (0.0, T_SIM_MAX)
+_SEQ = (0, SEQ_MAX)
+_LAT = (-90.0, 90.0)
+_LON = (-180.0, 180.0)
+_ANGLE = (-math.pi, math.pi)
+
+#: Accepted range of every numeric field, by message type then field name (inclusive; 0 is always inside).
+RANGES: Final[dict[str, dict[str, tuple[float, float]]]] = {
+    "Header": {"seq": _SEQ, "t_sim": _T_SIM, "t_wall_ns": (0, T_WALL_NS_MAX)},
+    "ControlCommand": {"steering_wheel_deg": _SW, "accelerator_pct": _PCT, "brake_pct": _PCT},
+    "Telemetry": {
+        "battery_soc": (0.0, 1.0),
+        "battery_voltage_v": (0.0, 2000.0),
+        "battery_current_a": (-5000.0, 5000.0),
+        "velocity_mps": (-100.0, 100.0),
+        "ax_mps2": (-500.0, 500.0),
+        "ay_mps2": (-500.0, 500.0),
+        "az_mps2": (-500.0, 500.0),
+        "yaw_rate_radps": (-50.0, 50.0),
+        "roll_rad": _ANGLE,
+        "pitch_rad": _ANGLE,
+        "heading_rad": (-2.0 * math.pi, 2.0 * math.pi),
+        "steering_wheel_deg": _SW,
+        "accelerator_pct": _PCT,
+        "brake_pct": _PCT,
+        "wheel_speed_radps": (-1000.0, 1000.0),
+        "latitude_deg": _LAT,
+        "longitude_deg": _LON,
+        "commands_received": _SEQ,
+    },
+    "Motor": {"speed_rpm": (-50_000.0, 50_000.0), "torque_nm": (-20_000.0, 20_000.0),
+              "power_w": (-2e6, 2e6)},
+    "CommandEcho": {"seq": _SEQ, "steering_wheel_deg": _SW, "accelerator_pct": _PCT, "brake_pct": _PCT},
+    "ContextEvent": {"latitude_deg": _LAT, "longitude_deg": _LON, "radius_m": (0.0, 50_000.0),
+                     "t_start": _T_SIM, "t_end": _T_SIM},
+    "Alert": {"starts_at_sim": _T_SIM, "ends_at_sim": _T_SIM, "starts_at_wall_ns": (0, T_WALL_NS_MAX),
+              "ends_at_wall_ns": (0, T_WALL_NS_MAX), "latitude_deg": _LAT, "longitude_deg": _LON},
+}
+#: Most elements a repeated field may carry, by message type then field name.
+MAX_COUNT: Final[dict[str, dict[str, int]]] = {
+    "Telemetry": {"motors": 8, "wheel_speed_radps": 8, "faults": 32},
+    "ContextEvent": {"closed_edges": 256},
+}
+#: Longest string (characters) of the bounded string fields (others are bounded by the payload size).
+MAX_STR: Final[dict[str, dict[str, int]]] = {
+    "Telemetry": {"faults": 256},
+    "GridEdge": {"from_node": 64, "to_node": 64},
+    "ContextEvent": {"event_id": 256, "intersection_id": 256},
+}
+
 M = TypeVar("M", bound=Message)
+
+_FLOATS = (FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FLOAT)
 
 
 class BadMessage(ValueError):
@@ -42,41 +113,48 @@ class BadMessage(ValueError):
         self.detail = detail
 
 
-def _check_finite(msg: Message, path: str = "") -> None:
+_MSG, _STR, _FLOAT, _INT = range(4)
+#: Per field: (kind, repeated, (lo, hi) or None, max count or None, max string length or None), built lazily.
+_Plan = tuple[int, bool, tuple[float, float] | None, int | None, int | None]
+_PLANS: dict[FieldDescriptor, _Plan] = {}
+
+
+def _plan(field: FieldDescriptor) -> _Plan:
+    plan = _PLANS.get(field)
+    if plan is None:
+        owner = field.containing_type.name if field.containing_type is not None else ""
+        name = field.name
+        ft = field.type
+        kind = (_MSG if ft == FieldDescriptor.TYPE_MESSAGE else _STR if ft == FieldDescriptor.TYPE_STRING
+                else _FLOAT if ft in _FLOATS else _INT)
+        plan = _PLANS[field] = (kind, field.is_repeated, RANGES.get(owner, {}).get(name),
+                                MAX_COUNT.get(owner, {}).get(name), MAX_STR.get(owner, {}).get(name))
+    return plan
+
+
+def _check(msg: Message, path: str = "") -> None:
+    """Finite numbers, ranges, counts and string lengths, recursively (the first offending field wins)."""
     for field, value in msg.ListFields():
-        name = f"{path}{field.name}"
-        if field.type in (field.TYPE_DOUBLE, field.TYPE_FLOAT):
-            values = value if field.is_repeated else (value,)
-            for v in values:
-                if not math.isfinite(v):
-                    raise BadMessage("non_finite", f"{name} is {v}")
-        elif field.type == field.TYPE_MESSAGE:
-            children = value if field.is_repeated else (value,)
-            for child in children:
-                _check_finite(child, f"{name}.")
-
-
-def _range(name: str, v: float, lo: float, hi: float) -> None:
-    if not lo <= v <= hi:
-        raise BadMessage("out_of_range", f"{name}={v} not in [{lo}, {hi}]")
-
-
-def _check_ranges(msg: Message) -> None:
-    if isinstance(msg, tod_pb2.ControlCommand):
-        _range("steering_wheel_deg", msg.steering_wheel_deg, -720.0, 720.0)
-        _range("accelerator_pct", msg.accelerator_pct, 0.0, 100.0)
-        _range("brake_pct", msg.brake_pct, 0.0, 100.0)
-    elif isinstance(msg, tod_pb2.Telemetry):
-        _range("battery_soc", msg.battery_soc, 0.0, 1.0)
-        _range("latitude_deg", msg.latitude_deg, -90.0, 90.0)
-        _range("longitude_deg", msg.longitude_deg, -180.0, 180.0)
-        _range("velocity_mps", msg.velocity_mps, -100.0, 100.0)
-        if len(msg.motors) > 8 or len(msg.wheel_speed_radps) > 8 or len(msg.faults) > 32:
-            raise BadMessage("out_of_range", "too many motors, wheels or faults")
-    elif isinstance(msg, tod_pb2.ContextEvent):
-        _range("radius_m", msg.radius_m, 0.0, 50_000.0)
-        if len(msg.closed_edges) > 256:
-            raise BadMessage("out_of_range", "too many closed edges")
+        kind, repeated, bounds, max_count, max_str = _PLANS.get(field) or _plan(field)
+        values = value if repeated else (value,)
+        if max_count is not None and len(values) > max_count:
+            raise BadMessage("out_of_range", f"{path}{field.name} has {len(values)} elements > {max_count}")
+        if kind == _MSG:
+            for child in values:
+                _check(child, f"{path}{field.name}.")
+        elif kind == _STR:
+            if max_str is not None and any(len(s) > max_str for s in values):
+                raise BadMessage("out_of_range", f"{path}{field.name} longer than {max_str} characters")
+        else:
+            if kind == _FLOAT:
+                for v in values:
+                    if not math.isfinite(v):
+                        raise BadMessage("non_finite", f"{path}{field.name} is {v}")
+            if bounds is not None:
+                lo, hi = bounds
+                for v in values:
+                    if not lo <= v <= hi:
+                        raise BadMessage("out_of_range", f"{path}{field.name}={v:.6g} not in [{lo:.6g}, {hi:.6g}]")
 
 
 def decode(
@@ -90,6 +168,7 @@ def decode(
 
     ``key_vehicle`` is the vehicle chunk of the key the sample arrived on (already
     validated by the caller or None); the header's vehicle id must equal it.
+    Raises :class:`BadMessage` (and nothing else) for any payload that is not valid.
     """
     limit = max_bytes if max_bytes is not None else (
         MAX_MISSION_BYTES if cls is tod_pb2.Mission else MAX_PAYLOAD_BYTES
@@ -99,7 +178,7 @@ def decode(
     msg = cls()
     try:
         msg.ParseFromString(payload)
-    except (DecodeError, RuntimeError, ValueError) as exc:
+    except (DecodeError, RuntimeError, ValueError, TypeError, RecursionError) as exc:
         raise BadMessage("malformed", f"not a {cls.__name__}: {exc}") from None
     header = getattr(msg, "header", None)
     if header is not None:
@@ -109,8 +188,7 @@ def decode(
             raise BadMessage("bad_vehicle_id", "header.vehicle_id invalid")
         if key_vehicle is not None and header.vehicle_id != key_vehicle:
             raise BadMessage("key_mismatch", "header.vehicle_id differs from the key")
-    _check_finite(msg)
-    _check_ranges(msg)
+    _check(msg)
     return msg
 
 

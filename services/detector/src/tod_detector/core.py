@@ -3,29 +3,61 @@
 No I/O, no clock: wall times come from the messages (``t_wall_ns``) or are
 passed in. The imperative shell (:mod:`tod_detector.service`) decodes samples,
 calls ``on_*`` and persists/publishes the :class:`NewAlert` objects returned.
-Per-vehicle state is bounded (``max_vehicles``, idle eviction) and keyed by
-vehicle id only, so vehicles can be partitioned across detector instances.
+
+Robustness contract:
+
+- No message that passes :func:`tod_proto.codec.decode` makes an ``on_*`` method
+  raise (``on_mission``/``on_reference`` raise ``ValueError`` for a mission that is
+  not usable, :class:`TooManyVehicles` when the vehicle cannot be admitted).
+- Each check runs isolated (:data:`WHERE` names them): an exception inside one is
+  reported as ``on_error(where, exc)`` and the other checks still run; alerts built
+  before or after it are returned, never dropped.
+- Per-vehicle state is bounded and evicted without lockouts: tracks are kept in
+  least-recently-seen order; at ``max_vehicles`` the least recently seen vehicle
+  idle for at least ``stale_after_s`` makes room for a new one (only vehicles seen
+  within ``stale_after_s`` count against :class:`TooManyVehicles`); :meth:`sweep`
+  only walks idle entries from the old end. An evicted vehicle's stale alert is
+  never lost (the next ``on_*`` or :meth:`sweep` returns it).
+- A stale-telemetry alert needs an established stream (``stale_min_samples``
+  samples, or a mission), so one-message garbage ids raise none; it resolves
+  when telemetry returns.
+- Alert times are possible: wall times clamped to the store's range
+  (:func:`wall`), a firing alert has no end, an end is never before its start.
+
+State is keyed by vehicle id only, so vehicles can be partitioned across detector instances.
 """
 
 from __future__ import annotations
 
+import logging
 import math
-from collections.abc import Iterable
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
+import numpy as np
+
+from tod_common.badinput import Throttle
 from tod_common.maneuver import Maneuver
 from tod_common.seq import SeqTracker
 from tod_detector.factors import Factor, Factors, suppression_reason
 from tod_detector.integrity import CommandIntegrity, MismatchEpisode
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
 from tod_detector.physics_stage import GATE_M as TURN_GATE_M
-from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
 from tod_detector.reference import Reference, parse_reference
 from tod_detector.residual import ResidualCalibration, ResidualDetector
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
-from tod_proto import tod_pb2
+from tod_proto import codec, tod_pb2
+
+log = logging.getLogger("tod.detector.core")
+
+#: The bounded ``where`` values passed to ``on_error``.
+WHERE = ("seq", "state", "context", "check.integrity", "check.residual", "check.route", "check.turn_signature",
+         "sweep")
+ErrorHandler = Callable[[str, BaseException], None]
 
 HEALTH = {tod_pb2.HEALTH_STATUS_OK: "ok", tod_pb2.HEALTH_STATUS_DEGRADED: "degraded",
           tod_pb2.HEALTH_STATUS_FAULT: "fault", tod_pb2.HEALTH_STATUS_UNSPECIFIED: "unknown"}
@@ -41,12 +73,64 @@ MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Man
 RESIDUAL_QUIET_S = 3.0
 
 
+#: Largest number of features/intersections/route points of a usable reference, and its extent (m).
+MAX_REFERENCE_POINTS = 100_000
+MAX_REFERENCE_EXTENT_M = 1e8
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
 class TooManyVehicles(Exception):
-    """The vehicle limit is reached; the message is rejected (and counted) by the shell."""
+    """Every one of ``max_vehicles`` vehicles is active; the message is rejected (and counted) by the shell."""
 
 
 def wall(t_wall_ns: int) -> datetime:
-    return datetime.fromtimestamp(t_wall_ns / 1e9, UTC) if t_wall_ns > 0 else datetime.fromtimestamp(0, UTC)
+    """The UTC datetime of ``t_wall_ns``, clamped to 1970-01-01 .. 2200-01-01 (the codec's and the store's range)."""
+    ns = min(max(t_wall_ns, 0), codec.T_WALL_NS_MAX)
+    return _EPOCH + timedelta(microseconds=int(ns) // 1000)
+
+
+def _loc(lat: float, lon: float) -> Location | None:
+    """A Location, or None when the point is not a valid WGS-84 position (a rounding excess is clamped)."""
+    if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90.000001 and abs(lon) <= 180.000001):
+        return None
+    return Location(lat=min(90.0, max(-90.0, lat)), lon=min(180.0, max(-180.0, lon)))
+
+
+def check_reference(ref: Reference) -> None:
+    """``ValueError`` unless the reference is usable by the core (finite, bounded geometry, valid origin).
+
+    :func:`tod_detector.reference.parse_reference` output normally passes; this keeps the core's
+    arithmetic safe whatever reference it is handed."""
+    o = ref.origin
+    if not (math.isfinite(o.lat) and math.isfinite(o.lon) and abs(o.lat) <= 89.0 and abs(o.lon) <= 180.0):
+        raise ValueError("mission origin must be a finite position within +-89 deg latitude")
+    xy = ref.route_xy
+    if xy.ndim != 2 or xy.shape[1] != 2 or not 2 <= xy.shape[0] <= MAX_REFERENCE_POINTS:
+        raise ValueError("mission route must have 2..100000 points")
+    if not bool(np.all(np.abs(xy) <= MAX_REFERENCE_EXTENT_M)):  # also False for NaN
+        raise ValueError("mission route has non-finite or too distant points")
+    if len(ref.intersections) > MAX_REFERENCE_POINTS:
+        raise ValueError("mission has too many intersections")
+    for it in ref.intersections:
+        if not (abs(it.x) <= MAX_REFERENCE_EXTENT_M and abs(it.y) <= MAX_REFERENCE_EXTENT_M
+                and abs(it.lat) <= 90.0 and abs(it.lon) <= 180.0 and 0.0 <= it.eta_s <= codec.T_SIM_MAX
+                and 0.0 <= it.window_s <= codec.T_SIM_MAX and math.isfinite(it.approach_heading)
+                and 1 <= it.route_index < xy.shape[0]):
+            raise ValueError(f"mission intersection {it.id[:64]!r} is out of range")
+
+
+class LogErrors:
+    """The default ``on_error``: log each cause (where + exception type) once per interval, with a count."""
+
+    def __init__(self, interval_s: float = 60.0) -> None:
+        self._throttle = Throttle(interval_s)
+
+    def __call__(self, where: str, exc: BaseException) -> None:
+        now, held = self._throttle.admit(f"{where}:{type(exc).__qualname__}")
+        if now:
+            log.error("internal error in %s: %r%s", where, exc, f" (+{held} more since last report)" if held else "",
+                      exc_info=(type(exc), exc, exc.__traceback__))
 
 
 @dataclass
@@ -73,13 +157,21 @@ class VehicleTrack:
     commands: CommandIntegrity = field(default_factory=CommandIntegrity)
     seqs: dict[str, SeqTracker] = field(default_factory=dict)
     last: LastTelemetry | None = None
-    last_seen_mono: float = 0.0
+    last_seen_mono: float = 0.0  # any message
+    last_telemetry_mono: float = 0.0
+    telemetry_samples: int = 0
     stale: bool = False
-    deviations: list[tuple[float, str]] = field(default_factory=list)  # (t_sim, what) for later lateness
+    stale_alert: NewAlert | None = None  # the open stale alert, resolved when telemetry returns
+    deviations: deque[tuple[float, str]] = field(  # (t_sim, what) for later lateness
+        default_factory=lambda: deque(maxlen=MAX_DEVIATIONS))
     residual: ResidualDetector | None = None
     residual_episode: ResidualEpisode | None = None
     residual_episodes: int = 0
     residual_peak: float = 0.0  # highest CUSUM statistic relative to its threshold seen so far
+
+
+#: Deviations remembered per vehicle (they explain later lateness).
+MAX_DEVIATIONS = 256
 
 
 @dataclass
@@ -96,65 +188,147 @@ class CoreConfig:
     max_vehicles: int = 1000
     idle_ttl_s: float = 300.0  # wall seconds without any message before a vehicle is forgotten
     stale_after_s: float = 2.0  # wall seconds without telemetry before integrity.stream_gap (stale)
+    #: telemetry samples (or a mission) before a vehicle's stream counts as established (stale alerts)
+    stale_min_samples: int = 10
 
 
 class DetectorCore:
     def __init__(self, config: CoreConfig | None = None, turn_stage: TurnSignatureStage | None = None,
-                 residual: ResidualCalibration | None = None) -> None:
+                 residual: ResidualCalibration | None = None, on_error: ErrorHandler | None = None) -> None:
         """``turn_stage``: the paper's LSTM rule (None = off); ``residual``: the calibration of the
-        physics residual detector (None = off)."""
+        physics residual detector (None = off); ``on_error(where, exc)``: called when a check raises
+        (``where`` is one of :data:`WHERE`; default: :class:`LogErrors`)."""
         self.config = config or CoreConfig()
-        self.tracks: dict[str, VehicleTrack] = {}
+        #: Vehicles in least-recently-seen order (the first is the oldest).
+        self.tracks: OrderedDict[str, VehicleTrack] = OrderedDict()
+        #: Vehicles whose telemetry is not (yet) stale, in order of their last telemetry sample.
+        self._fresh: OrderedDict[str, VehicleTrack] = OrderedDict()
+        self._evicted: deque[str] = deque(maxlen=max(1024, 4 * self.config.max_vehicles))
+        self._outbox: list[NewAlert] = []  # alerts built outside a return path (eviction on admission)
         self.turn_stage = turn_stage
         self.residual_calibration = residual
+        self.on_error: ErrorHandler = on_error if on_error is not None else LogErrors()
+        #: Times a residual detector's numeric guard reset its predictor (non-finite or overflowing arithmetic).
+        self.numeric_resets = 0
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
+        """The vehicle's state, admitted if new (:class:`TooManyVehicles` when every slot is active)."""
         tr = self.tracks.get(vehicle_id)
-        if tr is None:
+        if tr is not None:
+            self.tracks.move_to_end(vehicle_id)
+        else:
             if len(self.tracks) >= self.config.max_vehicles:
-                raise TooManyVehicles(vehicle_id)
+                self._make_room(vehicle_id, now_mono)
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
             if self.residual_calibration is not None:
                 tr.residual = ResidualDetector(self.residual_calibration)
         tr.last_seen_mono = now_mono
         return tr
 
-    def _seq(self, tr: VehicleTrack, stream: str, header: Any) -> list[NewAlert]:
+    def _make_room(self, vehicle_id: str, now_mono: float) -> None:
+        """Evict the least recently seen vehicle if it is idle for ``stale_after_s``, else refuse."""
+        oldest = next(iter(self.tracks.values()), None)
+        if oldest is None or now_mono - oldest.last_seen_mono < self.config.stale_after_s:
+            raise TooManyVehicles(vehicle_id)
+        self._evict(oldest)
+
+    def _evict(self, tr: VehicleTrack) -> None:
+        vid = tr.vehicle_id
+        self.tracks.pop(vid, None)
+        self._fresh.pop(vid, None)
+        self._evicted.append(vid)
+        if not tr.stale and self._established(tr):
+            self._build("sweep", self._outbox, self._mark_stale, tr)
+        if self.turn_stage is not None:
+            self._guard("check.turn_signature", self.turn_stage.forget, vid)
+
+    def _established(self, tr: VehicleTrack) -> bool:
+        return tr.last is not None and (tr.telemetry_samples >= self.config.stale_min_samples or tr.ref is not None)
+
+    def _drain(self) -> list[NewAlert]:
+        out, self._outbox = self._outbox, []
+        return out
+
+    def _report(self, where: str, exc: BaseException) -> None:
+        try:
+            self.on_error(where, exc)
+        except Exception:  # a failing error handler must not break the core either
+            log.exception("on_error raised while reporting an internal error in %s", where)
+
+    def _guard(self, where: str, fn: Callable[..., object], *args: Any) -> bool:
+        """Run one check, ``fn(*args)``; an exception is reported (never raised). True when it completed."""
+        try:
+            fn(*args)
+        except Exception as exc:
+            self._report(where, exc)
+            return False
+        return True
+
+    def _build(self, where: str, alerts: list[NewAlert], build: Callable[..., NewAlert | None], *args: Any) -> None:
+        """Append the alert ``build(*args)`` returns (if any) to ``alerts``; an exception is reported."""
+        try:
+            a = build(*args)
+        except Exception as exc:
+            self._report(where, exc)
+            return
+        if a is not None:
+            alerts.append(a)
+
+    def _seq(self, tr: VehicleTrack, stream: str, header: Any, alerts: list[NewAlert]) -> None:
         st = tr.seqs.setdefault(stream, SeqTracker())
         lost = st.observe(header.seq)
         if lost <= 0:
-            return []
+            return
         t = header.t_sim
         pos = self._where(tr)
-        return [NewAlert(
+        alerts.append(NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_STREAM_GAP, stream, int(t // 60)),
             vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_STREAM_GAP,
             severity=Severity.WARNING if lost > 5 else Severity.INFO, status=AlertStatus.FIRING,
             starts_at_sim=t, starts_at=wall(header.t_wall_ns), location=pos,
             evidence={"stream": stream, "missing": lost, "missing_total": st.missing, "gaps_total": st.gaps},
             summary=f"{tr.vehicle_id}: {lost} message(s) missing on {stream} before seq {header.seq}",
-        )]
+        ))
 
     @staticmethod
     def _where(tr: VehicleTrack) -> Location | None:
-        return None if tr.last is None else Location(lat=tr.last.lat, lon=tr.last.lon)
+        return None if tr.last is None else _loc(tr.last.lat, tr.last.lon)
 
     # -- inputs --------------------------------------------------------------------------------------
     def on_mission(self, vid: str, msg: tod_pb2.Mission, now_mono: float) -> list[NewAlert]:
-        """Install the mission's reference table (``ValueError`` when it is malformed)."""
-        ref = parse_reference(msg.geojson)
+        """Parse the mission and install its reference table (``ValueError`` when it is malformed)."""
+        try:
+            ref = parse_reference(msg.geojson)
+        except ValueError:
+            raise
+        except (RecursionError, TypeError, AttributeError, KeyError, IndexError, OverflowError) as exc:
+            raise ValueError(f"mission is malformed ({type(exc).__name__})") from None
+        return self.on_reference(vid, ref, now_mono)
+
+    def on_reference(self, vid: str, ref: Reference, now_mono: float) -> list[NewAlert]:
+        """Install an already parsed reference table (``ValueError`` when :func:`check_reference` refuses it).
+
+        The same ``mission_id`` again is a no-op; another one replaces the route state."""
+        tr = self.tracks.get(vid)
+        if tr is not None and tr.ref is not None and tr.ref.mission_id == ref.mission_id:
+            self.track(vid, now_mono)
+            return self._drain()
+        check_reference(ref)
         tr = self.track(vid, now_mono)
-        if tr.ref is not None and tr.ref.mission_id == ref.mission_id:
-            return []
-        tr.ref, tr.monitor, tr.deviations = ref, RouteMonitor(ref), []
-        return []
+        tr.ref, tr.monitor = ref, RouteMonitor(ref)
+        tr.deviations.clear()
+        return self._drain()
 
     def on_context(self, vid: str, ev: tod_pb2.ContextEvent, now_mono: float) -> list[NewAlert]:
         tr = self.track(vid, now_mono)
+        self._guard("context", self._context, tr, ev)
+        return self._drain()
+
+    def _context(self, tr: VehicleTrack, ev: tod_pb2.ContextEvent) -> None:
         if not ev.active:
-            tr.factors.cancel(ev.event_id, ev.header.t_sim)
-            return []
+            tr.factors.cancel(ev.event_id[:128], ev.header.t_sim)
+            return
         origin = tr.ref.origin if tr.ref is not None else None
         x, y = origin.to_xy(ev.longitude_deg, ev.latitude_deg) if origin is not None else (math.inf, math.inf)
         tr.factors.add(Factor(
@@ -162,105 +336,163 @@ class DetectorCore:
             intersection_id=ev.intersection_id[:64], x=x, y=y, radius_m=ev.radius_m,
             t_start=ev.t_start, t_end=ev.t_end if ev.t_end > 0 else math.inf, description=ev.description[:200],
         ))
-        return []
 
     def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float) -> list[NewAlert]:
         tr = self.track(vid, now_mono)
-        tr.commands.on_sent(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
+        alerts = self._drain()
+        seq, sw, acc, brk = cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct
+        self._guard("check.integrity", tr.commands.on_sent, seq, sw, acc, brk)
         if tr.residual is not None:
-            tr.residual.on_command(cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct)
+            self._guard("check.residual", tr.residual.on_command, seq, sw, acc, brk)
         if self.turn_stage is not None:
-            self.turn_stage.on_command(vid, cmd.header.t_sim, cmd.steering_wheel_deg)
-        return self._seq(tr, "cmd/operator", cmd.header)
+            self._guard("check.turn_signature", self.turn_stage.on_command, vid, cmd.header.t_sim, sw)
+        self._guard("seq", self._seq, tr, "cmd/operator", cmd.header, alerts)
+        return alerts
 
     def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float) -> list[NewAlert]:
         tr = self.track(vid, now_mono)
-        alerts = self._seq(tr, "telemetry", t.header)
+        alerts = self._drain()
+        tr.telemetry_samples += 1
+        tr.last_telemetry_mono = now_mono
+        self._fresh[vid] = tr
+        self._fresh.move_to_end(vid)
+        self._guard("seq", self._seq, tr, "telemetry", t.header, alerts)
+        state_ok = self._guard("state", self._state, tr, t, alerts)
+        if t.HasField("echo"):
+            self._build("check.integrity", alerts, self._integrity, tr, t)
+        config = CONFIG.get(t.config, "unknown")
+        if self.turn_stage is not None:
+            self._guard("check.turn_signature", self.turn_stage.on_telemetry, vid, config, t)
+        if tr.residual is not None:
+            self._build("check.residual", alerts, self._residual, tr, t, config)
+        if tr.monitor is not None and state_ok and tr.last is not None:
+            self._guard("check.route", self._route, tr, t, alerts)
+        return alerts
+
+    def _state(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:
         if tr.ref is not None:
             x, y = tr.ref.origin.to_xy(t.longitude_deg, t.latitude_deg)
         else:
             x, y = math.nan, math.nan
         tr.last = LastTelemetry(t.header.t_sim, t.header.t_wall_ns, x, y, t.latitude_deg, t.longitude_deg,
                                 t.velocity_mps, t.heading_rad, HEALTH.get(t.health, "unknown"),
-                                list(t.faults)[:8], CONFIG.get(t.config, "unknown"))
+                                [f[:64] for f in t.faults[:8]], CONFIG.get(t.config, "unknown"))
         if tr.stale:
             tr.stale = False
-        if t.HasField("echo"):
-            ep = tr.commands.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg,
-                                     t.echo.accelerator_pct, t.echo.brake_pct)
-            if ep is not None:
-                alerts.append(self._mismatch_alert(tr, ep, t))
-        if self.turn_stage is not None:
-            self.turn_stage.on_telemetry(vid, tr.last.config, t)
-        if tr.residual is not None:
-            alerts.extend(self._residual(tr, t))
-        if tr.monitor is not None:
-            maneuvers, offs = tr.monitor.update(t.header.t_sim, x, y, t.heading_rad)
-            if self.turn_stage is not None and (
-                    nxt := tr.monitor.approaching(x, y, t.heading_rad, TURN_GATE_M)) is not None:
-                self.turn_stage.approach(vid, nxt, t.header.t_sim)
-            for m in maneuvers:
-                if self.turn_stage is not None:
-                    self.turn_stage.passed(vid, m.intersection.id, m.t_center)
-                if (a := self._maneuver_alert(tr, m, t)) is not None:
-                    alerts.append(a)
-            alerts.extend(self._off_route_alert(tr, o, t) for o in offs)
-        return alerts
+            if tr.stale_alert is not None:
+                alerts.append(self._stale_resolved(tr.stale_alert, t))
+                tr.stale_alert = None
+
+    def _integrity(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> NewAlert | None:
+        ep = tr.commands.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg,
+                                 t.echo.accelerator_pct, t.echo.brake_pct)
+        return None if ep is None else self._mismatch_alert(tr, ep, t)
+
+    def _route(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:
+        assert tr.monitor is not None and tr.last is not None
+        vid, mon, x, y, h, now = tr.vehicle_id, tr.monitor, tr.last.x, tr.last.y, t.heading_rad, t.header.t_sim
+        maneuvers, offs = mon.update(now, x, y, h)
+        stage = self.turn_stage
+        if stage is not None:
+            def approach() -> None:
+                if (nxt := mon.approaching(x, y, h, TURN_GATE_M)) is not None:
+                    stage.approach(vid, nxt, now)
+            self._guard("check.turn_signature", approach)
+        for m in maneuvers:
+            if stage is not None:
+                self._guard("check.turn_signature", stage.passed, vid, m.intersection.id, m.t_center)
+            self._build("check.route", alerts, self._maneuver_alert, tr, m, t)
+        for o in offs:
+            self._build("check.route", alerts, self._off_route_alert, tr, o, t)
 
     def sweep(self, now_mono: float) -> tuple[list[NewAlert], list[str]]:
-        """Stale telemetry alerts and idle eviction; returns (alerts, evicted vehicle ids)."""
-        alerts: list[NewAlert] = []
-        evicted = [vid for vid, tr in self.tracks.items() if now_mono - tr.last_seen_mono > self.config.idle_ttl_s]
-        for vid in evicted:
-            del self.tracks[vid]
-            if self.turn_stage is not None:
-                self.turn_stage.forget(vid)
-        for tr in self.tracks.values():
-            if tr.last is None or tr.stale or now_mono - tr.last_seen_mono < self.config.stale_after_s:
-                continue
-            tr.stale = True
-            alerts.append(NewAlert(
-                fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_STREAM_GAP, "stale", tr.last.t_sim),
-                vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_STREAM_GAP, severity=Severity.WARNING,
-                status=AlertStatus.FIRING, starts_at_sim=tr.last.t_sim, starts_at=wall(tr.last.t_wall_ns),
-                location=self._where(tr),
-                evidence={"stream": "telemetry", "stale_after_s": self.config.stale_after_s},
-                summary=f"{tr.vehicle_id}: telemetry stale since t_sim={tr.last.t_sim:.1f}s",
-            ))
+        """Stale telemetry alerts and idle eviction; returns (alerts, vehicle ids evicted since the last sweep).
+
+        Bounded work: only idle entries are visited, from the least recently seen end."""
+        alerts = self._drain()
+        while self._fresh:
+            tr = next(iter(self._fresh.values()))
+            if now_mono - tr.last_telemetry_mono < self.config.stale_after_s:
+                break
+            del self._fresh[tr.vehicle_id]
+            if not tr.stale and self._established(tr):
+                self._build("sweep", alerts, self._mark_stale, tr)
+        while self.tracks:
+            tr = next(iter(self.tracks.values()))
+            if not now_mono - tr.last_seen_mono > self.config.idle_ttl_s:
+                break
+            self._evict(tr)
+        alerts.extend(self._drain())
+        evicted = list(self._evicted)
+        self._evicted.clear()
         return alerts, evicted
+
+    def _mark_stale(self, tr: VehicleTrack) -> NewAlert:
+        assert tr.last is not None
+        tr.stale = True
+        tr.stale_alert = NewAlert(
+            fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_STREAM_GAP, "stale", tr.last.t_sim),
+            vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_STREAM_GAP, severity=Severity.WARNING,
+            status=AlertStatus.FIRING, starts_at_sim=tr.last.t_sim, starts_at=wall(tr.last.t_wall_ns),
+            location=self._where(tr),
+            evidence={"stream": "telemetry", "stale_after_s": self.config.stale_after_s},
+            summary=f"{tr.vehicle_id}: telemetry stale since t_sim={tr.last.t_sim:.1f}s",
+        )
+        return tr.stale_alert
+
+    @staticmethod
+    def _stale_resolved(a: NewAlert, t: tod_pb2.Telemetry) -> NewAlert:
+        end_sim = max(a.starts_at_sim, t.header.t_sim)
+        end_wall = max(a.starts_at, wall(t.header.t_wall_ns))
+        return a.model_copy(update={
+            "status": AlertStatus.RESOLVED, "ends_at_sim": end_sim, "ends_at": end_wall,
+            "evidence": {**a.evidence, "resumed_at_sim": end_sim},
+            "summary": f"{a.vehicle_id}: telemetry was stale from t_sim={a.starts_at_sim:.1f}s to {end_sim:.1f}s",
+        })
 
     def flush_physics(self) -> list[NewAlert]:
         """Classify the turn windows waiting across all vehicles (one model call per feature set)."""
-        if self.turn_stage is None:
-            return []
-        out = []
-        for v in self.turn_stage.flush():
-            tr = self.tracks.get(v.vehicle_id)
-            if tr is None or tr.ref is None or not v.anomalous:
-                continue
-            it = v.intersection
-            status, reason = self._decide(tr, it.x, it.y, v.t_center, it.id)
-            t_wall = tr.last.t_wall_ns if tr.last is not None else 0
-            out.append(NewAlert(
-                fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_TURN_SIGNATURE, tr.ref.mission_id, it.id),
-                vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_TURN_SIGNATURE, severity=Severity.CRITICAL,
-                status=status, starts_at_sim=v.t_center, starts_at=wall(t_wall),
-                location=Location(lat=it.lat, lon=it.lon), intersection_id=it.id, expected=str(it.maneuver),
-                observed=v.predicted,
-                evidence={"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
-                          "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)},
-                summary=(f"{tr.vehicle_id}: the physical signature at {it.id} looks like a "
-                         f"{MANEUVER_WORDS[Maneuver(v.predicted)]}, not the expected "
-                         f"{MANEUVER_WORDS[it.maneuver]}"),
-                suppressed_reason=reason,
-            ))
+        out = self._drain()
+        stage = self.turn_stage
+        if stage is None:
+            return out
+        verdicts: list[TurnVerdict] = []
+        self._guard("check.turn_signature", self._flush_into, stage, verdicts)
+        for v in verdicts:
+            self._build("check.turn_signature", out, self._turn_alert, v)
         return out
 
-    def _residual(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> list[NewAlert]:
-        assert tr.residual is not None and tr.last is not None
+    def _flush_into(self, stage: TurnSignatureStage, verdicts: list[TurnVerdict]) -> None:
+        verdicts.extend(stage.flush(on_error=self._report))
+
+    def _turn_alert(self, v: TurnVerdict) -> NewAlert | None:
+        tr = self.tracks.get(v.vehicle_id)
+        if tr is None or tr.ref is None or not v.anomalous:
+            return None
+        it = v.intersection
+        status, reason = self._decide(tr, it.x, it.y, v.t_center, it.id)
+        t_wall = tr.last.t_wall_ns if tr.last is not None else 0
+        return NewAlert(
+            fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_TURN_SIGNATURE, tr.ref.mission_id, it.id),
+            vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_TURN_SIGNATURE, severity=Severity.CRITICAL,
+            status=status, starts_at_sim=v.t_center, starts_at=wall(t_wall),
+            location=_loc(it.lat, it.lon), intersection_id=it.id, expected=str(it.maneuver),
+            observed=v.predicted,
+            evidence={"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
+                      "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)},
+            summary=(f"{tr.vehicle_id}: the physical signature at {it.id} looks like a "
+                     f"{MANEUVER_WORDS[Maneuver(v.predicted)]}, not the expected "
+                     f"{MANEUVER_WORDS[it.maneuver]}"),
+            suppressed_reason=reason,
+        )
+
+    def _residual(self, tr: VehicleTrack, t: tod_pb2.Telemetry, config: str) -> NewAlert | None:
+        assert tr.residual is not None
         step = tr.residual.on_telemetry(
-            t.header.t_sim, t.echo.seq if t.HasField("echo") else None, tr.last.config, t.velocity_mps,
+            t.header.t_sim, t.echo.seq if t.HasField("echo") else None, config, t.velocity_mps,
             t.yaw_rate_radps, t.ay_mps2, list(t.wheel_speed_radps))
+        if step.reset:
+            self.numeric_resets += 1
         h = tr.residual.cusum.h
         tr.residual_peak = max(tr.residual_peak, (h if step.alarm else step.cusum) / h)
         now = t.header.t_sim
@@ -269,24 +501,23 @@ class DetectorCore:
             if ep is None or now - ep.t_last_alarm > RESIDUAL_QUIET_S:
                 tr.residual_episodes += 1
                 ep = tr.residual_episode = ResidualEpisode(tr.residual_episodes, now, now, 1, step.score)
-                return [self._residual_alert(tr, ep, t, closed=False)]
+                return self._residual_alert(tr, ep, t, closed=False)
             ep.t_last_alarm, ep.alarms, ep.peak_score = now, ep.alarms + 1, max(ep.peak_score, step.score)
-            return []
+            return None
         if ep is not None and now - ep.t_last_alarm > RESIDUAL_QUIET_S:
             tr.residual_episode = None
-            return [self._residual_alert(tr, ep, t, closed=True)]
-        return []
+            return self._residual_alert(tr, ep, t, closed=True)
+        return None
 
     def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: tod_pb2.Telemetry, closed: bool
                         ) -> NewAlert:
-        assert tr.last is not None
-        health, faults = tr.last.health, tr.last.faults
-        reason = suppression_reason(None, "ok" if health == "unknown" else health, faults)
+        health, faults = self._health(tr)
+        reason = suppression_reason(None, health, faults)
         status = AlertStatus.SUPPRESSED if reason else (AlertStatus.RESOLVED if closed else AlertStatus.FIRING)
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_RESIDUAL, ep.number, ep.t_start),
             vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_RESIDUAL, severity=Severity.CRITICAL, status=status,
-            starts_at_sim=ep.t_start, ends_at_sim=ep.t_last_alarm if closed else None,
+            starts_at_sim=ep.t_start, ends_at_sim=max(ep.t_start, ep.t_last_alarm) if closed else None,
             starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
             location=self._where(tr), expected="response of the operator's command (single-track model)",
             observed=f"residual score {ep.peak_score:.1f}",
@@ -299,29 +530,33 @@ class DetectorCore:
         )
 
     # -- alert construction --------------------------------------------------------------------------
-    def _decide(self, tr: VehicleTrack, x: float, y: float, t_sim: float, iid: str | None
-                ) -> tuple[AlertStatus, str | None]:
+    @staticmethod
+    def _health(tr: VehicleTrack) -> tuple[str, list[str]]:
         health = tr.last.health if tr.last is not None else "unknown"
         faults = tr.last.faults if tr.last is not None else []
-        reason = suppression_reason(tr.factors.excuse(x, y, t_sim, iid), "ok" if health == "unknown" else health,
-                                    faults)
+        return ("ok" if health == "unknown" else health), faults
+
+    def _decide(self, tr: VehicleTrack, x: float, y: float, t_sim: float, iid: str | None
+                ) -> tuple[AlertStatus, str | None]:
+        health, faults = self._health(tr)
+        reason = suppression_reason(tr.factors.excuse(x, y, t_sim, iid), health, faults)
         return (AlertStatus.SUPPRESSED, reason) if reason else (AlertStatus.FIRING, None)
 
     def _maneuver_alert(self, tr: VehicleTrack, m: ManeuverObservation, t: tod_pb2.Telemetry) -> NewAlert | None:
         it = m.intersection
         assert tr.ref is not None
-        loc = Location(lat=it.lat, lon=it.lon)
         base: dict[str, Any] = {
                 "vehicle_id": tr.vehicle_id, "starts_at_sim": m.t_enter, "starts_at": wall(t.header.t_wall_ns),
-                "location": loc, "intersection_id": it.id}
+                "location": _loc(it.lat, it.lon), "intersection_id": it.id}
         if m.executed != it.maneuver:
             status, reason = self._decide(tr, it.x, it.y, m.t_center, it.id)
             tr.deviations.append((m.t_center, f"{it.id} {m.executed}"))
-            return NewAlert(
+            return NewAlert(  # a point event: open (no end) until an operator resolves it
                 fingerprint=fingerprint(tr.vehicle_id, AlertKind.ROUTE_WRONG_MANEUVER, tr.ref.mission_id, it.id),
                 kind=AlertKind.ROUTE_WRONG_MANEUVER, severity=Severity.CRITICAL, status=status,
-                expected=str(it.maneuver), observed=str(m.executed), ends_at_sim=t.header.t_sim,
-                evidence={"heading_change_deg": round(m.heading_change_deg, 1), "mission_id": tr.ref.mission_id},
+                expected=str(it.maneuver), observed=str(m.executed),
+                evidence={"heading_change_deg": round(m.heading_change_deg, 1), "mission_id": tr.ref.mission_id,
+                          "t_exit_sim": t.header.t_sim},
                 summary=(f"{tr.vehicle_id} made a {MANEUVER_WORDS[m.executed]} at {it.id} where the route "
                          f"expects a {MANEUVER_WORDS[it.maneuver]}"),
                 suppressed_reason=reason, **base,
@@ -350,13 +585,14 @@ class DetectorCore:
         if o.ended_at is None:
             tr.deviations.append((o.t_start, "off-route"))
         lon, lat = tr.ref.origin.to_lonlat(o.x, o.y)
+        closed = o.ended_at is not None
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.ROUTE_OFF_ROUTE, tr.ref.mission_id, o.excursion),
             vehicle_id=tr.vehicle_id, kind=AlertKind.ROUTE_OFF_ROUTE, severity=Severity.WARNING,
-            status=AlertStatus.RESOLVED if o.ended_at is not None and status is AlertStatus.FIRING else status,
-            starts_at_sim=o.t_start, ends_at_sim=o.ended_at, starts_at=wall(t.header.t_wall_ns),
-            ends_at=wall(t.header.t_wall_ns) if o.ended_at is not None else None,
-            location=Location(lat=lat, lon=lon),
+            status=AlertStatus.RESOLVED if closed and status is AlertStatus.FIRING else status,
+            starts_at_sim=o.t_start, ends_at_sim=max(o.t_start, o.ended_at) if o.ended_at is not None else None,
+            starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
+            location=_loc(lat, lon) or self._where(tr),
             evidence={"max_distance_m": round(o.distance_m, 1), "excursion": o.excursion,
                       "mission_id": tr.ref.mission_id},
             summary=(f"{tr.vehicle_id} left the route corridor at t={o.t_start:.0f}s"
@@ -370,9 +606,9 @@ class DetectorCore:
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_COMMAND_MISMATCH, ep.episode, ep.t_start),
             vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_COMMAND_MISMATCH, severity=Severity.CRITICAL,
             status=AlertStatus.RESOLVED if closed else AlertStatus.FIRING,
-            starts_at_sim=ep.t_start, ends_at_sim=ep.ended_at, starts_at=wall(t.header.t_wall_ns),
-            ends_at=wall(t.header.t_wall_ns) if closed else None, location=self._where(tr),
-            expected="echo equals the operator's command",
+            starts_at_sim=ep.t_start, ends_at_sim=max(ep.t_start, ep.ended_at) if ep.ended_at is not None else None,
+            starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
+            location=self._where(tr), expected="echo equals the operator's command",
             observed=("unknown command seq" if ep.unknown_seq else f"steering off by {ep.max_sw_dev_deg:.1f} deg"),
             evidence={"max_sw_dev_deg": round(ep.max_sw_dev_deg, 2),
                       "max_pedal_dev_pct": round(ep.max_pedal_dev_pct, 2),

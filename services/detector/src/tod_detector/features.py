@@ -108,7 +108,14 @@ def raw_indices(feature_set: str) -> npt.NDArray[np.intp]:
 
 
 def raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
-    """One :data:`RAW_FIELDS` row (``float32``); absent motors, wheels and echo are 0."""
+    """One :data:`RAW_FIELDS` row (``float32``); absent motors, wheels and echo are 0.
+
+    A value beyond float32's range becomes +-inf (no warning; :func:`telemetry_features` rejects it)."""
+    with np.errstate(over="ignore"):
+        return _raw_row(msg)
+
+
+def _raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
     out = np.zeros(len(RAW_FIELDS), dtype=np.float32)
     for i, name in enumerate(_SCALARS):
         out[i] = getattr(msg, name)

@@ -14,7 +14,7 @@ turn class.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -201,8 +201,12 @@ class TurnSignatureStage:
         self.vehicles.pop(vid, None)
         self._ready = [r for r in self._ready if r[0] != vid]
 
-    def flush(self) -> list[TurnVerdict]:
-        """Classify every waiting window: one batched model call per feature set."""
+    def flush(self, on_error: Callable[[str, BaseException], None] | None = None) -> list[TurnVerdict]:
+        """Classify every waiting window: one batched model call per feature set.
+
+        With ``on_error``, a feature set whose model call fails is reported as
+        ``on_error("check.turn_signature", exc)`` and the other sets' verdicts are still
+        returned (its windows are dropped: they are not retried); without, it raises."""
         ready, self._ready = self._ready, []
         out: list[TurnVerdict] = []
         by_set: dict[str, list[tuple[str, _Pending, npt.NDArray[np.float32]]]] = {}
@@ -211,12 +215,22 @@ class TurnSignatureStage:
             if v is not None:
                 by_set.setdefault(v.feature_set, []).append(item)
         for fs, items in by_set.items():
-            clf = self.classifiers[fs]
-            lp = clf.log_proba(np.stack([w for _, _, w in items]))
-            for (vid, p, _), row in zip(items, lp, strict=True):
-                probs = {c: float(x) for c, x in zip(clf.classes, row, strict=True)}
-                expected = probs[str(p.intersection.maneuver)]
-                anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
-                out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
+            try:
+                out.extend(self._classify(fs, items))
+            except Exception as exc:
+                if on_error is None:
+                    raise
+                on_error("check.turn_signature", exc)
         self.last_verdicts = out
+        return out
+
+    def _classify(self, fs: str, items: list[tuple[str, _Pending, npt.NDArray[np.float32]]]) -> list[TurnVerdict]:
+        clf = self.classifiers[fs]
+        lp = clf.log_proba(np.stack([w for _, _, w in items]))
+        out = []
+        for (vid, p, _), row in zip(items, lp, strict=True):
+            probs = {c: float(x) for c, x in zip(clf.classes, row, strict=True)}
+            expected = probs[str(p.intersection.maneuver)]
+            anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
+            out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
         return out

@@ -32,6 +32,11 @@ glitch cannot raise an alarm alone. The thresholding is a separate object:
 Unknown seqs (the operator stream not seen yet, or lost) hold the last known
 command and score 0 for a few samples; standstill and low speed are NaN-free
 (the dynamic model is evaluated at ``max(v, 0.5)`` and blended out below 3 m/s).
+
+Numeric guard: whatever the inputs (the codec bounds them, but the model does
+not rely on it), an arithmetic error or a non-finite state or score resets the
+predictor (as a time jump does), scores 0 and is counted in
+:attr:`ResidualModel.numeric_resets`; nothing raises and no NaN propagates.
 """
 
 from __future__ import annotations
@@ -97,7 +102,8 @@ class ChannelSigma:
     rate_gain: float = 0.0
 
     def sigma(self, predicted: float, delta_rate: float) -> float:
-        return math.sqrt(self.floor * self.floor + (self.gain * predicted) ** 2 + (self.rate_gain * delta_rate) ** 2)
+        # hypot: no OverflowError (``x ** 2`` raises for |x| > ~1e154), inf at worst
+        return math.hypot(self.floor, self.gain * predicted, self.rate_gain * delta_rate)
 
 
 def _default_sigmas() -> dict[str, ChannelSigma]:
@@ -178,6 +184,8 @@ class ResidualModel:
         self.cal = calibration or ResidualCalibration()
         self._sig = [self.cal.sigmas[c] for c in CHANNELS]
         self.last: Residual | None = None
+        #: Times the numeric guard reset the predictor (arithmetic error or non-finite state/score).
+        self.numeric_resets = 0
         self.reset()
 
     def reset(self) -> None:
@@ -240,7 +248,21 @@ class ResidualModel:
 
     # -- scoring -------------------------------------------------------------------------------------
     def score_one(self, obs: Observation) -> float:
-        """Advance the prediction to ``obs.t_sim`` and return the capped chi-square-like score (>= 0)."""
+        """Advance the prediction to ``obs.t_sim`` and return the capped chi-square-like score (>= 0, finite).
+
+        Never raises for any float inputs: see the numeric guard in the module docstring."""
+        try:
+            score = self._score_one(obs)
+        except (ArithmeticError, ValueError):
+            score = math.nan
+        if math.isfinite(score) and all(math.isfinite(v) for v in (self.delta, self.vy, self.r, self.ay)):
+            return score
+        self.numeric_resets += 1
+        self.reset()
+        self.last = None
+        return 0.0
+
+    def _score_one(self, obs: Observation) -> float:
         s = self.spec
         v = obs.velocity_mps if math.isfinite(obs.velocity_mps) else self._v
         v = max(0.0, v)
@@ -288,7 +310,7 @@ class ResidualModel:
         if not valid:
             self._resync -= 1
             total = 0.0
-        score = min(total, self.cal.score_cap)
+        score = min(total, self.cal.score_cap)  # inf -> the cap; NaN stays NaN (the guard resets)
         self.last = Residual(obs.t_sim, score, self.r, obs.yaw_rate_radps, self.ay, obs.ay_mps2, wheel_yaw,
                              (z[0], z[1], z[2]), self.delta, rate, valid)
         return score
@@ -368,6 +390,7 @@ class ResidualStep:
     score: float
     cusum: float
     residual: Residual | None
+    reset: bool = False  # the numeric guard reset the predictor on this sample
 
 
 class ResidualDetector:
@@ -405,9 +428,10 @@ class ResidualDetector:
             yaw_rate_radps=yaw_rate_radps, ay_mps2=ay_mps2, wheel_speed_radps=tuple(wheel_speed_radps),
             sent_accel_pct=cmd.accel_pct if cmd else None, sent_brake_pct=cmd.brake_pct if cmd else None,
             config=config)
+        resets = self.model.numeric_resets
         score = self.model.score_one(obs)
         alarm = self.cusum.update(score)
         s = self.cusum.s
         if alarm:
             self.cusum.reset()
-        return ResidualStep(alarm, score, s, self.model.last)
+        return ResidualStep(alarm, score, s, self.model.last, self.model.numeric_resets != resets)

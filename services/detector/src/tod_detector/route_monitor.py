@@ -18,6 +18,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+import numpy.typing as npt
+
 from tod_common.maneuver import ZONE_HYSTERESIS_M, Maneuver, classify_heading_change, net_heading_change_deg
 from tod_detector.reference import Reference, RefIntersection
 
@@ -27,6 +30,8 @@ CORRIDOR_M = 15.0
 OFF_ROUTE_DEBOUNCE_S = 1.0
 BACK_ON_ROUTE_S = 2.0
 MAX_ZONE_SAMPLES = 3000
+#: Missions with more intersections than this are searched with numpy instead of a Python loop.
+SCAN_BELOW = 32
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,23 +79,35 @@ class RouteMonitor:
     progress_m: float = 0.0
     _zone: _Zone | None = None
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
+    _ixy: npt.NDArray[np.float64] | None = None  # (N, 2) intersection points, for long missions
+
+    def __post_init__(self) -> None:
+        its = self.ref.intersections
+        if len(its) > SCAN_BELOW:
+            self._ixy = np.array([(it.x, it.y) for it in its], dtype=np.float64).reshape(len(its), 2)
+
+    def _near(self, x: float, y: float, radius: float) -> list[RefIntersection]:
+        """The intersections within ``radius`` of (x, y), in reference order (a numpy scan on long missions)."""
+        its = self.ref.intersections
+        if self._ixy is None:
+            return [it for it in its if math.hypot(x - it.x, y - it.y) <= radius]
+        d = np.hypot(self._ixy[:, 0] - x, self._ixy[:, 1] - y)
+        return [its[i] for i in np.flatnonzero(d <= radius)]
 
     def _zone_at(self, x: float, y: float) -> tuple[float, float] | None:
         """The zone the vehicle is in: entered within the radius, left only beyond radius + hysteresis."""
         z = self._zone
         if z is not None and math.hypot(x - z.centre[0], y - z.centre[1]) <= ZONE_RADIUS_M + ZONE_HYSTERESIS_M:
             return z.centre
-        for it in self.ref.intersections:
-            if math.hypot(x - it.x, y - it.y) <= ZONE_RADIUS_M:
-                return it.x, it.y
-        return None
+        near = self._near(x, y, ZONE_RADIUS_M)
+        return (near[0].x, near[0].y) if near else None
 
     def approaching(self, x: float, y: float, heading: float, within_m: float) -> RefIntersection | None:
         """The unvisited route intersection the vehicle is driving into along the route's approach street
         (closer than ``within_m``, not yet reached, heading within the approach tolerance); earliest first."""
         best: RefIntersection | None = None
-        for it in self.ref.intersections:
-            if it.id in self.visited or math.hypot(x - it.x, y - it.y) > within_m:
+        for it in self._near(x, y, within_m):
+            if it.id in self.visited:
                 continue
             ahead = (it.x - x) * math.cos(it.approach_heading) + (it.y - y) * math.sin(it.approach_heading)
             aligned = abs(math.degrees(math.remainder(heading - it.approach_heading, 2 * math.pi)))

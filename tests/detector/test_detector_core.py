@@ -5,11 +5,12 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from datetime import UTC, datetime
 
 import pytest
 
 from tod_common.geo import DEFAULT_ORIGIN
-from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
+from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles, wall
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.reference import parse_reference
 from tod_proto import codec, tod_pb2
@@ -188,15 +189,134 @@ def test_state_is_bounded() -> None:
     for i in range(3):
         core.track(f"v{i}", now_mono=0.0)
     with pytest.raises(TooManyVehicles):
-        core.track("v9", now_mono=0.0)
+        core.track("v9", now_mono=0.5)  # every slot active within stale_after_s: a true rejection
     _, evicted = core.sweep(now_mono=11.0)
     assert sorted(evicted) == ["v0", "v1", "v2"] and core.tracks == {}
 
 
-def test_stale_telemetry_is_reported_once() -> None:
+def _tlm(vid: str, seq: int, t: float = 0.0) -> tod_pb2.Telemetry:
+    return tod_pb2.Telemetry(header=codec.header(vid, seq, t, 1_000_000_000), latitude_deg=ORIGIN.lat,
+                             longitude_deg=ORIGIN.lon, health=tod_pb2.HEALTH_STATUS_OK)
+
+
+def test_a_new_vehicle_is_admitted_at_the_cap_by_evicting_the_least_recently_seen_idle_one() -> None:
+    core = DetectorCore(CoreConfig(max_vehicles=3, idle_ttl_s=300.0, stale_after_s=1.0))
+    for seq in range(12):  # v0 has an established stream
+        core.on_telemetry("v0", _tlm("v0", seq, seq / 10), now_mono=0.0)
+    core.on_telemetry("v1", _tlm("v1", 0), now_mono=0.1)
+    core.on_telemetry("v2", _tlm("v2", 0), now_mono=0.2)
+    core.on_telemetry("v1", _tlm("v1", 1), now_mono=0.9)  # v1 becomes the most recently seen
+    # at 1.05 s v0 is idle >= stale_after_s: a new vehicle gets its slot at once (no 300 s lockout)
+    got = core.on_telemetry("v3", _tlm("v3", 0), now_mono=1.05)
+    assert list(core.tracks) == ["v2", "v1", "v3"]
+    # the evicted vehicle's stale alert is not lost: it comes with the call that evicted it
+    assert [(a.vehicle_id, a.kind, a.status) for a in got] == [
+        ("v0", AlertKind.INTEGRITY_STREAM_GAP, AlertStatus.FIRING)]
+    alerts, evicted = core.sweep(now_mono=1.05)
+    assert evicted == ["v0"] and alerts == []
+    with pytest.raises(TooManyVehicles):  # v2 was seen 0.85 s ago, v1 and v3 even later
+        core.on_telemetry("v4", _tlm("v4", 0), now_mono=1.05)
+
+
+def test_one_message_garbage_ids_raise_no_stale_alerts_and_are_forgotten() -> None:
+    core = DetectorCore(CoreConfig(max_vehicles=100, idle_ttl_s=5.0, stale_after_s=1.0))
+    for i in range(100):
+        core.on_telemetry(f"g{i}", _tlm(f"g{i}", 0), now_mono=0.0)
+    for i in range(100, 200):  # the flood continues: each new id takes an idle one's slot
+        core.on_telemetry(f"g{i}", _tlm(f"g{i}", 0), now_mono=2.0 + i * 1e-3)
+    assert len(core.tracks) == 100 and "g0" not in core.tracks and "g199" in core.tracks
+    with pytest.raises(TooManyVehicles):  # 100 ids seen within stale_after_s: now a true rejection
+        core.on_telemetry("g200", _tlm("g200", 0), now_mono=2.5)
+    alerts, evicted = core.sweep(now_mono=2.5)
+    assert alerts == [] and len(evicted) == 100
+    core.on_telemetry("real", _tlm("real", 0), now_mono=3.5)  # once they are idle, a newcomer gets in
+    alerts, evicted = core.sweep(now_mono=8.0)  # idle TTL: the rest goes, still without alerts
+    assert alerts == [] and len(evicted) == 100 and list(core.tracks) == ["real"]
+
+
+def test_sweep_only_visits_idle_vehicles_and_keeps_the_active_ones() -> None:
+    core = DetectorCore(CoreConfig(max_vehicles=5000, idle_ttl_s=10.0, stale_after_s=1.0))
+    for seq in range(10):
+        core.on_telemetry("old", _tlm("old", seq, seq / 10), now_mono=0.0)
+    for i in range(4000):
+        core.on_telemetry(f"v{i}", _tlm(f"v{i}", 0), now_mono=5.0)
+    alerts, evicted = core.sweep(now_mono=5.5)
+    assert [a.vehicle_id for a in alerts] == ["old"] and evicted == []
+    assert core.sweep(now_mono=5.6) == ([], [])
+    alerts, evicted = core.sweep(now_mono=10.5)
+    assert alerts == [] and evicted == ["old"] and len(core.tracks) == 4000
+
+
+def test_stale_alert_resolves_when_telemetry_returns() -> None:
     core = DetectorCore(CoreConfig(stale_after_s=1.0))
     r = Run(core)
     r.telemetry(0.0, 0.0, 0.0)
-    alerts, _ = core.sweep(now_mono=2.0)
-    assert [a.kind for a in alerts] == [AlertKind.INTEGRITY_STREAM_GAP]
-    assert core.sweep(now_mono=3.0)[0] == []
+    (stale,), _ = core.sweep(now_mono=2.0)
+    assert stale.status is AlertStatus.FIRING and stale.ends_at is None and stale.ends_at_sim is None
+    r.telemetry(1.0, 0.0, 0.0)
+    back = [a for a in r.alerts if a.fingerprint == stale.fingerprint]
+    assert len(back) == 1 and back[0].status is AlertStatus.RESOLVED
+    assert back[0].ends_at_sim is not None and back[0].ends_at_sim >= stale.starts_at_sim
+    assert back[0].ends_at is not None and back[0].ends_at >= stale.starts_at
+
+
+def test_firing_alerts_have_no_end_and_no_alert_ends_before_it_starts() -> None:
+    core = DetectorCore()
+    r = Run(core)
+    for seq in range(60):
+        core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
+                                                        steering_wheel_deg=10.0), 0.0)
+    for seq in range(60):
+        r.telemetry(-50.0 + seq, 0.0, 0.0, echo=(seq, 130.0 if 10 <= seq < 30 else 10.0))
+    r.path([(10.0, 0.0), (120.0, 0.0), (120.0, -120.0), (120.0, -130.0)])  # wrong turn, off route
+    kinds = {a.kind for a in r.alerts}
+    assert {AlertKind.ROUTE_WRONG_MANEUVER, AlertKind.ROUTE_OFF_ROUTE, AlertKind.INTEGRITY_COMMAND_MISMATCH} <= kinds
+    for a in r.alerts:
+        if a.status is AlertStatus.FIRING:
+            assert a.ends_at is None and a.ends_at_sim is None, a
+        if a.ends_at_sim is not None:
+            assert a.ends_at_sim >= a.starts_at_sim and a.ends_at is not None and a.ends_at >= a.starts_at
+
+
+def test_wall_times_are_clamped_to_the_store_range() -> None:
+    assert wall(2**63 - 1) == datetime(2200, 1, 1, tzinfo=UTC)
+    assert wall(-1) == wall(0) == datetime(1970, 1, 1, tzinfo=UTC)
+    assert wall(1_500_000_000_123_456_789) == datetime(2017, 7, 14, 2, 40, 0, 123456, tzinfo=UTC)
+    core = DetectorCore()
+    r = Run(core)
+    t = _tlm("van-1", 9)
+    t.header.t_wall_ns = 2**63 - 1  # a gap alert on a sample from the far future
+    (gap,) = core.on_telemetry("van-1", _tlm("van-1", 5), 0.0) + core.on_telemetry("van-1", t, 0.0)
+    assert gap.starts_at.year == 2200 and r.alerts == []
+
+
+def test_on_reference_installs_a_parsed_mission_and_refuses_unusable_ones() -> None:
+    core = DetectorCore()
+    ref = parse_reference(mission_geojson())
+    assert core.on_reference("van-1", ref, 0.0) == []
+    tr = core.tracks["van-1"]
+    assert tr.ref is ref and tr.monitor is not None
+    assert core.on_reference("van-1", parse_reference(mission_geojson()), 0.0) == []  # same mission: kept
+    assert core.tracks["van-1"].ref is ref
+    polar = mission_geojson().replace(f'"lat": {ORIGIN.lat}', '"lat": 89.99')
+    with pytest.raises(ValueError, match="origin"):
+        core.on_reference("van-2", parse_reference(polar), 0.0)
+    assert "van-2" not in core.tracks
+
+
+def test_default_on_error_logs_once_per_cause(caplog: pytest.LogCaptureFixture) -> None:
+    core = DetectorCore()
+    Run(core)
+    tr = core.tracks["van-1"]
+    boom = RuntimeError("boom")
+
+    def fail(*_: object) -> None:
+        raise boom
+
+    tr.commands.on_echo = fail  # type: ignore[method-assign]
+    for seq in range(5):
+        t = _tlm("van-1", seq)
+        t.echo.seq = seq
+        core.on_telemetry("van-1", t, 0.0)
+    errors = [r for r in caplog.records if "internal error in check.integrity" in r.getMessage()]
+    assert len(errors) == 1 and errors[0].exc_info is not None

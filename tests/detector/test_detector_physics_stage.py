@@ -11,7 +11,7 @@ import numpy.typing as npt
 import pytest
 
 from tod_common.maneuver import Maneuver
-from tod_detector.features import feature_names
+from tod_detector.features import feature_names, telemetry_features
 from tod_detector.physics_stage import RowRing, TurnSignatureStage
 from tod_detector.reference import RefIntersection
 from tod_proto import codec, tod_pb2
@@ -105,3 +105,31 @@ def test_straight_intersections_and_unknown_configs_are_not_classified() -> None
     _drive(st, "v1", range(40, 42), 0.0, sw=0.0)
     _drive(st, "v1", range(42, 80), 0.0, sw=90.0)
     assert st.flush() == [] and clf.calls == []
+
+
+class FailingClassifier(RecordingClassifier):
+    def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        raise RuntimeError("model call failed")
+
+
+def test_a_failing_model_call_keeps_the_other_feature_sets_verdicts() -> None:
+    st = TurnSignatureStage({"D": RecordingClassifier(), "B": FailingClassifier()}, {"ev4": "D", "ev1": "B"})
+    for vid, config in (("four", "ev4"), ("one", "ev1")):
+        for seq in range(60):
+            msg = _tlm(vid, seq, 0.2)
+            if config == "ev1":
+                del msg.motors[1:]
+            st.on_telemetry(vid, config, msg)
+            if seq == 30:
+                st.approach(vid, _it(Maneuver.LEFT), t_sim=msg.header.t_sim)
+            st.on_command(vid, msg.header.t_sim, 90.0 if seq >= 32 else 0.0)
+    errors: list[tuple[str, BaseException]] = []
+    verdicts = st.flush(on_error=lambda where, exc: errors.append((where, exc)))
+    assert [v.vehicle_id for v in verdicts] == ["four"]
+    assert [(w, str(e)) for w, e in errors] == [("check.turn_signature", "model call failed")]
+
+
+def test_features_of_values_beyond_float32_are_rejected_without_a_warning() -> None:
+    msg = _tlm("v1", 1, 1e300)  # pytest turns a numpy overflow warning into an error
+    with pytest.raises(ValueError, match="non-finite"):
+        telemetry_features(msg, "D")

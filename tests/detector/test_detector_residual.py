@@ -242,3 +242,36 @@ def test_shipped_calibration_is_current() -> None:
     on = cal.calibrated_on
     assert set(on["configs"]) == {"ev1", "ev2", "ev4"} and on["vehicle_hours"] > 1.0
     assert on["false_alarms_on_calibration_data"] == 0
+
+
+# -- numeric guard --------------------------------------------------------------------------------
+def test_sigma_of_huge_values_is_no_overflow_error() -> None:
+    assert ChannelSigma(0.01, 0.1, 0.05).sigma(1e200, 0.0) == pytest.approx(1e199)  # (0.1 * 1e200) ** 2 raised
+    assert ChannelSigma(0.01, 0.1, 0.05).sigma(1e308, 1e308) == pytest.approx(math.hypot(1e307, 5e306))
+
+
+@pytest.mark.parametrize("bad", [1e200, -1e308, 1e308])
+def test_extreme_finite_measurements_never_raise_and_never_leave_a_non_finite_state(bad: float) -> None:
+    """Issue 11: a yaw rate of 1e200 raised OverflowError for ~9 s of messages."""
+    det = ResidualDetector(CAL)
+    for k in range(120):
+        det.on_command(k, 20.0, 10.0, 0.0)
+        odd = k in (40, 41, 80)
+        st = det.on_telemetry(0.1 * (k + 1), k, "ev2", bad if k == 80 else 5.0, bad if odd else 0.1,
+                              bad if odd else 0.5, [bad, 13.9, 13.9, 13.9] if odd else [13.9] * 4)
+        assert math.isfinite(st.score) and 0.0 <= st.score <= CAL.score_cap and math.isfinite(st.cusum)
+        assert det.model is not None
+        assert all(math.isfinite(x) for x in (det.model.r, det.model.vy, det.model.delta, det.model.ay))
+    # the run goes on scoring after the glitch; a speed of 1e308 overflows the prediction: reset, counted
+    assert det.model.last is not None and det.model.last.valid
+    assert det.model.numeric_resets == (1 if bad == 1e308 else 0)
+
+
+def test_a_non_finite_state_resets_the_predictor_and_is_counted() -> None:
+    model = ResidualModel(SPECS["ev1"], CAL)
+    for k in range(1, 10):
+        model.score_one(Observation(0.1 * k, 10.0, 5.0, 0.0, 0.0))
+    model.r = math.inf  # as if an intermediate result overflowed
+    assert model.score_one(Observation(1.0, 10.0, 5.0, 0.0, 0.0)) == 0.0
+    assert model.numeric_resets == 1 and model.last is None
+    assert model.r == 0.0 and math.isfinite(model.score_one(Observation(1.1, 10.0, 5.0, 0.0, 0.0)))

@@ -93,3 +93,91 @@ def test_key_parsing_is_exact() -> None:
     assert keys.parse_vehicle_key("tod/van-1/telemetry/raw", keys.TELEMETRY) is None
     assert keys.parse_vehicle_key("tod/van-1/telemetry/raw", keys.TELEMETRY_RAW) == "van-1"
     assert keys.parse_vehicle_key("tod/a/b/telemetry", keys.TELEMETRY) is None
+
+
+# -- bounded physical ranges (issue 11) -------------------------------------------------------------
+def _valid(kind: str) -> tod_pb2.ControlCommand | tod_pb2.Telemetry | tod_pb2.ContextEvent | tod_pb2.Alert:
+    h = codec.header("van-1", 1, 1.0)
+    if kind == "ControlCommand":
+        return tod_pb2.ControlCommand(header=h)
+    if kind == "ContextEvent":
+        return tod_pb2.ContextEvent(header=h)
+    if kind == "Alert":
+        return tod_pb2.Alert(header=h)
+    return tod_pb2.Telemetry(header=h, motors=[tod_pb2.Motor()], echo=tod_pb2.CommandEcho())
+
+
+def _target(msg: object, kind: str) -> object:
+    """The (sub)message holding the fields of ``kind``."""
+    m = msg
+    if kind == "Header":
+        return m.header  # type: ignore[attr-defined]
+    if kind == "Motor":
+        return m.motors[0]  # type: ignore[attr-defined]
+    if kind == "CommandEcho":
+        return m.echo  # type: ignore[attr-defined]
+    return m
+
+
+_OWNER = {"Header": "Telemetry", "Motor": "Telemetry", "CommandEcho": "Telemetry"}
+_BOUNDS = [(kind, name, lo, hi) for kind, fields in codec.RANGES.items() for name, (lo, hi) in fields.items()]
+
+
+def _set(target: object, name: str, value: float) -> None:
+    field = target.DESCRIPTOR.fields_by_name[name]  # type: ignore[attr-defined]
+    if field.is_repeated:
+        getattr(target, name).append(value)
+    else:
+        setattr(target, name, value)
+
+
+@pytest.mark.parametrize(("kind", "name", "lo", "hi"), _BOUNDS, ids=[f"{k}.{n}" for k, n, _, _ in _BOUNDS])
+def test_every_numeric_field_is_bounded(kind: str, name: str, lo: float, hi: float) -> None:
+    assert lo <= 0 <= hi  # an unset field (0) is always valid
+    top = _OWNER.get(kind, kind)
+    cls = type(_valid(top))
+    field = _target(_valid(top), kind).DESCRIPTOR.fields_by_name[name]  # type: ignore[attr-defined]
+    for edge in (lo, hi):  # the bounds themselves are accepted
+        msg = _valid(top)
+        _set(_target(msg, kind), name, edge)
+        got = codec.decode(cls, msg.SerializeToString(), key_vehicle="van-1")
+        assert got == msg
+    if field.type in (field.TYPE_DOUBLE, field.TYPE_FLOAT):
+        outside: list[float] = [hi * 1.01 + 1e-3, lo * 1.01 - 1e-3]
+    else:  # integers: one past each bound the wire type can carry (uint64 has no -1)
+        outside = [hi + 1, *([] if field.type == field.TYPE_UINT64 else [lo - 1])]
+    for bad in outside:
+        msg = _valid(top)
+        _set(_target(msg, kind), name, bad)
+        with pytest.raises(codec.BadMessage) as err:
+            codec.decode(cls, msg.SerializeToString(), key_vehicle="van-1")
+        assert err.value.reason == "out_of_range" and name in err.value.detail
+
+
+def test_the_regressions_of_issue_11_are_rejected() -> None:
+    t = tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), yaw_rate_radps=1e200)
+    with pytest.raises(codec.BadMessage, match="yaw_rate_radps") as err:
+        codec.decode(tod_pb2.Telemetry, t.SerializeToString())
+    assert err.value.reason == "out_of_range"
+    t = tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1, 2**63 - 1))
+    with pytest.raises(codec.BadMessage, match="t_wall_ns") as err:
+        codec.decode(tod_pb2.Telemetry, t.SerializeToString())
+    assert err.value.reason == "out_of_range"
+    c = tod_pb2.ControlCommand(header=codec.header("van-1", 1, -0.1))
+    with pytest.raises(codec.BadMessage, match="t_sim"):
+        codec.decode(tod_pb2.ControlCommand, c.SerializeToString())
+
+
+@pytest.mark.parametrize(("msg", "what"), [
+    (tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), motors=[tod_pb2.Motor()] * 9), "motors"),
+    (tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), wheel_speed_radps=[1.0] * 9), "wheel_speed_radps"),
+    (tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), faults=["x"] * 33), "faults"),
+    (tod_pb2.Telemetry(header=codec.header("van-1", 1, 0.1), faults=["x" * 257]), "faults"),
+    (tod_pb2.ContextEvent(header=codec.header("van-1", 1, 0.1), closed_edges=[tod_pb2.GridEdge()] * 257),
+     "closed_edges"),
+    (tod_pb2.ContextEvent(header=codec.header("van-1", 1, 0.1), event_id="e" * 257), "event_id"),
+])
+def test_counts_and_string_lengths_are_bounded(msg: object, what: str) -> None:
+    with pytest.raises(codec.BadMessage, match=what) as err:
+        codec.decode(type(msg), msg.SerializeToString())  # type: ignore[attr-defined,arg-type]
+    assert err.value.reason == "out_of_range"

@@ -12,9 +12,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
-from tod_detector.repository import AlertQuery
+from tod_detector.repository import CURSOR_PATTERN, AlertQuery
 from tod_detector.store_sqlite import SqliteAlertRepository, decode_cursor, encode_cursor
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
@@ -200,6 +202,30 @@ def test_pagination_newest_first(repo: SqliteAlertRepository) -> None:
 def test_cursor_format() -> None:
     assert decode_cursor(encode_cursor(42)) == 42
     assert re.match(r"^[A-Za-z0-9_-]+$", encode_cursor(2**63 - 1))
+    assert decode_cursor(encode_cursor(2**63 - 1)) == 2**63 - 1
+
+
+def test_cursor_pattern_matches_exactly_the_cursors_of_up_to_18_digit_row_ids() -> None:
+    """The OpenAPI document states CURSOR_PATTERN: every cursor issued matches, every match decodes."""
+    pattern = re.compile(CURSOR_PATTERN)
+    for digits in range(1, 19):
+        for seq in {10 ** (digits - 1), 10**digits - 1, 10 ** (digits - 1) + 7 * digits, 4 * 10 ** (digits - 1)}:
+            assert pattern.fullmatch(encode_cursor(seq)), seq
+    assert pattern.fullmatch(_b64("v1.007")) and decode_cursor(_b64("v1.007")) == 7  # leading zeros: same row
+    for bad in (encode_cursor(10**18), _b64("v1."), _b64("v2.5"), _b64("v1.5 "), "djEu", "djEuMA="):
+        assert not pattern.fullmatch(bad), bad
+
+
+@settings(max_examples=300, derandomize=True, database=None, deadline=None)
+@given(hst.from_regex(CURSOR_PATTERN, fullmatch=True))
+def test_every_string_the_cursor_pattern_matches_decodes(cursor: str) -> None:
+    assert 0 <= decode_cursor(cursor) < 10**18
+
+
+def test_a_well_formed_cursor_past_every_row_is_an_empty_page(repo: SqliteAlertRepository) -> None:
+    repo.upsert(new_alert(1))
+    assert repo.query(AlertQuery(), cursor=_b64("v1.0")).items == []
+    assert len(repo.query(AlertQuery(), cursor=_b64("v1.999")).items) == 1
 
 
 def _b64(text: str) -> str:
@@ -213,7 +239,8 @@ def _b64(text: str) -> str:
         "abc",
         "!!!!",
         "a" * 41,
-        _b64("v1.0"),
+        _b64("v1.1e3"),
+        _b64("v1." + "9" * 20),
         _b64("v1.-3"),
         _b64("v2.5"),
         _b64("v1.5 "),
@@ -314,7 +341,7 @@ def test_alerts_and_ids_survive_a_restart(tmp_path: Path) -> None:
 
     reopened = SqliteAlertRepository(str(path), clock=clock)
     try:
-        assert reopened.schema_version() == 1
+        assert reopened.schema_version() == 2
         after = all_alerts(reopened, limit=8)
         assert after == before  # ids, order and every field
         assert reopened.get(before[0].id) == before[0]
@@ -333,6 +360,7 @@ def test_alerts_and_ids_survive_a_restart(tmp_path: Path) -> None:
             "alerts_severity_seq",
             "alerts_status_seq",
             "alerts_starts_at",
+            "alerts_updated_at",
         }
     raw.close()
 

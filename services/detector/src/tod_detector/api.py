@@ -19,9 +19,10 @@ route template (``/api/v1/alerts/{alert_id}``) or ``unmatched``.
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
+from datetime import datetime
 from http import HTTPStatus
 from importlib.metadata import PackageNotFoundError, version
 from typing import Annotated, Any
@@ -30,12 +31,13 @@ from fastapi import FastAPI, Path, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from pydantic import BeforeValidator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Route
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from tod_detector.model import Alert, AlertKind, AlertStatus, Severity
-from tod_detector.repository import MAX_PAGE, AlertQuery, AlertRepository
+from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, AlertRepository, exact_ns
 from tod_detector.views import (
     VEHICLE_ID_PATTERN,
     AlertPage,
@@ -91,8 +93,25 @@ def _param_name(loc: Any) -> str:
     return ".".join(parts) or "request"
 
 
-def _utc(dt: datetime) -> datetime:
-    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+_ISO_DATETIME = re.compile(r"^[0-9]{4}-[0-9]{2}-[0-9]{2}[Tt ][0-9]{2}:[0-9]{2}")
+
+
+def _iso_only(value: object) -> object:
+    """A date-time parameter must be an ISO-8601 date and time (pydantic alone also takes '0.5' as a Unix time)."""
+    if isinstance(value, str) and not _ISO_DATETIME.match(value):
+        raise ValueError("must be an ISO-8601 date-time such as 2026-05-01T12:00:00Z")
+    return value
+
+
+#: ISO-8601 date and time, any offset, naive = UTC; any year 1..9999 (the store clamps, never overflows)
+IsoDateTime = Annotated[datetime, BeforeValidator(_iso_only)]
+_BAD_CURSOR = "not a cursor returned by this API (use next_cursor)"
+
+
+def _param_error(e: Any) -> dict[str, str]:
+    """``{"name", "reason"}`` of one pydantic error: the parameter and the message, never the input."""
+    name = _param_name(e.get("loc", ()))
+    return {"name": name, "reason": _BAD_CURSOR if name == "cursor" else str(e.get("msg", ""))}
 
 
 def _problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
@@ -212,7 +231,7 @@ def create_app(
     @app.exception_handler(RequestValidationError)
     async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         # only the parameter name and pydantic's message: never the (possibly hostile) input
-        errors = [{"name": _param_name(e.get("loc", ())), "reason": str(e.get("msg", ""))} for e in exc.errors()]
+        errors = [_param_error(e) for e in exc.errors()]
         return problem(422, _bad_params(errors), errors)
 
     @app.exception_handler(StarletteHTTPException)
@@ -234,14 +253,17 @@ def create_app(
         kind: Annotated[AlertKind | None, Query(description="Alert kind")] = None,
         severity: Annotated[Severity | None, Query()] = None,
         status: Annotated[AlertStatus | None, Query()] = None,
-        since: Annotated[datetime | None, Query(description="starts_at >= since")] = None,
-        until: Annotated[datetime | None, Query(description="starts_at < until")] = None,
-        cursor: Annotated[str | None, Query(max_length=256, description="next_cursor of the previous page")] = None,
+        since: Annotated[IsoDateTime | None, Query(description="starts_at >= since")] = None,
+        until: Annotated[IsoDateTime | None, Query(description="starts_at < until")] = None,
+        cursor: Annotated[
+            str | None,
+            Query(pattern=CURSOR_PATTERN, description="`next_cursor` of the previous page (opaque)"),
+        ] = None,
         limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Page size")] = 100,
     ) -> AlertPage:
-        since = None if since is None else _utc(since)
-        until = None if until is None else _utc(until)
-        if since is not None and until is not None and since > until:
+        # any datetime the parser accepts (years 1..9999, offsets up to +-24 h) is a valid bound: the store
+        # compares it exactly with its clamped times; comparing in exact ns cannot overflow like astimezone()
+        if since is not None and until is not None and exact_ns(since) > exact_ns(until):
             errors = [{"name": "until", "reason": "must not be before since"}]
             raise ProblemError(422, _bad_params(errors), errors)
         q = AlertQuery(vehicle_id=vehicle_id, kind=kind, severity=severity, status=status, since=since, until=until)
@@ -250,7 +272,7 @@ def create_app(
         except ValueError:
             if cursor is None:
                 raise
-            errors = [{"name": "cursor", "reason": "not a cursor returned by this API (use next_cursor)"}]
+            errors = [{"name": "cursor", "reason": _BAD_CURSOR}]
             raise ProblemError(422, _bad_params(errors), errors) from None
         return AlertPage(items=page.items, next_cursor=page.next_cursor)
 

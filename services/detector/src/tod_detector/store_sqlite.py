@@ -7,34 +7,70 @@
 - Ids are ``alr-`` + a 26-character ULID (48-bit ms timestamp + 80 random bits,
   Crockford base32, monotonic within a process), assigned at insert and persisted.
 - Order is insertion order, newest first (``seq``, an AUTOINCREMENT row id,
-  descending). A cursor is the opaque ``base64url("v1.<seq>")`` of the last row
-  of a page; the next page is ``seq < that``, so rows inserted meanwhile never
-  shift a page (no duplicates, no skipped rows).
+  descending, never reused). A cursor is the opaque ``base64url("v1.<seq>")`` of
+  the last row of a page; the next page is ``seq < that``, so rows inserted or
+  pruned meanwhile never shift a page (no duplicates, no skipped rows) and a
+  cursor stays valid after the row it names was pruned.
 - Times are stored as integer ns since the epoch, UTC (naive datetimes are taken
   as UTC), which orders ``since``/``until`` correctly; the full alert is kept as
-  JSON next to the indexed columns.
+  JSON next to the indexed columns. Every time is clamped to the store's range
+  1970-01-01 .. 2200-01-01 UTC (:mod:`tod_detector.repository`), in the columns
+  and in the stored alert alike, so no datetime the model allows makes a write
+  fail; non-finite simulation times are stored as the nearest finite value (NaN:
+  0.0 for ``starts_at_sim``, no end for ``ends_at_sim``) so every row reads back.
+- Retention (off unless configured): an age limit (``max_age_s``: a row whose
+  ``updated_at``, the store's own clock, never a sender's timestamp, is older is
+  deleted, so an alert still being updated is never aged out) and a row limit
+  (``max_rows``: the oldest rows *by insertion order* are deleted, whatever their
+  status). Enforced amortized inside ``upsert``: every ``prune_every`` inserts or
+  ``prune_interval_s`` seconds, at most ``prune_batch`` rows per pass through the
+  ``updated_at`` and row-id indexes (never a table scan; the row count is kept in
+  memory, counted once at open), continuing on the next upsert while a backlog
+  remains; at open the store is pruned completely. So the table may exceed
+  ``max_rows`` by up to ``prune_every`` rows between passes. A fingerprint whose
+  alert was pruned starts a new alert (new id). Deleted rows are counted in
+  ``tod_detector_alerts_pruned_total{reason="age"|"rows"}`` (and :attr:`pruned`);
+  a failed pass (e.g. the file is locked) never fails the upsert that triggered
+  it: it is counted in ``tod_detector_alerts_prune_failures_total``, logged once
+  per interval, and retried at the next pass.
 - Nothing is bounded silently: SQLite errors (read-only file, lock timeout, disk
-  full) propagate to the caller; :meth:`SqliteAlertRepository.writable` probes
-  writability without changing anything.
+  full) of a write propagate to the caller; :meth:`SqliteAlertRepository.writable`
+  probes writability without changing anything.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
+import logging
+import math
 import re
 import secrets
 import sqlite3
+import sys
 import threading
+import time
 from collections.abc import Callable
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from tod_detector.model import Alert, NewAlert
-from tod_detector.repository import MAX_PAGE, AlertQuery, Page
+from prometheus_client import CollectorRegistry, Counter, Gauge
 
-SCHEMA_VERSION = 1
+from tod_common.badinput import Throttle
+from tod_detector.model import Alert, NewAlert
+from tod_detector.repository import (
+    MAX_PAGE,
+    STORE_MIN_NS,
+    AlertQuery,
+    Page,
+    bound_ns,
+    clamp_ns,
+    clamp_time,
+    exact_ns,
+)
+
+SCHEMA_VERSION = 2
 
 _SCHEMA_V1 = (
     """CREATE TABLE alerts (
@@ -55,22 +91,37 @@ _SCHEMA_V1 = (
     "CREATE INDEX alerts_status_seq ON alerts (status, seq)",
     "CREATE INDEX alerts_starts_at ON alerts (starts_at_ns)",
 )
+_SCHEMA_V2 = (
+    # retention by age walks this index instead of the table
+    "CREATE INDEX IF NOT EXISTS alerts_updated_at ON alerts (updated_at_ns)",
+    # v1 stored a non-finite starts_at_sim as JSON null, which no longer reads back as an Alert
+    "UPDATE alerts SET body = json_set(body, '$.starts_at_sim', 0.0)"
+    " WHERE json_type(body, '$.starts_at_sim') = 'null'",
+)
 
-_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 _CROCKFORD = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
 _CURSOR_TEXT = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
-_CURSOR_BODY = re.compile(r"^v1\.([1-9][0-9]{0,18})$")
+_CURSOR_BODY = re.compile(r"^v1\.([0-9]{1,19})$")
 _MAX_SEQ = 2**63 - 1
+_ULID_MAX_MS = (1 << 48) - 1
+_log = logging.getLogger(__name__)
 
 
 def utc(dt: datetime) -> datetime:
-    """``dt`` as an aware UTC datetime (a naive one is taken to be UTC already)."""
-    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+    """``dt`` as an aware UTC datetime inside the store's range (a naive one is taken to be UTC already)."""
+    return clamp_time(dt)
 
 
 def to_ns(dt: datetime) -> int:
-    """Integer ns since the epoch (exact: no float rounding)."""
-    return ((utc(dt) - _EPOCH) // timedelta(microseconds=1)) * 1000
+    """Integer ns since the epoch, clamped to the store's range (exact: no float rounding)."""
+    return clamp_ns(exact_ns(dt))
+
+
+def finite(x: float) -> float:
+    """``x`` held to the finite floats (+-inf to +-max, NaN to 0.0): JSON cannot carry the others."""
+    if math.isnan(x):
+        return 0.0
+    return max(-sys.float_info.max, min(sys.float_info.max, x))
 
 
 def encode_cursor(seq: int) -> str:
@@ -92,7 +143,10 @@ def decode_cursor(cursor: str) -> int:
 
 
 class UlidGenerator:
-    """Monotonic ULIDs: 48-bit ms timestamp + 80 random bits, 26 Crockford base32 characters."""
+    """Monotonic ULIDs: 48-bit ms timestamp + 80 random bits, 26 Crockford base32 characters.
+
+    Never raises: the time is clamped to the store's range (whose ms fit 48 bits).
+    """
 
     def __init__(self) -> None:
         self._last_ms = -1
@@ -103,11 +157,9 @@ class UlidGenerator:
         if ms <= self._last_ms:  # same ms (or the clock stepped back): keep order by incrementing
             ms, rand = self._last_ms, self._last_rand + 1
             if rand >= 1 << 80:
-                ms, rand = ms + 1, secrets.randbits(79)
+                ms, rand = min(ms + 1, _ULID_MAX_MS), secrets.randbits(79)
         else:
             rand = secrets.randbits(79)  # top bit clear leaves room to increment within the ms
-        if not 0 <= ms < 1 << 48:
-            raise ValueError(f"timestamp out of ULID range: {now!r}")
         self._last_ms, self._last_rand = ms, rand
         value = (ms << 80) | rand
         return "".join(_CROCKFORD[(value >> (5 * i)) & 31] for i in range(25, -1, -1))
@@ -117,8 +169,31 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
+class _StoreMetrics:
+    def __init__(self, registry: CollectorRegistry, rows: Callable[[], float]) -> None:
+        self.pruned = Counter(
+            "tod_detector_alerts_pruned",
+            "Alerts deleted by the store's retention policy, by reason (age or rows)",
+            ["reason"],
+            registry=registry,
+        )
+        for reason in ("age", "rows"):
+            self.pruned.labels(reason)
+        self.failures = Counter(
+            "tod_detector_alerts_prune_failures",
+            "Retention passes that failed (retried at the next pass)",
+            registry=registry,
+        )
+        self.rows = Gauge("tod_detector_alerts_stored", "Alerts in the store (rows)", registry=registry)
+        self.rows.set_function(rows)
+
+
 class SqliteAlertRepository:
-    """:class:`~tod_detector.repository.AlertRepository` on one SQLite file (see the module doc)."""
+    """:class:`~tod_detector.repository.AlertRepository` on one SQLite file (see the module doc).
+
+    Retention: ``max_age_s`` (seconds since ``updated_at``) and ``max_rows``, 0 = no limit (the
+    default here; the service's settings choose the deployed defaults).
+    """
 
     def __init__(
         self,
@@ -126,15 +201,43 @@ class SqliteAlertRepository:
         *,
         busy_timeout_s: float = 5.0,
         clock: Callable[[], datetime] = _now,
+        max_age_s: float = 0.0,
+        max_rows: int = 0,
+        prune_every: int = 1000,
+        prune_interval_s: float = 60.0,
+        prune_batch: int = 10_000,
+        registry: CollectorRegistry | None = None,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
+        if not (math.isfinite(max_age_s) and max_age_s >= 0.0):
+            raise ValueError("max_age_s must be a finite number >= 0 (0 = no age limit)")
+        if max_rows < 0 or prune_every < 1 or prune_batch < 1:
+            raise ValueError("max_rows must be >= 0 (0 = no row limit); prune_every and prune_batch >= 1")
+        if not (math.isfinite(prune_interval_s) and prune_interval_s > 0.0):
+            raise ValueError("prune_interval_s must be a finite number > 0")
         self.path = str(path)
         self._clock = clock
+        self._mono = monotonic
         self._ids = UlidGenerator()
         self._lock = threading.Lock()
         self._closed = False
+        self._max_age_ns = round(max_age_s * 1e9)
+        self._max_rows = max_rows
+        self._prune_every = prune_every
+        self._prune_interval_s = prune_interval_s
+        self._prune_batch = prune_batch
+        self._inserts_since_prune = 0
+        self._last_prune = monotonic()
+        self._backlog = False
+        self._pruned = {"age": 0, "rows": 0}
+        self._throttle = Throttle(60.0)
+        self._rows = 0
         self._conn = sqlite3.connect(self.path, timeout=busy_timeout_s, isolation_level=None, check_same_thread=False)
         try:
             self._setup()
+            self._rows = int(self._conn.execute("SELECT count(*) FROM alerts").fetchone()[0])
+            self._metrics = None if registry is None else _StoreMetrics(registry, lambda: float(self._rows))
+            self.prune()
         except BaseException:
             self._conn.close()
             raise
@@ -159,8 +262,13 @@ class SqliteAlertRepository:
             if version == 0:
                 for stmt in _SCHEMA_V1:
                     conn.execute(stmt)
-                conn.execute("INSERT INTO schema_version (id, version) VALUES (1, ?)", (SCHEMA_VERSION,))
-            # future migrations: `if version < 2: ...; UPDATE schema_version SET version = 2`
+                conn.execute("INSERT INTO schema_version (id, version) VALUES (1, 1)")
+                version = 1
+            if version < 2:
+                for stmt in _SCHEMA_V2:
+                    conn.execute(stmt)
+                conn.execute("UPDATE schema_version SET version = 2 WHERE id = 1")
+            # future migrations: `if version < 3: ...; UPDATE schema_version SET version = 3`
 
     def _transaction(self) -> _Txn:
         return _Txn(self._conn)
@@ -178,58 +286,83 @@ class SqliteAlertRepository:
         intersection / expected (filling them if they were unknown), takes the new
         severity, status, ends_at(_sim), observed, evidence, summary and
         suppressed_reason, stamps ``updated_at`` and increments ``occurrences``.
+        Times are clamped to the store's range and sim times held finite (module doc);
+        the alert returned is exactly what a later read returns.
         A fingerprint reused for another vehicle or kind is a caller bug: ``ValueError``.
         """
-        with self._lock, self._transaction():
-            conn = self._conn
-            now = utc(self._clock())
-            row = conn.execute("SELECT seq, body FROM alerts WHERE fingerprint = ?", (alert.fingerprint,)).fetchone()
-            if row is None:
-                data = alert.model_dump()
-                data.update(
-                    id="alr-" + self._ids.next(now),
-                    updated_at=now,
-                    occurrences=1,
-                    starts_at=utc(alert.starts_at),
-                    ends_at=None if alert.ends_at is None else utc(alert.ends_at),
-                )
-                stored = Alert.model_validate(data)
-                conn.execute(
-                    "INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status,"
-                    " starts_at_ns, updated_at_ns, body) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (stored.id, stored.fingerprint, *self._columns(stored), stored.model_dump_json()),
-                )
-                return stored, True
-            seq, body = int(row[0]), str(row[1])
-            old = Alert.model_validate_json(body)
-            if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
-                raise ValueError(
-                    f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
-                    f"not {alert.vehicle_id}/{alert.kind.value}"
-                )
-            data = old.model_dump()
+        with self._lock:
+            with self._transaction():
+                stored, created = self._upsert_locked(alert)
+            if created:
+                self._rows += 1
+                self._inserts_since_prune += 1
+            if self._prune_due():
+                self._prune_pass()
+            return stored, created
+
+    def _upsert_locked(self, alert: NewAlert) -> tuple[Alert, bool]:
+        conn = self._conn
+        now = clamp_time(self._clock())
+        ends_at = None if alert.ends_at is None else clamp_time(alert.ends_at)
+        ends_at_sim = None if alert.ends_at_sim is None or math.isnan(alert.ends_at_sim) else finite(alert.ends_at_sim)
+        row = conn.execute("SELECT seq, body FROM alerts WHERE fingerprint = ?", (alert.fingerprint,)).fetchone()
+        if row is None:
+            data = alert.model_dump()
             data.update(
-                severity=alert.severity,
-                status=alert.status,
-                ends_at_sim=alert.ends_at_sim,
-                ends_at=None if alert.ends_at is None else utc(alert.ends_at),
-                location=old.location if old.location is not None else alert.location,
-                intersection_id=old.intersection_id if old.intersection_id is not None else alert.intersection_id,
-                expected=old.expected if old.expected is not None else alert.expected,
-                observed=alert.observed,
-                evidence=alert.evidence,
-                summary=alert.summary,
-                suppressed_reason=alert.suppressed_reason,
+                id="alr-" + self._ids.next(now),
                 updated_at=now,
-                occurrences=old.occurrences + 1,
+                occurrences=1,
+                starts_at=clamp_time(alert.starts_at),
+                starts_at_sim=finite(alert.starts_at_sim),
+                ends_at=ends_at,
+                ends_at_sim=ends_at_sim,
             )
-            stored = Alert.model_validate(data)
+            stored, body = self._normalized(data)
             conn.execute(
-                "UPDATE alerts SET vehicle_id = ?, kind = ?, severity = ?, status = ?, starts_at_ns = ?,"
-                " updated_at_ns = ?, body = ? WHERE seq = ?",
-                (*self._columns(stored), stored.model_dump_json(), seq),
+                "INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status,"
+                " starts_at_ns, updated_at_ns, body) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (stored.id, stored.fingerprint, *self._columns(stored), body),
             )
-            return stored, False
+            return stored, True
+        seq, old_body = int(row[0]), str(row[1])
+        old = Alert.model_validate_json(old_body)
+        if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
+            raise ValueError(
+                f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
+                f"not {alert.vehicle_id}/{alert.kind.value}"
+            )
+        data = old.model_dump()
+        data.update(
+            severity=alert.severity,
+            status=alert.status,
+            ends_at_sim=ends_at_sim,
+            ends_at=ends_at,
+            location=old.location if old.location is not None else alert.location,
+            intersection_id=old.intersection_id if old.intersection_id is not None else alert.intersection_id,
+            expected=old.expected if old.expected is not None else alert.expected,
+            observed=alert.observed,
+            evidence=alert.evidence,
+            summary=alert.summary,
+            suppressed_reason=alert.suppressed_reason,
+            updated_at=now,
+            occurrences=old.occurrences + 1,
+        )
+        stored, body = self._normalized(data)
+        conn.execute(
+            "UPDATE alerts SET vehicle_id = ?, kind = ?, severity = ?, status = ?, starts_at_ns = ?,"
+            " updated_at_ns = ?, body = ? WHERE seq = ?",
+            (*self._columns(stored), body, seq),
+        )
+        return stored, False
+
+    @staticmethod
+    def _normalized(data: dict[str, Any]) -> tuple[Alert, str]:
+        """The alert as it reads back from its JSON (e.g. NaN evidence becomes null), and that JSON.
+
+        A row that would not read back is refused here, before it is written.
+        """
+        body = Alert.model_validate(data).model_dump_json()
+        return Alert.model_validate_json(body), body
 
     @staticmethod
     def _columns(a: Alert) -> tuple[str, str, str, str, int, int]:
@@ -248,7 +381,10 @@ class SqliteAlertRepository:
         return None if row is None else Alert.model_validate_json(row[0])
 
     def query(self, q: AlertQuery, *, cursor: str | None = None, limit: int = 100) -> Page:
-        """Newest first (insertion order); ``ValueError`` for a malformed cursor or a limit not in 1..1000."""
+        """Newest first (insertion order); ``ValueError`` for a malformed cursor or a limit not in 1..1000.
+
+        ``since``/``until`` may be any datetime: they compare exactly with the stored (clamped) times.
+        """
         if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_PAGE:
             raise ValueError(f"limit must be an integer in 1..{MAX_PAGE}")
         where: list[str] = []
@@ -267,10 +403,10 @@ class SqliteAlertRepository:
                 args.append(value)
         if q.since is not None:
             where.append("starts_at_ns >= ?")
-            args.append(to_ns(q.since))
+            args.append(bound_ns(q.since))
         if q.until is not None:
             where.append("starts_at_ns < ?")
-            args.append(to_ns(q.until))
+            args.append(bound_ns(q.until))
         sql = "SELECT seq, body FROM alerts"
         if where:
             sql += " WHERE " + " AND ".join(where)
@@ -281,6 +417,93 @@ class SqliteAlertRepository:
         items = [Alert.model_validate_json(body) for _seq, body in rows[:limit]]
         next_cursor = encode_cursor(int(rows[limit - 1][0])) if len(rows) > limit else None
         return Page(items=items, next_cursor=next_cursor)
+
+    # -- retention -----------------------------------------------------------------------------
+
+    @property
+    def rows(self) -> int:
+        """Alerts in the store (kept in memory, exact for this process's writes)."""
+        return self._rows
+
+    @property
+    def pruned(self) -> dict[str, int]:
+        """Rows deleted by retention since open, by reason (``age``, ``rows``)."""
+        with self._lock:
+            return dict(self._pruned)
+
+    def _limited(self) -> bool:
+        return self._max_age_ns > 0 or self._max_rows > 0
+
+    def _prune_due(self) -> bool:
+        if not self._limited():
+            return False
+        return (
+            self._backlog
+            or self._inserts_since_prune >= self._prune_every
+            or self._mono() - self._last_prune >= self._prune_interval_s
+        )
+
+    def _prune_pass(self) -> None:
+        """One bounded pass from ``upsert``; a failure is counted and logged, never raised."""
+        self._inserts_since_prune = 0
+        self._last_prune = self._mono()
+        try:
+            self._prune_batch_locked()
+        except sqlite3.Error as exc:
+            self._backlog = False  # retried at the next pass, not on every upsert
+            if self._metrics is not None:
+                self._metrics.failures.inc()
+            log_now, held = self._throttle.admit(type(exc).__qualname__)
+            if log_now:
+                more = f" (+{held} more since last report)" if held else ""
+                _log.warning("alert retention pass failed, retrying later: %r%s", exc, more)
+
+    def _prune_batch_locked(self) -> int:
+        """Delete at most ``prune_batch`` rows (aged first, then the oldest over the row limit); rows deleted."""
+        budget = self._prune_batch
+        by_age = by_rows = 0
+        with self._transaction():
+            if self._max_age_ns > 0:
+                cutoff = max(to_ns(self._clock()) - self._max_age_ns, STORE_MIN_NS - 1)
+                by_age = self._conn.execute(
+                    "DELETE FROM alerts WHERE seq IN"
+                    " (SELECT seq FROM alerts WHERE updated_at_ns < ? ORDER BY updated_at_ns LIMIT ?)",
+                    (cutoff, budget),
+                ).rowcount
+            excess = min(self._rows - by_age - self._max_rows, budget - by_age) if self._max_rows > 0 else 0
+            if excess > 0:
+                by_rows = self._conn.execute(
+                    "DELETE FROM alerts WHERE seq IN (SELECT seq FROM alerts ORDER BY seq LIMIT ?)", (excess,)
+                ).rowcount
+        self._rows -= by_age + by_rows
+        self._pruned["age"] += by_age
+        self._pruned["rows"] += by_rows
+        if self._metrics is not None:
+            self._metrics.pruned.labels("age").inc(by_age)
+            self._metrics.pruned.labels("rows").inc(by_rows)
+        self._backlog = by_age + by_rows >= budget
+        return by_age + by_rows
+
+    def prune(self) -> int:
+        """Enforce the retention policy completely now, batch by batch (readers interleave); rows deleted.
+
+        Runs at open; ``upsert`` runs bounded passes by itself. Storage errors propagate.
+        """
+        total = 0
+        if not self._limited():
+            return 0
+        while True:
+            with self._lock:
+                if self._closed:
+                    return total
+                deleted = self._prune_batch_locked()
+                self._inserts_since_prune = 0
+                self._last_prune = self._mono()
+            total += deleted
+            if deleted < self._prune_batch:
+                return total
+
+    # -- lifecycle -----------------------------------------------------------------------------
 
     def writable(self) -> bool:
         """Whether a write would succeed now: take the write lock, touch a row, roll back."""

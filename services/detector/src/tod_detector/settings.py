@@ -16,6 +16,10 @@ class DetectorSettings(ServiceSettings):
     api_host: str = "127.0.0.1"
     api_port: int = Field(default=8080, ge=0, le=65535)
     db: Path = Field(default=Path("detector-alerts.sqlite"), description="SQLite file of the alert store")
+    alert_max_age_days: float = Field(default=30.0, ge=0.0, le=36_500.0,
+                                      description="alerts not updated for this many days are deleted (0 = no limit)")
+    alert_max_rows: int = Field(default=1_000_000, ge=0,
+                                description="above this many alerts the oldest inserted are deleted (0 = no limit)")
     max_vehicles: int = Field(default=1000, ge=1)
     idle_ttl_s: float = Field(default=300.0, gt=0.0, description="wall seconds before an idle vehicle is forgotten")
     stale_after_sim_s: float = Field(default=2.0, gt=0.0, description="sim seconds without telemetry = stale")

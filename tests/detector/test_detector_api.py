@@ -181,6 +181,10 @@ def test_one_alert_and_404(api: Api) -> None:
         ("/api/v1/alerts", {"status": "pending"}, "status"),
         ("/api/v1/alerts", {"since": "yesterday"}, "since"),
         ("/api/v1/alerts", {"until": "2026-13-45T99:00:00Z"}, "until"),
+        ("/api/v1/alerts", {"since": "0.5"}, "since"),  # pydantic alone takes numbers as Unix times
+        ("/api/v1/alerts", {"until": "1777636800"}, "until"),
+        ("/api/v1/alerts", {"since": "2026-05-01"}, "since"),  # a date is not a date-time
+        ("/api/v1/alerts", {"since": "10000-01-01T00:00:00Z"}, "since"),
         ("/api/v1/alerts", {"since": "2026-05-02T00:00:00Z", "until": "2026-05-01T00:00:00Z"}, "until"),
         ("/api/v1/alerts", {"cursor": "definitely-not-a-cursor"}, "cursor"),
         ("/api/v1/alerts", {"cursor": HOSTILE}, "cursor"),
@@ -201,9 +205,38 @@ def test_bad_parameters_are_422_problems_naming_the_parameter(
     assert r.headers["content-type"] == "application/problem+json"
     body = r.json()
     assert body["type"] == "about:blank" and body["status"] == 422 and body["title"]
+    assert set(body) == {"type", "title", "status", "detail", "errors"}  # the one 422 shape
+    assert [set(e) for e in body["errors"]] == [{"name", "reason"}]
     assert [e["name"] for e in body["errors"]] == [name] and body["errors"][0]["reason"]
     assert f"'{name}'" in body["detail"]
+    if name == "cursor":  # malformed or well-formed but not issued: the same words
+        assert body["errors"][0]["reason"] == "not a cursor returned by this API (use next_cursor)"
     assert HOSTILE not in r.text and "<script>" not in r.text and "<img" not in r.text  # never reflected
+
+
+def test_any_date_time_is_a_valid_bound_answered_exactly(api: Api) -> None:
+    """Issue 11: these answered 500 (SQLite integer overflow; astimezone overflow at year 1, +14:00)."""
+    extreme = api.repo.upsert(
+        seed_alert(50, "van-9", AlertKind.ROUTE_OFF_ROUTE, Severity.INFO, AlertStatus.FIRING).model_copy(
+            update={"starts_at": datetime(9999, 12, 31, 23, 59, 59, tzinfo=UTC)}
+        )
+    )[0]
+    assert extreme.starts_at == datetime(2200, 1, 1, tzinfo=UTC)  # clamped to the store's range
+    everything = [extreme.id, *api.ids[::-1]]
+    get = api.client.get
+    assert ids_of(get("/api/v1/alerts", params={"since": "9999-12-31T23:59:59Z"})) == []
+    assert ids_of(get("/api/v1/alerts", params={"since": "0001-01-01T00:00:00Z"})) == everything
+    assert ids_of(get("/api/v1/alerts", params={"until": "0001-01-01T00:00:00+14:00"})) == []
+    widest = {"since": "0001-01-01T00:00:00+14:00", "until": "9999-12-31T23:59:59.999999-23:59"}
+    assert ids_of(get("/api/v1/alerts", params=widest)) == everything
+    assert ids_of(get("/api/v1/alerts", params={"since": "2200-01-01T00:00:00Z"})) == [extreme.id]
+    below = {"since": "2199-12-31T23:59:59Z", "until": "2200-01-01T00:00:00Z"}
+    assert ids_of(get("/api/v1/alerts", params=below)) == []
+    assert ids_of(get("/api/v1/alerts", params={"since": "2026-05-01 12:01:00"})) == everything[:5]  # space, naive
+    # 14 h before since, although both are "year 1": compared exactly, not overflowing
+    r = get("/api/v1/alerts", params={"since": "0001-01-01T00:00:00Z", "until": "0001-01-01T00:00:00+14:00"})
+    assert r.status_code == 422 and [e["name"] for e in r.json()["errors"]] == ["until"]
+    assert datetime.fromisoformat(get(f"/api/v1/alerts/{extreme.id}").json()["starts_at"]) == extreme.starts_at
 
 
 def test_a_hostile_path_with_a_slash_is_an_unreflected_404(api: Api) -> None:

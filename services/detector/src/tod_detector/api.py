@@ -1,16 +1,22 @@
 """REST API of the detector (FastAPI).
 
 - ``GET /api/v1/alerts``: filters ``vehicle_id``, ``kind``, ``severity``, ``status``,
-  ``since``/``until`` (ISO-8601, on ``starts_at``; naive means UTC), ``cursor``,
-  ``limit`` (1..1000, default 100) -> ``{"items": [...], "next_cursor": ...}``, newest first
+  ``since``/``until`` (ISO-8601 date and time, on ``starts_at``; naive means UTC; any
+  year 1..9999 and offset is answered, compared exactly with the stored times, which
+  the store clamps to 1970-01-01..2200-01-01 UTC), ``cursor`` (an opaque
+  ``next_cursor``), ``limit`` (1..1000, default 100) -> ``{"items": [...],
+  "next_cursor": ...}``, newest first
 - ``GET /api/v1/alerts/{alert_id}``; ``GET /api/v1/vehicles`` -> ``{"items": [...]}``;
   ``GET /api/v1/vehicles/{vehicle_id}`` (live state)
 - ``GET /healthz`` (liveness), ``GET /readyz`` (200 iff every check is true, else
   503; the body is the checks), ``GET /metrics``, ``/docs``, ``/openapi.json``
 
 Errors are RFC 9457 problem details (``application/problem+json``): 404 for an
-unknown id or route, 422 naming each bad parameter in ``detail`` and in
-``errors: [{"name", "reason"}]``. Input values are never echoed back.
+unknown id or route, 405 for another method, 422 naming each bad parameter in
+``detail`` and in ``errors: [{"name", "reason"}]`` (one shape for every 422: a
+parameter that does not parse or match its schema, a cursor this API did not
+issue, ``until`` before ``since``). Input values are never echoed back. No
+parameter combination answers 500 (tests/robustness/test_schemathesis_detector.py).
 Requests are counted in ``tod_detector_http_requests_total{route,method,status}``
 and timed in ``tod_detector_http_request_seconds{route}``, ``route`` being the
 route template (``/api/v1/alerts/{alert_id}``) or ``unmatched``.
@@ -243,8 +249,11 @@ def create_app(
         "/api/v1/alerts",
         summary="List alerts",
         description="Newest first. Filters combine with AND; `since`/`until` bound `starts_at` "
-        "(`since` inclusive, `until` exclusive; ISO-8601, naive means UTC). Follow `next_cursor` "
-        "for older alerts: pages stay stable while new alerts arrive.",
+        "(`since` inclusive, `until` exclusive; ISO-8601 date and time, naive means UTC; `until` before "
+        "`since` is a 422). Stored times lie in 1970-01-01..2200-01-01 UTC (an alert's time outside is "
+        "stored as the nearest bound); bounds outside that range are answered exactly against them. "
+        "Follow `next_cursor` for older alerts: pages stay stable while new alerts arrive and old ones "
+        "are pruned by the retention policy.",
         responses=_problem_responses(422),
         tags=["alerts"],
     )

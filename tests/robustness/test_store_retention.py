@@ -13,6 +13,7 @@ from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
@@ -388,6 +389,25 @@ def test_non_finite_sim_times_are_stored_readable(path: Path, clocks: Clocks) ->
         assert repo.get(a.id) == a and everything(repo) == [a]
         b, _ = repo.upsert(alert(2, starts_at_sim=float("nan"), ends_at_sim=float("-inf")))
         assert b.starts_at_sim == 0.0 and b.ends_at_sim == -1.7976931348623157e308 and repo.get(b.id) == b
+    finally:
+        repo.close()
+
+
+class Opaque:
+    def __str__(self) -> str:
+        return "opaque"
+
+
+def test_evidence_json_cannot_carry_never_loses_the_alert(path: Path, clocks: Clocks) -> None:
+    repo = open_store(path, clocks)
+    try:
+        a, _ = repo.upsert(alert(1, evidence={"n": np.int64(3), "x": np.float32(0.5), "w": np.array([1.0, np.nan]),
+                                              "tags": {"a"}, "obj": Opaque()}))
+        assert a.evidence == {"n": 3, "x": 0.5, "w": [1.0, None], "tags": ["a"], "obj": "opaque"}
+        assert repo.get(a.id) == a
+        b, _ = repo.upsert(alert(2, evidence={"raw": b"\xff\xfe"}))  # not UTF-8: cannot be JSON at all
+        assert b.evidence == {"unserializable_evidence": "{'raw': b'\\xff\\xfe'}"} and repo.get(b.id) == b
+        assert b.summary == "gap #2" and repo.rows == 2
     finally:
         repo.close()
 

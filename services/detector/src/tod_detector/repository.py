@@ -93,7 +93,8 @@ class AlertRepository(Protocol):
         """Store a new alert, or merge into the one with the same fingerprint; (stored, created).
 
         Never raises for any value the model allows (times are clamped to the store's range);
-        storage failures (locked, read-only, disk full) propagate.
+        storage failures (locked, read-only, disk full) propagate, and so does a fingerprint
+        reused for another vehicle or kind (``ValueError``: a caller bug).
         """
         ...
 

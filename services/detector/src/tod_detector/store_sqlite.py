@@ -17,7 +17,9 @@
   1970-01-01 .. 2200-01-01 UTC (:mod:`tod_detector.repository`), in the columns
   and in the stored alert alike, so no datetime the model allows makes a write
   fail; non-finite simulation times are stored as the nearest finite value (NaN:
-  0.0 for ``starts_at_sim``, no end for ``ends_at_sim``) so every row reads back.
+  0.0 for ``starts_at_sim``, no end for ``ends_at_sim``) so every row reads back;
+  evidence values JSON cannot carry are converted (``_normalized``), never a reason
+  to lose an alert. The alert ``upsert`` returns is exactly what later reads return.
 - Retention (off unless configured): an age limit (``max_age_s``: a row whose
   ``updated_at``, the store's own clock, never a sender's timestamp, is older is
   deleted, so an alert still being updated is never aged out) and a row limit
@@ -56,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
+from pydantic_core import PydanticSerializationError
 
 from tod_common.badinput import Throttle
 from tod_detector.model import Alert, NewAlert
@@ -122,6 +125,17 @@ def finite(x: float) -> float:
     if math.isnan(x):
         return 0.0
     return max(-sys.float_info.max, min(sys.float_info.max, x))
+
+
+def _jsonable(value: Any) -> Any:
+    """JSON-ready stand-in for an evidence value pydantic cannot serialize (numpy: ``tolist``; else ``str``)."""
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):
+        try:
+            return tolist()
+        except Exception:  # anything odd falls back to its text
+            pass
+    return str(value)
 
 
 def encode_cursor(seq: int) -> str:
@@ -359,9 +373,17 @@ class SqliteAlertRepository:
     def _normalized(data: dict[str, Any]) -> tuple[Alert, str]:
         """The alert as it reads back from its JSON (e.g. NaN evidence becomes null), and that JSON.
 
-        A row that would not read back is refused here, before it is written.
+        Evidence JSON cannot carry is converted (numpy scalars and arrays to numbers and lists, other
+        objects to their ``str``); evidence that still does not serialize (e.g. non-UTF-8 bytes) is
+        replaced by a marker with its truncated ``repr``, so the alert itself is never lost. A row
+        that would not read back is refused here, before it is written.
         """
-        body = Alert.model_validate(data).model_dump_json()
+        alert = Alert.model_validate(data)
+        try:
+            body = alert.model_dump_json(fallback=_jsonable)
+        except PydanticSerializationError:
+            evidence = {"unserializable_evidence": repr(alert.evidence)[:1000]}
+            body = alert.model_copy(update={"evidence": evidence}).model_dump_json()
         return Alert.model_validate_json(body), body
 
     @staticmethod

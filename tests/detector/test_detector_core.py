@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -9,7 +10,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from tod_common.geo import DEFAULT_ORIGIN
+from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles, wall
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.reference import parse_reference
@@ -298,9 +299,12 @@ def test_on_reference_installs_a_parsed_mission_and_refuses_unusable_ones() -> N
     assert tr.ref is ref and tr.monitor is not None
     assert core.on_reference("van-1", parse_reference(mission_geojson()), 0.0) == []  # same mission: kept
     assert core.tracks["van-1"].ref is ref
-    polar = mission_geojson().replace(f'"lat": {ORIGIN.lat}', '"lat": 89.99')
-    with pytest.raises(ValueError, match="origin"):
-        core.on_reference("van-2", parse_reference(polar), 0.0)
+    for bad, what in ((dataclasses.replace(ref, origin=GeoOrigin(lon=0.0, lat=89.99)), "origin"),
+                      (dataclasses.replace(ref, route_xy=ref.route_xy * 1e12), "route"),
+                      (dataclasses.replace(ref, intersections=(dataclasses.replace(ref.intersections[0],
+                                                                                   eta_s=math.inf),)), "I01")):
+        with pytest.raises(ValueError, match=what):  # whoever built the reference, the core checks it
+            core.on_reference("van-2", bad, 0.0)
     assert "van-2" not in core.tracks
 
 

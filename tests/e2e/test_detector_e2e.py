@@ -183,3 +183,29 @@ def test_stealth_pulse_raises_a_physics_alert_on_van1_only(demo_run: Any) -> Non
     assert not [a for a in summary["alerts"] if a["kind"] == "integrity.command_mismatch"
                 and pulse["t_start"] <= a["starts_at_sim"] <= pulse["t_end"]]
     assert [a for a in physics if a["vehicle_id"] == "van-2"] == []
+
+
+def test_alert_seq_counts_per_vehicle(zenoh_endpoint: str, tmp_path: Path,
+                                      stop_after: list[subprocess.Popen[bytes]]) -> None:
+    """Each tod/<v>/alerts stream numbers its alerts 0, 1, 2, ... on its own (no gaps for a subscriber)."""
+    proc, url = _start_detector(tmp_path, zenoh_endpoint, tmp_path / "seq.sqlite")
+    stop_after.append(proc)
+    seqs: dict[str, list[int]] = {}
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as s:
+        def on_alert(sample: Any) -> None:  # test code: decoding here is cheap
+            vid = keys.parse_vehicle_key(str(sample.key_expr), keys.ALERTS)
+            alert = codec.decode(tod_pb2.Alert, sample.payload.to_bytes(), key_vehicle=vid)
+            seqs.setdefault(alert.header.vehicle_id, []).append(alert.header.seq)
+
+        sub = s.declare_subscriber(keys.wildcard(keys.ALERTS), on_alert)
+        time.sleep(0.5)
+        for vid, rounds in (("seq-a", 4), ("seq-b", 3), ("seq-a", 0)):
+            for r in range(rounds):  # a seq gap in a new minute per round: a new alert each
+                for k in range(2):
+                    s.put(keys.vehicle_key(vid, keys.TELEMETRY), _telemetry(vid, 10 * r + k, 70.0 * r + 0.1 * k))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and (len(seqs.get("seq-a", [])) < 3 or len(seqs.get("seq-b", [])) < 2):
+            time.sleep(0.1)
+        sub.undeclare()
+    assert seqs == {"seq-a": [0, 1, 2], "seq-b": [0, 1]}
+    assert httpx.get(f"{url}/readyz").json() == {"zenoh": True, "workers": True, "database": True}

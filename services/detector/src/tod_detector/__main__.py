@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import threading
@@ -11,6 +12,7 @@ from pathlib import Path
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.badinput import ErrorLog
 from tod_common.clock import SIM_DT
 from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
@@ -52,19 +54,32 @@ def load_turn_stage() -> TurnSignatureStage | None:
     return TurnSignatureStage(classifiers) if classifiers else None
 
 
+#: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s).
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
+    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    return conf
+
+
 def main(settings: DetectorSettings, stop: threading.Event) -> None:
     registry = CollectorRegistry()
-    repo = SqliteAlertRepository(settings.db)
+    errors = ErrorLog(registry, "tod_detector_internal_errors_total", log)
+    repo = SqliteAlertRepository(settings.db, max_age_s=settings.alert_max_age_days * 86_400.0,
+                                 max_rows=settings.alert_max_rows, registry=registry)
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
-    ), turn_stage=load_turn_stage(), residual=ResidualCalibration.load())
+    ), turn_stage=load_turn_stage(), residual=ResidualCalibration.load(), on_error=errors.report)
     try:
-        with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
+        with zenoh.open(zenoh_config(settings)) as session:
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
-                                      tick_s=SIM_DT / settings.time_scale)
+                                      tick_s=SIM_DT / settings.time_scale, errors=errors,
+                                      mission_duty=settings.mission_parse_share)
             app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
-                             readiness=lambda: {"zenoh": service.zenoh_ok, "database": repo.writable()},
+                             readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry)
             with ApiServer(app, settings.api_host, settings.api_port):
                 service.run(stop)

@@ -3,14 +3,24 @@
 Built from the public mission contract (a GeoJSON FeatureCollection, see
 ``proto/README.md``) so the detector depends on nothing but the wire: the route
 LineString, its ``origin`` (local frame), and one Point per intersection with
-``id``, ``maneuver``, ``eta_s``, ``window_s``.
+``id``, ``maneuver``, ``eta_s``, ``window_s`` (and ``route_index``).
+
+A mission is untrusted input of up to 2 MiB, so :func:`parse_reference` bounds
+its complexity (features, route points, intersections, nesting depth, string
+lengths; see the ``MAX_*`` constants) and its cost stays bounded and roughly
+linear in the size of the text: every bound is checked before the work it
+limits, and the intersections' route vertices are found by ``route_index``, by
+an exact vertex match, or (bounded by the counts) by a nearest-vertex search. Anything outside the bounds
+is a ``ValueError`` with a clear message (the shell counts it as ``malformed``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,7 +29,22 @@ import numpy.typing as npt
 from tod_common.geo import GeoOrigin
 from tod_common.maneuver import Maneuver
 
-MAX_FEATURES = 10_000
+#: The contract's complexity bounds, well above what the shipped missions and ``tod mission generate`` produce
+#: (at most 202 route points and 200 intersections, nesting depth 6, strings under 40 characters) and far
+#: below what 2 MiB of JSON could carry (~50,000 points): a route point is a grid node, so 2,000 of them
+#: is a 240 km route of 120 m blocks.
+MAX_TEXT_CHARS = 2 * 1024 * 1024  # the codec's MAX_MISSION_BYTES
+MAX_FEATURES = 10_000  # features of any type (others than the route and the intersections are ignored)
+MAX_ROUTE_POINTS = 2_000
+MAX_INTERSECTIONS = 2_000
+MAX_DEPTH = 32  # JSON nesting (a mission needs 6)
+MAX_STRING_CHARS = 1024  # any JSON string, keys included
+MAX_TIME_S = 1e9  # eta_s and window_s (the codec's bound on t_sim)
+MAX_ORIGIN_LAT = 85.0  # the local frame is equirectangular
+#: Cell of the spatial index of intersections (m).
+INDEX_CELL_M = 50.0
+
+_BAD = "mission"
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,12 +61,35 @@ class RefIntersection:
     approach_heading: float  # rad, direction of travel arriving along the route
 
 
+def _cell(x: float, y: float) -> tuple[int, int]:
+    return math.floor(x / INDEX_CELL_M), math.floor(y / INDEX_CELL_M)
+
+
 @dataclass(frozen=True)
 class Reference:
     mission_id: str
     origin: GeoOrigin
     route_xy: npt.NDArray[np.float64]  # (M, 2) route centre-line vertices
     intersections: tuple[RefIntersection, ...]  # in route order
+    # derived once (map-matching runs on every telemetry sample)
+    _seg_a: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _seg_d: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _seg_len2: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _cum: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _cells: dict[tuple[int, int], tuple[RefIntersection, ...]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        a = np.ascontiguousarray(self.route_xy[:-1])
+        d = self.route_xy[1:] - a
+        len2 = np.maximum((d * d).sum(axis=1), 1e-12)
+        cells: dict[tuple[int, int], list[RefIntersection]] = defaultdict(list)
+        for it in self.intersections:
+            cells[_cell(it.x, it.y)].append(it)
+        object.__setattr__(self, "_seg_a", a)
+        object.__setattr__(self, "_seg_d", d)
+        object.__setattr__(self, "_seg_len2", len2)
+        object.__setattr__(self, "_cum", np.concatenate([[0.0], np.cumsum(np.sqrt(len2))]))
+        object.__setattr__(self, "_cells", {k: tuple(v) for k, v in cells.items()})
 
     @property
     def end_xy(self) -> tuple[float, float]:
@@ -49,16 +97,26 @@ class Reference:
 
     def match(self, x: float, y: float) -> tuple[float, float]:
         """Map-match a point to the route: (distance to the route, arc length of the match)."""
-        a, b = self.route_xy[:-1], self.route_xy[1:]
-        d = b - a
-        seg_len2 = np.maximum((d * d).sum(axis=1), 1e-12)
+        a, d, len2 = self._seg_a, self._seg_d, self._seg_len2
         p = np.array([x, y])
-        t = np.clip(((p - a) * d).sum(axis=1) / seg_len2, 0.0, 1.0)
+        t = np.clip(((p - a) * d).sum(axis=1) / len2, 0.0, 1.0)
         proj = a + d * t[:, None]
         dist = np.hypot(*(proj - p).T)
         i = int(np.argmin(dist))
-        cum = np.concatenate([[0.0], np.cumsum(np.sqrt(seg_len2))])
-        return float(dist[i]), float(cum[i] + t[i] * math.sqrt(seg_len2[i]))
+        return float(dist[i]), float(self._cum[i] + t[i] * math.sqrt(len2[i]))
+
+    def near(self, x: float, y: float, radius_m: float) -> list[RefIntersection]:
+        """The intersections within ``radius_m`` of (x, y), in route order (a spatial-index lookup)."""
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(radius_m)) or radius_m < 0:
+            return []
+        (i0, j0), (i1, j1) = _cell(x - radius_m, y - radius_m), _cell(x + radius_m, y + radius_m)
+        if (i1 - i0 + 1) * (j1 - j0 + 1) > max(64, len(self._cells)):
+            cand: list[RefIntersection] = list(self.intersections)  # a huge radius: scan them all
+        else:
+            cand = [it for i in range(i0, i1 + 1) for j in range(j0, j1 + 1) for it in self._cells.get((i, j), ())]
+        out = [it for it in cand if math.hypot(x - it.x, y - it.y) <= radius_m]
+        out.sort(key=lambda it: it.route_index)
+        return out
 
 
 def _num(v: Any, where: str) -> float:
@@ -76,37 +134,95 @@ def _lonlat(v: Any, where: str) -> tuple[float, float]:
     return lon, lat
 
 
-def parse_reference(geojson_text: str) -> Reference:
-    """Parse and validate a mission; ``ValueError`` with a clear message when malformed."""
+def _check_shape(doc: Any) -> None:
+    """Nesting depth and string lengths of the whole document (iterative: no recursion, linear)."""
+    containers: list[Any] = [doc]
+    depth = 0
+    while containers:
+        depth += 1
+        if depth > MAX_DEPTH:
+            raise ValueError(f"mission JSON is nested deeper than {MAX_DEPTH} levels")
+        strings: list[str] = []
+        below: list[Any] = []
+        for c in containers:
+            items: Iterable[Any]
+            if type(c) is dict:
+                strings.extend(c)
+                items = c.values()
+            elif type(c) is list:
+                items = c
+            else:
+                continue
+            for v in items:
+                t = type(v)
+                if t is str:
+                    strings.append(v)
+                elif t is list or t is dict:
+                    below.append(v)
+        if strings and max(map(len, strings)) > MAX_STRING_CHARS:
+            raise ValueError(f"mission has a string longer than {MAX_STRING_CHARS} characters")
+        containers = below
+
+
+def _geometry_type(f: Any) -> Any:
+    g = f.get("geometry") if isinstance(f, dict) else None
+    return g.get("type") if isinstance(g, dict) else None
+
+
+def _props(f: dict[str, Any], where: str) -> dict[str, Any]:
+    p = f.get("properties")
+    if p is None:
+        return {}
+    if not isinstance(p, dict):
+        raise ValueError(f"{where}: properties must be an object")
+    return p
+
+
+def _loads(geojson_text: str) -> Any:
+    if len(geojson_text) > MAX_TEXT_CHARS:
+        raise ValueError(f"mission text is longer than {MAX_TEXT_CHARS} characters")
     try:
-        doc = json.loads(geojson_text)
+        return json.loads(geojson_text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"mission is not JSON: {exc.msg}") from None
+    except RecursionError:
+        raise ValueError(f"mission JSON is nested deeper than {MAX_DEPTH} levels") from None
+
+
+def parse_reference(geojson_text: str) -> Reference:
+    """Parse and validate a mission; ``ValueError`` with a clear message when malformed or over the bounds."""
+    doc = _loads(geojson_text)
     if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
         raise ValueError("mission is not a GeoJSON FeatureCollection")
     feats = doc.get("features")
     if not isinstance(feats, list) or not feats or len(feats) > MAX_FEATURES:
-        raise ValueError("mission features must be a non-empty list of at most 10000")
-    route = [f for f in feats if isinstance(f, dict) and (f.get("geometry") or {}).get("type") == "LineString"]
+        raise ValueError(f"mission features must be a non-empty list of at most {MAX_FEATURES}")
+    route = [f for f in feats if _geometry_type(f) == "LineString"]
     if len(route) != 1:
         raise ValueError("mission must have exactly one route LineString")
-    props = route[0].get("properties") or {}
+    points = [(n, f) for n, f in enumerate(feats) if _geometry_type(f) == "Point"]
+    if len(points) > MAX_INTERSECTIONS:
+        raise ValueError(f"mission has more than {MAX_INTERSECTIONS} intersections")
     coords = route[0]["geometry"].get("coordinates")
-    if not isinstance(coords, list) or not 2 <= len(coords) <= MAX_FEATURES:
-        raise ValueError("route must have 2..10000 coordinates")
-    lonlat = [_lonlat(c, f"route[{i}]") for i, c in enumerate(coords)]
+    if not isinstance(coords, list) or not 2 <= len(coords) <= MAX_ROUTE_POINTS:
+        raise ValueError(f"route must have 2..{MAX_ROUTE_POINTS} coordinates")
+    _check_shape(doc)  # after the counts: they are cheaper
+    props = _props(route[0], "route")
+    lonlat = np.array([_lonlat(c, f"route[{i}]") for i, c in enumerate(coords)], dtype=np.float64)
     o = props.get("origin")
     if isinstance(o, dict):
         origin = GeoOrigin(lon=_num(o.get("lon"), "origin.lon"), lat=_num(o.get("lat"), "origin.lat"))
     else:
-        origin = GeoOrigin(lon=lonlat[0][0], lat=lonlat[0][1])
-    route_xy = np.array([origin.to_xy(lon, lat) for lon, lat in lonlat], dtype=np.float64)
-    mission_id = str(props.get("mission_id") or (doc.get("properties") or {}).get("mission_id") or "")[:128]
+        origin = GeoOrigin(lon=float(lonlat[0, 0]), lat=float(lonlat[0, 1]))
+    if not (-180.0 <= origin.lon <= 180.0 and abs(origin.lat) <= MAX_ORIGIN_LAT):
+        raise ValueError(f"origin is out of range (|lat| <= {MAX_ORIGIN_LAT:g}, |lon| <= 180)")
+    route_xy = np.array([origin.to_xy(lon, lat) for lon, lat in lonlat.tolist()], dtype=np.float64)
+    mid = props.get("mission_id") or _props(doc, "mission").get("mission_id") or ""
+    mission_id = str(mid)[:128]
+    vertex_of = {(lon, lat): k for k, (lon, lat) in reversed(list(enumerate(map(tuple, lonlat.tolist()))))}
     out: list[RefIntersection] = []
-    for n, f in enumerate(feats):
-        if not isinstance(f, dict) or (f.get("geometry") or {}).get("type") != "Point":
-            continue
-        p = f.get("properties") or {}
+    for n, f in points:
+        p = _props(f, f"intersection feature {n}")
         where = f"intersection feature {n}"
         iid = p.get("id")
         if not isinstance(iid, str) or not 1 <= len(iid) <= 64:
@@ -118,16 +234,18 @@ def parse_reference(geojson_text: str) -> Reference:
         lon, lat = _lonlat(f["geometry"].get("coordinates"), f"{where}.coordinates")
         x, y = origin.to_xy(lon, lat)
         eta, window = _num(p.get("eta_s"), f"{where}.eta_s"), _num(p.get("window_s"), f"{where}.window_s")
-        if eta < 0 or window < 0:
-            raise ValueError(f"{where}: eta_s and window_s must be >= 0")
+        if not (0.0 <= eta <= MAX_TIME_S and 0.0 <= window <= MAX_TIME_S):
+            raise ValueError(f"{where}: eta_s and window_s must be in [0, {MAX_TIME_S:g}]")
         ri = p.get("route_index")
         if isinstance(ri, int) and not isinstance(ri, bool) and 1 <= ri < len(route_xy):
             k = ri
-        else:
-            k = int(np.argmin(np.hypot(*(route_xy - np.array([x, y])).T)))
-            k = max(k, 1)
+        elif (exact := vertex_of.get((lon, lat))) is not None:
+            k = max(exact, 1)
+        else:  # bounded: at most MAX_INTERSECTIONS x MAX_ROUTE_POINTS
+            k = max(int(np.argmin(np.hypot(*(route_xy - np.array([x, y])).T))), 1)
         px, py = route_xy[k - 1]
         out.append(RefIntersection(iid, x, y, lat, lon, maneuver, eta, window, k,
                                    math.atan2(y - py, x - px)))
     out.sort(key=lambda r: r.route_index)
     return Reference(mission_id, origin, route_xy, tuple(out))
+

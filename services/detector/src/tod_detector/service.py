@@ -1,44 +1,66 @@
 """detector imperative shell: Zenoh ingest -> core -> repository -> Zenoh alerts.
 
-Zenoh callbacks only copy the sample into a bounded :class:`Inbox`; one worker
-thread decodes, runs the core, persists every alert through the repository
-*before* publishing it on ``tod/<v>/alerts``. The REST API reads the repository
-and, through :class:`DetectorService` (lock-protected), the live vehicle state.
+Zenoh callbacks only copy the sample into a bounded :class:`Inbox` (commands,
+telemetry, context, liveliness) or the :class:`MissionQueue` (missions and the
+replies to mission queries); they never block and never call Zenoh. One ingest
+worker decodes, runs the core and persists every alert through the repository
+*before* publishing it on ``tod/<v>/alerts``. Missions are parsed by their own
+thread (:mod:`tod_detector.missions`), so the ingest worker never parses one and
+never holds the lock longer than a message's checks; it only installs the parsed
+reference. The REST API reads the repository and, through the lock, the live
+vehicle state.
+
+Errors: input the service refuses is counted in
+``tod_detector_rejected_messages_total{reason}``; an exception the code did not
+expect (a bug) is counted in ``tod_detector_internal_errors_total{where}`` and
+logged once per cause per interval, and the worker carries on. One alert that
+cannot be stored or published never drops the others.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from tod_common.badinput import RejectCounter
-from tod_common.zenoh_io import Inbox, Received, declare_publisher
-from tod_detector.alerts_wire import to_proto
+from tod_common.badinput import ErrorLog, RejectCounter
+from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
+from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import DetectorCore, TooManyVehicles
+from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
 from tod_detector.model import Alert, NewAlert
 from tod_detector.repository import AlertRepository
 from tod_proto import codec, keys, tod_pb2
 
 log = logging.getLogger("tod.detector")
 
+ALIVE = keys.ALIVE  # inbox stream of a vehicle's liveliness token tod/<v>/alive that appeared
+ALIVE_GONE = "alive/gone"  # inbox stream of a token's removal (a signal only)
+
 STREAMS: dict[str, type[Any]] = {
     keys.CMD_OPERATOR: tod_pb2.ControlCommand,
     keys.TELEMETRY: tod_pb2.Telemetry,
-    keys.MISSION: tod_pb2.Mission,
     keys.CONTEXT: tod_pb2.ContextEvent,
 }
 LAG_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05)
+PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
+#: A vehicle without a mission is asked for it at most this often (wall seconds).
+MISSION_ASK_INTERVAL_S = 10.0
+#: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
+INGEST_STALL_S = 10.0
 
 
 class Metrics:
-    def __init__(self, registry: CollectorRegistry) -> None:
-        self.messages = Counter("tod_detector_messages_total", "Messages received, by stream and result",
+    def __init__(self, registry: CollectorRegistry, errors: ErrorLog | None = None) -> None:
+        self.messages = Counter("tod_detector_messages_total",
+                                "Messages received, by stream and result (accepted, rejected, superseded)",
                                 ["stream", "result"], registry=registry)
         self.alerts = Counter("tod_detector_alerts_total", "Alerts raised or updated, by kind and status",
                               ["kind", "status"], registry=registry)
@@ -47,46 +69,145 @@ class Metrics:
                                     buckets=LAG_BUCKETS, registry=registry)
         self.processing = Histogram("tod_detector_processing_seconds", "Processing time of one message",
                                     buckets=PROC_BUCKETS, registry=registry)
+        self.mission_parse = Histogram("tod_detector_mission_parse_seconds",
+                                       "Decode and parse time of one mission (mission worker)",
+                                       buckets=PARSE_BUCKETS, registry=registry)
         self.vehicles = Gauge("tod_detector_vehicles", "Vehicles with live state", registry=registry)
-        self.queue = Gauge("tod_detector_queue_depth", "Samples waiting for the worker", registry=registry)
+        self.queue = Gauge("tod_detector_queue_depth", "Samples waiting for the ingest worker", registry=registry)
+        self.mission_queue = Gauge("tod_detector_mission_queue_depth", "Missions waiting to be parsed",
+                                   registry=registry)
+        self.liveliness = Counter("tod_detector_liveliness_events_total",
+                                  "Vehicle liveliness tokens (tod/<v>/alive) that appeared or went away",
+                                  ["event"], registry=registry)
         self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log)
+        self.errors = errors or ErrorLog(registry, "tod_detector_internal_errors_total", log)
 
 
 class DetectorService:
     def __init__(self, session: zenoh.Session, core: DetectorCore, repo: AlertRepository,
-                 registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1) -> None:
+                 registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1,
+                 errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY) -> None:
+        """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
+        ``mission_duty``: the share of one core the mission worker may spend parsing."""
         self.tick_s = tick_s
         self.session = session
         self.core = core
         self.repo = repo
-        self.metrics = Metrics(registry)
+        self.metrics = Metrics(registry, errors)
+        self.errors = self.metrics.errors
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
-        self.lock = threading.Lock()  # guards the core (worker writes, API reads)
+        self.lock = threading.Lock()  # guards the core (ingest worker writes, API reads)
         self._decl: list[Any] = []
-        self._pubs: dict[str, Any] = {}
-        self._alert_seq = 0
-        self._asked: set[str] = set()
-        self.zenoh_ok = False
+        self._pubs: OrderedDict[str, Any] = OrderedDict()  # alert publishers, least recently used first
+        self.seqs = AlertSeqs(max(4 * core.config.max_vehicles, 1024))
+        self._asked: OrderedDict[str, float] = OrderedDict()  # vehicle -> when its mission was last asked
+        max_pending = max(core.config.max_vehicles, 64)
+        self.missions = MissionQueue(max_pending)
+        self._parsed: dict[str, Parsed] = {}  # parsed missions waiting for the ingest worker (latest wins)
+        self._parsed_lock = threading.Lock()
+        self._parsed_max = max_pending
+        self.mission_worker = MissionWorker(
+            self.missions, self._on_parsed, self._on_mission_rejected, self.errors.report,
+            self.metrics.mission_parse.observe, duty=mission_duty)
+        self._declared = False
+        self._heartbeat = 0.0  # monotonic time of the ingest loop's last turn (0 = not running)
 
+    # -- readiness ---------------------------------------------------------------------------------
+    def readiness(self) -> dict[str, bool]:
+        """``zenoh``: declared and connected to a router or peer right now; ``workers``: the ingest loop
+        turns and the mission worker lives (for ``/readyz``, called from the API thread)."""
+        ingest = self._heartbeat > 0.0 and time.monotonic() - self._heartbeat < INGEST_STALL_S
+        return {"zenoh": self._declared and connected(self.session),
+                "workers": ingest and self.mission_worker.alive()}
+
+    # -- Zenoh edges (callbacks only enqueue) ------------------------------------------------------
     def declare(self) -> None:
         for stream in STREAMS:
             self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream)))
-        self.zenoh_ok = True
+        self._decl.append(self.session.declare_subscriber(keys.wildcard(keys.MISSION), self._on_mission_sample))
+        self._decl.append(self.session.liveliness().declare_subscriber(
+            keys.wildcard(ALIVE), self._on_alive, history=True))
+        self._declared = True
 
-    def _ask_mission(self, vid: str) -> None:
-        """Query the vehicle's mission (the reply lands in the inbox, never handled in the callback)."""
-        if vid in self._asked or len(self._asked) > 10 * self.core.config.max_vehicles:
+    def _on_mission_sample(self, sample: Any) -> None:
+        self.offer_mission(Received(keys.MISSION, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def offer_mission(self, item: Received) -> None:
+        """Queue one mission sample for the mission worker (never blocks; overflow and superseded are counted)."""
+        res = self.missions.offer(item)
+        if res is Offer.OVERFLOW:
+            self.metrics.rejected.reject("overflow", keys.MISSION)
+            self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+        elif res is Offer.SUPERSEDED:
+            self.metrics.messages.labels(stream=keys.MISSION, result="superseded").inc()
+
+    def _on_alive(self, sample: Any) -> None:
+        stream = ALIVE_GONE if sample.kind == zenoh.SampleKind.DELETE else ALIVE
+        try:
+            self.inbox.put(Received(stream, str(sample.key_expr), b"", time.time_ns()))
+        except queue.Full:  # counted like any inbox overflow
+            self.metrics.rejected.reject("overflow", stream)
+
+    def _ask_mission(self, vid: str, now: float) -> None:
+        """Query the vehicle's mission, at most once per interval (the reply goes to the mission worker)."""
+        last = self._asked.get(vid)
+        if last is not None and now - last < MISSION_ASK_INTERVAL_S:
             return
-        self._asked.add(vid)
+        self._asked[vid] = now
+        self._asked.move_to_end(vid)
+        while len(self._asked) > 4 * self.core.config.max_vehicles:
+            self._asked.popitem(last=False)
 
         def on_reply(reply: Any) -> None:
             if reply.ok is not None:
-                self.inbox.callback(keys.MISSION)(reply.ok)
+                s = reply.ok
+                self.offer_mission(Received(keys.MISSION, str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
 
         self.session.get(keys.vehicle_key(vid, keys.MISSION), on_reply, timeout=2.0)
 
+    # -- missions (parsed by the mission worker, installed here) -----------------------------------
+    def _on_parsed(self, parsed: Parsed) -> None:  # mission worker thread
+        with self._parsed_lock:
+            if parsed.vehicle_id in self._parsed:
+                self.metrics.messages.labels(stream=keys.MISSION, result="superseded").inc()
+            elif len(self._parsed) >= self._parsed_max:
+                self.metrics.rejected.reject("overflow", keys.MISSION)
+                self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+                return
+            self._parsed[parsed.vehicle_id] = parsed
+
+    def _on_mission_rejected(self, reason: str, detail: str) -> None:  # mission worker thread
+        self.metrics.rejected.reject(reason, detail)
+        self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+
+    def install_missions(self) -> list[Alert]:
+        """Install the references parsed since the last call (cheap: no parsing under the lock)."""
+        with self._parsed_lock:
+            if not self._parsed:
+                return []
+            ready, self._parsed = list(self._parsed.values()), {}
+        out: list[Alert] = []
+        for p in ready:
+            t0 = time.perf_counter()
+            try:
+                with self.lock:
+                    new = self.core.on_reference(p.vehicle_id, p.reference, time.monotonic())
+                    self.metrics.vehicles.set(len(self.core.tracks))
+            except TooManyVehicles:
+                self.metrics.rejected.reject("too_many_vehicles", p.vehicle_id)
+                self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+                continue
+            self.metrics.messages.labels(stream=keys.MISSION, result="accepted").inc()
+            out += self.raise_alerts(new)
+            self.metrics.processing.observe(time.perf_counter() - t0)
+        return out
+
+    # -- the ingest worker ---------------------------------------------------------------------------
     def handle(self, item: Received) -> list[Alert]:
         stream = item.stream
+        if stream in (ALIVE, ALIVE_GONE):
+            self._liveliness(item)
+            return []
         t0 = time.perf_counter()
         vid = keys.parse_vehicle_key(item.key, stream)
         if vid is None:
@@ -108,57 +229,79 @@ class DetectorService:
                     new = self.core.on_telemetry(vid, msg, now)
                 elif stream == keys.CMD_OPERATOR:
                     new = self.core.on_command(vid, msg, now)
-                elif stream == keys.MISSION:
-                    new = self.core.on_mission(vid, msg, now)
                 else:
                     new = self.core.on_context(vid, msg, now)
-                needs_mission = self.core.tracks[vid].ref is None
+                tr = self.core.tracks.get(vid)
+                needs_mission = tr is not None and tr.ref is None
                 self.metrics.vehicles.set(len(self.core.tracks))
         except TooManyVehicles:
             self.metrics.rejected.reject("too_many_vehicles", vid)
             self.metrics.messages.labels(stream=stream, result="rejected").inc()
             return []
-        except ValueError as exc:  # a mission that does not parse
-            self.metrics.rejected.reject("malformed", f"{stream}: {exc}")
-            self.metrics.messages.labels(stream=stream, result="rejected").inc()
-            return []
         if needs_mission and (not known or stream == keys.TELEMETRY):
-            self._ask_mission(vid)
+            self._ask_mission(vid, now)
         self.metrics.messages.labels(stream=stream, result="accepted").inc()
         stored = self.raise_alerts(new)
         self.metrics.processing.observe(time.perf_counter() - t0)
         return stored
 
+    def _liveliness(self, item: Received) -> None:
+        """A vehicle's token appeared (ask for its mission unless it has one) or went away (a signal only:
+        nothing is deleted; its state ages out like any idle vehicle's)."""
+        vid = keys.parse_alive_key(item.key)
+        if vid is None:
+            self.metrics.rejected.reject("bad_vehicle_id", item.key[:80])
+            return
+        if item.stream == ALIVE_GONE:
+            self.metrics.liveliness.labels(event="gone").inc()
+            log.info("vehicle %s: liveliness token gone", vid)
+            return
+        self.metrics.liveliness.labels(event="appeared").inc()
+        with self.lock:
+            tr = self.core.tracks.get(vid)
+            has_mission = tr is not None and tr.ref is not None
+        if not has_mission:
+            self._ask_mission(vid, time.monotonic())
+
     def raise_alerts(self, new: list[NewAlert]) -> list[Alert]:
+        """Persist, then publish, each alert; one that fails is counted and never drops the others."""
         out = []
         for a in new:
-            alert, _created = self.repo.upsert(a)  # persisted before it is published
+            try:
+                alert, _created = self.repo.upsert(a)  # persisted before it is published
+            except Exception as exc:
+                self.errors.report("store", exc, f"{a.kind} alert of {a.vehicle_id}")
+                continue
             self.metrics.alerts.labels(kind=str(alert.kind), status=str(alert.status)).inc()
-            self.publish(alert)
             out.append(alert)
             log.info("alert %s %s %s %s: %s", alert.id, alert.vehicle_id, alert.kind, alert.status, alert.summary)
+            try:
+                self.publish(alert)
+            except Exception as exc:
+                self.errors.report("publish", exc, alert.id)
         return out
 
     def publish(self, alert: Alert) -> None:
-        pub = self._pubs.get(alert.vehicle_id)
+        vid = alert.vehicle_id
+        pub = self._pubs.get(vid)
         if pub is None:
             if len(self._pubs) >= self.core.config.max_vehicles:
-                self._pubs.pop(next(iter(self._pubs))).undeclare()
-            pub = self._pubs[alert.vehicle_id] = declare_publisher(
-                self.session, keys.vehicle_key(alert.vehicle_id, keys.ALERTS))
-        pub.put(to_proto(alert, self._alert_seq).SerializeToString())
-        self._alert_seq += 1
+                self._pubs.popitem(last=False)[1].undeclare()
+            pub = self._pubs[vid] = declare_publisher(self.session, keys.vehicle_key(vid, keys.ALERTS))
+        self._pubs.move_to_end(vid)
+        pub.put(to_proto(alert, self.seqs.next(vid)).SerializeToString())
 
-    def sweep(self) -> None:
+    def sweep(self) -> list[Alert]:
+        """The core's bounded sweep (stale alerts, idle eviction); evicted vehicles lose their publisher."""
         with self.lock:
             new, evicted = self.core.sweep(time.monotonic())
             self.metrics.vehicles.set(len(self.core.tracks))
-        self._asked.difference_update(evicted)
         for vid in evicted:
+            self._asked.pop(vid, None)
             pub = self._pubs.pop(vid, None)
             if pub is not None:
                 pub.undeclare()
-        self.raise_alerts(new)
+        return self.raise_alerts(new)
 
     def flush(self) -> list[Alert]:
         """The physics stage's batched model call for every window that became ready this tick."""
@@ -169,29 +312,35 @@ class DetectorService:
             self.metrics.processing.observe(time.perf_counter() - t0)
         return self.raise_alerts(new)
 
+    def _guarded(self, where: str, fn: Any, *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # never let one message or tick take the detector down
+            self.errors.report(where, exc)
+
     def run(self, stop: threading.Event) -> None:
+        self.mission_worker.start()
         self.declare()
         next_sweep = time.monotonic() + 0.5
         next_flush = time.monotonic() + self.tick_s
-        while not stop.is_set():
-            item = self.inbox.get(timeout=min(0.1, self.tick_s))
-            if item is not None:
-                try:
-                    self.handle(item)
-                except Exception as exc:  # never let one message take the detector down
-                    log.exception("internal error on %s", item.key[:80])
-                    self.metrics.rejected.reject("internal_error", repr(exc))
-            if time.monotonic() >= next_flush:
-                next_flush = time.monotonic() + self.tick_s
-                try:
-                    self.flush()
-                except Exception as exc:
-                    log.exception("internal error in the physics stage")
-                    self.metrics.rejected.reject("internal_error", repr(exc))
-            if time.monotonic() >= next_sweep:
-                self.metrics.queue.set(self.inbox.qsize())
-                self.sweep()
-                next_sweep = time.monotonic() + 0.5
-        for d in (*self._decl, *self._pubs.values()):
-            d.undeclare()
-        self.zenoh_ok = False
+        try:
+            while not stop.is_set():
+                self._heartbeat = time.monotonic()
+                item = self.inbox.get(timeout=min(0.1, self.tick_s))
+                if item is not None:
+                    self._guarded(item.stream, self.handle, item)
+                self._guarded(keys.MISSION, self.install_missions)
+                if time.monotonic() >= next_flush:
+                    next_flush = time.monotonic() + self.tick_s
+                    self._guarded("physics", self.flush)
+                if time.monotonic() >= next_sweep:
+                    self.metrics.queue.set(self.inbox.qsize())
+                    self.metrics.mission_queue.set(self.missions.qsize())
+                    self._guarded("sweep", self.sweep)
+                    next_sweep = time.monotonic() + 0.5
+        finally:
+            self._heartbeat = 0.0
+            self._declared = False
+            self.mission_worker.stop()
+            for d in (*self._decl, *self._pubs.values()):
+                self._guarded("undeclare", d.undeclare)

@@ -24,3 +24,5 @@ class DetectorSettings(ServiceSettings):
     idle_ttl_s: float = Field(default=300.0, gt=0.0, description="wall seconds before an idle vehicle is forgotten")
     stale_after_sim_s: float = Field(default=2.0, gt=0.0, description="sim seconds without telemetry = stale")
     queue_size: int = Field(default=50_000, ge=100)
+    mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,
+                                       description="share of one core the mission worker may spend parsing")

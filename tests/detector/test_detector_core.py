@@ -324,3 +324,18 @@ def test_default_on_error_logs_once_per_cause(caplog: pytest.LogCaptureFixture) 
         core.on_telemetry("van-1", t, 0.0)
     errors = [r for r in caplog.records if "internal error in check.integrity" in r.getMessage()]
     assert len(errors) == 1 and errors[0].exc_info is not None
+
+
+def test_a_publisher_restart_resynchronises_the_gap_accounting() -> None:
+    r = Run()
+    for seq in (0, 1, 5000):  # a jump (counted), then the vehicle restarts from 0
+        r.seq = seq
+        r.telemetry(0.0, 0.0, 0.0)
+    r.seq = 0
+    r.telemetry(0.0, 0.0, 0.0)
+    r.seq = 10
+    r.telemetry(0.0, 0.0, 0.0)  # a gap after the restart is still found
+    gaps = [a.evidence["missing"] for a in r.alerts if a.kind is AlertKind.INTEGRITY_STREAM_GAP]
+    assert gaps == [4998, 9]
+    st = r.core.tracks["van-1"].seqs["telemetry"]
+    assert (st.gaps, st.missing, st.received) == (2, 5007, 5)

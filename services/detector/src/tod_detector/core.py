@@ -71,6 +71,8 @@ MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Man
 
 #: A residual episode closes (resolved) after this long without a CUSUM alarm (sim seconds).
 RESIDUAL_QUIET_S = 3.0
+#: A seq this far behind the last one seen restarts the stream's accounting (a publisher restart).
+SEQ_RESTART_BACK = 1000
 
 
 #: Largest number of features/intersections/route points of a usable reference, and its extent (m).
@@ -276,7 +278,12 @@ class DetectorCore:
             alerts.append(a)
 
     def _seq(self, tr: VehicleTrack, stream: str, header: Any, alerts: list[NewAlert]) -> None:
-        st = tr.seqs.setdefault(stream, SeqTracker())
+        st = tr.seqs.get(stream)
+        if st is None or (st.last is not None and header.seq + SEQ_RESTART_BACK < st.last):
+            # first message, or the publisher restarted (or one hostile seq far ahead): count from here on
+            # instead of ignoring every later message as out of order
+            st = tr.seqs[stream] = SeqTracker(received=st.received, gaps=st.gaps, missing=st.missing,
+                                              out_of_order=st.out_of_order) if st else SeqTracker()
         lost = st.observe(header.seq)
         if lost <= 0:
             return

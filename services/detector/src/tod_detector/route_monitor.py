@@ -80,11 +80,14 @@ class RouteMonitor:
     _zone: _Zone | None = None
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
     _ixy: npt.NDArray[np.float64] | None = None  # (N, 2) intersection points, for long missions
+    _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
+    _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
 
     def __post_init__(self) -> None:
         its = self.ref.intersections
         if len(its) > SCAN_BELOW:
             self._ixy = np.array([(it.x, it.y) for it in its], dtype=np.float64).reshape(len(its), 2)
+        self._by_index = sorted(its, key=lambda it: it.route_index)
 
     def _near(self, x: float, y: float, radius: float) -> list[RefIntersection]:
         """The intersections within ``radius`` of (x, y), in reference order (a numpy scan on long missions)."""
@@ -150,7 +153,7 @@ class RouteMonitor:
         dpsi = net_heading_change_deg(z.headings)
         executed = classify_heading_change(dpsi)
         candidates = [
-            it for it in self.ref.intersections
+            it for it in self._near(z.centre[0], z.centre[1], 0.0)
             if it.id not in self.visited and (it.x, it.y) == z.centre
             and abs(math.degrees(math.remainder(z.entry_heading - it.approach_heading, 2 * math.pi)))
             <= APPROACH_TOLERANCE_DEG
@@ -159,9 +162,10 @@ class RouteMonitor:
             return None  # a crossing from another street: a rejoin, not the route's maneuver
         it = min(candidates, key=lambda c: c.route_index)
         # intersections of the route before this one that were never passed are skipped for good
-        for other in self.ref.intersections:
-            if other.route_index < it.route_index:
-                self.visited.add(other.id)
+        # (amortised O(1): the skipped ones are a growing prefix in route order)
+        while self._skipped < len(self._by_index) and self._by_index[self._skipped].route_index < it.route_index:
+            self.visited.add(self._by_index[self._skipped].id)
+            self._skipped += 1
         self.visited.add(it.id)
         self.passed += 1
         return ManeuverObservation(it, executed, dpsi, z.t_enter, z.t_center, it.x, it.y)

@@ -339,3 +339,13 @@ def test_a_publisher_restart_resynchronises_the_gap_accounting() -> None:
     assert gaps == [4998, 9]
     st = r.core.tracks["van-1"].seqs["telemetry"]
     assert (st.gaps, st.missing, st.received) == (2, 5007, 5)
+
+
+def test_a_vehicle_that_comes_back_after_eviction_resolves_its_stale_alert() -> None:
+    core = DetectorCore(CoreConfig(idle_ttl_s=5.0, stale_after_s=1.0))
+    for seq in range(10):
+        core.on_telemetry("v0", _tlm("v0", seq, seq / 10), now_mono=0.0)
+    (stale,), _ = core.sweep(now_mono=2.0)
+    assert core.sweep(now_mono=6.0) == ([], ["v0"])
+    (back,) = core.on_telemetry("v0", _tlm("v0", 100, 60.0), now_mono=100.0)
+    assert (back.fingerprint, back.status, back.ends_at_sim) == (stale.fingerprint, AlertStatus.RESOLVED, 60.0)

@@ -205,7 +205,10 @@ class DetectorCore:
         self.tracks: OrderedDict[str, VehicleTrack] = OrderedDict()
         #: Vehicles whose telemetry is not (yet) stale, in order of their last telemetry sample.
         self._fresh: OrderedDict[str, VehicleTrack] = OrderedDict()
-        self._evicted: deque[str] = deque(maxlen=max(1024, 4 * self.config.max_vehicles))
+        self._memory = max(1024, 4 * self.config.max_vehicles)  # bound of the ids remembered after eviction
+        self._evicted: deque[str] = deque(maxlen=self._memory)
+        #: Open stale alerts of evicted vehicles (bounded): resolved if the vehicle comes back.
+        self._gone: OrderedDict[str, NewAlert] = OrderedDict()
         self._outbox: list[NewAlert] = []  # alerts built outside a return path (eviction on admission)
         self.turn_stage = turn_stage
         self.residual_calibration = residual
@@ -225,6 +228,8 @@ class DetectorCore:
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
             if self.residual_calibration is not None:
                 tr.residual = ResidualDetector(self.residual_calibration)
+            if (open_stale := self._gone.pop(vehicle_id, None)) is not None:
+                tr.stale, tr.stale_alert = True, open_stale  # its first telemetry resolves it
         tr.last_seen_mono = now_mono
         return tr
 
@@ -242,6 +247,10 @@ class DetectorCore:
         self._evicted.append(vid)
         if not tr.stale and self._established(tr):
             self._build("sweep", self._outbox, self._mark_stale, tr)
+        if tr.stale_alert is not None:
+            self._gone[vid] = tr.stale_alert
+            while len(self._gone) > self._memory:
+                self._gone.popitem(last=False)
         if self.turn_stage is not None:
             self._guard("check.turn_signature", self.turn_stage.forget, vid)
 

@@ -2,10 +2,12 @@
 
 Runs the detector service in this process (its real core, store and Zenoh
 session, on a loopback router) and, in child processes, a publisher of
-telemetry + commands for ``--vehicles`` good vehicles and later a hostile one
-that puts ``--hostile-rate`` of the biggest missions the contract allows per
-second (2,000 route points and 2,000 intersections, ~0.4 MB, each with a
-new mission id). It prints the good vehicles' per-message processing time
+telemetry + commands for ``--vehicles`` good vehicles, and a hostile one that,
+in every other phase, puts ``--hostile-rate`` of the biggest missions the
+contract allows per second (2,000 route points and 2,000 intersections,
+~0.4 MB, each with a new mission id). Baseline and hostile phases alternate
+(``--rounds``) and are pooled, so a change of the machine's load does not decide
+the comparison. It prints the good vehicles' per-message processing time
 (p50/p99/max) and queueing delay without and with the hostile flood, their
 ratio (target: p99 within 2x), the mission worker's figures and the stale
 alerts raised on good vehicles (expected: none).
@@ -130,18 +132,21 @@ def publish_good(endpoint: str, vehicles: list[str], seconds: float, time_scale:
             time.sleep(max(0.0, t0 + n * dt - time.monotonic()))
 
 
-def publish_hostile(endpoint: str, vid: str, seconds: float, rate_hz: float) -> None:
-    """Big missions, each with a new mission id, at ``rate_hz`` for ``seconds``."""
+def publish_hostile(endpoint: str, vid: str, rate_hz: float, go: Any, done: Any) -> None:
+    """Big missions, each with a new mission id, at ``rate_hz`` while ``go`` is set, until ``done`` is."""
     base = big_mission("m-hostile-XXXXXX")
     with zenoh.open(make_config("client", connect=[endpoint])) as s:
         pub = s.declare_publisher(keys.vehicle_key(vid, keys.MISSION))
-        t0 = time.monotonic()
         n = 0
-        while time.monotonic() - t0 < seconds:
-            mid = f"m-hostile-{n:06d}"
-            pub.put(mission_message(vid, n, base.replace("m-hostile-XXXXXX", mid), mid))
-            n += 1
-            time.sleep(max(0.0, t0 + n / rate_hz - time.monotonic()))
+        while not done.is_set():
+            if not go.wait(0.1):
+                continue
+            t0, k = time.monotonic(), 0
+            while go.is_set() and not done.is_set():
+                mid = f"m-hostile-{n:06d}"
+                pub.put(mission_message(vid, n, base.replace("m-hostile-XXXXXX", mid), mid))
+                n, k = n + 1, k + 1
+                time.sleep(max(0.0, t0 + k / rate_hz - time.monotonic()))
 
 
 # -- the bench -----------------------------------------------------------------------------------------
@@ -150,15 +155,17 @@ def _pct(v: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(v), q)) if v else math.nan
 
 
-def run(vehicles: int, seconds: float, hostile_rate: float, time_scale: float, duty: float = MISSION_DUTY
-        ) -> dict[str, Any]:
+def run(vehicles: int, seconds: float, hostile_rate: float, time_scale: float, duty: float = MISSION_DUTY,
+        rounds: int = 3) -> dict[str, Any]:
+    """``rounds`` x (a baseline phase, then a hostile phase) of ``seconds`` each, pooled per phase
+    (interleaving keeps a change of the machine's load from deciding the comparison)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     good = [f"good-{i}" for i in range(vehicles)]
-    spans: dict[str, tuple[float, float]] = {}
     proc_s: dict[str, list[float]] = {"baseline": [], "hostile": []}
     queue_s: dict[str, list[float]] = {"baseline": [], "hostile": []}
     phase = ["warmup"]
     ctx = mp.get_context("spawn")
+    go, done = ctx.Event(), ctx.Event()
     with tempfile.TemporaryDirectory() as tmp, zenoh.open(make_config("router", listen=[endpoint])), \
             zenoh.open(make_config("client", connect=[endpoint])) as session:
         repo = SqliteAlertRepository(Path(tmp) / "bench.sqlite")
@@ -180,23 +187,24 @@ def run(vehicles: int, seconds: float, hostile_rate: float, time_scale: float, d
         stop = threading.Event()
         worker = threading.Thread(target=service.run, args=(stop,), name="bench-detector")
         worker.start()
-        warm = 3.0
-        pub = ctx.Process(target=publish_good, args=(endpoint, good, warm + 2 * seconds + 1.0, time_scale))
+        warm = 4.0
+        total = warm + 2 * rounds * (seconds + 1.0) + 1.0
+        pub = ctx.Process(target=publish_good, args=(endpoint, good, total, time_scale))
+        hostile = ctx.Process(target=publish_hostile, args=(endpoint, "hostile-1", hostile_rate, go, done))
         pub.start()
-        time.sleep(warm)
-        for name in ("baseline", "hostile"):
-            hostile = None
-            if name == "hostile":
-                hostile = ctx.Process(target=publish_hostile, args=(endpoint, "hostile-1", seconds, hostile_rate))
-                hostile.start()
-                time.sleep(0.5)  # the hostile child's start-up is not part of the figure
-            phase[0] = name
-            t0 = time.monotonic()
-            time.sleep(seconds)
-            spans[name] = (t0, time.monotonic())
-            phase[0] = "gap"
-            if hostile is not None:
-                hostile.join()
+        hostile.start()
+        time.sleep(warm)  # both children are up and the good missions installed
+        for _ in range(rounds):
+            for name in ("baseline", "hostile"):
+                if name == "hostile":
+                    go.set()
+                phase[0] = name
+                time.sleep(seconds)
+                phase[0] = "gap"
+                go.clear()
+                time.sleep(1.0)  # the flood's backlog drains outside the figures
+        done.set()
+        hostile.join()
         pub.join()
         time.sleep(1.0)
         stop.set()
@@ -208,8 +216,8 @@ def run(vehicles: int, seconds: float, hostile_rate: float, time_scale: float, d
                     for r in ("accepted", "superseded", "rejected")}
         parse_sum = service.metrics.mission_parse._sum.get()
         repo.close()
-    out: dict[str, Any] = {"vehicles": vehicles, "seconds_per_phase": seconds, "time_scale": time_scale,
-                           "hostile_missions_per_s": hostile_rate, "mission_duty": duty,
+    out: dict[str, Any] = {"vehicles": vehicles, "rounds": rounds, "seconds_per_phase": seconds,
+                           "time_scale": time_scale, "hostile_missions_per_s": hostile_rate, "mission_duty": duty,
                            "switch_interval_ms": sys.getswitchinterval() * 1e3}
     for name in ("baseline", "hostile"):
         out[name] = {"messages": len(proc_s[name]),
@@ -227,7 +235,8 @@ def run(vehicles: int, seconds: float, hostile_rate: float, time_scale: float, d
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tod_detector.bench_missions", description=__doc__.split("\n")[0])
     p.add_argument("--vehicles", type=int, default=20, help="good vehicles (default 20)")
-    p.add_argument("--seconds", type=float, default=10.0, help="length of each phase (default 10)")
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each phase (default 5)")
+    p.add_argument("--rounds", type=int, default=3, help="baseline + hostile rounds, interleaved (default 3)")
     p.add_argument("--hostile-rate", type=float, default=5.0, help="hostile missions per second (default 5)")
     p.add_argument("--time-scale", type=float, default=1.0, help="sim steps at 10 Hz x this (default 1)")
     p.add_argument("--duty", type=float, default=MISSION_DUTY,
@@ -236,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.switch_interval_ms is not None:
         sys.setswitchinterval(a.switch_interval_ms / 1e3)
-    res = run(a.vehicles, a.seconds, a.hostile_rate, a.time_scale, a.duty)
+    res = run(a.vehicles, a.seconds, a.hostile_rate, a.time_scale, a.duty, a.rounds)
     for name in ("baseline", "hostile"):
         r = res[name]
         print(f"{name:9s} {r['messages']:6d} msgs  processing p50 {r['processing_ms']['p50']:.3f} ms  "

@@ -8,10 +8,14 @@ from typing import Any
 
 import httpx
 import pytest
+from google.protobuf import json_format
 from prometheus_client import CollectorRegistry
 
+from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
+from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
+from tod_proto import tod_pb2
 
 
 @pytest.fixture
@@ -117,3 +121,57 @@ def test_metrics_and_health(api: tuple[httpx.Client, AttackController]) -> None:
     assert 'tod_mitm_commands_total{result="forwarded"} 0.0' in text
     assert "tod_mitm_attack_active 0.0" in text
     assert client.get("/openapi.json").json()["paths"]["/api/v1/attacks"]
+
+
+def test_proto_json_mapping_and_binary_bodies_arm_the_same_attack(api: tuple[httpx.Client, AttackController]) -> None:
+    """pydantic spec -> proto -> JSON mapping (and binary) -> REST -> the same attack."""
+    client, ctl = api
+    spec = AttackSpec(vehicle_id="van-1", profile="custom", waveform=[(0.0, 0.0), (0.5, 90.0), (1.0, 0.0)],
+                      trigger=Trigger(kind="at_time", t_sim=0.0, straight_threshold_deg=0.0), stealth=True)
+    msg = specwire.to_proto(spec)
+    r = client.post("/api/v1/attacks", content=json_format.MessageToJson(msg),
+                    headers={"content-type": "application/json"})
+    assert r.status_code == 201, r.text
+    view = ctl.get(r.json()["id"])
+    assert view is not None and view.spec == spec.with_id(view.id)
+    r = client.post("/api/v1/attacks", content=msg.SerializeToString(),
+                    headers={"content-type": "application/x-protobuf"})
+    assert r.status_code == 201, r.text
+    view = ctl.get(r.json()["id"])
+    assert view is not None and view.spec == spec.with_id(view.id)
+    assert r.json()["spec"]["waveform"] == [[0.0, 0.0], [0.5, 90.0], [1.0, 0.0]]
+
+
+def test_bad_proto_bodies_and_media_types(api: tuple[httpx.Client, AttackController]) -> None:
+    client, ctl = api
+    r = client.post("/api/v1/attacks", content=b"\xff\xfe\x00", headers={"content-type": "application/x-protobuf"})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+    bad = tod_pb2.AttackSpec(vehicle_id="van-1", profile="sine").SerializeToString()
+    r = client.post("/api/v1/attacks", content=bad, headers={"content-type": "application/x-protobuf"})
+    assert r.status_code == 422 and [e["field"] for e in r.json()["errors"]] == ["period_s"]
+    r = client.post("/api/v1/attacks", json={"vehicleId": "van-1", "profile": "pulse", "durationS": -1.0})
+    assert r.status_code == 422 and [e["field"] for e in r.json()["errors"]] == ["duration_s"]
+    r = client.post("/api/v1/attacks", content=b"vehicle_id=v", headers={"content-type": "text/plain"})
+    assert r.status_code == 415 and r.json()["status"] == 415
+    assert ctl.list() == []
+
+
+def test_liveness_and_readiness_are_separate() -> None:
+    reg = CollectorRegistry()
+    ctl = AttackController()
+    state = {"zenoh": True}
+    live = [True]
+    server = ApiServer(create_app(ctl, reg, lambda: dict(state), live=lambda: live[0]), "127.0.0.1", 0)
+    server.start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=5.0) as c:
+            assert c.get("/readyz").status_code == 200 and c.get("/readyz").json() == {"zenoh": True}
+            state["zenoh"] = False
+            r = c.get("/readyz")
+            assert r.status_code == 503 and r.json() == {"zenoh": False}
+            assert c.get("/healthz").status_code == 200
+            live[0] = False
+            r = c.get("/healthz")
+            assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+    finally:
+        server.stop()

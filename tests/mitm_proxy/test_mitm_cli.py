@@ -8,10 +8,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from google.protobuf import json_format
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port
+from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
+from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.bench import main as bench_main
 from tod_mitm_proxy.bench import percentile
 from tod_mitm_proxy.cli import attack_main
@@ -125,3 +128,22 @@ def test_bench_smoke_in_process(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     for name in ("direct", "relay idle", "relay attacking", "added by relay idle"):
         assert name in out
+
+
+def test_spec_file_in_the_proto_forms(mitm: tuple[str, AttackController], tmp_path: Path) -> None:
+    url, ctl = mitm
+    spec = AttackSpec(vehicle_id="van-3", profile="bias", magnitude_deg=15.0,
+                      trigger=Trigger(kind="at_time", t_sim=0.0))
+    msg = specwire.to_proto(spec)
+    f = tmp_path / "atk.json"
+    f.write_text(json_format.MessageToJson(msg))
+    assert attack_main(["--url", url, "start", "--spec", str(f), "--id", "camel"]) == 0
+    view = ctl.get("camel")
+    assert view is not None and view.spec == spec.with_id("camel")
+    b = tmp_path / "atk.pb"
+    b.write_bytes(msg.SerializeToString())
+    assert attack_main(["--url", url, "start", "--spec", str(b), "--id", "bin", "--magnitude", "-5"]) == 0
+    view = ctl.get("bin")
+    assert view is not None and view.spec.magnitude_deg == -5.0 and view.spec.trigger.kind == "at_time"
+    b.write_bytes(b"\xff\xfe garbage")
+    assert attack_main(["--url", url, "start", "--spec", str(b)]) == 2

@@ -12,9 +12,12 @@ from typing import Any
 import httpx
 import pytest
 import zenoh
+from google.protobuf import json_format
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
+from tod_mitm_proxy import specwire
+from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.service import MitmService
 from tod_mitm_proxy.settings import MitmSettings
 from tod_proto import codec, tod_pb2
@@ -77,7 +80,10 @@ class Stack:
         return 0.0 if v is None else v
 
     def query(self, key: str, payload: bytes | None = None) -> tuple[bool, Any]:
-        for reply in self.op.get(key, payload=payload, timeout=5.0):
+        return self.query_enc(key, payload, None)
+
+    def query_enc(self, key: str, payload: bytes | None, encoding: Any) -> tuple[bool, Any]:
+        for reply in self.op.get(key, payload=payload, encoding=encoding, timeout=5.0):
             if reply.ok is not None:
                 return True, json.loads(reply.ok.payload.to_bytes())
             assert reply.err is not None
@@ -202,9 +208,34 @@ def test_rest_api_served_by_the_service(stack: Stack) -> None:
     assert stack.mitm.api is not None
     with httpx.Client(base_url=stack.mitm.api.url, timeout=5.0) as c:
         assert c.get("/healthz").status_code == 200
+        assert c.get("/readyz").json() == {"started": True, "zenoh": True}
         r = c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "freeze", "trigger": {"kind": "turn_start"}})
         assert r.status_code == 201
         assert c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "sine"}).status_code == 422
         assert c.delete("/api/v1/attacks/atk-999").status_code == 404
         assert c.delete(f"/api/v1/attacks/{r.json()['id']}").status_code == 200
         assert "tod_mitm_attack_active" in c.get("/metrics").text
+
+
+def test_control_accepts_every_attackspec_form_over_zenoh(stack: Stack) -> None:
+    spec = AttackSpec(vehicle_id=V, profile="sine", magnitude_deg=10.0, period_s=1.0,
+                      trigger=Trigger(kind="at_time", t_sim=0.0))
+    msg = specwire.to_proto(spec)
+    forms: list[tuple[bytes, Any]] = [
+        (msg.SerializeToString(), zenoh.Encoding.APPLICATION_PROTOBUF),  # binary, by encoding
+        (msg.SerializeToString(), None),  # binary, no encoding: not JSON, so protobuf
+        (json_format.MessageToJson(msg).encode(), zenoh.Encoding.APPLICATION_JSON),  # proto3 JSON mapping
+        (spec.model_dump_json().encode(), None),  # snake_case JSON
+    ]
+    ids = []
+    for payload, encoding in forms:
+        replies = list(stack.op.get("tod/mitm/attacks/start", payload=payload, encoding=encoding, timeout=5.0))
+        assert len(replies) == 1 and replies[0].ok is not None, replies[0].err.payload.to_string()
+        ids.append(json.loads(replies[0].ok.payload.to_bytes())["id"])
+    for aid in ids:
+        view = stack.mitm.controller.get(aid)
+        assert view is not None and view.spec == spec.with_id(aid)
+    # a protobuf encoding on a JSON payload is taken at its word: not a valid binary AttackSpec
+    ok, err = stack.query_enc("tod/mitm/attacks/start", spec.model_dump_json().encode(),
+                              zenoh.Encoding.APPLICATION_PROTOBUF)
+    assert not ok and err["status"] == 422

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import threading
 import time
 from typing import Any
 
+import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
@@ -70,3 +72,46 @@ def test_operator_station_over_zenoh(zenoh_endpoint: str, zenoh_client: Any) -> 
     for reason in ("malformed", "non_finite", "bad_vehicle_id"):
         assert registry.get_sample_value("tod_operator_sim_rejected_messages_total", {"reason": reason}) >= 1, reason
     assert registry.get_sample_value("tod_operator_sim_commands_published_total") == 20
+
+
+def test_internal_errors_are_counted_and_logged_once_per_cause(
+    zenoh_endpoint: str, zenoh_client: Any, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    m = generate_mission(5, "van-7")
+    settings = OperatorSimSettings(missions=["van-7=seed:5"], zenoh_connect=[zenoh_endpoint])
+    registry = CollectorRegistry()
+    stop = threading.Event()
+    cmds: list[bytes] = []
+    sub = zenoh_client.declare_subscriber(keys.vehicle_key("van-7", keys.CMD_OPERATOR),
+                                          lambda s: cmds.append(s.payload.to_bytes()))
+    caplog.set_level(logging.ERROR, logger="tod.operator_sim")
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+        svc = OperatorSimService(settings, session, registry, {"van-7": m})
+        real = svc.on_telemetry
+
+        def flaky(op: Any, t: tod_pb2.Telemetry) -> None:  # fault injected at the driver seam
+            if t.header.seq < 30:
+                raise ArithmeticError("injected")
+            real(op, t)
+
+        monkeypatch.setattr(svc, "on_telemetry", flaky)
+        th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            time.sleep(0.5)
+            tkey = keys.vehicle_key("van-7", keys.TELEMETRY)
+            x, y = m.route[0]
+            for seq in range(40):
+                zenoh_client.put(tkey, _telemetry("van-7", seq, x, y, m.origin))
+                time.sleep(0.005)
+            deadline = time.monotonic() + 5
+            while len(cmds) < 10 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            th.join(timeout=10)
+            sub.undeclare()
+    assert len(cmds) == 10  # the station carried on after 30 failures
+    assert registry.get_sample_value("tod_operator_sim_internal_errors_total", {"where": keys.TELEMETRY}) == 30
+    assert sum("internal error in telemetry" in r.getMessage() for r in caplog.records) == 1
+    assert not any(r.exc_info and "internal error" not in r.getMessage() for r in caplog.records)

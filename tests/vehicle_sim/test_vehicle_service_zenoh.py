@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import threading
@@ -95,3 +96,48 @@ def test_joins_publishes_echoes_and_survives_bad_input(running: tuple[VehicleSim
     assert registry.get_sample_value("tod_vehicle_sim_commands_total", {"result": "accepted"}) == 30
     rate = (len(got) - 1) / (got[-1].header.t_sim - got[0].header.t_sim)
     assert rate == pytest.approx(10.0, rel=0.01)
+
+
+def test_internal_errors_are_counted_logged_once_and_the_fleet_carries_on(
+    running: tuple[VehicleSimService, CollectorRegistry, Any],
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    svc, registry, client = running
+    got, sub = _collect(client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
+    m = generate_mission(3, "van-1")
+    client.put(keys.vehicle_key("van-1", keys.MISSION),
+               tod_pb2.Mission(header=codec.header("van-1", 0, 0.0), mission_id=m.mission_id,
+                               geojson=json.dumps(to_geojson(m))).SerializeToString())
+
+    def wait(cond: Any, timeout: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return bool(cond())
+
+    assert wait(lambda: bool(got))
+    caplog.set_level(logging.ERROR, logger="tod.vehicle_sim")
+    real_controls, real_handle = svc.controls, svc._handle
+
+    def broken_controls() -> Any:  # fault injected at the service's step seam
+        raise FloatingPointError("injected")
+
+    def broken_handle(item: Any) -> None:  # and at its message seam
+        raise KeyError("injected")
+
+    monkeypatch.setattr(svc, "controls", broken_controls)
+    monkeypatch.setattr(svc, "_handle", broken_handle)
+    for seq in range(20):
+        client.put(keys.vehicle_key("van-1", keys.CMD_VEHICLE),
+                   tod_pb2.ControlCommand(header=codec.header("van-1", 100 + seq, 1.0)).SerializeToString())
+    errors = "tod_vehicle_sim_internal_errors_total"
+    assert wait(lambda: (registry.get_sample_value(errors, {"where": "tick"}) or 0) >= 10
+                and (registry.get_sample_value(errors, {"where": keys.CMD_VEHICLE}) or 0) >= 20)
+    monkeypatch.setattr(svc, "controls", real_controls)
+    monkeypatch.setattr(svc, "_handle", real_handle)
+    n = len(got)
+    assert wait(lambda: len(got) > n + 5)  # back to 10 Hz telemetry
+    sub.undeclare()
+    for cause in ("internal error in tick", f"internal error in {keys.CMD_VEHICLE}"):
+        assert sum(cause in r.getMessage() for r in caplog.records) == 1, cause  # once per cause per interval

@@ -32,6 +32,7 @@ import uvicorn
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -225,8 +226,15 @@ def create_app(
         return problem(422, "Invalid request", detail, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
-    async def on_http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return problem(exc.status_code, str(exc.detail), str(exc.detail))
+    async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        resp = problem(exc.status_code, str(exc.detail), str(exc.detail))
+        resp.headers.update(exc.headers or {})
+        if exc.status_code == 405:  # Allow lists every method of the path, not just those of the first route
+            path = request.url.path
+            methods = {m for r in app.routes if isinstance(r, APIRoute) and r.path_regex.match(path)
+                       for m in (r.methods or ())}
+            resp.headers["Allow"] = ", ".join(sorted(methods))
+        return resp
 
     @app.post(
         "/api/v1/attacks",

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from pydantic import ValidationError
 
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import PROFILES, AttackSpec, valid_id
@@ -86,7 +85,7 @@ def _parse_waveform(text: str) -> list[list[float]]:
 
 
 def build_spec(ns: argparse.Namespace) -> AttackSpec:
-    """The AttackSpec described by ``start`` flags (raises ValueError / ValidationError)."""
+    """The AttackSpec described by ``start`` flags (raises OSError / ValueError / SpecError)."""
     body: dict[str, Any] = {}
     if ns.spec:
         data = sys.stdin.buffer.read() if ns.spec == "-" else Path(ns.spec).read_bytes()
@@ -104,7 +103,7 @@ def build_spec(ns: argparse.Namespace) -> AttackSpec:
         body["trigger"] = trig
     if ns.waveform is not None:
         body["waveform"] = _parse_waveform(ns.waveform)
-    return AttackSpec.model_validate(body)
+    return specwire.validate(body)  # the proxy's rules exactly
 
 
 def _print_problem(resp: httpx.Response) -> None:
@@ -142,11 +141,6 @@ def attack_main(argv: list[str]) -> int:
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
     try:
         spec = build_spec(ns) if ns.cmd == "start" else None
-    except ValidationError as exc:
-        print("error: invalid attack specification", file=sys.stderr)
-        for e in exc.errors():
-            print(f"  {'.'.join(str(x) for x in e['loc']) or 'body'}: {e['msg']}", file=sys.stderr)
-        return EXIT_USAGE
     except SpecError as exc:
         print("error: invalid attack specification", file=sys.stderr)
         for err in exc.errors:

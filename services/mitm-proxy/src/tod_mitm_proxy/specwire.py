@@ -56,6 +56,16 @@ PROTO_JSON_NAMES = _camel_names(
 _TRIGGER_OPTIONAL = ("turn_threshold_deg", "straight_threshold_deg", "peak_drop_frac")
 
 
+def _number_names(d: Any) -> frozenset[str]:
+    floats = (d.fields[0].TYPE_DOUBLE, d.fields[0].TYPE_FLOAT)
+    return frozenset(n for f in d.fields if f.type in floats for n in (f.name, f.json_name))
+
+
+_SPEC_NUMBERS = _number_names(tod_pb2.AttackSpec.DESCRIPTOR)
+_TRIGGER_NUMBERS = _number_names(tod_pb2.AttackTrigger.DESCRIPTOR)
+_POINT_NUMBERS = _number_names(tod_pb2.WaveformPoint.DESCRIPTOR)
+
+
 class SpecError(ValueError):
     """An attack specification that must be refused (422); ``errors`` name the fields."""
 
@@ -86,9 +96,15 @@ def validation_errors(exc: ValidationError, strip: Iterable[str] = ()) -> list[d
     return out
 
 
-def _validate(body: Any) -> AttackSpec:
+def validate(body: Any) -> AttackSpec:
+    """Validate as JSON in strict mode: exactly the types of the schema (``"stealth": 0`` or
+    ``"magnitude_deg": "90"`` are refused), whatever form the body came in."""
     try:
-        return AttackSpec.model_validate(body)
+        text = json.dumps(body, allow_nan=True)
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise SpecError.one(f"not a JSON value: {exc}", "json_invalid") from None
+    try:
+        return AttackSpec.model_validate_json(text, strict=True)
     except ValidationError as exc:
         raise SpecError(validation_errors(exc)) from None
 
@@ -150,7 +166,7 @@ def proto_body(msg: tod_pb2.AttackSpec) -> dict[str, Any]:
 
 
 def from_proto(msg: tod_pb2.AttackSpec) -> AttackSpec:
-    return _validate(proto_body(msg))
+    return validate(proto_body(msg))
 
 
 # -- JSON ---------------------------------------------------------------------------------------------
@@ -173,6 +189,7 @@ def body_from_doc(doc: Any) -> dict[str, Any]:
         raise SpecError.one("an AttackSpec JSON object is required", "dict_type")
     if not is_proto_json(doc):
         return doc
+    _no_bool_numbers(doc)
     msg = tod_pb2.AttackSpec()
     try:
         json_format.ParseDict(doc, msg)
@@ -182,8 +199,23 @@ def body_from_doc(doc: Any) -> dict[str, Any]:
     return proto_body(msg)
 
 
+def _no_bool_numbers(doc: dict[str, Any]) -> None:
+    """``true`` where the proto has a number: refused (the proto JSON parser would only warn)."""
+    trig = doc.get("trigger")
+    wave = doc.get("waveform")
+    parts: list[tuple[str, Any, frozenset[str]]] = [("", doc, _SPEC_NUMBERS)]
+    if isinstance(trig, dict):
+        parts.append(("trigger.", trig, _TRIGGER_NUMBERS))
+    if isinstance(wave, list):
+        parts += [(f"waveform.{i}.", p, _POINT_NUMBERS) for i, p in enumerate(wave) if isinstance(p, dict)]
+    for prefix, obj, names in parts:
+        for k, v in obj.items():
+            if k in names and isinstance(v, bool):
+                raise SpecError.one("a number is required, not a boolean", "float_type", field=prefix + k)
+
+
 def from_doc(doc: Any) -> AttackSpec:
-    return _validate(body_from_doc(doc))
+    return validate(body_from_doc(doc))
 
 
 def parse_json(data: bytes | str) -> Any:
@@ -284,7 +316,7 @@ def _all(bodies: Iterable[dict[str, Any]]) -> list[AttackSpec]:
     out: list[AttackSpec] = []
     for i, body in enumerate(bodies):
         try:
-            out.append(_validate(body))
+            out.append(validate(body))
         except SpecError as exc:
             raise SpecError(_prefixed(i, exc.errors)) from None
     return out

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from tod_common.badinput import RejectCounter
+from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_operator_sim.cli import load_mission
 from tod_operator_sim.driver import Driver, DriverStyle, Observation
@@ -74,6 +74,7 @@ class Metrics:
             registry=registry,
         )
         self.rejected = RejectCounter(registry, "tod_operator_sim_rejected_messages_total", log)
+        self.errors = ErrorLog(registry, "tod_operator_sim_internal_errors", log)
 
 
 @dataclass
@@ -210,7 +211,6 @@ class OperatorSimService:
             try:
                 self.handle(item)
             except Exception as exc:  # a driver bug must not take the operator station down
-                log.exception("internal error on %s", item.key[:80])
-                self.metrics.rejected.reject("internal_error", repr(exc))
+                self.metrics.errors.report(item.stream, exc, item.key[:80])
         for d in (*self._decl, *self._queryables):
             d.undeclare()

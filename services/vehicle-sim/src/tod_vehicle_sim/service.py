@@ -8,10 +8,18 @@ the vectorized physics, adds sensor noise and publishes Telemetry.
 
 Commands that stop arriving for ``command_timeout_s`` (sim) trigger a failsafe:
 steering held, accelerator released, moderate braking, health DEGRADED.
+
+Each vehicle announces itself with a Zenoh liveliness token ``tod/<v>/alive``,
+declared when it joins the fleet (mission received, telemetry starts) and
+undeclared on shutdown; it also vanishes when the process dies or loses its router.
+An unexpected exception while handling a message or stepping the fleet is counted
+in ``tod_vehicle_sim_internal_errors_total{where}`` and logged once per cause per
+interval; the loop carries on.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -24,7 +32,7 @@ import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from tod_common.badinput import RejectCounter
+from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
@@ -56,6 +64,7 @@ class Metrics:
                                       buckets=(0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.1),
                                       registry=registry)
         self.rejected = RejectCounter(registry, "tod_vehicle_sim_rejected_messages_total", log)
+        self.errors = ErrorLog(registry, "tod_vehicle_sim_internal_errors", log)
 
 
 @dataclass
@@ -64,6 +73,7 @@ class Slot:
     config: str
     origin: GeoOrigin
     publisher: Any
+    token: Any = None  # liveliness token tod/<v>/alive
     t_sim: float = 0.0
     seq: int = 0
     commands_received: int = 0
@@ -138,13 +148,16 @@ class VehicleSimService:
                                                 reply.ok.payload.to_bytes(), time.time_ns()))
             except zenoh.ZError as exc:  # router not reachable yet
                 log.debug("mission query for %s failed: %s", vid, exc)
+            except Exception as exc:
+                self.metrics.errors.report("mission_query", exc)
 
     def _join(self, vehicle_id: str, mission: tod_pb2.Mission) -> None:
         origin, x, y, heading = start_pose(mission.geojson)
         config = self.wanted[vehicle_id]
         publisher = declare_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
+        token = self.session.liveliness().declare_token(keys.alive_key(vehicle_id))
         self.index[vehicle_id] = len(self.slots)
-        self.slots.append(Slot(vehicle_id, config, origin, publisher))
+        self.slots.append(Slot(vehicle_id, config, origin, publisher, token))
         self.params = FleetParams.from_list([preset(s.config) for s in self.slots])  # type: ignore[arg-type]
         new = FleetState.initial(1, x0=x, y0=y, psi0=heading)
         self.state = new if self.state is None else FleetState.concat([self.state, new])
@@ -188,7 +201,10 @@ class VehicleSimService:
 
     def drain(self) -> None:
         while (item := self.inbox.get(timeout=0.0)) is not None:
-            self._handle(item)
+            try:
+                self._handle(item)
+            except Exception as exc:  # one bad message must not stop the fleet
+                self.metrics.errors.report(item.stream, exc, item.key[:80])
 
     # -- the tick -----------------------------------------------------------------------------------
     def controls(self) -> Controls:
@@ -236,6 +252,12 @@ class VehicleSimService:
 
     def run(self, stop: threading.Event) -> None:
         self.declare()
+        try:
+            self._loop(stop)
+        finally:
+            self.close()
+
+    def _loop(self, stop: threading.Event) -> None:
         deadline = time.monotonic() + self.settings.mission_wait_s
         next_query = 0.0
         pacer = Pacer(SIM_DT / self.settings.time_scale)
@@ -248,6 +270,20 @@ class VehicleSimService:
                 self.request_missions()
                 next_query = time.monotonic() + 0.5
             self.metrics.loop_lag.observe(pacer.wait())
-            self.tick()
+            try:
+                self.tick()
+            except Exception as exc:  # a failing step is counted; the next tick tries again
+                self.metrics.errors.report("tick", exc)
+
+    def close(self) -> None:
+        """Undeclare the liveliness tokens (vehicles leave ``tod/*/alive``), publishers and subscribers."""
+        for s in self.slots:
+            for decl in (s.token, s.publisher):
+                if decl is not None:
+                    with contextlib.suppress(Exception):  # best effort: the session may be closed
+                        decl.undeclare()
+            s.token = None
         for sub in self._subs:
-            sub.undeclare()
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()

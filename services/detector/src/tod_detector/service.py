@@ -32,6 +32,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
+from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
 from tod_detector.model import Alert, NewAlert
@@ -51,6 +52,9 @@ STREAMS: dict[str, type[Any]] = {
 LAG_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05)
 PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
+#: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
+WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
+         "publish", "undeclare")
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
 MISSION_ASK_INTERVAL_S = 10.0
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
@@ -81,6 +85,8 @@ class Metrics:
                                   ["event"], registry=registry)
         self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log)
         self.errors = errors or ErrorLog(registry, "tod_detector_internal_errors_total", log)
+        for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
+            self.errors.count(where)
 
 
 class DetectorService:

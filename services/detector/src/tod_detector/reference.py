@@ -28,15 +28,16 @@ import numpy.typing as npt
 
 from tod_common.geo import GeoOrigin
 from tod_common.maneuver import Maneuver
+from tod_proto.limits import MISSION_MAX_FEATURES, MISSION_MAX_INTERSECTIONS, MISSION_MAX_ROUTE_POINTS
 
 #: The contract's complexity bounds, well above what the shipped missions and ``tod mission generate`` produce
 #: (at most 202 route points and 200 intersections, nesting depth 6, strings under 40 characters) and far
 #: below what 2 MiB of JSON could carry (~50,000 points): a route point is a grid node, so 2,000 of them
 #: is a 240 km route of 120 m blocks.
 MAX_TEXT_CHARS = 2 * 1024 * 1024  # the codec's MAX_MISSION_BYTES
-MAX_FEATURES = 10_000  # features of any type (others than the route and the intersections are ignored)
-MAX_ROUTE_POINTS = 2_000
-MAX_INTERSECTIONS = 2_000
+MAX_FEATURES = MISSION_MAX_FEATURES  # features of any type (others than the route and the intersections are ignored)
+MAX_ROUTE_POINTS = MISSION_MAX_ROUTE_POINTS
+MAX_INTERSECTIONS = MISSION_MAX_INTERSECTIONS
 MAX_DEPTH = 32  # JSON nesting (a mission needs 6)
 MAX_STRING_CHARS = 1024  # any JSON string, keys included
 MAX_TIME_S = 1e9  # eta_s and window_s (the codec's bound on t_sim)

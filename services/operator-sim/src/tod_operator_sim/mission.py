@@ -28,10 +28,11 @@ from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin
 from tod_common.maneuver import Maneuver
 from tod_operator_sim.grid import GridSpec, Node, direction, edge_key, maneuver_at
 from tod_operator_sim.planner import PathGeometry, SpeedPlan, build_reference_path
+from tod_proto.limits import MISSION_MAX_FEATURES, MISSION_MAX_ROUTE_POINTS
 
 SCHEMA = "tod-mission/1"
-MAX_FEATURES = 10_000
-MAX_ROUTE_NODES = 10_000
+MAX_FEATURES = MISSION_MAX_FEATURES
+MAX_ROUTE_NODES = MISSION_MAX_ROUTE_POINTS  # one route coordinate per node
 #: Tolerance between transmitted coordinates and the ones implied by the route nodes.
 COORD_TOLERANCE_M = 1.0
 

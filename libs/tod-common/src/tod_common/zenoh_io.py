@@ -19,6 +19,9 @@ import zenoh
 
 Mode = Literal["peer", "client", "router"]
 
+#: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s).
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
 
 def make_config(
     mode: Mode = "client",
@@ -34,6 +37,7 @@ def make_config(
     if mode != "router":
         # Keep retrying the router instead of failing at start-up (compose starts us in any order).
         conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     return conf
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -54,14 +53,8 @@ def load_turn_stage() -> TurnSignatureStage | None:
     return TurnSignatureStage(classifiers) if classifiers else None
 
 
-#: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s).
-RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
-
-
 def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
-    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
-    conf.insert_json5("connect/retry", json.dumps(RECONNECT))
-    return conf
+    return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
 
 
 def main(settings: DetectorSettings, stop: threading.Event) -> None:

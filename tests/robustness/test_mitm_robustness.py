@@ -17,6 +17,7 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
+from tod_mitm_proxy.__main__ import zenoh_config
 from tod_mitm_proxy.api import MAX_BODY_BYTES, ApiServer, create_app
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackController, Relay, RelayMetrics
@@ -307,8 +308,8 @@ def test_readyz_follows_the_router_and_the_relay_resumes() -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(make_config("router", listen=[endpoint]))
-    mitm_session = zenoh.open(make_config("client", connect=[endpoint]))
     settings = MitmSettings(zenoh_connect=[endpoint], api_port=0)
+    mitm_session = zenoh.open(zenoh_config(settings))  # the process's own config (fast reconnect)
     mitm = MitmService(settings, mitm_session, CollectorRegistry())
     mitm.start()
     assert mitm.api is not None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -39,6 +40,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+#: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s):
+#: the relay is on the command path, so its streams must resume quickly.
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def zenoh_config(settings: MitmSettings) -> zenoh.Config:
+    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    return conf
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         settings = settings_or_exit(MitmSettings, parse_args(argv), "tod-mitm-proxy")
@@ -53,8 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     stop = stop_on_signals()
     registry = CollectorRegistry()
-    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
-    with zenoh.open(conf) as session:
+    with zenoh.open(zenoh_config(settings)) as session:
         MitmService(settings, session, registry).run(stop)
     return 0
 

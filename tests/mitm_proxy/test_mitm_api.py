@@ -175,3 +175,30 @@ def test_liveness_and_readiness_are_separate() -> None:
             assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
     finally:
         server.stop()
+
+
+def test_an_unexpected_exception_is_a_counted_500_problem(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    reg = CollectorRegistry()
+    ctl = AttackController()
+    metrics = RelayMetrics(reg, ctl, logging.getLogger("test.mitm.api.errors"))
+
+    def broken() -> Any:  # fault injected at the controller seam
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(ctl, "list", broken)
+    server = ApiServer(create_app(ctl, reg, errors=metrics.errors), "127.0.0.1", 0)
+    server.start()
+    caplog.set_level(logging.ERROR)
+    try:
+        with httpx.Client(base_url=server.url, timeout=5.0) as c:
+            for _ in range(5):
+                r = c.get("/api/v1/attacks")
+                assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
+                assert "injected" not in r.text  # no internals leak to the client
+            assert c.get("/api/v1/status").status_code == 200  # the server carries on
+    finally:
+        server.stop()
+    assert reg.get_sample_value("tod_mitm_internal_errors_total", {"where": "api"}) == 5
+    assert sum("internal error in api" in r.getMessage() for r in caplog.records) == 1

@@ -28,7 +28,7 @@ from schemathesis.checks import positive_data_acceptance
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
 
-MAX_EXAMPLES = 60  # per operation, fuzzing phase (the examples and coverage phases add their own)
+MAX_EXAMPLES = 100  # per operation, fuzzing phase (the examples and coverage phases add their own)
 
 
 @schemathesis.serializer("application/x-protobuf")

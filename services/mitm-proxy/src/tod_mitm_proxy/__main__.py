@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -40,15 +39,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-#: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s):
-#: the relay is on the command path, so its streams must resume quickly.
-RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
-
-
 def zenoh_config(settings: MitmSettings) -> zenoh.Config:
-    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
-    conf.insert_json5("connect/retry", json.dumps(RECONNECT))
-    return conf
+    """The process's Zenoh config (make_config: scouting off, explicit endpoints, fast reconnect)."""
+    return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,9 +18,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-import numpy.typing as npt
-
 from tod_common.maneuver import ZONE_HYSTERESIS_M, Maneuver, classify_heading_change, net_heading_change_deg
 from tod_detector.reference import Reference, RefIntersection
 
@@ -30,8 +27,6 @@ CORRIDOR_M = 15.0
 OFF_ROUTE_DEBOUNCE_S = 1.0
 BACK_ON_ROUTE_S = 2.0
 MAX_ZONE_SAMPLES = 3000
-#: Missions with more intersections than this are searched with numpy instead of a Python loop.
-SCAN_BELOW = 32
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,23 +74,15 @@ class RouteMonitor:
     progress_m: float = 0.0
     _zone: _Zone | None = None
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
-    _ixy: npt.NDArray[np.float64] | None = None  # (N, 2) intersection points, for long missions
     _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
     _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
 
     def __post_init__(self) -> None:
-        its = self.ref.intersections
-        if len(its) > SCAN_BELOW:
-            self._ixy = np.array([(it.x, it.y) for it in its], dtype=np.float64).reshape(len(its), 2)
-        self._by_index = sorted(its, key=lambda it: it.route_index)
+        self._by_index = sorted(self.ref.intersections, key=lambda it: it.route_index)
 
     def _near(self, x: float, y: float, radius: float) -> list[RefIntersection]:
-        """The intersections within ``radius`` of (x, y), in reference order (a numpy scan on long missions)."""
-        its = self.ref.intersections
-        if self._ixy is None:
-            return [it for it in its if math.hypot(x - it.x, y - it.y) <= radius]
-        d = np.hypot(self._ixy[:, 0] - x, self._ixy[:, 1] - y)
-        return [its[i] for i in np.flatnonzero(d <= radius)]
+        """The intersections within ``radius`` of (x, y), in route order (the reference's spatial index)."""
+        return self.ref.near(x, y, radius)
 
     def _zone_at(self, x: float, y: float) -> tuple[float, float] | None:
         """The zone the vehicle is in: entered within the radius, left only beyond radius + hysteresis."""

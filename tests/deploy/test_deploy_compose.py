@@ -693,6 +693,9 @@ class _Stub:
     def __getattr__(self, _name: str) -> Any:
         return lambda *args, **kwargs: 0
 
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:  # a callable collaborator (a gauge's value function)
+        return 0
+
 
 def real_registries() -> Iterator[tuple[str, CollectorRegistry]]:
     """Instantiate every ``*Metrics`` class of the service packages into its own registry."""

@@ -104,7 +104,7 @@ services:
         - CMD
         - python
         - -c
-        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8082/healthz', timeout=4)"
+        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8082/readyz', timeout=4)"
 
   vehicle-sim:
     <<: *pcads-service

@@ -383,7 +383,7 @@ def test_healthchecks_probe_the_right_ports(services: dict[str, dict[str, Any]])
         if name in python_services(services):
             assert port == metrics_port(command_of(svc)), f"{name}: healthcheck probes the wrong port"
             path = urls[0].split(str(port), 1)[1]
-            assert path in ("/healthz", "/metrics"), f"{name}: probes {path}"
+            assert path in ("/healthz", "/readyz", "/metrics"), f"{name}: probes {path}"
         elif name == "zenohd":
             assert port == rest_port, "zenohd: healthcheck does not probe the REST plugin's port"
         else:

@@ -168,7 +168,7 @@ class Stack:
             if self.procs.dead():
                 raise RuntimeError(f"{self.procs.dead()[0].name} exited during start-up; see {self.opts.log_dir}")
             try:
-                if self.http.get(f"{self.mitm_url}/healthz").status_code == 200:
+                if self.http.get(f"{self.mitm_url}/readyz").status_code == 200:
                     return
             except httpx.HTTPError:
                 pass

@@ -15,7 +15,7 @@ commands:
   train     train the LSTM turn classifiers (A-D) and export them to ONNX with model cards
   calibrate calibrate the physics residual detector on clean runs
   eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
-  bench     benchmarks: `tod bench physics`, `tod bench relay`, `tod bench fuzz`
+  bench     benchmarks: `tod bench physics`, `tod bench relay`, `tod bench fuzz`, `tod bench missions`
 
 `tod <command> --help` shows the options of a command.
 """
@@ -64,8 +64,8 @@ def _eval(argv: list[str]) -> int:
 
 
 def _bench(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("physics", "relay", "fuzz"):
-        print("usage: tod bench {physics,relay,fuzz} [options]", file=sys.stderr)
+    if not argv or argv[0] not in ("physics", "relay", "fuzz", "missions"):
+        print("usage: tod bench {physics,relay,fuzz,missions} [options]", file=sys.stderr)
         return 2
     if argv[0] == "physics":
         from tod_vehicle_sim.bench import main as physics_bench
@@ -75,6 +75,10 @@ def _bench(argv: list[str]) -> int:
         from tod_detector.fuzz import main as fuzz_bench
 
         return fuzz_bench(argv[1:])
+    if argv[0] == "missions":
+        from tod_detector.bench_missions import main as missions_bench
+
+        return missions_bench(argv[1:])
     from tod_mitm_proxy.bench import main as relay_bench
 
     return relay_bench(argv[1:])

@@ -83,6 +83,9 @@ class Metrics:
         self.liveliness = Counter("tod_detector_liveliness_events_total",
                                   "Vehicle liveliness tokens (tod/<v>/alive) that appeared or went away",
                                   ["event"], registry=registry)
+        self.numeric_resets = Counter("tod_detector_residual_numeric_resets_total",
+                                      "Residual predictors reset because a state or score was not finite",
+                                      registry=registry)
         self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log)
         self.errors = errors or ErrorLog(registry, "tod_detector_internal_errors_total", log)
         for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
@@ -100,6 +103,7 @@ class DetectorService:
         self.core = core
         self.repo = repo
         self.metrics = Metrics(registry, errors)
+        self._resets_seen = 0  # core.numeric_resets already exported
         self.errors = self.metrics.errors
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.lock = threading.Lock()  # guards the core (ingest worker writes, API reads)
@@ -203,6 +207,10 @@ class DetectorService:
                 self.metrics.rejected.reject("too_many_vehicles", p.vehicle_id)
                 self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
                 continue
+            except ValueError as exc:  # a reference the core cannot use (the parser's bounds are tighter)
+                self.metrics.rejected.reject("malformed", f"mission: {exc}")
+                self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+                continue
             self.metrics.messages.labels(stream=keys.MISSION, result="accepted").inc()
             out += self.raise_alerts(new)
             self.metrics.processing.observe(time.perf_counter() - t0)
@@ -302,6 +310,9 @@ class DetectorService:
         with self.lock:
             new, evicted = self.core.sweep(time.monotonic())
             self.metrics.vehicles.set(len(self.core.tracks))
+            resets, self._resets_seen = self.core.numeric_resets - self._resets_seen, self.core.numeric_resets
+        if resets > 0:
+            self.metrics.numeric_resets.inc(resets)
         for vid in evicted:
             self._asked.pop(vid, None)
             pub = self._pubs.pop(vid, None)

@@ -36,7 +36,9 @@ typecheck: $(STAMP)
 		services/operator-sim/src/tod_operator_sim/grid.py services/operator-sim/src/tod_operator_sim/mission.py \
 		services/operator-sim/src/tod_operator_sim/planner.py services/operator-sim/src/tod_operator_sim/driver.py \
 		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py \
-		services/mitm-proxy/src/tod_mitm_proxy/relay.py \
+		services/mitm-proxy/src/tod_mitm_proxy/relay.py services/mitm-proxy/src/tod_mitm_proxy/specwire.py \
+		services/mitm-proxy/src/tod_mitm_proxy/api.py services/mitm-proxy/src/tod_mitm_proxy/service.py \
+		proto/src/tod_proto/limits.py \
 		services/detector/src/tod_detector
 
 test: lint typecheck

@@ -2,12 +2,14 @@
 
 Messages are generated from ``proto/tod/v1/tod.proto`` into :mod:`tod_proto.tod_pb2`;
 key expressions live in :mod:`tod_proto.keys`; :mod:`tod_proto.codec` decodes with
-validation (size, schema version, vehicle id, finite numbers, ranges).
+validation (size, schema version, vehicle id, finite numbers, ranges); :mod:`tod_proto.limits`
+bounds the mission contract.
 """
 
 from tod_proto.tod_pb2 import (
     Alert,
     AlertStatus,
+    AttackList,
     AttackRecord,
     AttackSpec,
     AttackStatus,
@@ -34,6 +36,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "Alert",
     "AlertStatus",
+    "AttackList",
     "AttackRecord",
     "AttackSpec",
     "AttackStatus",

@@ -115,3 +115,24 @@ def test_internal_errors_are_counted_and_logged_once_per_cause(
     assert registry.get_sample_value("tod_operator_sim_internal_errors_total", {"where": keys.TELEMETRY}) == 30
     assert sum("internal error in telemetry" in r.getMessage() for r in caplog.records) == 1
     assert not any(r.exc_info and "internal error" not in r.getMessage() for r in caplog.records)
+
+
+def test_a_wildcard_mission_query_gets_one_reply_per_vehicle(zenoh_endpoint: str, zenoh_client: Any) -> None:
+    missions = {vid: generate_mission(seed, vid) for vid, seed in (("van-7", 5), ("van-8", 6))}
+    settings = OperatorSimSettings(missions=["van-7=seed:5", "van-8=seed:6"], zenoh_connect=[zenoh_endpoint])
+    stop = threading.Event()
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+        svc = OperatorSimService(settings, session, CollectorRegistry(), missions)
+        th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            time.sleep(0.5)
+            replies = [r.ok for r in zenoh_client.get(keys.wildcard(keys.MISSION), timeout=3.0) if r.ok is not None]
+        finally:
+            stop.set()
+            th.join(timeout=10)
+    by_key = {str(s.key_expr): s.payload.to_bytes() for s in replies}
+    assert set(by_key) == {keys.vehicle_key(v, keys.MISSION) for v in missions}
+    for vid, m in missions.items():
+        msg = codec.decode(tod_pb2.Mission, by_key[keys.vehicle_key(vid, keys.MISSION)], key_vehicle=vid)
+        assert from_geojson(json.loads(msg.geojson)) == m

@@ -103,7 +103,7 @@ class OperatorSimService:
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.ops: dict[str, Operator] = {}
         self._decl: list[Any] = []
-        self._queryables: list[Any] = []
+        self._queryables: list[tuple[str, Any]] = []  # (vehicle id, its mission queryable)
         for vid, m in missions.items():
             rng = np.random.default_rng(settings.driver_seed(vid))
             driver = Driver(m, style=DriverStyle.sample(rng), rng=rng)
@@ -124,16 +124,15 @@ class OperatorSimService:
             )
         for vid, op in self.ops.items():
             key = keys.vehicle_key(vid, keys.MISSION)
-            self._queryables.append(self.session.declare_queryable(key))
+            self._queryables.append((vid, self.session.declare_queryable(key)))
             self.session.put(key, op.mission_msg)
 
     def answer_queries(self) -> None:
-        for q in self._queryables:
+        """Reply from each vehicle's queryable with its own key, so ``tod/<v>/mission`` and a wildcard
+        ``tod/*/mission`` (discovery) are both answered, one reply per vehicle."""
+        for vid, q in self._queryables:
             while (query := q.try_recv()) is not None:
-                vid = keys.parse_vehicle_key(str(query.key_expr), keys.MISSION)
-                op = self.ops.get(vid or "")
-                if op is not None:
-                    query.reply(keys.vehicle_key(op.mission.vehicle_id, keys.MISSION), op.mission_msg)
+                query.reply(keys.vehicle_key(vid, keys.MISSION), self.ops[vid].mission_msg)
 
     def handle(self, item: Received) -> None:
         vid = keys.parse_vehicle_key(item.key, item.stream)
@@ -212,5 +211,5 @@ class OperatorSimService:
                 self.handle(item)
             except Exception as exc:  # a driver bug must not take the operator station down
                 self.metrics.errors.report(item.stream, exc, item.key[:80])
-        for d in (*self._decl, *self._queryables):
+        for d in (*self._decl, *(q for _vid, q in self._queryables)):
             d.undeclare()

@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--db", type=Path, help="SQLite file of the alert store")
     p.add_argument("--max-vehicles", type=int)
     p.add_argument("--idle-ttl-s", type=float)
+    p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
+    p.add_argument("--alert-max-rows", type=int, help="retention: keep at most this many alerts (0 = no limit)")
     add_common_args(p)
     return p.parse_args(argv)
 

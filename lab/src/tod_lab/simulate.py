@@ -1,8 +1,11 @@
 """One vehicle, its operator and the MITM relay in one process, tick by tick.
 
-The loop is the live stack's, without the network: every 100 ms of simulation
-time the vehicle applies the last *delivered* command, steps the physics, adds
-sensor noise and emits Telemetry; the MITM relay (its real :class:`Relay`, with
+The loop is the live stack's, without the network: the vehicle is vehicle-sim's
+own :class:`~tod_vehicle_sim.loop.StepLoop` (the same code as the live service,
+failsafe included): every 100 ms of simulation time it applies the last
+*delivered* command, steps the plant of its profile (``SimSpec.plant``; the
+physics core plus what it does not model for ``spread``/``adverse``), adds sensor
+noise and emits Telemetry; the MITM relay (its real :class:`Relay`, with
 the attack model and stealth rewriting) delivers it; the operator's driver
 reacts and sends a command, which the relay delivers. Messages are the real
 protobuf bytes, so the detector can be fed exactly what it sees live.
@@ -14,6 +17,7 @@ import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from prometheus_client import CollectorRegistry
@@ -23,13 +27,13 @@ from tod_common.maneuver import Pose
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackController, AttackView, Relay, RelayMetrics
 from tod_operator_sim.context import RoadClosure
-from tod_operator_sim.driver import Driver, DriverStyle, Observation
+from tod_operator_sim.driver import Driver, DriverProfile, DriverStyle, Observation, check_driver_profile
 from tod_operator_sim.mission import Mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
-from tod_vehicle_sim.params import Config, FleetParams, preset
-from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
+from tod_vehicle_sim.loop import StepLoop
+from tod_vehicle_sim.params import Config
+from tod_vehicle_sim.plant import PlantProfile, World, check_profile, draw_vehicle
 from tod_vehicle_sim.service import start_pose
-from tod_vehicle_sim.telemetry import build_telemetry
 
 _quiet = logging.getLogger("tod.lab.relay")
 _quiet.setLevel(logging.WARNING)
@@ -47,6 +51,29 @@ class SimSpec:
     max_t_s: float = 900.0
     #: after the mission is completed, keep simulating this long (the vehicle stands still)
     tail_s: float = 0.5
+    #: plant profile of the vehicle (tod_vehicle_sim.plant); "nominal" is the physics core as is
+    plant: PlantProfile = "nominal"
+    #: which van of the profile's fleet, and which world (road, weather); None: the noise seed
+    plant_seed: int | None = None
+    #: driver profile (tod_operator_sim.driver); "auto": "fixed" for a nominal plant, "drawn" otherwise
+    driver_profile: DriverProfile | Literal["auto"] = "auto"
+    #: vehicle-sim's command timeout (sim seconds) before its failsafe brakes
+    command_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_profile(self.plant)
+        if self.driver_profile != "auto":
+            check_driver_profile(self.driver_profile)
+
+    @property
+    def effective_plant_seed(self) -> int:
+        return self.noise_seed if self.plant_seed is None else self.plant_seed
+
+    @property
+    def effective_driver_profile(self) -> DriverProfile:
+        if self.driver_profile == "auto":
+            return "fixed" if self.plant == "nominal" else "drawn"
+        return self.driver_profile
 
 
 @dataclass
@@ -79,11 +106,12 @@ def simulate(spec: SimSpec, on_tick: Callable[[int, Trace], None] | None = None)
     vid = spec.vehicle_id
     m = spec.mission
     rng = np.random.default_rng(spec.driver_seed)
-    driver = Driver(m, style=DriverStyle.sample(rng), rng=rng)
+    driver = Driver(m, style=DriverStyle.for_profile(spec.effective_driver_profile, rng), rng=rng)
     origin, x0, y0, h0 = start_pose(json.dumps(to_geojson(m)))
-    params = FleetParams.from_list([preset(spec.config)])
-    state = FleetState.initial(1, x0=x0, y0=y0, psi0=h0)
-    noise = np.random.default_rng(spec.noise_seed)
+    vehicle = StepLoop(command_timeout_s=spec.command_timeout_s, noise_rng=np.random.default_rng(spec.noise_seed),
+                       world=World(spec.effective_plant_seed))
+    vehicle.join(vid, spec.config, origin, x0, y0, h0,
+                 draw_vehicle(spec.config, spec.plant, spec.effective_plant_seed))
     controller = AttackController()
     relay = Relay(controller, RelayMetrics(CollectorRegistry(), controller, _quiet), _quiet)
     for a in spec.attacks:
@@ -91,22 +119,13 @@ def simulate(spec: SimSpec, on_tick: Callable[[int, Trace], None] | None = None)
     cmd_key, tlm_key = keys.vehicle_key(vid, keys.CMD_OPERATOR), keys.vehicle_key(vid, keys.TELEMETRY_RAW)
     pending = sorted(spec.closures, key=lambda c: c.t_start_s)
     trace = Trace(spec)
-    last: tod_pb2.ControlCommand | None = None
     done_at: float | None = None
     n_max = round(spec.max_t_s / SIM_DT)
     for k in range(1, n_max + 1):
         t = round(k * SIM_DT, 6)
         wall_ns = int(t * 1e9)
-        u = Controls.constant(1, last.steering_wheel_deg, last.accelerator_pct, last.brake_pct) if last else (
-            Controls.constant(1))
-        state, sig = step(params, state, u, SIM_DT)
-        sig = add_sensor_noise(params, sig, noise)
-        echo = None if last is None else tod_pb2.CommandEcho(
-            seq=last.header.seq, steering_wheel_deg=last.steering_wheel_deg,
-            accelerator_pct=last.accelerator_pct, brake_pct=last.brake_pct)
-        raw = build_telemetry(sig, 0, vehicle_id=vid, config=spec.config, seq=k - 1, t_sim=t, origin=origin,
-                              echo=echo, commands_received=k - 1, faults=[])
-        raw.header.t_wall_ns = wall_ns
+        (raw,) = vehicle.tick(t_wall_ns=wall_ns)
+        assert raw.header.t_sim == t, "the vehicle's clock and the lab's disagree"
         out = relay.on_telemetry(tlm_key, raw.SerializeToString())
         assert out is not None, "the relay rejected simulated telemetry"
         tlm = codec.decode(tod_pb2.Telemetry, out.payload, key_vehicle=vid)
@@ -121,6 +140,7 @@ def simulate(spec: SimSpec, on_tick: Callable[[int, Trace], None] | None = None)
         dout = relay.on_command(cmd_key, sent.SerializeToString())
         assert dout is not None, "the relay rejected a simulated command"
         last = codec.decode(tod_pb2.ControlCommand, dout.payload, key_vehicle=vid)
+        vehicle.command(0, last)
         trace.delivered.append(last)
         trace.attacked.append(dout.modified)
         if on_tick is not None:

@@ -16,6 +16,13 @@ returns the next command. The driver
 
 Outputs are always finite, steering within +-540 deg, pedals within 0..100, and the
 two pedals are never pressed together.
+
+Driver profiles (:meth:`DriverStyle.for_profile`): ``fixed`` is the historical style
+distribution (:meth:`DriverStyle.sample`); ``calm``, ``aggressive`` and ``hesitant`` are
+three kinds of operator, each an individual drawn from its own ranges (cruise speed
+30-50 km/h overall, steering smoothness = noise and rate limit, reaction delay and
+anticipation, pedal vigour); ``drawn`` first draws the kind (calm 40 %, aggressive 30 %,
+hesitant 30 %), then the individual, from the same generator.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -41,6 +49,39 @@ from tod_operator_sim.planner import (
 )
 
 SW_LOCK_DEG = 540.0
+
+DriverProfile = Literal["fixed", "calm", "aggressive", "hesitant", "drawn"]
+DRIVER_PROFILES: tuple[DriverProfile, ...] = get_args(DriverProfile)
+#: the kinds ``drawn`` picks from, with their probabilities
+DRAWN_KINDS: tuple[tuple[DriverProfile, float], ...] = (("calm", 0.4), ("aggressive", 0.3), ("hesitant", 0.3))
+
+#: per kind: (low, high) of the uniform range of each DriverStyle field that differs
+_KIND_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "calm": {
+        "reaction_delay_s": (0.25, 0.4), "anticipation": (0.7, 0.9), "lookahead_time_s": (1.4, 1.7),
+        "lookahead_min_m": (5.0, 6.5), "cruise_kmh": (30.0, 38.0), "turn_kmh": (12.0, 16.0),
+        "uturn_kmh": (6.0, 7.5), "decel_mps2": (1.3, 1.7), "accel_mps2": (0.9, 1.3),
+        "steer_noise_deg": (0.3, 1.2), "steer_rate_dps": (300.0, 420.0), "speed_kp": (0.6, 0.85),
+    },
+    "aggressive": {
+        "reaction_delay_s": (0.15, 0.3), "anticipation": (0.7, 0.95), "lookahead_time_s": (1.0, 1.3),
+        "lookahead_min_m": (4.0, 5.0), "cruise_kmh": (42.0, 50.0), "turn_kmh": (16.0, 21.0),
+        "uturn_kmh": (7.0, 9.0), "decel_mps2": (2.0, 2.8), "accel_mps2": (1.7, 2.4),
+        "steer_noise_deg": (1.5, 3.5), "steer_rate_dps": (500.0, 650.0), "speed_kp": (0.9, 1.3),
+    },
+    "hesitant": {
+        "reaction_delay_s": (0.45, 0.7), "anticipation": (0.4, 0.7), "lookahead_time_s": (1.5, 1.9),
+        "lookahead_min_m": (5.0, 6.5), "cruise_kmh": (30.0, 36.0), "turn_kmh": (10.0, 14.0),
+        "uturn_kmh": (5.0, 7.0), "decel_mps2": (1.2, 1.6), "accel_mps2": (0.7, 1.1),
+        "steer_noise_deg": (1.0, 2.5), "steer_rate_dps": (250.0, 350.0), "speed_kp": (0.5, 0.8),
+    },
+}
+
+
+def check_driver_profile(profile: str) -> DriverProfile:
+    if profile not in DRIVER_PROFILES:
+        raise ValueError(f"unknown driver profile {profile!r}; expected one of {', '.join(DRIVER_PROFILES)}")
+    return profile
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +140,11 @@ class DriverStyle:
             speed_kp=u(0.6, 1.0),
         )
 
+    @classmethod
+    def for_profile(cls, profile: str, rng: np.random.Generator) -> DriverStyle:
+        """An individual driver of ``profile`` (see the module doc); ``fixed`` is :meth:`sample`."""
+        return draw_driver(profile, rng)[1]
+
     def speed_plan(self) -> SpeedPlan:
         return SpeedPlan(
             cruise_mps=self.cruise_kmh / 3.6,
@@ -107,6 +153,18 @@ class DriverStyle:
             decel_mps2=self.decel_mps2,
             accel_mps2=self.accel_mps2,
         )
+
+
+def draw_driver(profile: str, rng: np.random.Generator) -> tuple[str, DriverStyle]:
+    """(kind, style) of an individual driver of ``profile``; the kind is ``profile`` unless drawn."""
+    kind: str = check_driver_profile(profile)
+    if kind == "fixed":
+        return kind, DriverStyle.sample(rng)
+    if kind == "drawn":
+        probs = np.asarray([w for _, w in DRAWN_KINDS])
+        kind = DRAWN_KINDS[int(rng.choice(len(DRAWN_KINDS), p=probs / probs.sum()))][0]
+    ranges = _KIND_RANGES[kind]
+    return kind, DriverStyle(**{name: float(rng.uniform(lo, hi)) for name, (lo, hi) in ranges.items()})
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,6 +14,7 @@ from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
+from tod_vehicle_sim.plant import PLANTS
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
 
@@ -21,7 +22,10 @@ from tod_vehicle_sim.settings import VehicleSimSettings
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="tod-vehicle-sim", description="Electric delivery-vehicle simulator")
     p.add_argument("--vehicle", dest="vehicles", action="append", metavar="ID:CONFIG",
-                   help="vehicle to simulate, e.g. van-1:ev4 (repeatable)")
+                   help="vehicle to simulate, e.g. van-1:ev4 or van-1:ev4:spread (repeatable)")
+    p.add_argument("--plant", choices=PLANTS,
+                   help="plant profile: nominal (the physics core as is, default), spread (each van drawn from "
+                        "the fleet distribution), adverse (spread plus low friction, gusts, grades, 3x noise)")
     p.add_argument("--seed", type=int)
     p.add_argument("--command-timeout-s", type=float)
     p.add_argument("--telemetry-direct", action="store_true", default=None,

@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 Config = Literal["ev1", "ev2", "ev4"]
+TyreModel = Literal["linear", "brush"]
 CONFIGS: tuple[Config, ...] = get_args(Config)
 MAX_MOTORS = 4
 G = 9.81
@@ -142,6 +143,19 @@ class VehicleParams:
     max_substep_s: float = 0.02
     # sensor noise (standard deviations)
     noise: SensorNoise = field(default_factory=SensorNoise)
+    # tyre model: "linear" (today's: linear in slip, secant-saturated at mu Fz per axle) or
+    # "brush" (per-wheel brush/Fiala model, combined slip by the friction ellipse, load-
+    # sensitive stiffness and friction, lateral load transfer). See tod_vehicle_sim.physics.
+    tyre_model: TyreModel = "linear"
+    tyre_ref_load_front_n: float = 2500.0 * G * 1.6 / 3.0 / 2.0  # per wheel, where stiffness = Cf / 2
+    tyre_ref_load_rear_n: float = 2500.0 * G * 1.4 / 3.0 / 2.0
+    tyre_stiffness_load_sens: float = 0.3  # C_w = C0 (Fz/Fz0) (1 + k (1 - Fz/Fz0))
+    tyre_mu_load_sens: float = 0.1  # mu_w = mu (1 - k (Fz/Fz0 - 1))
+    roll_stiffness_front_share: float = 0.55  # share of the lateral load transfer on the front axle
+    # crosswind: side force 0.5 rho Cy A v_lat |v_lat| at a centre of pressure ahead of the CG
+    side_area_m2: float = 7.5
+    side_force_coeff: float = 0.9
+    side_cp_ahead_m: float = 0.3
 
     @property
     def wheelbase_m(self) -> float:
@@ -257,6 +271,15 @@ class FleetParams:
     wheel_x: FloatArray  # (N, 4) wheel positions in the body frame (FL, FR, RL, RR)
     wheel_y: FloatArray
     noise_std: FloatArray  # (N, len(NOISE_FIELDS)) standard deviations, columns as NOISE_FIELDS
+    # brush tyres (only read where ``brush`` is True; see VehicleParams)
+    brush: BoolArray
+    fz0: FloatArray  # (N, 4) reference wheel loads FL, FR, RL, RR
+    tyre_kc: FloatArray
+    tyre_kmu: FloatArray
+    roll_share_front: FloatArray
+    side_area: FloatArray
+    side_cy: FloatArray
+    side_cp: FloatArray
     max_substep: float
 
     @property
@@ -266,6 +289,10 @@ class FleetParams:
     @property
     def wheelbase(self) -> FloatArray:
         return self.lf + self.lr
+
+    @property
+    def any_brush(self) -> bool:
+        return bool(self.brush.any())
 
     @classmethod
     def from_list(cls, vehicles: list[VehicleParams]) -> FleetParams:
@@ -279,6 +306,8 @@ class FleetParams:
                 raise ValueError(f"{v.config} needs {N_MOTORS[v.config]} motors, got {len(v.motors)}")
             if v.soc_breakpoints != bps or len(v.ocv_v) != len(bps):
                 raise ValueError("all vehicles of a fleet must share the same OCV(SOC) breakpoints")
+            if v.tyre_model not in ("linear", "brush"):
+                raise ValueError(f"unknown tyre model {v.tyre_model!r}")
             if v.max_substep_s <= 0.0 or v.blend_hi_mps <= v.blend_lo_mps:
                 raise ValueError("max_substep_s must be > 0 and blend_hi_mps > blend_lo_mps")
         n = len(vehicles)
@@ -365,6 +394,15 @@ class FleetParams:
             noise_std=np.asarray(
                 [[float(getattr(v.noise, f)) for f in NOISE_FIELDS] for v in vehicles], dtype=np.float64
             ),
+            brush=np.asarray([v.tyre_model == "brush" for v in vehicles], dtype=np.bool_),
+            fz0=np.asarray([[v.tyre_ref_load_front_n] * 2 + [v.tyre_ref_load_rear_n] * 2 for v in vehicles],
+                           dtype=np.float64),
+            tyre_kc=_col([v.tyre_stiffness_load_sens for v in vehicles]),
+            tyre_kmu=_col([v.tyre_mu_load_sens for v in vehicles]),
+            roll_share_front=_col([v.roll_stiffness_front_share for v in vehicles]),
+            side_area=_col([v.side_area_m2 for v in vehicles]),
+            side_cy=_col([v.side_force_coeff for v in vehicles]),
+            side_cp=_col([v.side_cp_ahead_m for v in vehicles]),
             max_substep=min(v.max_substep_s for v in vehicles),
         )
 

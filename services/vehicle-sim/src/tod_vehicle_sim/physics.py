@@ -28,6 +28,25 @@ Model, per sub-step (``dt`` is split into sub-steps of at most ``max_substep_s``
   ``P = (OCV - I R0) I``, terminal voltage ``OCV(SOC) - I R0``, SOC integrates current.
 
 Reported signals are evaluated at the end of the step (the state after it).
+
+Beyond that nominal model (which is what ``step`` computes when ``road`` is None and every
+vehicle has ``tyre_model="linear"``, bit for bit as before), two opt-in extensions make the
+plant a real van rather than the model a detector would assume:
+
+* ``tyre_model="brush"`` (per vehicle): each wheel carries a brush (Fiala) tyre,
+  ``Fy = C s (1 - t + t^2/3)`` with ``t = C |s| / (3 Fmax)`` up to full sliding (``Fmax``
+  above), ``s`` the slip of its axle. The wheel load includes the longitudinal and the
+  lateral load transfer (``m ay h / track``, split by the roll-stiffness distribution);
+  the stiffness and the friction coefficient are load sensitive (degressive), so
+  load transfer lowers an axle's grip; combined slip follows the friction ellipse,
+  ``Fmax = sqrt((mu Fz)^2 - Fx^2)`` with the wheel's drive/brake force ``Fx``. The
+  secant stiffness ``Fy / s`` of each axle then enters the same implicit lateral system.
+* ``road`` (per step, per vehicle, see :class:`Road`): road grade along the heading
+  (gravity along the slope, normal loads ``cos``, the accelerometer's ``ax`` then is the
+  specific force including ``g sin(grade)`` and the reported pitch includes the road's),
+  the tyre-road friction coefficient (low-mu patches), and the wind in world axes
+  (drag on the relative airspeed; a crosswind side force at a centre of pressure ahead
+  of the CG, which also yaws the van).
 """
 
 from __future__ import annotations
@@ -112,6 +131,27 @@ class FleetState:
 
 
 @dataclass(frozen=True)
+class Road:
+    """What the road and the weather do to N vehicles during one step, arrays (N,).
+
+    ``grade``: slope along the heading (rise over run, uphill positive); ``mu``: tyre-road
+    friction coefficient (replaces the vehicles' own ``mu``); ``wind_x``/``wind_y``: wind
+    velocity in world axes (m/s, the direction the air moves to).
+    """
+
+    grade: FloatArray
+    mu: FloatArray
+    wind_x: FloatArray
+    wind_y: FloatArray
+
+    @classmethod
+    def calm(cls, params: FleetParams) -> Road:
+        """Flat, dry (each vehicle's own mu), no wind."""
+        z = np.zeros(params.n)
+        return cls(grade=z, mu=params.mu.copy(), wind_x=z.copy(), wind_y=z.copy())
+
+
+@dataclass(frozen=True)
 class Controls:
     """Operator commands, arrays (N,): steering wheel deg (left +), pedals in percent."""
 
@@ -191,6 +231,15 @@ class _Eval:
     battery_power: FloatArray
     current: FloatArray
     voltage: FloatArray
+    road_pitch: FloatArray | None = None  # rad, nose-down positive (downhill), when a road is given
+
+
+def brush_secant(c: FloatArray, fmax: FloatArray, slip: FloatArray) -> FloatArray:
+    """Secant stiffness ``Fy / slip`` of a brush (Fiala) tyre: ``c`` at zero slip, ``fmax / |slip|``
+    once the whole contact patch slides (``|slip| >= 3 fmax / c``)."""
+    t = c * np.abs(slip) / (3.0 * np.maximum(fmax, _EPS))
+    out: FloatArray = np.where(t < 1.0, c * (1.0 - t + t * t / 3.0), c / (3.0 * np.maximum(t, _EPS)))
+    return out
 
 
 def smoothstep(x: FloatArray, lo: FloatArray | float, hi: FloatArray | float) -> FloatArray:
@@ -244,11 +293,17 @@ def _clamp_controls(params: FleetParams, u: Controls) -> tuple[FloatArray, Float
 
 
 def _evaluate(
-    p: FleetParams, s: FleetState, sw: FloatArray, acc: FloatArray, brk: FloatArray, h: float
+    p: FleetParams, s: FleetState, sw: FloatArray, acc: FloatArray, brk: FloatArray, h: float,
+    road: Road | None = None,
 ) -> _Eval:
     n = s.n
     m, lf, lr, L = p.mass, p.lf, p.lr, p.wheelbase
     vx, vy, r, delta = s.vx, s.vy, s.r, s.delta
+    mu = p.mu if road is None else road.mu
+    if road is not None:
+        cos_g = 1.0 / np.sqrt(1.0 + road.grade * road.grade)
+        sin_g = road.grade * cos_g
+        g_n = G * cos_g
     w = smoothstep(vx, p.blend_lo, p.blend_hi)
     vxe = np.maximum(vx, _V_DYN_MIN)
 
@@ -259,8 +314,12 @@ def _evaluate(
     td = sd / cd
 
     # vertical loads with longitudinal load transfer
-    fz_f = np.maximum(m * (G * lr - s.ax * p.h_cg) / L, 0.0)
-    fz_r = np.maximum(m * (G * lf + s.ax * p.h_cg) / L, 0.0)
+    if road is None:
+        fz_f = np.maximum(m * (G * lr - s.ax * p.h_cg) / L, 0.0)
+        fz_r = np.maximum(m * (G * lf + s.ax * p.h_cg) / L, 0.0)
+    else:  # s.ax is the specific force here (it includes g sin(grade))
+        fz_f = np.maximum(m * (g_n * lr - s.ax * p.h_cg) / L, 0.0)
+        fz_r = np.maximum(m * (g_n * lf + s.ax * p.h_cg) / L, 0.0)
     fz_w = np.stack([fz_f, fz_f, fz_r, fz_r], axis=1) * 0.5
 
     # wheel kinematics (FL, FR, RL, RR): front wheels roll along their steer angle
@@ -288,7 +347,7 @@ def _evaluate(
     t_regen = np.minimum(p.regen_torque, p.regen_power / om) * fade[:, None]
     rw = p.rw[:, None]
     # traction limit per motor (traction control / ABS on regeneration): mu Fz of its wheels
-    t_trac = np.einsum("nmw,nw->nm", p.wheel_contact, fz_w) * p.mu[:, None] * rw / p.gear
+    t_trac = np.einsum("nmw,nw->nm", p.wheel_contact, fz_w) * mu[:, None] * rw / p.gear
     t_regen = np.where(p.motor_mask, np.minimum(t_regen, t_trac), 0.0)
     f_regen_cap_m = t_regen * p.gear / rw
     f_regen_cap = f_regen_cap_m.sum(axis=1)
@@ -324,16 +383,34 @@ def _evaluate(
     alpha_r = -(vy - lr * r) / vxe
     fyf_lin = p.cf * alpha_f
     fyr_lin = p.cr * alpha_r
-    cf_eff = p.cf * np.minimum(1.0, p.mu * fz_f / np.maximum(np.abs(fyf_lin), _EPS))
-    cr_eff = p.cr * np.minimum(1.0, p.mu * fz_r / np.maximum(np.abs(fyr_lin), _EPS))
+    cf_eff = p.cf * np.minimum(1.0, mu * fz_f / np.maximum(np.abs(fyf_lin), _EPS))
+    cr_eff = p.cr * np.minimum(1.0, mu * fz_r / np.maximum(np.abs(fyr_lin), _EPS))
+    if p.any_brush:
+        cf_b, cr_b = _brush_axles(p, s, fz_w, f_wheel, mu, alpha_f, alpha_r)
+        cf_eff = np.where(p.brush, cf_b, cf_eff)
+        cr_eff = np.where(p.brush, cr_b, cr_eff)
     fyf = cf_eff * alpha_f
 
     # longitudinal: tractive/brake forces, cornering drag, rolling resistance, aero
-    f_roll = p.crr * m * G * np.tanh(vx / 0.2)
-    f_aero = 0.5 * p.rho * p.cd_a * vx * vx
-    fx = fx_long - w * fyf * sd - f_roll - f_aero
+    if road is None:
+        f_roll = p.crr * m * G * np.tanh(vx / 0.2)
+        f_aero = 0.5 * p.rho * p.cd_a * vx * vx
+        fx = fx_long - w * fyf * sd - f_roll - f_aero
+    else:
+        cpsi, spsi = np.cos(s.psi), np.sin(s.psi)
+        w_bx = road.wind_x * cpsi + road.wind_y * spsi  # wind in body axes
+        w_by = -road.wind_x * spsi + road.wind_y * cpsi
+        v_air = vx - w_bx
+        f_roll = p.crr * m * g_n * np.tanh(vx / 0.2)
+        f_aero = 0.5 * p.rho * p.cd_a * v_air * np.abs(v_air)
+        fx = fx_long - w * fyf * sd - f_roll - f_aero - m * G * sin_g
+        v_side = w_by - vy
+        f_side = 0.5 * p.rho * p.side_cy * p.side_area * v_side * np.abs(v_side)
     vx_dot = np.maximum(fx / m + vy * r, -vx / h)  # resistive forces stop, never reverse
     ax = vx_dot - vy * r
+    if road is not None:
+        ax_kin = ax
+        ax = ax + G * sin_g  # what an accelerometer measures on the slope
 
     # dynamic single-track lateral system, linear in z = (vy, r)
     iz = p.iz
@@ -345,11 +422,20 @@ def _evaluate(
     a22 = -(kf * lf * lf + cr_eff * lr * lr) / (iz * vxe)
     b1 = (fy_long + k0) / m
     b2 = (mz_long + lf * k0) / iz
+    if road is not None:
+        b1 = b1 + f_side / m
+        b2 = b2 + f_side * p.side_cp / iz
     # roll / pitch targets and the vertical specific force in the tilted body frame
     ay = s.ay  # from the integrated motion (see _integrate)
     roll_ss = m * ay * p.roll_arm / p.roll_stiffness
     pitch_ss = -m * ax * p.h_cg / p.pitch_stiffness
-    az = np.cos(s.pitch) * (G * np.cos(s.roll) - ay * np.sin(s.roll)) + ax * np.sin(s.pitch)
+    road_pitch = None
+    if road is None:
+        az = np.cos(s.pitch) * (G * np.cos(s.roll) - ay * np.sin(s.roll)) + ax * np.sin(s.pitch)
+    else:
+        road_pitch = -np.arctan(road.grade)
+        pt = s.pitch + road_pitch
+        az = np.cos(pt) * (G * np.cos(s.roll) - ay * np.sin(s.roll)) + ax_kin * np.sin(s.pitch)
 
     # motor electrical power and the battery equivalent circuit
     p_mech = torque * motor_speed
@@ -366,8 +452,26 @@ def _evaluate(
         w=w, ddelta=ddelta, vx_dot=vx_dot, ax=ax, ay=ay, az=az, roll_ss=roll_ss, pitch_ss=pitch_ss,
         a11=a11, a12=a12, a21=a21, a22=a22, b1=b1, b2=b2, vxe=vxe,
         wheel_speed=wheel_speed, motor_speed=motor_speed, motor_torque=torque, motor_power=p_elec,
-        battery_power=voltage * current, current=current, voltage=voltage,
+        battery_power=voltage * current, current=current, voltage=voltage, road_pitch=road_pitch,
     )
+
+
+def _brush_axles(
+    p: FleetParams, s: FleetState, fz_w: FloatArray, f_wheel: FloatArray, mu: FloatArray,
+    alpha_f: FloatArray, alpha_r: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Secant cornering stiffness per axle (front, rear) of the brush tyres, see the module doc."""
+    dfz = p.mass * s.ay * p.h_cg / p.track  # total lateral load transfer; left turn loads the right
+    df, dr = dfz * p.roll_share_front, dfz * (1.0 - p.roll_share_front)
+    fz = np.maximum(fz_w + np.stack([-df, df, -dr, dr], axis=1), 0.0)
+    rho = fz / p.fz0
+    c0 = np.stack([p.cf, p.cf, p.cr, p.cr], axis=1) * 0.5
+    c = c0 * rho * np.maximum(1.0 + p.tyre_kc[:, None] * (1.0 - rho), 0.0)
+    fmax = mu[:, None] * np.maximum(1.0 - p.tyre_kmu[:, None] * (rho - 1.0), 0.1) * fz
+    fy_cap = np.sqrt(np.maximum(fmax * fmax - f_wheel * f_wheel, 0.01 * fmax * fmax))
+    slip = np.stack([alpha_f, alpha_f, alpha_r, alpha_r], axis=1)
+    k = brush_secant(c, fy_cap, slip)
+    return k[:, 0] + k[:, 1], k[:, 2] + k[:, 3]
 
 
 def _integrate(p: FleetParams, s: FleetState, e: _Eval, h: float) -> FleetState:
@@ -405,11 +509,14 @@ def _integrate(p: FleetParams, s: FleetState, e: _Eval, h: float) -> FleetState:
                       roll=roll, pitch=pitch, ax=e.ax, ay=ay)
 
 
-def step(params: FleetParams, state: FleetState, u: Controls, dt: float) -> tuple[FleetState, Signals]:
+def step(
+    params: FleetParams, state: FleetState, u: Controls, dt: float, road: Road | None = None
+) -> tuple[FleetState, Signals]:
     """Advance N vehicles by ``dt`` seconds (normally 0.1) and report their signals.
 
     Pure: inputs are not modified, no randomness. Out-of-range controls are clamped
-    (steering to +-lock, pedals to 0..100); they must be finite.
+    (steering to +-lock, pedals to 0..100); they must be finite. ``road`` (grade, friction,
+    wind over this step) is optional: None is a flat, dry, windless road.
     """
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt}")
@@ -418,8 +525,8 @@ def step(params: FleetParams, state: FleetState, u: Controls, dt: float) -> tupl
     h = dt / nsub
     s = state
     for _ in range(nsub):
-        s = _integrate(params, s, _evaluate(params, s, sw, acc, brk, h), h)
-    e = _evaluate(params, s, sw, acc, brk, h)
+        s = _integrate(params, s, _evaluate(params, s, sw, acc, brk, h, road), h)
+    e = _evaluate(params, s, sw, acc, brk, h, road)
     s = FleetState(x=s.x, y=s.y, psi=s.psi, vx=s.vx, vy=s.vy, r=s.r, delta=s.delta, soc=s.soc,
                    roll=s.roll, pitch=s.pitch, ax=e.ax, ay=s.ay)
     heading = -np.remainder(-s.psi + math.pi, 2.0 * math.pi) + math.pi  # (-pi, pi]
@@ -435,7 +542,7 @@ def step(params: FleetParams, state: FleetState, u: Controls, dt: float) -> tupl
         az=e.az,
         yaw_rate=s.r,
         roll=s.roll,
-        pitch=s.pitch,
+        pitch=s.pitch if e.road_pitch is None else s.pitch + e.road_pitch,
         heading=heading,
         x=s.x,
         y=s.y,

@@ -3,8 +3,12 @@
 One process simulates a fleet. Each vehicle joins the fleet when its mission
 arrives (query at start-up, or a later put on ``tod/<v>/mission``) and is placed
 at the route's start. Every 100 ms of simulation time (``0.1 / time_scale`` wall
-seconds) the service applies the latest delivered command of each vehicle, steps
-the vectorized physics, adds sensor noise and publishes Telemetry.
+seconds) the service runs one tick of the shared step loop
+(:class:`tod_vehicle_sim.loop.StepLoop`, also what ``tod_lab.simulate`` runs): the
+latest delivered command of each vehicle, the vectorized plant of its profile
+(``--plant`` or a per-vehicle ``<id>:<config>:<plant>``; the van itself is drawn from
+the profile's fleet by a seed from ``--seed`` and the vehicle id), sensor noise; then
+it publishes the Telemetry.
 
 Commands that stop arriving for ``command_timeout_s`` (sim) trigger a failsafe:
 steering held, accelerator released, moderate braking, health DEGRADED.
@@ -25,7 +29,8 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+import zlib
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,14 +42,15 @@ from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_proto import codec, keys, tod_pb2
-from tod_vehicle_sim.params import FleetParams, preset
-from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
+from tod_vehicle_sim.loop import FAILSAFE_BRAKE_PCT, StepLoop, VehicleSlot
+from tod_vehicle_sim.physics import Controls
+from tod_vehicle_sim.plant import World, draw_vehicle
 from tod_vehicle_sim.settings import VehicleSimSettings
-from tod_vehicle_sim.telemetry import build_telemetry
 
 log = logging.getLogger("tod.vehicle_sim")
 
-FAILSAFE_BRAKE_PCT = 30.0
+__all__ = ["FAILSAFE_BRAKE_PCT", "LANE_OFFSET_M", "Metrics", "VehicleSimService", "plant_seed", "start_pose"]
+
 LANE_OFFSET_M = 2.0  # spawn on the right-hand lane
 
 
@@ -68,19 +74,16 @@ class Metrics:
 
 
 @dataclass
-class Slot:
-    vehicle_id: str
-    config: str
-    origin: GeoOrigin
+class Outlet:
+    """A vehicle's Zenoh declarations."""
+
     publisher: Any
     token: Any = None  # liveliness token tod/<v>/alive
-    t_sim: float = 0.0
-    seq: int = 0
-    commands_received: int = 0
-    last_cmd: tod_pb2.ControlCommand | None = None
-    last_cmd_t_sim: float = 0.0
-    started: bool = False
-    faults: list[str] = field(default_factory=list)
+
+
+def plant_seed(seed: int, vehicle_id: str) -> int:
+    """Which van of its profile's fleet a vehicle is: stable across runs and processes."""
+    return (int(seed) * 1_000_003 + zlib.crc32(vehicle_id.encode())) & 0x7FFFFFFF
 
 
 def start_pose(geojson_text: str) -> tuple[GeoOrigin, float, float, float]:
@@ -118,15 +121,18 @@ class VehicleSimService:
         self.settings = settings
         self.session = session
         self.metrics = Metrics(registry)
-        self.rng = np.random.default_rng(settings.seed)
-        self.wanted = dict(settings.fleet())
+        self.wanted = {vid: (config, plant) for vid, config, plant in settings.fleet()}
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
-        self.slots: list[Slot] = []
+        self.loop = StepLoop(command_timeout_s=settings.command_timeout_s,
+                             noise_rng=np.random.default_rng(settings.seed), world=World(settings.seed))
+        self.outlets: list[Outlet] = []
         self.index: dict[str, int] = {}
-        self.params: FleetParams | None = None
-        self.state: FleetState | None = None
         self._subs: list[Any] = []
         self._tlm_stream = keys.TELEMETRY if settings.telemetry_direct else keys.TELEMETRY_RAW
+
+    @property
+    def slots(self) -> list[VehicleSlot]:
+        return self.loop.slots
 
     # -- set-up -------------------------------------------------------------------------------------
     def declare(self) -> None:
@@ -153,17 +159,15 @@ class VehicleSimService:
 
     def _join(self, vehicle_id: str, mission: tod_pb2.Mission) -> None:
         origin, x, y, heading = start_pose(mission.geojson)
-        config = self.wanted[vehicle_id]
+        config, plant = self.wanted[vehicle_id]
+        draw = draw_vehicle(config, plant, plant_seed(self.settings.seed, vehicle_id))
         publisher = declare_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
         token = self.session.liveliness().declare_token(keys.alive_key(vehicle_id))
-        self.index[vehicle_id] = len(self.slots)
-        self.slots.append(Slot(vehicle_id, config, origin, publisher, token))
-        self.params = FleetParams.from_list([preset(s.config) for s in self.slots])  # type: ignore[arg-type]
-        new = FleetState.initial(1, x0=x, y0=y, psi0=heading)
-        self.state = new if self.state is None else FleetState.concat([self.state, new])
+        self.index[vehicle_id] = self.loop.join(vehicle_id, config, origin, x, y, heading, draw)
+        self.outlets.append(Outlet(publisher, token))
         self.metrics.vehicles.set(len(self.slots))
-        log.info("vehicle %s (%s) joined at x=%.1f y=%.1f heading=%.0f deg", vehicle_id, config, x, y,
-                 math.degrees(heading))
+        log.info("vehicle %s (%s, plant %s, payload %.0f %%) joined at x=%.1f y=%.1f heading=%.0f deg",
+                 vehicle_id, config, plant, 100.0 * draw.payload_frac, x, y, math.degrees(heading))
 
     # -- input --------------------------------------------------------------------------------------
     def _handle(self, item: Received) -> None:
@@ -190,14 +194,8 @@ class VehicleSimService:
         if i is None:
             self.metrics.commands.labels(result="unknown_vehicle").inc()
             return
-        slot = self.slots[i]
-        if slot.last_cmd is not None and cmd.header.seq <= slot.last_cmd.header.seq:
-            self.metrics.commands.labels(result="stale").inc()
-            return
-        slot.last_cmd = cmd
-        slot.last_cmd_t_sim = slot.t_sim
-        slot.commands_received += 1
-        self.metrics.commands.labels(result="accepted").inc()
+        accepted = self.loop.command(i, cmd)
+        self.metrics.commands.labels(result="accepted" if accepted else "stale").inc()
 
     def drain(self) -> None:
         while (item := self.inbox.get(timeout=0.0)) is not None:
@@ -208,45 +206,19 @@ class VehicleSimService:
 
     # -- the tick -----------------------------------------------------------------------------------
     def controls(self) -> Controls:
-        n = len(self.slots)
-        sw, acc, brk = np.zeros(n), np.zeros(n), np.zeros(n)
-        failsafe = 0
-        for i, s in enumerate(self.slots):
-            c = s.last_cmd
-            timed_out = c is None or s.t_sim - s.last_cmd_t_sim > self.settings.command_timeout_s
-            if c is not None:
-                sw[i] = c.steering_wheel_deg
-            if timed_out and s.started:
-                brk[i] = FAILSAFE_BRAKE_PCT
-                s.faults = ["command_timeout"]
-                failsafe += 1
-            else:
-                s.faults = []
-                if c is not None:
-                    acc[i], brk[i] = c.accelerator_pct, c.brake_pct
-            s.started = s.started or c is not None
-        self.metrics.failsafe.set(failsafe)
-        return Controls(sw_deg=sw, accel_pct=acc, brake_pct=brk)
+        """What each vehicle executes on the next tick (its last command, or the failsafe)."""
+        u = self.loop.controls()
+        self.metrics.failsafe.set(self.loop.failsafe_count)
+        return u
 
     def tick(self) -> None:
         self.drain()
-        if self.state is None or self.params is None:
+        if not self.slots:
             return
         t0 = time.perf_counter()
-        self.state, sig = step(self.params, self.state, self.controls(), SIM_DT)
-        sig = add_sensor_noise(self.params, sig, self.rng)
-        for i, s in enumerate(self.slots):
-            s.t_sim = round(s.t_sim + SIM_DT, 6)
-            echo = None
-            if s.last_cmd is not None:
-                c = s.last_cmd
-                echo = tod_pb2.CommandEcho(seq=c.header.seq, steering_wheel_deg=c.steering_wheel_deg,
-                                           accelerator_pct=c.accelerator_pct, brake_pct=c.brake_pct)
-            msg = build_telemetry(sig, i, vehicle_id=s.vehicle_id, config=s.config, seq=s.seq, t_sim=s.t_sim,
-                                  origin=s.origin, echo=echo, commands_received=s.commands_received,
-                                  faults=s.faults)
-            s.publisher.put(msg.SerializeToString())
-            s.seq += 1
+        messages = self.loop.tick(self.controls())
+        for outlet, msg in zip(self.outlets, messages, strict=True):
+            outlet.publisher.put(msg.SerializeToString())
             self.metrics.telemetry.inc()
         self.metrics.step_seconds.observe(time.perf_counter() - t0)
 
@@ -277,12 +249,12 @@ class VehicleSimService:
 
     def close(self) -> None:
         """Undeclare the liveliness tokens (vehicles leave ``tod/*/alive``), publishers and subscribers."""
-        for s in self.slots:
-            for decl in (s.token, s.publisher):
+        for o in self.outlets:
+            for decl in (o.token, o.publisher):
                 if decl is not None:
                     with contextlib.suppress(Exception):  # best effort: the session may be closed
                         decl.undeclare()
-            s.token = None
+            o.token = None
         for sub in self._subs:
             with contextlib.suppress(Exception):
                 sub.undeclare()

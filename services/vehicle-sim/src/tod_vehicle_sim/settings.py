@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from tod_common.settings import ServiceSettings
 from tod_proto.keys import valid_vehicle_id
-
-CONFIGS = ("ev1", "ev2", "ev4")
+from tod_vehicle_sim.params import CONFIGS, Config
+from tod_vehicle_sim.plant import PLANTS, PlantProfile
 
 
 class VehicleSimSettings(ServiceSettings):
@@ -16,9 +18,15 @@ class VehicleSimSettings(ServiceSettings):
 
     vehicles: list[str] = Field(
         default_factory=lambda: ["van-1:ev4"],
-        description="vehicles to simulate, as <id>:<ev1|ev2|ev4>",
+        description="vehicles to simulate, as <id>:<ev1|ev2|ev4>[:<plant>] (the plant overrides --plant)",
     )
-    seed: int = 0
+    plant: PlantProfile = Field(
+        default="nominal",
+        description="plant profile of every vehicle without its own: nominal (the physics core as is), "
+                    "spread (each van drawn from the fleet distribution) or adverse (spread plus low friction, "
+                    "gusts, grades, 3x sensor noise)",
+    )
+    seed: int = Field(default=0, description="sensor noise, the world (road, weather) and which vans are drawn")
     command_timeout_s: float = Field(
         default=0.5, gt=0.0, description="sim seconds without a command before failsafe braking"
     )
@@ -34,13 +42,24 @@ class VehicleSimSettings(ServiceSettings):
     def _check_vehicles(cls, value: list[str]) -> list[str]:
         seen: set[str] = set()
         for item in value:
-            vid, sep, config = item.partition(":")
-            if not sep or config not in CONFIGS or not valid_vehicle_id(vid):
-                raise ValueError(f"bad vehicle {item!r}: expected <id>:<ev1|ev2|ev4> with id [A-Za-z0-9_-]{{1,64}}")
-            if vid in seen:
-                raise ValueError(f"duplicate vehicle id {vid!r}")
-            seen.add(vid)
+            parts = item.split(":")
+            ok = 2 <= len(parts) <= 3 and parts[1] in CONFIGS and valid_vehicle_id(parts[0])
+            if ok and len(parts) == 3 and parts[2] not in PLANTS:
+                raise ValueError(f"bad vehicle {item!r}: unknown plant {parts[2]!r}, expected one of "
+                                 f"{', '.join(PLANTS)}")
+            if not ok:
+                raise ValueError(f"bad vehicle {item!r}: expected <id>:<ev1|ev2|ev4>[:<plant>] with id "
+                                 f"[A-Za-z0-9_-]{{1,64}}")
+            if parts[0] in seen:
+                raise ValueError(f"duplicate vehicle id {parts[0]!r}")
+            seen.add(parts[0])
         return value
 
-    def fleet(self) -> list[tuple[str, str]]:
-        return [tuple(v.split(":", 1)) for v in self.vehicles]  # type: ignore[misc]
+    def fleet(self) -> list[tuple[str, Config, PlantProfile]]:
+        """(vehicle id, drivetrain config, plant profile) of every vehicle."""
+        out = []
+        for item in self.vehicles:
+            parts = item.split(":")
+            plant = parts[2] if len(parts) == 3 else self.plant
+            out.append((parts[0], cast(Config, parts[1]), cast(PlantProfile, plant)))
+        return out

@@ -404,8 +404,8 @@ def _evaluate(
         f_roll = p.crr * m * g_n * np.tanh(vx / 0.2)
         f_aero = 0.5 * p.rho * p.cd_a * v_air * np.abs(v_air)
         fx = fx_long - w * fyf * sd - f_roll - f_aero - m * G * sin_g
-        v_side = w_by - vy
-        f_side = 0.5 * p.rho * p.side_cy * p.side_area * v_side * np.abs(v_side)
+        # crosswind side force (the van's own lateral velocity, < 1 m/s, is neglected: a few N)
+        f_side = 0.5 * p.rho * p.side_cy * p.side_area * w_by * np.abs(w_by)
     vx_dot = np.maximum(fx / m + vy * r, -vx / h)  # resistive forces stop, never reverse
     ax = vx_dot - vy * r
     if road is not None:

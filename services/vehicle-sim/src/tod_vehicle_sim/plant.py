@@ -24,7 +24,8 @@ tests and every earlier result keep their meaning, bit for bit.
 
 The road is a deterministic function of position and the world seed (the same city for
 every vehicle of a process): the grade is the slope along the heading of a smooth height
-field (two plane waves, 250-600 m long, clipped at the profile's maximum), friction
+field (two plane waves 250-600 m long, each as steep as the profile's maximum, the sum
+clipped at that maximum), friction
 patches and gust zones are discs inside a hashed grid of cells. What a vehicle feels is
 scaled by its own profile, so nominal vehicles in a mixed fleet still drive the nominal
 model exactly.
@@ -163,8 +164,8 @@ def draw_vehicle(config: Config, profile: str, seed: int) -> VehicleDraw:
 # ---------------------------------------------------------------------------------------- the road
 
 _CELL_PATCH_M = 40.0
-_CELL_GUST_M = 60.0
-_GUST_SHARE = 0.25
+_CELL_GUST_M = 80.0
+_GUST_SHARE = 0.3
 
 
 def _hash_uniform(seed: int, i: np.ndarray, j: np.ndarray, salt: int) -> FloatArray:
@@ -197,13 +198,13 @@ class World:
         return float(np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x817D]).uniform(0.0, 2.0 * math.pi))
 
     def grade(self, x: FloatArray, y: FloatArray, psi: FloatArray, grade_max: FloatArray) -> FloatArray:
-        """Slope along the heading, clipped at +-grade_max (each wave's slope is 0.6 grade_max)."""
+        """Slope along the heading, clipped at +-grade_max (each wave's slope amplitude is grade_max)."""
         kx, ky, ph = self._waves()
         arg = x[:, None] * kx + y[:, None] * ky + ph
-        # h = sum A sin(k.x + ph) with A |k| = 0.6 grade_max: dh/ds = sum A cos(arg) (k . e_psi)
+        # h = sum A sin(k.x + ph) with A |k| = grade_max: dh/ds = sum A cos(arg) (k . e_psi)
         kn = np.hypot(kx, ky)
         proj = (np.cos(psi)[:, None] * kx + np.sin(psi)[:, None] * ky) / kn
-        g = 0.6 * grade_max * (np.cos(arg) * proj).sum(axis=1)
+        g = grade_max * (np.cos(arg) * proj).sum(axis=1)
         out: FloatArray = np.clip(g, -grade_max, grade_max)
         return out
 
@@ -218,13 +219,13 @@ class World:
         return has & (np.hypot(x - cx, y - cy) < rad)
 
     def gust(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Gust strength 0..1 (a 1-cos bump over a 20-30 m disc in a quarter of the 60 m cells)
+        """Gust strength 0..1 (a 1-cos bump over a 25-40 m disc in 30 % of the 80 m cells)
         and its direction (rad, world)."""
         i, j = np.floor(x / _CELL_GUST_M), np.floor(y / _CELL_GUST_M)
         ii, jj = i.astype(np.int64), j.astype(np.int64)
         has = _hash_uniform(self.seed, ii, jj, 11) < _GUST_SHARE
         cx, cy = (i + 0.5) * _CELL_GUST_M, (j + 0.5) * _CELL_GUST_M
-        rad = 20.0 + 10.0 * _hash_uniform(self.seed, ii, jj, 12)
+        rad = 25.0 + 15.0 * _hash_uniform(self.seed, ii, jj, 12)
         d = np.hypot(x - cx, y - cy)
         strength = np.where(has & (d < rad), 0.5 * (1.0 + np.cos(math.pi * np.minimum(d / rad, 1.0))), 0.0)
         strength = strength * (0.6 + 0.4 * _hash_uniform(self.seed, ii, jj, 13))

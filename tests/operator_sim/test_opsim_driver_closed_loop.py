@@ -19,9 +19,10 @@ import pytest
 
 from tod_common.geo import wrap_angle
 from tod_common.maneuver import IntersectionPassage, Maneuver, Pose, passages_through
+from tod_lab.simulate import SimSpec, simulate
 from tod_operator_sim.cli import load_mission, shipped_mission_paths
 from tod_operator_sim.context import closure_after_intersection
-from tod_operator_sim.driver import Driver, DriverCommand, DriverStyle, Observation
+from tod_operator_sim.driver import DRIVER_PROFILES, Driver, DriverCommand, DriverStyle, Observation, draw_driver
 from tod_operator_sim.mission import Mission, generate_mission
 from tod_operator_sim.planner import start_pose
 from tod_vehicle_sim.params import Config, FleetParams, preset
@@ -289,3 +290,48 @@ def test_driver_never_outputs_nan_and_holds_still_without_data() -> None:
     assert abs(c.sw_deg) <= 540.0 and 0.0 <= c.accel_pct <= 100.0 and 0.0 <= c.brake_pct <= 100.0
     nxt = Driver(m).next_intersection()
     assert nxt is not None and nxt.id == "I01" and nxt.distance_m > 100.0
+
+
+def test_driver_profiles_differ_as_documented() -> None:
+    def styles(kind: str) -> list[DriverStyle]:
+        return [DriverStyle.for_profile(kind, np.random.default_rng(s)) for s in range(40)]
+
+    calm, aggressive, hesitant = styles("calm"), styles("aggressive"), styles("hesitant")
+    for group in (calm, aggressive, hesitant):
+        assert all(30.0 <= st.cruise_kmh <= 50.0 for st in group)
+    assert min(st.cruise_kmh for st in aggressive) > max(st.cruise_kmh for st in calm)
+    assert min(st.reaction_delay_s for st in hesitant) > max(st.reaction_delay_s for st in aggressive)
+    assert max(st.steer_noise_deg for st in calm) < min(st.steer_noise_deg for st in aggressive)  # smoother
+    assert max(st.steer_rate_dps for st in hesitant) < min(st.steer_rate_dps for st in aggressive)
+    # fixed is the historical distribution, draw for draw
+    assert DriverStyle.for_profile("fixed", np.random.default_rng(5)) == DriverStyle.sample(np.random.default_rng(5))
+    # drawn: the kind first (40/30/30), then the individual; deterministic by seed
+    kinds = [draw_driver("drawn", np.random.default_rng(s))[0] for s in range(600)]
+    shares = {k: kinds.count(k) / len(kinds) for k in ("calm", "aggressive", "hesitant")}
+    assert abs(shares["calm"] - 0.4) < 0.07 and abs(shares["aggressive"] - 0.3) < 0.07
+    assert abs(shares["hesitant"] - 0.3) < 0.07
+    assert draw_driver("drawn", np.random.default_rng(8)) == draw_driver("drawn", np.random.default_rng(8))
+    assert DRIVER_PROFILES == ("fixed", "calm", "aggressive", "hesitant", "drawn")
+    with pytest.raises(ValueError, match="unknown driver profile"):
+        DriverStyle.for_profile("sleepy", np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(("plant", "seed", "kind"), [("spread", 2, "calm"), ("adverse", 4, "hesitant"),
+                                                      ("adverse", 6, "aggressive")])
+def test_drawn_drivers_complete_missions_on_drawn_plants(plant: str, seed: int, kind: str) -> None:
+    """Closed loop through vehicle-sim's step loop with a spread/adverse van (tod_lab.simulate draws the
+    driver per mission from its seed): every maneuver right, mission completed, at the driver's pace."""
+    assert draw_driver("drawn", np.random.default_rng(seed))[0] == kind
+    m = generate_mission(seed, "sim-1")
+    config: Config = CONFIGS[seed % 3]
+    tr = simulate(SimSpec(m, config, "sim-1", driver_seed=seed, noise_seed=seed + 7, plant=plant,  # type: ignore[arg-type]
+                          max_t_s=600.0))
+    assert tr.completed
+    poses = tr.poses()
+    cursor = -1.0
+    for it in m.intersections:
+        ps = [p for p in passages_through(poses, it.x, it.y, PASSAGE_RADIUS_M) if p.t_enter > cursor]
+        assert ps and ps[0].maneuver is it.maneuver, it.id
+        cursor = ps[0].t_exit
+    top_kmh = 3.6 * max(x.velocity_mps for x in tr.telemetry)
+    assert (top_kmh > 44.0) if kind == "aggressive" else (30.0 < top_kmh < 42.0)

@@ -18,7 +18,9 @@ from prometheus_client import CollectorRegistry
 from tod_common.zenoh_io import make_config
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
-from tod_vehicle_sim.service import VehicleSimService, start_pose
+from tod_vehicle_sim.__main__ import parse_args
+from tod_vehicle_sim.plant import draw_vehicle
+from tod_vehicle_sim.service import VehicleSimService, plant_seed, start_pose
 from tod_vehicle_sim.settings import VehicleSimSettings
 
 
@@ -141,3 +143,61 @@ def test_internal_errors_are_counted_logged_once_and_the_fleet_carries_on(
     sub.undeclare()
     for cause in ("internal error in tick", f"internal error in {keys.CMD_VEHICLE}"):
         assert sum(cause in r.getMessage() for r in caplog.records) == 1, cause  # once per cause per interval
+
+
+def test_failsafe_and_plant_profiles_in_the_service(zenoh_endpoint: str, zenoh_client: Any) -> None:
+    """The service's step loop brakes when commands stop (health DEGRADED, counted in the gauge), and each
+    vehicle runs its plant profile (--plant, or its own :<plant>) drawn by seed and vehicle id."""
+    settings = VehicleSimSettings(vehicles=["van-1:ev2", "van-2:ev1:nominal"], plant="adverse", time_scale=10.0,
+                                  seed=5, zenoh_connect=[zenoh_endpoint])
+    assert settings.fleet() == [("van-1", "ev2", "adverse"), ("van-2", "ev1", "nominal")]
+    registry = CollectorRegistry()
+    stop = threading.Event()
+    got, sub = _collect(zenoh_client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+        svc = VehicleSimService(settings, session, registry)
+        th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            for vid in ("van-1", "van-2"):
+                m = generate_mission(3, vid)
+                zenoh_client.put(keys.vehicle_key(vid, keys.MISSION),
+                                 tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
+                                                 geojson=json.dumps(to_geojson(m))).SerializeToString())
+            deadline = time.monotonic() + 10
+            while len(svc.slots) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert [s.draw.profile for s in svc.slots] == ["adverse", "nominal"]
+            assert svc.slots[0].draw.params.tyre_model == "brush" and svc.slots[0].draw.payload_frac != 0.5
+            assert svc.slots[0].draw == draw_vehicle("ev2", "adverse", plant_seed(5, "van-1"))
+            cmd_key = keys.vehicle_key("van-1", keys.CMD_VEHICLE)
+            for seq in range(20):
+                zenoh_client.put(cmd_key, tod_pb2.ControlCommand(header=codec.header("van-1", seq, 1.0),
+                                                                 accelerator_pct=30.0).SerializeToString())
+                time.sleep(0.01)
+            deadline = time.monotonic() + 10
+            while not any(t.health == tod_pb2.HEALTH_STATUS_DEGRADED for t in got) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            degraded = [t for t in got if t.health == tod_pb2.HEALTH_STATUS_DEGRADED]
+            assert degraded, "no failsafe after the commands stopped"
+            assert list(degraded[0].faults) == ["command_timeout"] and degraded[0].brake_pct == 30.0
+            assert degraded[0].echo.seq == 19
+            assert registry.get_sample_value("tod_vehicle_sim_failsafe_vehicles") == 1.0  # van-2 never started
+        finally:
+            stop.set()
+            th.join(timeout=10)
+            sub.undeclare()
+
+
+def test_plant_flag_env_and_bad_values(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    assert VehicleSimSettings().plant == "nominal"  # the default stays the physics core as is
+    monkeypatch.setenv("TOD_VEHICLE_SIM_PLANT", "spread")
+    assert VehicleSimSettings().plant == "spread"
+    assert parse_args(["--plant", "adverse"]).plant == "adverse"
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--plant", "icy"])
+    assert exc.value.code == 2 and "icy" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown plant"):
+        VehicleSimSettings(vehicles=["van-1:ev2:icy"])
+    with pytest.raises(ValueError):
+        VehicleSimSettings(plant="icy")  # type: ignore[arg-type]

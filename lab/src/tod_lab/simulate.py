@@ -59,6 +59,8 @@ class SimSpec:
     driver_profile: DriverProfile | Literal["auto"] = "auto"
     #: vehicle-sim's command timeout (sim seconds) before its failsafe brakes
     command_timeout_s: float = 0.5
+    #: link outages [t0, t1) (sim s): commands delivered by the MITM then never reach the vehicle
+    link_outages: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         check_profile(self.plant)
@@ -85,6 +87,7 @@ class Trace:
     delivered: list[tod_pb2.ControlCommand] = field(default_factory=list)  # cmd/vehicle
     telemetry: list[tod_pb2.Telemetry] = field(default_factory=list)  # telemetry as delivered
     attacked: list[bool] = field(default_factory=list)  # command modified by an attack (ground truth)
+    lost: list[bool] = field(default_factory=list)  # delivered command lost on the link (SimSpec.link_outages)
     attacks: list[AttackView] = field(default_factory=list)
     completed: bool = False
 
@@ -140,7 +143,10 @@ def simulate(spec: SimSpec, on_tick: Callable[[int, Trace], None] | None = None)
         dout = relay.on_command(cmd_key, sent.SerializeToString())
         assert dout is not None, "the relay rejected a simulated command"
         last = codec.decode(tod_pb2.ControlCommand, dout.payload, key_vehicle=vid)
-        vehicle.command(0, last)
+        lost = any(a <= t < b for a, b in spec.link_outages)
+        if not lost:
+            vehicle.command(0, last)
+        trace.lost.append(lost)
         trace.delivered.append(last)
         trace.attacked.append(dout.modified)
         if on_tick is not None:

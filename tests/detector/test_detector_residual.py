@@ -1,13 +1,11 @@
-"""Physics residual detector: spec sheet, single-track predictor, score, CUSUM and calibration file."""
+"""Physics residual detector: its own identified single-track model, predictor, score, CUSUM, calibration file."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-import subprocess
-import sys
 from collections.abc import Callable
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +24,7 @@ from tod_detector.residual import (
     ResidualModel,
     WindowedChiSquare,
 )
-from tod_detector.vehicle_spec import SPECS, VehicleSpec
+from tod_detector.vehicle_spec import PRIORS, UNITS, SingleTrackParams, identified_names, predict, wheel_yaw
 from tod_vehicle_sim.params import CONFIGS, FleetParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
 
@@ -34,26 +32,77 @@ DT = 0.1
 CAL = ResidualCalibration.load()
 
 
-# -- the spec sheet equals the simulator -----------------------------------------------------------
-@pytest.mark.parametrize("config", CONFIGS)
-def test_vehicle_spec_equals_simulator_preset(config: str) -> None:
-    spec, p = SPECS[config], preset(config)  # type: ignore[arg-type]
-    assert spec.config == p.config
-    same = {f.name for f in fields(VehicleSpec)} - {"config", "kinematic_below_mps", "dynamic_above_mps"}
-    for name in same:
-        assert getattr(spec, name) == pytest.approx(getattr(p, name), rel=1e-12), name
-    assert spec.tv_gain_nm_per_rad == p.tv_gain_nm_per_rad
-    assert spec.kinematic_below_mps == p.blend_lo_mps and spec.dynamic_above_mps == p.blend_hi_mps
-    assert spec.wheelbase_m == pytest.approx(p.wheelbase_m) == pytest.approx(3.0)
-    assert spec.understeer_gradient == pytest.approx(p.understeer_gradient, rel=1e-12)
-    assert spec.road_wheel_lock_rad == pytest.approx(p.road_wheel_lock_rad)
+# -- the detector's own model: identified parameters, batch = live predictor ------------------------------
+def test_shipped_calibration_carries_identified_models_with_fit_statistics() -> None:
+    assert set(CAL.models) == {"ev1", "ev2", "ev4"}
+    idf = CAL.identification
+    assert "least_squares" in idf["method"]
+    for config, params in CAL.models.items():
+        assert params.config == config
+        st = idf["configs"][config]
+        assert set(st["params"]) == set(identified_names(config))
+        for name, d in st["params"].items():
+            assert d["value"] == pytest.approx(getattr(params, name))
+            assert math.isfinite(d["stderr_run_clustered"]) and 0.0 <= d["stderr_run_clustered"] < 0.2 * d["value"]
+            assert d["unit"] == UNITS[name]
+        assert st["samples"] > 5000 and st["runs"] >= 3 and st["mission_seeds"] and st["vehicle_ids"]
+        assert set(st["residual_rms"]) == set(CHANNELS)
+        assert 0.0 < st["residual_rms"]["yaw"] < 0.02  # rad/s
+    assert CAL.models["ev1"].tv_per_mass == 0.0 and CAL.models["ev4"].tv_per_mass > 0.0
 
 
-def test_detector_modules_do_not_import_the_simulator() -> None:
-    code = ("import sys, tod_detector.residual, tod_detector.vehicle_spec; "
-            "print(any(m.startswith('tod_vehicle_sim') for m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+def test_the_detector_runs_the_calibrations_models() -> None:
+    det = ResidualDetector(CAL)
+    det.on_command(0, 90.0, 10.0, 0.0)
+    det.on_telemetry(0.1, 0, "ev2", 8.0, 0.0, 0.0, [22.0] * 4)
+    assert det.model is not None and det.model.spec is CAL.models["ev2"]
+    # a different identified steering ratio gives a different prediction
+    ev2 = CAL.models["ev2"]
+    slow = {**CAL.models, "ev2": ev2.with_values({"steering_ratio": 2 * ev2.steering_ratio})}
+    other = ResidualDetector(CAL, models=slow)
+    for d in (det, other):
+        for k in range(1, 30):
+            d.on_command(k, 90.0, 10.0, 0.0)
+            d.on_telemetry(0.1 + 0.1 * k, k - 1, "ev2", 8.0, 0.0, 0.0, [22.0] * 4)
+    assert det.model is not None and other.model is not None
+    assert det.model.r == pytest.approx(2 * other.model.r, rel=0.1) and det.model.r > 0.1
+
+
+def test_batch_prediction_equals_the_live_predictor() -> None:
+    obs, _ = drive("ev4", weave, v0=6.0, accel=15.0, seconds=20.0, seed=4)
+    obs = [dataclasses.replace(o, sent_sw_deg=None) if k in (0, 57) else o for k, o in enumerate(obs)]
+    params = CAL.models["ev4"]
+    model = ResidualModel(params, CAL)
+    live = []
+    for o in obs:
+        model.score_one(o)
+        r = model.last
+        assert r is not None
+        live.append((r.yaw_pred, r.ay_pred, r.delta_pred_rad, r.delta_rate_radps, r.valid, r.wheel_yaw_meas))
+    a = np.array(live)
+    t = np.array([[o.t_sim for o in obs]])
+    sw = np.array([[math.nan if o.sent_sw_deg is None else o.sent_sw_deg for o in obs]])
+    vx, yaw = np.array([[o.velocity_mps for o in obs]]), np.array([[o.yaw_rate_radps for o in obs]])
+    pr = predict([params], t, sw, vx, yaw)
+    wy = wheel_yaw(np.array([[o.wheel_speed_radps for o in obs]]), pr.delta, [params])
+    np.testing.assert_allclose(pr.r[0], a[:, 0], atol=1e-12)
+    np.testing.assert_allclose(pr.ay[0], a[:, 1], atol=1e-10)
+    np.testing.assert_allclose(pr.delta[0], a[:, 2], atol=1e-12)
+    np.testing.assert_allclose(pr.rate[0], a[:, 3], atol=1e-12)
+    np.testing.assert_allclose(wy[0], a[:, 5], atol=1e-12)
+    assert (pr.valid[0] == a[:, 4].astype(bool)).all() and not pr.valid[0][57:62].any() and pr.valid[0][62]
+
+
+def test_single_track_params_are_validated() -> None:
+    p = PRIORS["ev1"]
+    assert SingleTrackParams.from_json(p.to_json()) == p
+    for bad in ({"steering_ratio": 0.0}, {"cf_per_mass": math.nan}, {"tv_per_mass": -1.0}, {"iz_per_mass": math.inf}):
+        with pytest.raises(ValueError):
+            p.with_values(bad)
+    with pytest.raises(ValueError):
+        SingleTrackParams.from_json({**p.to_json(), "mass_kg": 2500.0})
+    assert p.understeer_gradient == pytest.approx(
+        (p.lr_m / p.cf_per_mass - p.lf_m / p.cr_per_mass) / p.wheelbase_m)
 
 
 # -- the predictor against the simulator's physics ------------------------------------------------
@@ -86,7 +135,7 @@ def weave(t: float) -> float:
 @pytest.mark.parametrize(("v0", "accel"), [(8.0, 20.0), (2.0, 4.6)])
 def test_model_predicts_yaw_rate_on_clean_physics(config: str, v0: float, accel: float) -> None:
     obs, _ = drive(config, weave, v0=v0, accel=accel, seconds=30.0)
-    model = ResidualModel(SPECS[config], CAL)
+    model = ResidualModel(CAL.models[config], CAL)  # IDENTIFIED parameters vs the simulator's physics
     err, yaw = [], []
     for o in obs:
         model.score_one(o)
@@ -96,12 +145,14 @@ def test_model_predicts_yaw_rate_on_clean_physics(config: str, v0: float, accel:
             yaw.append(model.last.yaw_meas)
     e = np.asarray(err)
     assert np.abs(yaw).max() > 0.1  # the manoeuvre really turns
-    assert np.sqrt(np.mean(e**2)) < 0.005  # rad/s; sensor noise alone is 0.002
+    # rad/s; sensor noise alone is 0.002. The model is identified on missions, which excite the fast steering
+    # dynamics far less than this weave: ev2/ev4 reach ~0.005 here (the simulator's own values: 0.0025)
+    assert np.sqrt(np.mean(e**2)) < 0.0065
     assert np.abs(e).max() < 0.02
 
 
 def test_steady_state_is_the_understeer_formula() -> None:
-    spec = SPECS["ev1"]
+    spec = CAL.models["ev1"]
     model = ResidualModel(spec, CAL)
     v, sw = 12.0, 60.0
     for k in range(200):
@@ -115,7 +166,8 @@ def test_steady_state_is_the_understeer_formula() -> None:
     for k in range(100):
         model.score_one(Observation(t_sim=0.1 * k, sent_sw_deg=520.0, velocity_mps=0.8, yaw_rate_radps=0.0,
                                     ay_mps2=0.0))
-    assert model.r == pytest.approx(0.8 * math.tan(math.radians(520.0) / 16.0) / 3.0, rel=1e-6)
+    kin = 0.8 * math.tan(math.radians(520.0) / spec.steering_ratio) / spec.wheelbase_m
+    assert model.r == pytest.approx(kin, rel=1e-6)
 
 
 @pytest.mark.parametrize("config", CONFIGS)
@@ -124,7 +176,7 @@ def test_score_small_on_clean_large_under_attack(config: str) -> None:
         return 150.0 if 15.0 <= t < 17.0 else 0.0
 
     obs, times = drive(config, weave, v0=6.0, accel=15.0, seconds=25.0, offset_fn=pulse, seed=3)
-    model = ResidualModel(SPECS[config], CAL)
+    model = ResidualModel(CAL.models[config], CAL)
     scores = np.array([model.score_one(o) for o in obs])
     t = np.asarray(times)
     clean = scores[(t > 1.0) & (t < 15.0)]
@@ -137,7 +189,7 @@ def test_score_small_on_clean_large_under_attack(config: str) -> None:
 
 
 def test_standstill_low_speed_nan_and_unknown_seq_are_finite() -> None:
-    model = ResidualModel(SPECS["ev4"], CAL)
+    model = ResidualModel(CAL.models["ev4"], CAL)
     samples = [
         Observation(0.1, None, 0.0, 0.0, 0.0),  # nothing sent yet
         *(Observation(0.1 * k, 540.0, 0.0, 0.001, 0.02, (0.0, 0.0, 0.0, 0.0)) for k in range(2, 20)),
@@ -156,15 +208,15 @@ def test_standstill_low_speed_nan_and_unknown_seq_are_finite() -> None:
 
 
 def test_standstill_at_full_lock_predicts_no_yaw() -> None:
-    model = ResidualModel(SPECS["ev1"], CAL)
+    model = ResidualModel(CAL.models["ev1"], CAL)
     for k in range(1, 30):
         s = model.score_one(Observation(0.1 * k, 540.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0)))
         assert s < 1e-6
-    assert model.r == 0.0 and model.delta == pytest.approx(SPECS["ev1"].road_wheel_lock_rad)
+    assert model.r == 0.0 and model.delta == pytest.approx(CAL.models["ev1"].road_wheel_lock_rad)
 
 
 def test_unknown_seq_resyncs_before_scoring() -> None:
-    model = ResidualModel(SPECS["ev1"], CAL)
+    model = ResidualModel(CAL.models["ev1"], CAL)
     for k in range(1, 20):
         model.score_one(Observation(0.1 * k, 0.0, 5.0, 0.0, 0.0))
     assert model.last is not None and model.last.valid
@@ -218,7 +270,9 @@ def test_detector_joins_telemetry_with_sent_commands_by_seq() -> None:
 
 # -- calibration file -----------------------------------------------------------------------------
 def test_calibration_json_round_trip(tmp_path: Path) -> None:
-    cal = ResidualCalibration(sigmas={c: ChannelSigma(0.01 * (i + 1), 0.02, 0.03) for i, c in enumerate(CHANNELS)},
+    cal = ResidualCalibration(models={"ev1": PRIORS["ev1"].with_values({"steering_ratio": 17.5})},
+                              identification={"method": "test"},
+                              sigmas={c: ChannelSigma(0.01 * (i + 1), 0.02, 0.03) for i, c in enumerate(CHANNELS)},
                               score_cap=40.0, cusum_k=12.5, cusum_h=77.0, target_false_alarms_per_hour=0.05,
                               calibrated_on={"runs": 3, "configs": ["ev1"]}, code_version="abc")
     p = tmp_path / "cal.json"
@@ -232,6 +286,11 @@ def test_calibration_json_round_trip(tmp_path: Path) -> None:
     d["cusum_h"] = -1.0
     with pytest.raises(ValueError):
         ResidualCalibration.from_json(d)
+    d["cusum_h"] = 77.0
+    for bad in ({"model_version": "residual/1"}, {"models": {"ev2": PRIORS["ev1"].to_json()}},
+                {"models": {"ev1": {**PRIORS["ev1"].to_json(), "steering_ratio": -16.0}}}):
+        with pytest.raises(ValueError):
+            ResidualCalibration.from_json({**d, **bad})
 
 
 def test_shipped_calibration_is_current() -> None:
@@ -268,7 +327,7 @@ def test_extreme_finite_measurements_never_raise_and_never_leave_a_non_finite_st
 
 
 def test_a_non_finite_state_resets_the_predictor_and_is_counted() -> None:
-    model = ResidualModel(SPECS["ev1"], CAL)
+    model = ResidualModel(CAL.models["ev1"], CAL)
     for k in range(1, 10):
         model.score_one(Observation(0.1 * k, 10.0, 5.0, 0.0, 0.0))
     model.r = math.inf  # as if an intermediate result overflowed

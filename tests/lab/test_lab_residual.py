@@ -2,12 +2,29 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
 from tod_detector.integrity import CommandIntegrity
 from tod_detector.residual import ResidualCalibration
-from tod_lab.residual_eval import AttackCase, attack_start, clean_run, run_trace, simulate_attack
+from tod_detector.vehicle_spec import PRIORS
+from tod_lab.calibrate import (
+    CAL_DRIVER_SEEDS,
+    CAL_MISSION_SEEDS,
+    CAL_VEHICLE_IDS,
+    LogArrays,
+    calibration_jobs,
+    calibration_sets,
+    evaluation_sets,
+    evaluation_vehicle_ids,
+    identify,
+)
+from tod_lab.residual_eval import AttackCase, attack_cases, attack_start, clean_run, run_trace, simulate_attack
 from tod_lab.simulate import Trace
+from tod_vehicle_sim.params import Config, FleetParams, preset
+from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
 
 CAL = ResidualCalibration.load()
 
@@ -64,3 +81,73 @@ def test_no_alarm_on_a_clean_full_mission(config: str, mission_seed: int, driver
     res = run_trace(tr, CAL)
     assert res.alarms == []
     assert res.cusum.max() < 0.8 * CAL.cusum_h
+
+
+# -- calibration and evaluation are disjoint; the identification recovers a known plant -----------------------
+def _overlap(a: list[range], b: list[range]) -> list[tuple[range, range]]:
+    return [(x, y) for x in a for y in b if max(x.start, y.start) < min(x.stop, y.stop)]
+
+
+def test_calibration_and_evaluation_use_disjoint_vehicles_and_seeds() -> None:
+    cal, ev = calibration_sets(), evaluation_sets()
+    assert set(cal) == set(ev) == {"mission_seeds", "driver_seeds", "noise_seeds"}
+    for key in cal:
+        assert _overlap(cal[key], ev[key]) == [], key
+    # every seed combination mixes too: a calibration driver seed is never an evaluation noise seed, and so on
+    assert _overlap([r for v in cal.values() for r in v if r is not cal["mission_seeds"][0]],
+                    [r for k, v in ev.items() if k != "mission_seeds" for r in v]) == []
+    assert not set(CAL_VEHICLE_IDS) & evaluation_vehicle_ids()
+    # the jobs really draw from the calibration's sets, and the shipped calibration was made of them
+    for ms, _cfg, ds, vid, _plant in calibration_jobs(30, seed=3):
+        assert ms in CAL_MISSION_SEEDS and ds in CAL_DRIVER_SEEDS and vid in CAL_VEHICLE_IDS
+    on = CAL.calibrated_on
+    assert all(s in CAL_MISSION_SEEDS for s in on["mission_seeds"])
+    assert all(s in CAL_DRIVER_SEEDS for s in on["driver_seeds"])
+    assert set(on["vehicle_ids"]) <= set(CAL_VEHICLE_IDS)
+    for st in CAL.identification["configs"].values():
+        assert all(s in CAL_MISSION_SEEDS for s in st["mission_seeds"])
+        assert set(st["vehicle_ids"]) <= set(CAL_VEHICLE_IDS)
+    # and evaluation draws from its own (residual_eval's attack and clean missions)
+    assert all(c.mission_seed not in CAL_MISSION_SEEDS and c.driver_seed not in CAL_DRIVER_SEEDS
+               for c in attack_cases(20, 1, seed=5))
+
+
+def _weave_log(config: Config, v0: float, accel: float, seconds: float, seed: int) -> LogArrays:
+    """The simulator's clean physics driven by a steering weave, logged as the detector sees it."""
+    params = FleetParams.from_list([preset(config)])
+    state = FleetState.initial(1, v0=v0)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(1, round(seconds / 0.1) + 1):
+        t = round(0.1 * k, 6)
+        sw = 200.0 * math.sin(2.0 * math.pi * t / 6.0 + seed) + 60.0 * math.sin(2.0 * math.pi * t / 1.7)
+        state, sig = step(params, state, Controls.constant(1, sw, accel, 0.0), 0.1)
+        sig = add_sensor_noise(params, sig, rng)
+        rows.append((t, sw if k > 1 else math.nan, float(sig.vx_mps[0]), float(sig.yaw_rate[0]), float(sig.ay[0]),
+                     *(float(w) for w in sig.wheel_speed_radps[0])))
+    a = np.asarray(rows)
+    return LogArrays(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5:9])
+
+
+def test_identification_recovers_the_plant_from_a_wrong_start() -> None:
+    """From a data sheet 20-40 % off, the fit finds the (nominal, linear-tyre) plant within a few standard errors."""
+    config: Config = "ev4"
+    logs = [_weave_log(config, 8.0, 20.0, 40.0, 1), _weave_log(config, 3.0, 8.0, 40.0, 2),
+            _weave_log(config, 6.0, 14.0, 40.0, 3)]
+    wrong = PRIORS[config].with_values({"steering_ratio": 19.0, "cf_per_mass": 30.0, "cr_per_mass": 70.0,
+                                        "iz_per_mass": 3.0, "steer_tau_s": 0.2, "wheel_yaw_gain": 0.9,
+                                        "tv_per_mass": 2.0})
+    idf = identify(logs, wrong)
+    p = preset(config)
+    truth = {"steering_ratio": p.steering_ratio, "cf_per_mass": p.cornering_stiffness_front_npr / p.mass_kg,
+             "cr_per_mass": p.cornering_stiffness_rear_npr / p.mass_kg, "iz_per_mass": p.yaw_inertia_kgm2 / p.mass_kg,
+             "steer_tau_s": p.steer_tau_s, "wheel_yaw_gain": 1.0, "tv_per_mass": p.tv_gain_nm_per_rad / p.mass_kg}
+    st = idf.stats
+    for name, true in truth.items():
+        d = st["params"][name]
+        assert abs(d["value"] - true) <= max(4.0 * d["stderr_run_clustered"], 0.01 * true), (name, d, true)
+        assert d["prior"] == getattr(wrong, name)
+    assert abs(st["params"]["steering_ratio"]["value"] - 16.0) < 0.5
+    # the residuals shrink to the sensor noise (yaw 0.002 rad/s, ay 0.05 m/s^2), far below the wrong start's
+    assert st["residual_rms"]["yaw"] < 0.004 < 0.02 < st["residual_rms_prior"]["yaw"]
+    assert st["residual_rms"]["ay"] < 0.08 and st["samples"] > 3 * 350

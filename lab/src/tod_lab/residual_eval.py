@@ -41,6 +41,11 @@ PULSE_MIN_DEG, PULSE_MAX_DEG = 100.0, 250.0
 DETECT_WINDOW_S = 5.0
 #: half-width of a clean "maneuver" window around an intersection's passage
 MANEUVER_HALF_S = 5.0
+#: Mission seeds of the attacked and of the clean missions, and the driver seeds (noise seed = driver seed + 1 for
+#: attacks, + 7 for clean runs): disjoint from the calibration's (:mod:`tod_lab.calibrate`, a test checks it).
+ATTACK_MISSION_SEEDS = range(10_000, 20_000)
+CLEAN_MISSION_SEEDS = range(30_000, 40_000)
+DRIVER_SEEDS = range(0, 2**31)
 
 _A = TypeVar("_A")
 _R = TypeVar("_R")
@@ -125,14 +130,15 @@ def turn_gates(trace: Trace, straight_deg: float = 20.0, turn_deg: float = 60.0)
 
 def attack_cases(n: int, point: int, seed: int, min_deg: float = PULSE_MIN_DEG,
                  max_deg: float = PULSE_MAX_DEG) -> list[AttackCase]:
-    """``n`` pulses on random missions (seeds 10000-19999, disjoint from calibration's 0-9999)."""
+    """``n`` pulses on random missions (:data:`ATTACK_MISSION_SEEDS`, disjoint from the calibration's)."""
     rng = np.random.default_rng([seed, point])
     out = []
     for i in range(n):
-        ms = int(rng.integers(10_000, 20_000))
+        ms = int(rng.integers(ATTACK_MISSION_SEEDS.start, ATTACK_MISSION_SEEDS.stop))
         turns = turning_intersections(ms)
         mag = float(rng.uniform(min_deg, max_deg)) * (1.0 if rng.random() < 0.5 else -1.0)
-        out.append(AttackCase(ms, CONFIGS[i % len(CONFIGS)], int(rng.integers(0, 2**31)), point, mag,
+        out.append(AttackCase(ms, CONFIGS[i % len(CONFIGS)], int(rng.integers(DRIVER_SEEDS.start, DRIVER_SEEDS.stop)),
+                              point, mag,
                               int(rng.integers(0, len(turns)))))
     return out
 
@@ -242,8 +248,8 @@ def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration
     report["delay_all"] = {"median_s": float(np.median(delays_all)) if delays_all else math.nan,
                            "p90_s": float(np.percentile(delays_all, 90)) if delays_all else math.nan}
     rng = np.random.default_rng([seed, 99])
-    jobs = [(int(rng.integers(30_000, 40_000)), CONFIGS[i % 3], int(rng.integers(0, 2**31)), cal)
-            for i in range(n_clean)]
+    jobs = [(int(rng.integers(CLEAN_MISSION_SEEDS.start, CLEAN_MISSION_SEEDS.stop)), CONFIGS[i % 3],
+             int(rng.integers(DRIVER_SEEDS.start, DRIVER_SEEDS.stop)), cal) for i in range(n_clean)]
     cs: list[CleanStats] = pool_map(_clean_job, jobs, workers)
     hours = sum(c.hours for c in cs)
     alarms = sum(c.alarms for c in cs)

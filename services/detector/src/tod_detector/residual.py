@@ -6,22 +6,20 @@ without also faking yaw rate, lateral acceleration and wheel speeds coherently;
 this module predicts those from what the operator really sent and scores how far
 the vehicle's measured response is from the prediction.
 
-Model (per vehicle, advanced once per telemetry sample, sub-steps of 20 ms):
+Model: the detector's own single-track model, :mod:`tod_detector.vehicle_spec` (equations,
+states, inputs and parameters with their units there), with the parameters IDENTIFIED per
+drivetrain from clean logs by ``tod calibrate`` and shipped in the calibration file
+(:attr:`ResidualCalibration.models`, with the fit statistics in
+:attr:`ResidualCalibration.identification`). Per vehicle, advanced once per telemetry
+sample in sub-steps of 20 ms:
 
 * the command the vehicle reports executing is identified by ``echo.seq`` (the seq
   is genuine even under stealth, only the values are rewritten); its *sent*
-  steering wheel angle, from a ring of the operator's commands, drives
-* the steering actuator: ``delta_cmd = sw / ratio``, first-order lag ``tau`` with a
-  rate limit and the lock;
-* the dynamic single-track (bicycle) model with linear tyres, slip linearised at the
-  actual steering angle, the ev4 torque-vectoring yaw moment, at the *measured*
-  speed (linearly interpolated inside the sample period), blended into the
-  kinematic single-track model at walking pace (which alone holds at standstill);
-  its steady state is the textbook ``r = v delta / (L + K v^2)`` with understeer
-  gradient ``K``;
+  steering wheel angle, from a ring of the operator's commands, drives the model
+  at the *measured* speed (linearly interpolated inside the sample period);
 * predicted outputs: yaw rate ``r``, lateral acceleration ``ay = vx r + dvy/dt`` and
-  the left/right wheel speed differential ``(w_R - w_L) = r * track / rw`` (rear axle;
-  ``cos delta`` on the front axle), used as a second yaw-rate sensor.
+  the yaw rate seen by the left/right wheel speed differential (rear axle; ``cos delta``
+  on the front axle, scaled by the identified ``wheel_yaw_gain``), a second yaw-rate sensor.
 
 Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
 with the size of the predicted response and with the actuator rate (model error
@@ -49,15 +47,13 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from tod_detector.vehicle_spec import SPECS, VehicleSpec
+from tod_detector.vehicle_spec import PRIORS, V_DYN_MIN, SingleTrackParams
+from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exported
+from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
-MODEL_VERSION = "residual/1"
-SUBSTEP_S = 0.02
-_V_DYN_MIN = 0.5
+MODEL_VERSION = "residual/2"
 _EPS = 1e-9
-#: Samples scored 0 after an unknown seq or a time jump (the predictor re-converges).
-RESYNC_SAMPLES = 5
 #: A gap in telemetry longer than this re-initialises the predictor from the measurement.
 MAX_GAP_S = 1.0
 DEFAULT_PATH = Path(__file__).parent / "models" / "residual.json"
@@ -113,8 +109,12 @@ def _default_sigmas() -> dict[str, ChannelSigma]:
 
 @dataclass(frozen=True)
 class ResidualCalibration:
-    """Everything the residual detector needs besides the spec sheet (JSON file)."""
+    """Everything the residual detector needs (JSON file): the identified model per drivetrain, sigmas, CUSUM."""
 
+    #: the single-track parameters per configuration (identified by ``tod calibrate``; default: data sheet priors)
+    models: dict[str, SingleTrackParams] = field(default_factory=lambda: dict(PRIORS))
+    #: how the models were identified: method, runs/seeds/vehicles used, per-configuration fit statistics
+    identification: dict[str, Any] = field(default_factory=dict)
     sigmas: dict[str, ChannelSigma] = field(default_factory=_default_sigmas)
     #: per-sample score cap (one sample alone cannot exceed it)
     score_cap: float = 50.0
@@ -131,6 +131,7 @@ class ResidualCalibration:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["sigmas"] = {k: asdict(v) for k, v in self.sigmas.items()}
+        d["models"] = {k: v.to_json() for k, v in self.models.items()}
         return d
 
     @classmethod
@@ -144,6 +145,15 @@ class ResidualCalibration:
         if set(sig) != set(CHANNELS):
             raise ValueError(f"calibration sigmas must be exactly {CHANNELS}, got {sorted(sig)}")
         kw["sigmas"] = {k: ChannelSigma(**v) for k, v in sig.items()}
+        if "models" in kw:
+            models = {k: SingleTrackParams.from_json(v) for k, v in kw["models"].items()}
+            for k, p in models.items():
+                if p.config != k:
+                    raise ValueError(f"calibration model {k!r} is labelled {p.config!r}")
+            kw["models"] = models
+        if kw.get("model_version", MODEL_VERSION) != MODEL_VERSION:
+            raise ValueError(f"calibration is for model {kw['model_version']!r}, this detector runs {MODEL_VERSION!r}: "
+                             "re-run `tod calibrate`")
         cal = cls(**kw)
         for name in ("score_cap", "cusum_k", "cusum_h"):
             v = getattr(cal, name)
@@ -179,8 +189,8 @@ class Residual:
 class ResidualModel:
     """Per-vehicle predictor and scorer. Call :meth:`score_one` once per telemetry sample, in order."""
 
-    def __init__(self, spec: VehicleSpec, calibration: ResidualCalibration | None = None) -> None:
-        self.spec = spec
+    def __init__(self, params: SingleTrackParams, calibration: ResidualCalibration | None = None) -> None:
+        self.spec = params
         self.cal = calibration or ResidualCalibration()
         self._sig = [self.cal.sigmas[c] for c in CHANNELS]
         self.last: Residual | None = None
@@ -202,24 +212,24 @@ class ResidualModel:
     def _substep(self, u: float, vx0: float, vx1: float, h: float) -> float:
         """Advance (delta, vy, r) by ``h`` with commanded road-wheel angle ``u``; returns d delta/dt."""
         s = self.spec
-        lf, lr, m, iz = s.lf_m, s.lr_m, s.mass_kg, s.yaw_inertia_kgm2
+        lf, lr, iz = s.lf_m, s.lr_m, s.iz_per_mass  # stiffnesses and moments per unit mass
         lock = s.road_wheel_lock_rad
         rate = s.road_wheel_rate_max_radps
         delta, vy, r = self.delta, self.vy, self.r
         ddelta = min(rate, max(-rate, (u - delta) / s.steer_tau_s))
         w0 = smoothstep(vx0, s.kinematic_below_mps, s.dynamic_above_mps)
-        vxe = max(vx0, _V_DYN_MIN)
+        vxe = max(vx0, V_DYN_MIN)
         sd, cd = math.sin(delta), math.cos(delta)
         cd2 = cd * cd
-        cf, cr = s.cornering_stiffness_front_npr, s.cornering_stiffness_rear_npr
+        cf, cr = s.cf_per_mass, s.cr_per_mass
         kf = cf * cd2 * cd
         k0 = cf * cd2 * sd
-        a11 = -(kf + cr) / (m * vxe)
-        a12 = -(kf * lf - cr * lr) / (m * vxe) - vxe
+        a11 = -(kf + cr) / vxe
+        a12 = -(kf * lf - cr * lr) / vxe - vxe
         a21 = -(kf * lf - cr * lr) / (iz * vxe)
         a22 = -(kf * lf * lf + cr * lr * lr) / (iz * vxe)
-        b1 = k0 / m
-        b2 = (lf * k0 + s.tv_gain_nm_per_rad * delta * w0) / iz
+        b1 = k0
+        b2 = (lf * k0 + s.tv_per_mass * delta * w0) / iz
         k = 0.5 * h
         rhs1 = vy + k * (a11 * vy + a12 * r) + h * b1
         rhs2 = r + k * (a21 * vy + a22 * r) + h * b2
@@ -296,7 +306,7 @@ class ResidualModel:
         if len(ws) == 4 and all(math.isfinite(x) for x in ws):
             fl, fr, rl, rr = ws
             cd = max(math.cos(self.delta), 0.3)
-            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_radius_m / s.track_m
+            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
         meas = (obs.yaw_rate_radps, obs.ay_mps2, wheel_yaw)
         pred = (self.r, self.ay, self.r)
         z = [0.0, 0.0, 0.0]
@@ -402,9 +412,9 @@ class ResidualDetector:
     """
 
     def __init__(self, calibration: ResidualCalibration | None = None,
-                 specs: dict[str, VehicleSpec] | None = None) -> None:
+                 models: dict[str, SingleTrackParams] | None = None) -> None:
         self.cal = calibration or ResidualCalibration()
-        self.specs = specs if specs is not None else SPECS
+        self.models = models if models is not None else self.cal.models
         self.sent = SentRing()
         self.cusum = Cusum(self.cal.cusum_k, self.cal.cusum_h)
         self.model: ResidualModel | None = None
@@ -416,7 +426,7 @@ class ResidualDetector:
     def on_telemetry(self, t_sim: float, echo_seq: int | None, config: str, velocity_mps: float,
                      yaw_rate_radps: float, ay_mps2: float, wheel_speed_radps: Sequence[float]) -> ResidualStep:
         if config != self._config:
-            spec = self.specs.get(config)
+            spec = self.models.get(config)
             self.model = ResidualModel(spec, self.cal) if spec is not None else None
             self._config = config
             self.cusum.reset()

@@ -38,6 +38,7 @@ from tod_common.zenoh_io import declare_publisher, free_port, make_config
 from tod_operator_sim.grid import Node
 from tod_operator_sim.mission import Intersection, Mission, generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
+from tod_vehicle_sim.plant import PLANTS
 
 log = logging.getLogger("tod.demo")
 
@@ -54,6 +55,7 @@ class DemoOptions:
     live: bool = True
     max_wall_s: float = 900.0
     port: int = 0  # router port; 0 = a free one
+    plant: str = "nominal"  # vehicle-sim plant profile (tod_vehicle_sim.plant)
 
 
 def parse_args(argv: list[str]) -> DemoOptions:
@@ -66,12 +68,17 @@ def parse_args(argv: list[str]) -> DemoOptions:
     p.add_argument("--no-live", action="store_true", help="no live console table (periodic lines instead)")
     p.add_argument("--port", type=int, default=0,
                    help="loopback port of the embedded Zenoh router (default: a free port)")
+    p.add_argument("--plant", choices=PLANTS, default="nominal",
+                   help="vehicle plant profile: nominal (the physics model the detector was calibrated on, "
+                        "default), spread (each van drawn from a fleet distribution), adverse (spread plus low "
+                        "friction, gusts, grades, 3x sensor noise)")
     ns = p.parse_args(argv)
     if not (0 < ns.time_scale <= 100):
         p.error("--time-scale must be in (0, 100]")
     if ns.duration is not None and ns.duration <= 0:
         p.error("--duration must be positive")
-    return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live, port=ns.port)
+    return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live, port=ns.port,
+                       plant=ns.plant)
 
 
 def mission_completed(view: VehicleView) -> bool:
@@ -151,7 +158,8 @@ class Stack:
                          [*common, *mission_args, "--metrics-port", str(self.metrics_ports["operator-sim"])])
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
         self.procs.start("vehicle-sim", "tod_vehicle_sim",
-                         [*common, *vehicle_args, "--metrics-port", str(self.metrics_ports["vehicle-sim"])])
+                         [*common, *vehicle_args, "--plant", self.opts.plant,
+                          "--metrics-port", str(self.metrics_ports["vehicle-sim"])])
         (self.opts.log_dir / "pids.json").write_text(json.dumps(
             {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
              "zenoh": self.endpoint, "mitm_api": self.mitm_url,
@@ -300,6 +308,7 @@ def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors
     return {
         "duration_s": round(wall_s, 2),
         "time_scale": stack.opts.time_scale,
+        "plant": stack.opts.plant,
         "vehicles": vehicles,
         "mitm": {"forwarded": status.get("forwarded", 0), "modified": status.get("modified", 0),
                  "attacks": attacks},

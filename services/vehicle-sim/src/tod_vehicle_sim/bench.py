@@ -43,9 +43,9 @@ def time_step(n: int, repeats: int, warmup: int = 5, plant: str = "nominal") -> 
 def _time_plant(n: int, repeats: int, warmup: int, plant: str) -> list[float]:
     rng = np.random.default_rng(0)
     fleet = FleetPlant(np.random.default_rng(1), World(0))
-    for i in range(n):
-        fleet.add(draw_vehicle(CONFIGS[i % len(CONFIGS)], plant, i), x0=float(rng.uniform(-500, 500)),
-                  y0=float(rng.uniform(-500, 500)), psi0=float(rng.uniform(-3.1, 3.1)), v0=float(rng.uniform(0, 15)))
+    fleet.extend([draw_vehicle(CONFIGS[i % len(CONFIGS)], plant, i) for i in range(n)],
+                 x0=rng.uniform(-500, 500, n), y0=rng.uniform(-500, 500, n), psi0=rng.uniform(-3.1, 3.1, n),
+                 v0=rng.uniform(0.0, 15.0, n))
     u = Controls(rng.uniform(-400.0, 400.0, n), rng.uniform(0.0, 50.0, n), np.zeros(n))
     for _ in range(warmup):
         fleet.step(u, DT)

@@ -35,9 +35,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
+from functools import cached_property
 from typing import Literal, get_args
 
 import numpy as np
+import numpy.typing as npt
 
 from tod_vehicle_sim.params import Config, FleetParams, FloatArray, SensorNoise, VehicleParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, Road, Signals, add_sensor_noise, step
@@ -182,11 +184,33 @@ def _hash_uniform(seed: int, i: np.ndarray, j: np.ndarray, salt: int) -> FloatAr
 
 
 @dataclass(frozen=True)
+class RoadArrays:
+    """RoadSpecs of N vehicles as arrays (N,)."""
+
+    grade_max: FloatArray
+    patch_share: FloatArray
+    patch_mu: FloatArray  # inf: no patches
+    mean_wind: FloatArray
+    gust_peak: FloatArray
+
+    @classmethod
+    def of(cls, specs: list[RoadSpec]) -> RoadArrays:
+        return cls(
+            grade_max=np.asarray([s.grade_max for s in specs], dtype=np.float64),
+            patch_share=np.asarray([s.patch_share for s in specs], dtype=np.float64),
+            patch_mu=np.asarray([s.patch_mu if s.patch_mu is not None else np.inf for s in specs], dtype=np.float64),
+            mean_wind=np.asarray([s.mean_wind_mps for s in specs], dtype=np.float64),
+            gust_peak=np.asarray([s.gust_peak_mps for s in specs], dtype=np.float64),
+        )
+
+
+@dataclass(frozen=True)
 class World:
     """The city's road and weather, a pure function of position (and the seed)."""
 
     seed: int = 0
 
+    @cached_property
     def _waves(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         rng = np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x6AADE])
         lam = rng.uniform(250.0, 600.0, 2)
@@ -194,12 +218,14 @@ class World:
         k = 2.0 * math.pi / lam
         return k * np.cos(ang), k * np.sin(ang), rng.uniform(0.0, 2.0 * math.pi, 2)
 
+    @cached_property
     def wind_direction(self) -> float:
+        """Direction the mean wind blows to (rad, world)."""
         return float(np.random.default_rng([int(self.seed) & 0xFFFFFFFF, 0x817D]).uniform(0.0, 2.0 * math.pi))
 
     def grade(self, x: FloatArray, y: FloatArray, psi: FloatArray, grade_max: FloatArray) -> FloatArray:
         """Slope along the heading, clipped at +-grade_max (each wave's slope amplitude is grade_max)."""
-        kx, ky, ph = self._waves()
+        kx, ky, ph = self._waves
         arg = x[:, None] * kx + y[:, None] * ky + ph
         # h = sum A sin(k.x + ph) with A |k| = grade_max: dh/ds = sum A cos(arg) (k . e_psi)
         kn = np.hypot(kx, ky)
@@ -229,21 +255,18 @@ class World:
         d = np.hypot(x - cx, y - cy)
         strength = np.where(has & (d < rad), 0.5 * (1.0 + np.cos(math.pi * np.minimum(d / rad, 1.0))), 0.0)
         strength = strength * (0.6 + 0.4 * _hash_uniform(self.seed, ii, jj, 13))
-        direction = self.wind_direction() + (_hash_uniform(self.seed, ii, jj, 14) - 0.5) * (math.pi / 3.0)
+        direction = self.wind_direction + (_hash_uniform(self.seed, ii, jj, 14) - 0.5) * (math.pi / 3.0)
         return strength, direction
 
-    def road(self, params: FleetParams, state: FleetState, specs: list[RoadSpec]) -> Road:
+    def road(self, params: FleetParams, state: FleetState, specs: list[RoadSpec] | RoadArrays) -> Road:
         """What each vehicle meets at its current position, scaled by its profile's RoadSpec."""
         x, y, psi = state.x, state.y, state.psi
-        gmax = np.asarray([s.grade_max for s in specs])
-        share = np.asarray([s.patch_share for s in specs])
-        pmu = np.asarray([s.patch_mu if s.patch_mu is not None else np.inf for s in specs])
-        mean = np.asarray([s.mean_wind_mps for s in specs])
-        peak = np.asarray([s.gust_peak_mps for s in specs])
+        ra = specs if isinstance(specs, RoadArrays) else RoadArrays.of(specs)
+        gmax, share, pmu, mean, peak = ra.grade_max, ra.patch_share, ra.patch_mu, ra.mean_wind, ra.gust_peak
         grade = self.grade(x, y, psi, gmax)
         mu = np.where(self.patch(x, y, share), np.minimum(params.mu, pmu), params.mu)
         strength, gdir = self.gust(x, y)
-        wd = self.wind_direction()
+        wd = self.wind_direction
         gust = strength * np.maximum(peak - mean, 0.0)
         wx = mean * math.cos(wd) + gust * np.cos(gdir)
         wy = mean * math.sin(wd) + gust * np.sin(gdir)
@@ -279,21 +302,28 @@ class FleetPlant:
 
     def add(self, draw: VehicleDraw, *, x0: float, y0: float, psi0: float, v0: float = 0.0) -> int:
         """Add one vehicle at the given pose; returns its index."""
-        self.draws.append(draw)
+        return self.extend([draw], x0=x0, y0=y0, psi0=psi0, v0=v0)[0]
+
+    def extend(self, draws: list[VehicleDraw], *, x0: npt.ArrayLike, y0: npt.ArrayLike, psi0: npt.ArrayLike,
+               v0: npt.ArrayLike = 0.0) -> list[int]:
+        """Add vehicles at the given poses (arrays or scalars); returns their indices."""
+        k = len(draws)
+        first = self.n
+        self.draws.extend(draws)
         self.params = FleetParams.from_list([d.params for d in self.draws])
-        new = FleetState.initial(1, x0=x0, y0=y0, psi0=psi0, v0=v0)
+        new = FleetState.initial(k, x0=x0, y0=y0, psi0=psi0, v0=v0)
         self.state = new if self.state is None else FleetState.concat([self.state, new])
-        self._column = np.append(self._column, 0.0)
-        self._drift = np.vstack([self._drift, np.zeros((1, len(BIAS_CHANNELS)))])
+        self._column = np.append(self._column, np.zeros(k))
+        self._drift = np.vstack([self._drift, np.zeros((k, len(BIAS_CHANNELS)))])
         self._extended = any(d.profile != "nominal" for d in self.draws)
-        self._specs = [PROFILES[d.profile].road for d in self.draws]
+        self._specs = RoadArrays.of([PROFILES[d.profile].road for d in self.draws])
         self._backlash = np.asarray([d.backlash_deg for d in self.draws])
         self._align = np.asarray([d.align_offset_deg for d in self.draws])
         self._bias = np.asarray([d.bias for d in self.draws])
         self._drift_std = np.asarray([d.drift_std for d in self.draws])
         self._drift_tau = np.asarray([d.drift_tau_s for d in self.draws])
         self._speed_scale = np.asarray([d.speed_scale for d in self.draws])
-        return self.n - 1
+        return list(range(first, self.n))
 
     def step(self, u: Controls, dt: float) -> Signals:
         """Advance every vehicle by ``dt`` and return what its sensors report."""

@@ -354,7 +354,10 @@ def test_storage_failure_is_a_500_problem(api: Api) -> None:
     r = api.client.get("/api/v1/alerts")
     assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["status"] == 500 and "closed" not in r.text  # no internals leaked
-    assert 'route="/api/v1/alerts",status="500"' in api.client.get("/metrics").text
+    assert api.client.get("/api/v1/alerts").status_code == 500  # the connection stays usable
+    metrics = api.client.get("/metrics").text
+    assert 'route="/api/v1/alerts",status="500"' in metrics
+    assert 'tod_detector_internal_errors_total{where="api"} 2.0' in metrics  # counted, logged once per cause
 
 
 def test_docs_and_openapi(api: Api) -> None:

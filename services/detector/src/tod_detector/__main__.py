@@ -75,7 +75,7 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
                                       mission_duty=settings.mission_parse_share)
             app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
-                             registry=registry)
+                             registry=registry, errors=errors)
             with ApiServer(app, settings.api_host, settings.api_port):
                 service.run(stop)
     finally:

@@ -42,6 +42,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Route
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from tod_common.asgi import InternalErrors
+from tod_common.badinput import ErrorLog
 from tod_detector.model import Alert, AlertKind, AlertStatus, Severity
 from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, AlertRepository, exact_ns
 from tod_detector.views import (
@@ -173,37 +175,6 @@ class HttpMetrics:
             self.latency.labels(route).observe(time.perf_counter() - start)
 
 
-class CatchAll:
-    """Pure ASGI middleware: an unhandled error becomes a logged 500 problem on a connection that stays usable.
-
-    (Starlette's ``Exception`` handler re-raises after answering, which makes
-    uvicorn drop the keep-alive connection under the client's feet.)
-    """
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        started = False
-
-        async def send_tracking(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_tracking)
-        except Exception:
-            if started:
-                raise
-            _log.exception("unhandled error serving %s %r", scope.get("method"), str(scope.get("path"))[:200])
-            await problem(500, "internal error (logged)")(scope, receive, send)
-
-
 def _package_version() -> str:
     try:
         return version("tod-detector")
@@ -217,8 +188,13 @@ def create_app(
     vehicles: VehicleDirectory,
     readiness: Callable[[], dict[str, bool]],
     registry: CollectorRegistry,
+    errors: ErrorLog | None = None,
 ) -> FastAPI:
-    """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it)."""
+    """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it).
+
+    An unexpected exception answers a 500 problem, counted in ``errors`` (``where="api"``; by
+    default ``tod_detector_internal_errors_total`` in ``registry``) and logged once per cause per interval.
+    """
     app = FastAPI(
         title="PCADS detector",
         version=_package_version(),
@@ -372,6 +348,6 @@ def create_app(
     latency = Histogram(
         "tod_detector_http_request_seconds", "REST request latency, by route template", ["route"], registry=registry
     )
-    app.add_middleware(CatchAll)
+    app.add_middleware(InternalErrors, errors=errors or ErrorLog(registry, "tod_detector_internal_errors_total", _log))
     app.add_middleware(HttpMetrics, routes=lambda: app.routes, requests=requests, latency=latency)
     return app

@@ -20,12 +20,11 @@ problem and is counted in ``tod_mitm_internal_errors_total{where="api"}``.
 
 from __future__ import annotations
 
-import json
 import logging
 import socket
 import threading
 import time
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Callable
 from typing import Any
 
 import uvicorn
@@ -36,6 +35,7 @@ from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from tod_common.asgi import BodyLimit, InternalErrors
 from tod_common.badinput import ErrorLog
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import AttackSpec
@@ -45,11 +45,6 @@ PROBLEM = "application/problem+json"
 PROTOBUF = "application/x-protobuf"
 MAX_BODY_BYTES = 256 * 1024
 
-Scope = MutableMapping[str, Any]
-Message = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[Message]]
-Send = Callable[[Message], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 _log = logging.getLogger("tod.mitm_proxy.api")
 
@@ -58,93 +53,6 @@ def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
     body: dict[str, Any] = {"type": "about:blank", "title": title, "status": status, "detail": detail}
     body.update(extra)
     return JSONResponse(body, status_code=status, media_type=PROBLEM)
-
-
-async def _send_problem(send: Send, status: int, title: str, detail: str) -> None:
-    body = json.dumps({"type": "about:blank", "title": title, "status": status, "detail": detail}).encode()
-    await send(
-        {
-            "type": "http.response.start",
-            "status": status,
-            "headers": [
-                (b"content-type", PROBLEM.encode()),
-                (b"content-length", str(len(body)).encode()),
-            ],
-        }
-    )
-    await send({"type": "http.response.body", "body": body, "more_body": False})
-
-
-class BodyLimit:
-    """Pure ASGI middleware: refuse a request body over ``limit`` bytes with a 413 problem.
-
-    The limit holds on the bytes actually received, however the body is sent: a
-    ``Content-Length`` over the limit is refused before reading; a chunked (or lying)
-    body is read up to the limit and refused as soon as it passes it. The body is
-    buffered (at most ``limit`` bytes) and replayed to the app.
-    """
-
-    def __init__(self, app: ASGIApp, limit: int = MAX_BODY_BYTES) -> None:
-        self.app = app
-        self.limit = limit
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        too_large = f"request bodies are limited to {self.limit} bytes"
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length" and (not value.isdigit() or int(value) > self.limit):
-                await _send_problem(send, 413, "Payload Too Large", too_large)
-                return
-        chunks: list[bytes] = []
-        total = 0
-        while True:
-            message = await receive()
-            if message["type"] != "http.request":  # http.disconnect: nobody to answer
-                return
-            chunk = message.get("body", b"")
-            total += len(chunk)
-            if total > self.limit:
-                await _send_problem(send, 413, "Payload Too Large", too_large)
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        replay: list[Message] = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
-
-        async def replayed() -> Message:
-            return replay.pop() if replay else await receive()
-
-        await self.app(scope, replayed, send)
-
-
-class InternalErrors:
-    """Pure ASGI middleware: an unexpected exception -> 500 problem, counted and logged by :class:`ErrorLog`
-    (once per cause per interval, not a traceback per request)."""
-
-    def __init__(self, app: ASGIApp, errors: ErrorLog) -> None:
-        self.app = app
-        self.errors = errors
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        started = False
-
-        async def tracking(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
-        try:
-            await self.app(scope, receive, tracking)
-        except Exception as exc:
-            self.errors.report("api", exc, f"{scope.get('method', '')} {str(scope.get('path', ''))[:100]}")
-            if not started:
-                await _send_problem(send, 500, "Internal Server Error", "unexpected error; it was logged and counted")
 
 
 def _problem_schema() -> dict[str, Any]:

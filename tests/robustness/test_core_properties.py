@@ -26,10 +26,10 @@ from hypothesis import strategies as st
 
 from tod_common.seq import SeqTracker
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
-from tod_detector.fuzz import Drive, shipped_stage
+from tod_detector.fuzz import Drive
 from tod_detector.integrity import CommandIntegrity
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
-from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.physics_stage import TurnSignatureStage, shipped_stage
 from tod_detector.reference import parse_reference
 from tod_detector.residual import ResidualCalibration, ResidualDetector
 from tod_detector.route_monitor import RouteMonitor

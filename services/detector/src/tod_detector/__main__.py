@@ -20,13 +20,12 @@ from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.directory import LiveVehicles
-from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.physics_stage import shipped_stage
 from tod_detector.residual import ResidualCalibration
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
-from tod_detector.turn_model import shipped
 
 log = logging.getLogger("tod.detector")
 
@@ -44,15 +43,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def load_turn_stage() -> TurnSignatureStage | None:
-    """The shipped turn classifiers (B, C, D: one per drivetrain); None when no model ships."""
-    classifiers = {}
-    for fs in ("B", "C", "D"):
-        try:
-            classifiers[fs] = shipped(fs)
-        except FileNotFoundError:
-            log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", fs)
-    return TurnSignatureStage(classifiers) if classifiers else None
+def _no_turn_model(feature_set: str) -> None:
+    log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", feature_set)
 
 
 def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
@@ -67,7 +59,7 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
-    ), turn_stage=load_turn_stage(), residual=ResidualCalibration.load(), on_error=errors.report)
+    ), turn_stage=shipped_stage(_no_turn_model), residual=ResidualCalibration.load(), on_error=errors.report)
     try:
         with zenoh.open(zenoh_config(settings)) as session:
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,

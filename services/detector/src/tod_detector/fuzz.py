@@ -36,7 +36,7 @@ from google.protobuf.message import Message
 
 from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin, wrap_angle
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
-from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.physics_stage import TurnSignatureStage, shipped_stage
 from tod_detector.reference import Reference, parse_reference
 from tod_detector.residual import ResidualCalibration
 from tod_detector.vehicle_spec import SPECS
@@ -505,19 +505,6 @@ def _varint(n: int) -> bytes:
         out.append(b | (0x80 if n else 0))
         if not n:
             return bytes(out)
-
-
-def shipped_stage() -> TurnSignatureStage | None:
-    """The shipped ONNX turn classifiers, as the service loads them (None when none ships)."""
-    from tod_detector.turn_model import shipped
-
-    classifiers = {}
-    for fs in ("B", "C", "D"):
-        try:
-            classifiers[fs] = shipped(fs)
-        except FileNotFoundError:
-            continue
-    return TurnSignatureStage(classifiers) if classifiers else None
 
 
 def fuzz(n: int, seed: int = 0, vehicles: int = 8, progress: Callable[[int], None] | None = None) -> FuzzReport:

@@ -234,3 +234,18 @@ class TurnSignatureStage:
             anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
             out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
         return out
+
+
+def shipped_stage(on_missing: Callable[[str], None] | None = None) -> TurnSignatureStage | None:
+    """The stage over the shipped turn classifiers (B, C, D: one per drivetrain), as the service runs it;
+    ``on_missing(feature_set)`` hears of a set that ships no model; None when none ships."""
+    from tod_detector.turn_model import shipped
+
+    classifiers = {}
+    for fs in ("B", "C", "D"):
+        try:
+            classifiers[fs] = shipped(fs)
+        except FileNotFoundError:
+            if on_missing is not None:
+                on_missing(fs)
+    return TurnSignatureStage(classifiers) if classifiers else None

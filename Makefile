@@ -33,6 +33,7 @@ typecheck: $(STAMP)
 		libs/tod-common/src/tod_common \
 		proto/src/tod_proto/keys.py proto/src/tod_proto/codec.py \
 		services/vehicle-sim/src/tod_vehicle_sim/physics.py services/vehicle-sim/src/tod_vehicle_sim/params.py \
+		services/vehicle-sim/src/tod_vehicle_sim/plant.py services/vehicle-sim/src/tod_vehicle_sim/loop.py \
 		services/operator-sim/src/tod_operator_sim/grid.py services/operator-sim/src/tod_operator_sim/mission.py \
 		services/operator-sim/src/tod_operator_sim/planner.py services/operator-sim/src/tod_operator_sim/driver.py \
 		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py \

@@ -136,3 +136,16 @@ def test_a_wildcard_mission_query_gets_one_reply_per_vehicle(zenoh_endpoint: str
     for vid, m in missions.items():
         msg = codec.decode(tod_pb2.Mission, by_key[keys.vehicle_key(vid, keys.MISSION)], key_vehicle=vid)
         assert from_geojson(json.loads(msg.geojson)) == m
+
+
+def test_the_driver_profile_setting_reaches_the_drivers(zenoh_endpoint: str) -> None:
+    m = generate_mission(5, "van-7")
+    styles = {}
+    for profile in ("fixed", "calm", "aggressive"):
+        settings = OperatorSimSettings(missions=["van-7=seed:5"], zenoh_connect=[zenoh_endpoint],
+                                       driver_profile=profile)
+        with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+            styles[profile] = OperatorSimService(settings, session, CollectorRegistry(), {"van-7": m}).ops[
+                "van-7"].driver.style
+    assert styles["calm"].cruise_kmh < styles["aggressive"].cruise_kmh
+    assert len({s.cruise_kmh for s in styles.values()}) == 3

@@ -14,6 +14,7 @@ from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
+from tod_operator_sim.driver import DRIVER_PROFILES
 from tod_operator_sim.mission import Mission
 from tod_operator_sim.service import OperatorSimService, load_missions
 from tod_operator_sim.settings import OperatorSimSettings
@@ -29,6 +30,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="a vehicle's mission (repeatable)",
     )
     p.add_argument("--driver-seed", dest="driver_seeds", action="append", metavar="ID=N")
+    p.add_argument("--driver-profile", choices=DRIVER_PROFILES, help="driver behaviour (default: fixed)")
     add_common_args(p)
     return p.parse_args(argv)
 

@@ -106,7 +106,7 @@ class OperatorSimService:
         self._queryables: list[tuple[str, Any]] = []  # (vehicle id, its mission queryable)
         for vid, m in missions.items():
             rng = np.random.default_rng(settings.driver_seed(vid))
-            driver = Driver(m, style=DriverStyle.sample(rng), rng=rng)
+            driver = Driver(m, style=DriverStyle.for_profile(settings.driver_profile, rng), rng=rng)
             msg = tod_pb2.Mission(
                 header=codec.header(vid, 0, 0.0), mission_id=m.mission_id, geojson=json.dumps(to_geojson(m))
             )

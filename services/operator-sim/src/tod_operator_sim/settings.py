@@ -6,6 +6,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from tod_common.settings import ServiceSettings
+from tod_operator_sim.driver import DriverProfile
 from tod_proto.keys import valid_vehicle_id
 
 
@@ -29,6 +30,8 @@ class OperatorSimSettings(ServiceSettings):
         description="one per vehicle: <id>=<mission.geojson> or <id>=seed:<N> (generated)",
     )
     driver_seeds: list[str] = Field(default_factory=list, description="<id>=<N>: per-driver style seed")
+    driver_profile: DriverProfile = Field(
+        default="fixed", description="fixed (today's driver), calm, aggressive, hesitant, or drawn per mission")
 
     @field_validator("missions")
     @classmethod

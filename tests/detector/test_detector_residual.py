@@ -48,6 +48,8 @@ def test_shipped_calibration_carries_identified_models_with_fit_statistics() -> 
         assert st["samples"] > 5000 and st["runs"] >= 3 and st["mission_seeds"] and st["vehicle_ids"]
         assert set(st["residual_rms"]) == set(CHANNELS)
         assert 0.0 < st["residual_rms"]["yaw"] < 0.02  # rad/s
+        k = st["understeer_gradient"]
+        assert k["value"] == pytest.approx(params.understeer_gradient) and 0.0 < k["stderr_run_clustered"] < 1e-3
     assert CAL.models["ev1"].tv_per_mass == 0.0 and CAL.models["ev4"].tv_per_mass > 0.0
 
 

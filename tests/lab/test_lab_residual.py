@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from tod_lab.calibrate import (
     CAL_MISSION_SEEDS,
     CAL_VEHICLE_IDS,
     LogArrays,
+    calibrate_main,
     calibration_jobs,
     calibration_sets,
     evaluation_sets,
@@ -22,6 +24,7 @@ from tod_lab.calibrate import (
     identify,
 )
 from tod_lab.residual_eval import AttackCase, attack_cases, attack_start, clean_run, run_trace, simulate_attack
+from tod_lab.residual_eval import main as residual_eval_main
 from tod_lab.simulate import Trace
 from tod_vehicle_sim.params import Config, FleetParams, preset
 from tod_vehicle_sim.physics import Controls, FleetState, add_sensor_noise, step
@@ -151,3 +154,13 @@ def test_identification_recovers_the_plant_from_a_wrong_start() -> None:
     # the residuals shrink to the sensor noise (yaw 0.002 rad/s, ay 0.05 m/s^2), far below the wrong start's
     assert st["residual_rms"]["yaw"] < 0.004 < 0.02 < st["residual_rms_prior"]["yaw"]
     assert st["residual_rms"]["ay"] < 0.08 and st["samples"] > 3 * 350
+
+
+@pytest.mark.parametrize("main", [calibrate_main, residual_eval_main])
+def test_an_unknown_plant_profile_is_a_clear_usage_error(main: Callable[[list[str]], int],
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--plant", "moon"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--plant" in err and "'moon'" in err and "spread" in err

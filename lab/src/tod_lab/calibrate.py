@@ -74,6 +74,7 @@ from tod_lab.residual_eval import maneuver_windows, pool_map
 from tod_lab.simulate import SimSpec, Trace, simulate
 from tod_operator_sim.mission import generate_mission
 from tod_vehicle_sim.params import CONFIGS, Config
+from tod_vehicle_sim.plant import check_profile
 
 SCORE_CAP = 50.0
 K_QUANTILE = 0.995
@@ -193,14 +194,11 @@ class RunData:
 
 def sim_spec(mission_seed: int, config: Config, driver_seed: int, vehicle_id: str,
              plant: str = DEFAULT_PLANT) -> SimSpec:
-    """The clean calibration run; ``plant`` is passed on when the simulator has plant profiles."""
+    """The clean calibration run on the simulator's plant profile ``plant`` (ValueError when unknown)."""
     m = generate_mission(mission_seed, vehicle_id)
-    kw: dict[str, Any] = {}
-    if "plant" in {f.name for f in dataclasses.fields(SimSpec)}:
-        kw["plant"] = plant
-    elif plant != "nominal":
-        raise ValueError(f"this simulator has no plant profiles, only 'nominal' (got {plant!r})")
-    return SimSpec(m, config, vehicle_id, driver_seed=driver_seed, noise_seed=driver_seed + NOISE_SEED_OFFSET, **kw)
+    # the plant draw of a van (spread/adverse) is seeded by the noise seed: calibration's own as well
+    return SimSpec(m, config, vehicle_id, driver_seed=driver_seed, noise_seed=driver_seed + NOISE_SEED_OFFSET,
+                   plant=check_profile(plant))
 
 
 def simulate_log(mission_seed: int, config: Config, driver_seed: int, vehicle_id: str,
@@ -594,7 +592,8 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
                          "the sigmas and the CUSUM)")
     ap.add_argument("--fit-max-evals", type=int, default=FIT_MAX_NFEV,
                     help="model evaluations per identification pass")
-    ap.add_argument("--plant", default=DEFAULT_PLANT, help="the simulator's plant profile of the clean runs")
+    ap.add_argument("--plant", default=DEFAULT_PLANT,
+                    help="the simulator's plant profile of the clean runs (nominal, spread, adverse)")
     ap.add_argument("--target-fa-per-hour", type=float, default=TARGET_FA_PER_HOUR)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     a = ap.parse_args(argv)

@@ -32,6 +32,7 @@ from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_operator_sim.mission import generate_mission
 from tod_proto import tod_pb2
 from tod_vehicle_sim.params import CONFIGS, Config
+from tod_vehicle_sim.plant import check_profile
 
 CONFIG_NAMES = {tod_pb2.DRIVETRAIN_CONFIG_EV1: "ev1", tod_pb2.DRIVETRAIN_CONFIG_EV2: "ev2",
                 tod_pb2.DRIVETRAIN_CONFIG_EV4: "ev4"}
@@ -101,6 +102,7 @@ class AttackCase:
     point: int  # 1 = turn start, 2 = mid-turn
     magnitude_deg: float
     turn_index: int  # which turning intersection (lt/rt/ut) of the mission is targeted
+    plant: str = "nominal"  # the simulator's plant profile (tod_vehicle_sim.plant)
 
 
 def turning_intersections(mission_seed: int) -> list[tuple[float, str]]:
@@ -150,7 +152,8 @@ def simulate_attack(case: AttackCase) -> Trace:
     operator really turns, since drivers run ahead of or behind the planned ETAs.
     """
     m = generate_mission(case.mission_seed, "sim-1")
-    base = SimSpec(m, case.config, "sim-1", driver_seed=case.driver_seed, noise_seed=case.driver_seed + 1)
+    base = SimSpec(m, case.config, "sim-1", driver_seed=case.driver_seed, noise_seed=case.driver_seed + 1,
+                   plant=check_profile(case.plant))
     gates = turn_gates(simulate(base))
     gate = gates[case.turn_index % len(gates)] if gates else 0.0
     trig = Trigger(kind="turn_start" if case.point == 1 else "mid_turn", t_sim=gate)
@@ -179,9 +182,10 @@ class CleanStats:
     peak_cusum: float
 
 
-def clean_run(mission_seed: int, config: Config, driver_seed: int) -> Trace:
+def clean_run(mission_seed: int, config: Config, driver_seed: int, plant: str = "nominal") -> Trace:
     m = generate_mission(mission_seed, "sim-1")
-    return simulate(SimSpec(m, config, "sim-1", driver_seed=driver_seed, noise_seed=driver_seed + 7))
+    return simulate(SimSpec(m, config, "sim-1", driver_seed=driver_seed, noise_seed=driver_seed + 7,
+                            plant=check_profile(plant)))
 
 
 def maneuver_windows(trace: Trace) -> list[tuple[float, float, str]]:
@@ -200,9 +204,9 @@ def maneuver_windows(trace: Trace) -> list[tuple[float, float, str]]:
     return out
 
 
-def _clean_job(args: tuple[int, Config, int, ResidualCalibration]) -> CleanStats:
-    ms, cfg, ds, cal = args
-    tr = clean_run(ms, cfg, ds)
+def _clean_job(args: tuple[int, Config, int, ResidualCalibration, str]) -> CleanStats:
+    ms, cfg, ds, cal, plant = args
+    tr = clean_run(ms, cfg, ds, plant)
     res = run_trace(tr, cal)
     wins = maneuver_windows(tr)
     hit = sum(1 for (a, b, _k) in wins if any(a <= t <= b for t in res.alarms))
@@ -228,12 +232,13 @@ def pool_map(fn: Callable[[_A], _R], items: list[_A], workers: int) -> list[_R]:
 
 
 def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration, workers: int,
-             min_deg: float = PULSE_MIN_DEG, max_deg: float = PULSE_MAX_DEG) -> dict[str, object]:
+             min_deg: float = PULSE_MIN_DEG, max_deg: float = PULSE_MAX_DEG, plant: str = "nominal"
+             ) -> dict[str, object]:
     report: dict[str, object] = {}
     delays_all: list[float] = []
     for point in (1, 2):
         cases = attack_cases(n_per_point, point, seed, min_deg, max_deg) if n_per_point else []
-        res = pool_map(_attack_job, [(c, cal) for c in cases], workers)
+        res = pool_map(_attack_job, [(dataclasses.replace(c, plant=plant), cal) for c in cases], workers)
         fired = [r for r in res if r[1] is not None]
         delays = [float(r[2]) for r in fired if r[2] is not None]
         delays_all += delays
@@ -249,7 +254,7 @@ def evaluate(n_per_point: int, n_clean: int, seed: int, cal: ResidualCalibration
                            "p90_s": float(np.percentile(delays_all, 90)) if delays_all else math.nan}
     rng = np.random.default_rng([seed, 99])
     jobs = [(int(rng.integers(CLEAN_MISSION_SEEDS.start, CLEAN_MISSION_SEEDS.stop)), CONFIGS[i % 3],
-             int(rng.integers(DRIVER_SEEDS.start, DRIVER_SEEDS.stop)), cal) for i in range(n_clean)]
+             int(rng.integers(DRIVER_SEEDS.start, DRIVER_SEEDS.stop)), cal, plant) for i in range(n_clean)]
     cs: list[CleanStats] = pool_map(_clean_job, jobs, workers)
     hours = sum(c.hours for c in cs)
     alarms = sum(c.alarms for c in cs)
@@ -273,11 +278,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--calibration", default=None, help="calibration JSON (default: the shipped one)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
+    ap.add_argument("--plant", default="nominal", help="the simulator's plant profile (nominal, spread, adverse)")
     a = ap.parse_args(argv)
     n_att = a.attacks if a.attacks is not None else (30 if a.quick else 90)
     n_clean = a.clean if a.clean is not None else (24 if a.quick else 90)
     cal = ResidualCalibration.load(a.calibration) if a.calibration else ResidualCalibration.load()
-    rep = evaluate(n_att, n_clean, a.seed, cal, a.workers, a.min_deg, a.max_deg)
+    try:
+        check_profile(a.plant)
+    except ValueError as exc:
+        ap.error(f"--plant: {exc}")
+    rep = evaluate(n_att, n_clean, a.seed, cal, a.workers, a.min_deg, a.max_deg, a.plant)
+    rep["plant"] = a.plant
     if a.json is not None:
         a.json.write_text(json.dumps(rep, indent=2, default=str) + "\n", encoding="utf-8")
     for point in (1, 2):

@@ -33,10 +33,13 @@ typecheck: $(STAMP)
 		libs/tod-common/src/tod_common \
 		proto/src/tod_proto/keys.py proto/src/tod_proto/codec.py \
 		services/vehicle-sim/src/tod_vehicle_sim/physics.py services/vehicle-sim/src/tod_vehicle_sim/params.py \
+		services/vehicle-sim/src/tod_vehicle_sim/plant.py services/vehicle-sim/src/tod_vehicle_sim/loop.py \
 		services/operator-sim/src/tod_operator_sim/grid.py services/operator-sim/src/tod_operator_sim/mission.py \
 		services/operator-sim/src/tod_operator_sim/planner.py services/operator-sim/src/tod_operator_sim/driver.py \
 		services/mitm-proxy/src/tod_mitm_proxy/attacks.py services/mitm-proxy/src/tod_mitm_proxy/stealth.py \
-		services/mitm-proxy/src/tod_mitm_proxy/relay.py \
+		services/mitm-proxy/src/tod_mitm_proxy/relay.py services/mitm-proxy/src/tod_mitm_proxy/specwire.py \
+		services/mitm-proxy/src/tod_mitm_proxy/api.py services/mitm-proxy/src/tod_mitm_proxy/service.py \
+		proto/src/tod_proto/limits.py \
 		services/detector/src/tod_detector
 
 test: lint typecheck

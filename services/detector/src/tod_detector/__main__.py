@@ -11,6 +11,7 @@ from pathlib import Path
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.badinput import ErrorLog
 from tod_common.clock import SIM_DT
 from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
@@ -19,13 +20,12 @@ from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.directory import LiveVehicles
-from tod_detector.physics_stage import TurnSignatureStage
+from tod_detector.physics_stage import shipped_stage
 from tod_detector.residual import ResidualCalibration
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
-from tod_detector.turn_model import shipped
 
 log = logging.getLogger("tod.detector")
 
@@ -37,35 +37,37 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--db", type=Path, help="SQLite file of the alert store")
     p.add_argument("--max-vehicles", type=int)
     p.add_argument("--idle-ttl-s", type=float)
+    p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
+    p.add_argument("--alert-max-rows", type=int, help="retention: keep at most this many alerts (0 = no limit)")
     add_common_args(p)
     return p.parse_args(argv)
 
 
-def load_turn_stage() -> TurnSignatureStage | None:
-    """The shipped turn classifiers (B, C, D: one per drivetrain); None when no model ships."""
-    classifiers = {}
-    for fs in ("B", "C", "D"):
-        try:
-            classifiers[fs] = shipped(fs)
-        except FileNotFoundError:
-            log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", fs)
-    return TurnSignatureStage(classifiers) if classifiers else None
+def _no_turn_model(feature_set: str) -> None:
+    log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", feature_set)
+
+
+def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
+    return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
 
 
 def main(settings: DetectorSettings, stop: threading.Event) -> None:
     registry = CollectorRegistry()
-    repo = SqliteAlertRepository(settings.db)
+    errors = ErrorLog(registry, "tod_detector_internal_errors_total", log)
+    repo = SqliteAlertRepository(settings.db, max_age_s=settings.alert_max_age_days * 86_400.0,
+                                 max_rows=settings.alert_max_rows, registry=registry)
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
-    ), turn_stage=load_turn_stage(), residual=ResidualCalibration.load())
+    ), turn_stage=shipped_stage(_no_turn_model), residual=ResidualCalibration.load(), on_error=errors.report)
     try:
-        with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
+        with zenoh.open(zenoh_config(settings)) as session:
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
-                                      tick_s=SIM_DT / settings.time_scale)
+                                      tick_s=SIM_DT / settings.time_scale, errors=errors,
+                                      mission_duty=settings.mission_parse_share)
             app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
-                             readiness=lambda: {"zenoh": service.zenoh_ok, "database": repo.writable()},
-                             registry=registry)
+                             readiness=lambda: {**service.readiness(), "database": repo.writable()},
+                             registry=registry, errors=errors)
             with ApiServer(app, settings.api_host, settings.api_port):
                 service.run(stop)
     finally:

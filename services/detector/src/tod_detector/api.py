@@ -1,16 +1,22 @@
 """REST API of the detector (FastAPI).
 
 - ``GET /api/v1/alerts``: filters ``vehicle_id``, ``kind``, ``severity``, ``status``,
-  ``since``/``until`` (ISO-8601, on ``starts_at``; naive means UTC), ``cursor``,
-  ``limit`` (1..1000, default 100) -> ``{"items": [...], "next_cursor": ...}``, newest first
+  ``since``/``until`` (ISO-8601 date and time, on ``starts_at``; naive means UTC; any
+  year 1..9999 and offset is answered, compared exactly with the stored times, which
+  the store clamps to 1970-01-01..2200-01-01 UTC), ``cursor`` (an opaque
+  ``next_cursor``), ``limit`` (1..1000, default 100) -> ``{"items": [...],
+  "next_cursor": ...}``, newest first
 - ``GET /api/v1/alerts/{alert_id}``; ``GET /api/v1/vehicles`` -> ``{"items": [...]}``;
   ``GET /api/v1/vehicles/{vehicle_id}`` (live state)
 - ``GET /healthz`` (liveness), ``GET /readyz`` (200 iff every check is true, else
   503; the body is the checks), ``GET /metrics``, ``/docs``, ``/openapi.json``
 
 Errors are RFC 9457 problem details (``application/problem+json``): 404 for an
-unknown id or route, 422 naming each bad parameter in ``detail`` and in
-``errors: [{"name", "reason"}]``. Input values are never echoed back.
+unknown id or route, 405 for another method, 422 naming each bad parameter in
+``detail`` and in ``errors: [{"name", "reason"}]`` (one shape for every 422: a
+parameter that does not parse or match its schema, a cursor this API did not
+issue, ``until`` before ``since``). Input values are never echoed back. No
+parameter combination answers 500 (tests/robustness/test_schemathesis_detector.py).
 Requests are counted in ``tod_detector_http_requests_total{route,method,status}``
 and timed in ``tod_detector_http_request_seconds{route}``, ``route`` being the
 route template (``/api/v1/alerts/{alert_id}``) or ``unmatched``.
@@ -19,9 +25,10 @@ route template (``/api/v1/alerts/{alert_id}``) or ``unmatched``.
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
+from datetime import datetime
 from http import HTTPStatus
 from importlib.metadata import PackageNotFoundError, version
 from typing import Annotated, Any
@@ -30,12 +37,15 @@ from fastapi import FastAPI, Path, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from pydantic import BeforeValidator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Route
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from tod_common.asgi import InternalErrors
+from tod_common.badinput import ErrorLog
 from tod_detector.model import Alert, AlertKind, AlertStatus, Severity
-from tod_detector.repository import MAX_PAGE, AlertQuery, AlertRepository
+from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, AlertRepository, exact_ns
 from tod_detector.views import (
     VEHICLE_ID_PATTERN,
     AlertPage,
@@ -91,8 +101,25 @@ def _param_name(loc: Any) -> str:
     return ".".join(parts) or "request"
 
 
-def _utc(dt: datetime) -> datetime:
-    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+_ISO_DATETIME = re.compile(r"^[0-9]{4}-[0-9]{2}-[0-9]{2}[Tt ][0-9]{2}:[0-9]{2}")
+
+
+def _iso_only(value: object) -> object:
+    """A date-time parameter must be an ISO-8601 date and time (pydantic alone also takes '0.5' as a Unix time)."""
+    if isinstance(value, str) and not _ISO_DATETIME.match(value):
+        raise ValueError("must be an ISO-8601 date-time such as 2026-05-01T12:00:00Z")
+    return value
+
+
+#: ISO-8601 date and time, any offset, naive = UTC; any year 1..9999 (the store clamps, never overflows)
+IsoDateTime = Annotated[datetime, BeforeValidator(_iso_only)]
+_BAD_CURSOR = "not a cursor returned by this API (use next_cursor)"
+
+
+def _param_error(e: Any) -> dict[str, str]:
+    """``{"name", "reason"}`` of one pydantic error: the parameter and the message, never the input."""
+    name = _param_name(e.get("loc", ()))
+    return {"name": name, "reason": _BAD_CURSOR if name == "cursor" else str(e.get("msg", ""))}
 
 
 def _problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
@@ -148,37 +175,6 @@ class HttpMetrics:
             self.latency.labels(route).observe(time.perf_counter() - start)
 
 
-class CatchAll:
-    """Pure ASGI middleware: an unhandled error becomes a logged 500 problem on a connection that stays usable.
-
-    (Starlette's ``Exception`` handler re-raises after answering, which makes
-    uvicorn drop the keep-alive connection under the client's feet.)
-    """
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        started = False
-
-        async def send_tracking(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_tracking)
-        except Exception:
-            if started:
-                raise
-            _log.exception("unhandled error serving %s %r", scope.get("method"), str(scope.get("path"))[:200])
-            await problem(500, "internal error (logged)")(scope, receive, send)
-
-
 def _package_version() -> str:
     try:
         return version("tod-detector")
@@ -192,8 +188,13 @@ def create_app(
     vehicles: VehicleDirectory,
     readiness: Callable[[], dict[str, bool]],
     registry: CollectorRegistry,
+    errors: ErrorLog | None = None,
 ) -> FastAPI:
-    """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it)."""
+    """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it).
+
+    An unexpected exception answers a 500 problem, counted in ``errors`` (``where="api"``; by
+    default ``tod_detector_internal_errors_total`` in ``registry``) and logged once per cause per interval.
+    """
     app = FastAPI(
         title="PCADS detector",
         version=_package_version(),
@@ -212,7 +213,7 @@ def create_app(
     @app.exception_handler(RequestValidationError)
     async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         # only the parameter name and pydantic's message: never the (possibly hostile) input
-        errors = [{"name": _param_name(e.get("loc", ())), "reason": str(e.get("msg", ""))} for e in exc.errors()]
+        errors = [_param_error(e) for e in exc.errors()]
         return problem(422, _bad_params(errors), errors)
 
     @app.exception_handler(StarletteHTTPException)
@@ -224,8 +225,11 @@ def create_app(
         "/api/v1/alerts",
         summary="List alerts",
         description="Newest first. Filters combine with AND; `since`/`until` bound `starts_at` "
-        "(`since` inclusive, `until` exclusive; ISO-8601, naive means UTC). Follow `next_cursor` "
-        "for older alerts: pages stay stable while new alerts arrive.",
+        "(`since` inclusive, `until` exclusive; ISO-8601 date and time, naive means UTC; `until` before "
+        "`since` is a 422). Stored times lie in 1970-01-01..2200-01-01 UTC (an alert's time outside is "
+        "stored as the nearest bound); bounds outside that range are answered exactly against them. "
+        "Follow `next_cursor` for older alerts: pages stay stable while new alerts arrive and old ones "
+        "are pruned by the retention policy.",
         responses=_problem_responses(422),
         tags=["alerts"],
     )
@@ -234,14 +238,17 @@ def create_app(
         kind: Annotated[AlertKind | None, Query(description="Alert kind")] = None,
         severity: Annotated[Severity | None, Query()] = None,
         status: Annotated[AlertStatus | None, Query()] = None,
-        since: Annotated[datetime | None, Query(description="starts_at >= since")] = None,
-        until: Annotated[datetime | None, Query(description="starts_at < until")] = None,
-        cursor: Annotated[str | None, Query(max_length=256, description="next_cursor of the previous page")] = None,
+        since: Annotated[IsoDateTime | None, Query(description="starts_at >= since")] = None,
+        until: Annotated[IsoDateTime | None, Query(description="starts_at < until")] = None,
+        cursor: Annotated[
+            str | None,
+            Query(pattern=CURSOR_PATTERN, description="`next_cursor` of the previous page (opaque)"),
+        ] = None,
         limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Page size")] = 100,
     ) -> AlertPage:
-        since = None if since is None else _utc(since)
-        until = None if until is None else _utc(until)
-        if since is not None and until is not None and since > until:
+        # any datetime the parser accepts (years 1..9999, offsets up to +-24 h) is a valid bound: the store
+        # compares it exactly with its clamped times; comparing in exact ns cannot overflow like astimezone()
+        if since is not None and until is not None and exact_ns(since) > exact_ns(until):
             errors = [{"name": "until", "reason": "must not be before since"}]
             raise ProblemError(422, _bad_params(errors), errors)
         q = AlertQuery(vehicle_id=vehicle_id, kind=kind, severity=severity, status=status, since=since, until=until)
@@ -250,7 +257,7 @@ def create_app(
         except ValueError:
             if cursor is None:
                 raise
-            errors = [{"name": "cursor", "reason": "not a cursor returned by this API (use next_cursor)"}]
+            errors = [{"name": "cursor", "reason": _BAD_CURSOR}]
             raise ProblemError(422, _bad_params(errors), errors) from None
         return AlertPage(items=page.items, next_cursor=page.next_cursor)
 
@@ -341,6 +348,6 @@ def create_app(
     latency = Histogram(
         "tod_detector_http_request_seconds", "REST request latency, by route template", ["route"], registry=registry
     )
-    app.add_middleware(CatchAll)
+    app.add_middleware(InternalErrors, errors=errors or ErrorLog(registry, "tod_detector_internal_errors_total", _log))
     app.add_middleware(HttpMetrics, routes=lambda: app.routes, requests=requests, latency=latency)
     return app

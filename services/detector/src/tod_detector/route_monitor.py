@@ -74,23 +74,30 @@ class RouteMonitor:
     progress_m: float = 0.0
     _zone: _Zone | None = None
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
+    _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
+    _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
+
+    def __post_init__(self) -> None:
+        self._by_index = sorted(self.ref.intersections, key=lambda it: it.route_index)
+
+    def _near(self, x: float, y: float, radius: float) -> list[RefIntersection]:
+        """The intersections within ``radius`` of (x, y), in route order (the reference's spatial index)."""
+        return self.ref.near(x, y, radius)
 
     def _zone_at(self, x: float, y: float) -> tuple[float, float] | None:
         """The zone the vehicle is in: entered within the radius, left only beyond radius + hysteresis."""
         z = self._zone
         if z is not None and math.hypot(x - z.centre[0], y - z.centre[1]) <= ZONE_RADIUS_M + ZONE_HYSTERESIS_M:
             return z.centre
-        for it in self.ref.intersections:
-            if math.hypot(x - it.x, y - it.y) <= ZONE_RADIUS_M:
-                return it.x, it.y
-        return None
+        near = self._near(x, y, ZONE_RADIUS_M)
+        return (near[0].x, near[0].y) if near else None
 
     def approaching(self, x: float, y: float, heading: float, within_m: float) -> RefIntersection | None:
         """The unvisited route intersection the vehicle is driving into along the route's approach street
         (closer than ``within_m``, not yet reached, heading within the approach tolerance); earliest first."""
         best: RefIntersection | None = None
-        for it in self.ref.intersections:
-            if it.id in self.visited or math.hypot(x - it.x, y - it.y) > within_m:
+        for it in self._near(x, y, within_m):
+            if it.id in self.visited:
                 continue
             ahead = (it.x - x) * math.cos(it.approach_heading) + (it.y - y) * math.sin(it.approach_heading)
             aligned = abs(math.degrees(math.remainder(heading - it.approach_heading, 2 * math.pi)))
@@ -133,7 +140,7 @@ class RouteMonitor:
         dpsi = net_heading_change_deg(z.headings)
         executed = classify_heading_change(dpsi)
         candidates = [
-            it for it in self.ref.intersections
+            it for it in self._near(z.centre[0], z.centre[1], 0.0)
             if it.id not in self.visited and (it.x, it.y) == z.centre
             and abs(math.degrees(math.remainder(z.entry_heading - it.approach_heading, 2 * math.pi)))
             <= APPROACH_TOLERANCE_DEG
@@ -142,9 +149,10 @@ class RouteMonitor:
             return None  # a crossing from another street: a rejoin, not the route's maneuver
         it = min(candidates, key=lambda c: c.route_index)
         # intersections of the route before this one that were never passed are skipped for good
-        for other in self.ref.intersections:
-            if other.route_index < it.route_index:
-                self.visited.add(other.id)
+        # (amortised O(1): the skipped ones are a growing prefix in route order)
+        while self._skipped < len(self._by_index) and self._by_index[self._skipped].route_index < it.route_index:
+            self.visited.add(self._by_index[self._skipped].id)
+            self._skipped += 1
         self.visited.add(it.id)
         self.passed += 1
         return ManeuverObservation(it, executed, dpsi, z.t_enter, z.t_center, it.x, it.y)

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from tod_common.badinput import RejectCounter
+from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_operator_sim.cli import load_mission
 from tod_operator_sim.driver import Driver, DriverStyle, Observation
@@ -74,6 +74,7 @@ class Metrics:
             registry=registry,
         )
         self.rejected = RejectCounter(registry, "tod_operator_sim_rejected_messages_total", log)
+        self.errors = ErrorLog(registry, "tod_operator_sim_internal_errors", log)
 
 
 @dataclass
@@ -102,10 +103,10 @@ class OperatorSimService:
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.ops: dict[str, Operator] = {}
         self._decl: list[Any] = []
-        self._queryables: list[Any] = []
+        self._queryables: list[tuple[str, Any]] = []  # (vehicle id, its mission queryable)
         for vid, m in missions.items():
             rng = np.random.default_rng(settings.driver_seed(vid))
-            driver = Driver(m, style=DriverStyle.sample(rng), rng=rng)
+            driver = Driver(m, style=DriverStyle.for_profile(settings.driver_profile, rng), rng=rng)
             msg = tod_pb2.Mission(
                 header=codec.header(vid, 0, 0.0), mission_id=m.mission_id, geojson=json.dumps(to_geojson(m))
             )
@@ -123,16 +124,15 @@ class OperatorSimService:
             )
         for vid, op in self.ops.items():
             key = keys.vehicle_key(vid, keys.MISSION)
-            self._queryables.append(self.session.declare_queryable(key))
+            self._queryables.append((vid, self.session.declare_queryable(key)))
             self.session.put(key, op.mission_msg)
 
     def answer_queries(self) -> None:
-        for q in self._queryables:
+        """Reply from each vehicle's queryable with its own key, so ``tod/<v>/mission`` and a wildcard
+        ``tod/*/mission`` (discovery) are both answered, one reply per vehicle."""
+        for vid, q in self._queryables:
             while (query := q.try_recv()) is not None:
-                vid = keys.parse_vehicle_key(str(query.key_expr), keys.MISSION)
-                op = self.ops.get(vid or "")
-                if op is not None:
-                    query.reply(keys.vehicle_key(op.mission.vehicle_id, keys.MISSION), op.mission_msg)
+                query.reply(keys.vehicle_key(vid, keys.MISSION), self.ops[vid].mission_msg)
 
     def handle(self, item: Received) -> None:
         vid = keys.parse_vehicle_key(item.key, item.stream)
@@ -210,7 +210,6 @@ class OperatorSimService:
             try:
                 self.handle(item)
             except Exception as exc:  # a driver bug must not take the operator station down
-                log.exception("internal error on %s", item.key[:80])
-                self.metrics.rejected.reject("internal_error", repr(exc))
-        for d in (*self._decl, *self._queryables):
+                self.metrics.errors.report(item.stream, exc, item.key[:80])
+        for d in (*self._decl, *(q for _vid, q in self._queryables)):
             d.undeclare()

@@ -25,6 +25,9 @@ SPECS = [
                                                                  turn_threshold_deg=45.0, peak_drop_frac=0.2)),
     AttackSpec(vehicle_id="v", profile="custom", waveform=[(0.0, 0.0), (0.5, 120.0), (1.5, 120.0), (2.0, 0.0)]),
     AttackSpec(vehicle_id="v", profile="maneuver_swap", magnitude_deg=360.0, duration_s=6.0),
+    AttackSpec(vehicle_id="v", profile="bias", magnitude_deg=200.0, direction="oppose",
+               trigger=Trigger(kind="turn_start")),
+    AttackSpec(vehicle_id="v", profile="custom", waveform=[(0.0, 0.0), (1.0, 50.0)], direction="with"),
 ]
 
 
@@ -67,6 +70,9 @@ def test_proto_defaults_take_the_attackspec_defaults() -> None:
         ({"vehicleId": "v", "profile": "pulse", "magnitudeDeg": "lots"}, "body"),
         ({"vehicle_id": "v", "profile": "pulse", "stealth": 0}, "stealth"),  # strict types in snake_case too
         ({"vehicle_id": "v", "profile": "pulse", "magnitude_deg": "90"}, "magnitude_deg"),
+        ({"vehicleId": "v", "profile": "freeze", "direction": "oppose"}, "direction"),
+        ({"vehicleId": "v", "profile": "pulse", "magnitudeDeg": -5, "direction": "with"}, "direction"),
+        ({"vehicle_id": "v", "profile": "pulse", "direction": "against"}, "direction"),
     ],
 )
 def test_errors_name_the_attackspec_field(doc: dict[str, Any], field: str) -> None:
@@ -112,6 +118,11 @@ def specs(draw: st.DrawFn) -> AttackSpec:
         "trigger": trig,
         "stealth": draw(st.booleans()),
     }
+    directions = {"freeze": ["absolute"], "maneuver_swap": ["absolute", "oppose"]}.get(
+        profile, ["absolute", "with", "oppose"])
+    body["direction"] = draw(st.sampled_from(directions))
+    if body["direction"] != "absolute":
+        body["magnitude_deg"] = abs(body["magnitude_deg"])
     if draw(st.booleans()):
         body["id"] = draw(st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
     if profile == "sine":

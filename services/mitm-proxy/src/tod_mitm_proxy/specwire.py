@@ -5,7 +5,7 @@ Accepted everywhere a spec comes in (REST body, Zenoh ``tod/mitm/attacks/start``
 
 (a) **snake_case JSON**, the REST schema: ``{"vehicle_id", "profile", "magnitude_deg",
     "duration_s", "trigger": {"kind", "t_sim", ...}, "period_s", "waveform": [[t_rel_s,
-    offset_deg], ...], "stealth"}``;
+    offset_deg], ...], "stealth", "direction"}``;
 (b) **the proto3 JSON mapping** of ``tod.v1.AttackSpec``, as written by
     ``google.protobuf.json_format.MessageToJson``: lowerCamelCase names
     (``vehicleId``, ``magnitudeDeg``, ``trigger.tSim``, ...), waveform points as objects
@@ -21,7 +21,7 @@ mixed document is read as (b).)
 Proto semantics (b, c) mapped onto AttackSpec: a field absent or at its proto default
 takes the AttackSpec default: ``id ""`` -> assigned by the proxy, ``duration_s 0`` ->
 2 s, ``period_s 0`` -> absent, no waveform -> absent, no trigger -> ``now``,
-``trigger.kind ""`` -> ``now``. ``trigger.t_sim`` 0 means "at 0" for ``at_time`` and
+``trigger.kind ""`` -> ``now``, ``direction ""`` -> ``absolute``. ``trigger.t_sim`` 0 means "at 0" for ``at_time`` and
 "no gate" otherwise (the same behaviour as an absent gate). The trigger thresholds
 have explicit presence (``optional``), so 0 is kept. Then the AttackSpec rules apply,
 and the errors name the AttackSpec field (snake_case) that is wrong.
@@ -123,6 +123,7 @@ def to_proto(spec: AttackSpec) -> tod_pb2.AttackSpec:
         duration_s=spec.duration_s,
         period_s=spec.period_s or 0.0,
         stealth=spec.stealth,
+        direction=spec.direction,
         trigger=tod_pb2.AttackTrigger(
             kind=t.kind,
             t_sim=t.t_sim or 0.0,
@@ -152,6 +153,8 @@ def proto_body(msg: tod_pb2.AttackSpec) -> dict[str, Any]:
         body["period_s"] = msg.period_s
     if len(msg.waveform):
         body["waveform"] = [[p.t_rel_s, p.offset_deg] for p in msg.waveform]
+    if msg.direction:
+        body["direction"] = msg.direction
     if msg.HasField("trigger"):
         t = msg.trigger
         kind = t.kind or "now"

@@ -147,10 +147,13 @@ def test_model_predicts_yaw_rate_on_clean_physics(config: str, v0: float, accel:
             yaw.append(model.last.yaw_meas)
     e = np.asarray(err)
     assert np.abs(yaw).max() > 0.1  # the manoeuvre really turns
-    # rad/s; sensor noise alone is 0.002. The model is identified on missions, which excite the fast steering
-    # dynamics far less than this weave: ev2/ev4 reach ~0.005 here (the simulator's own values: 0.0025)
-    assert np.sqrt(np.mean(e**2)) < 0.0065
-    assert np.abs(e).max() < 0.02
+    # rad/s; sensor noise alone is 0.002. The shipped model is identified on missions of the `spread` fleet (payload,
+    # tyres, brush-tyre nonlinearity), so it is a fleet average, not this nominal van, and missions excite the fast
+    # steering dynamics far less than this weave at 8 m/s: RMS ~0.015 there (the simulator's own values: 0.0025),
+    # ~0.003 at walking pace
+    rms = float(np.sqrt(np.mean(e**2)))
+    assert rms < (0.025 if v0 > 5.0 else 0.005)
+    assert np.abs(e).max() < (0.05 if v0 > 5.0 else 0.015)
 
 
 def test_steady_state_is_the_understeer_formula() -> None:

@@ -82,10 +82,10 @@ H_MARGIN = 1.5
 TARGET_FA_PER_HOUR = 0.1  # one false alarm per 10 vehicle-hours
 TAIL_QUANTILE = 0.90
 #: Model-uncertainty margins: lower bounds on the fitted sigma terms (a real van is not the
-#: identified model; see the README). Sized in the earlier spec-sheet version on a +20 %
-#: mass/inertia, -15 % cornering stiffness van, whose residuals grew mainly with the
-#: actuator rate (fitted rate_gain 0.018 yaw, 0.2 ay); kept until the plant profiles
-#: (``--plant spread``) size them reproducibly.
+#: identified model). Sized in the earlier spec-sheet version on a +20 % mass/inertia, -15 %
+#: cornering stiffness van (residuals grew mainly with the actuator rate); on the ``spread``
+#: fleet the fitted floors exceed these by themselves; the gains and rate gains still come
+#: from these bounds.
 SIGMA_MARGIN: dict[str, ChannelSigma] = {
     "yaw": ChannelSigma(floor=0.002, gain=0.03, rate_gain=0.03),
     "ay": ChannelSigma(floor=0.05, gain=0.06, rate_gain=0.3),
@@ -93,16 +93,20 @@ SIGMA_MARGIN: dict[str, ChannelSigma] = {
 }
 
 # -- calibration's own vehicles and seeds (disjoint from evaluation) -------------------------------------------
-#: Mission seeds of the calibration (``generate_mission``); evaluation uses 101-104, 10,000-19,999, 30,000-39,999.
+#: Mission seeds of the calibration (``generate_mission``); evaluation uses 101 + (0 .. --missions - 1),
+#: 10,000-19,999 and 30,000-39,999.
 CAL_MISSION_SEEDS = range(50_000, 60_000)
 #: Driver-style seeds (the sensor-noise seed is the driver seed + 7): above 2**32, while every evaluation and
 #: dataset seed is drawn below 2**31 (+ 7).
 CAL_DRIVER_SEEDS = range(2**32, 2**32 + 2**31)
 NOISE_SEED_OFFSET = 7
+#: ``tod eval --missions N`` stays disjoint from the calibration's missions for N up to this.
+EVAL_MISSIONS_MAX = 10_000
 #: Vehicle ids of the calibration fleet (evaluation's vehicles are ``sim-1``).
 CAL_VEHICLE_IDS: tuple[str, ...] = tuple(f"cal-{i:02d}" for i in range(12))
-#: Plant profile the calibration simulates by default (``--plant``; the simulator's profiles decide the choices).
-DEFAULT_PLANT = "nominal"
+#: Plant profile the calibration simulates by default (``--plant``): the fleet distribution, as ``tod eval``'s default
+#: (a model identified on the nominal van alone raised ~46 false alarms per vehicle-hour on ``spread`` vans).
+DEFAULT_PLANT = "spread"
 #: Identification: iterations per pass, robust loss scale (in channel sigmas), finite-difference step (log).
 FIT_MAX_NFEV = 30
 FIT_F_SCALE = 3.0
@@ -112,8 +116,9 @@ FIT_FD_STEP = 1e-4
 def evaluation_sets() -> dict[str, list[range]]:
     """The seed sets evaluation draws from, read from the evaluating modules.
 
-    ``tod eval`` (:mod:`tod_lab.evaluate`) runs full missions ``MISSION_SEEDS`` with driver seed =
-    mission seed and noise seed + 7, and the dataset's one-turn samples (:mod:`tod_lab.dataset`,
+    ``tod eval`` (:mod:`tod_lab.evaluate`) runs ``--missions N`` clean full missions with seeds
+    ``FIRST_MISSION_SEED`` .. + N - 1 (taken here up to :data:`EVAL_MISSIONS_MAX` missions), driver
+    seed = mission seed and noise seed + 7, and the dataset's one-turn samples (:mod:`tod_lab.dataset`,
     :func:`tod_lab.maneuvers.maneuver_spec`) whose driver and noise seeds are drawn in
     ``[0, 2**31 - 1)`` (their missions are built from grid nodes, not mission seeds);
     ``python -m tod_lab.residual_eval`` draws attack and clean mission seeds from its
@@ -122,7 +127,8 @@ def evaluation_sets() -> dict[str, list[range]]:
     """
     from tod_lab import evaluate  # read here only: it loads the turn models' code
 
-    eval_missions = [range(int(s), int(s) + 1) for s in evaluate.MISSION_SEEDS]
+    first = int(evaluate.FIRST_MISSION_SEED)
+    eval_missions = [range(first, first + EVAL_MISSIONS_MAX)]
     ds = residual_eval.DRIVER_SEEDS
     return {
         "mission_seeds": [*eval_missions, residual_eval.ATTACK_MISSION_SEEDS, residual_eval.CLEAN_MISSION_SEEDS],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -130,3 +131,19 @@ def test_bad_arguments() -> None:
         dataset.class_sequence({"st": 3})
     with pytest.raises(ValueError, match="configuration"):
         dataset.generate("/nonexistent/never", configs=["ev3"])  # type: ignore[list-item]
+
+
+def test_a_spec_record_round_trips_plant_driver_and_link() -> None:
+    from dataclasses import replace
+
+    from tod_lab.maneuvers import spec_from_record, spec_record
+    from tod_lab.simulate import SimSpec
+    from tod_operator_sim.mission import generate_mission
+
+    base = SimSpec(mission=generate_mission(3, "sim-1"), driver_seed=4, noise_seed=5)
+    assert "plant" not in spec_record(base)  # nominal records stay as they were
+    rich = replace(base, plant="adverse", plant_seed=9, driver_profile="hesitant", link_outages=((1.0, 2.5),))
+    back = spec_from_record(json.loads(json.dumps(spec_record(rich))))
+    assert (back.plant, back.plant_seed, back.driver_profile, back.link_outages) == (
+        "adverse", 9, "hesitant", ((1.0, 2.5),))
+    assert spec_from_record(spec_record(base)) == base

@@ -113,7 +113,7 @@ def spec_record(spec: SimSpec) -> dict[str, Any]:
     m = spec.mission
     if spec.closures:
         raise ValueError("maneuver samples have no road closures")
-    return {
+    rec: dict[str, Any] = {
         "mission_id": m.mission_id,
         "vehicle_id": spec.vehicle_id,
         "config": spec.config,
@@ -125,6 +125,17 @@ def spec_record(spec: SimSpec) -> dict[str, Any]:
         "max_t_s": spec.max_t_s,
         "tail_s": spec.tail_s,
     }
+    # plant, driver and link: recorded when they differ from the defaults, so records of nominal
+    # samples stay as they were and every sample replays exactly
+    defaults = SimSpec(mission=m)
+    for name in _OPTIONAL_FIELDS:
+        value = getattr(spec, name)
+        if value != getattr(defaults, name):
+            rec[name] = [list(o) for o in value] if name == "link_outages" else value
+    return rec
+
+
+_OPTIONAL_FIELDS = ("plant", "plant_seed", "driver_profile", "command_timeout_s", "link_outages")
 
 
 def spec_from_record(rec: dict[str, Any]) -> SimSpec:
@@ -141,6 +152,8 @@ def spec_from_record(rec: dict[str, Any]) -> SimSpec:
         attacks=tuple(AttackSpec.model_validate(a) for a in rec["attacks"]),
         max_t_s=float(rec["max_t_s"]),
         tail_s=float(rec["tail_s"]),
+        **{name: (tuple((float(a), float(b)) for a, b in rec[name]) if name == "link_outages" else rec[name])
+           for name in _OPTIONAL_FIELDS if name in rec},
     )
 
 

@@ -26,6 +26,7 @@ it the paper's injection point 1.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -143,7 +144,7 @@ def spec_from_record(rec: dict[str, Any]) -> SimSpec:
     grid = GridSpec(int(g["nx"]), int(g["ny"]), float(g["block_m"]))
     nodes = [(int(n[0]), int(n[1])) for n in rec["route_nodes"]]
     mission = build_mission(rec["mission_id"], rec["vehicle_id"], nodes, grid)
-    return SimSpec(
+    spec = SimSpec(
         mission=mission,
         config=rec["config"],
         vehicle_id=rec["vehicle_id"],
@@ -152,9 +153,11 @@ def spec_from_record(rec: dict[str, Any]) -> SimSpec:
         attacks=tuple(AttackSpec.model_validate(a) for a in rec["attacks"]),
         max_t_s=float(rec["max_t_s"]),
         tail_s=float(rec["tail_s"]),
-        **{name: (tuple((float(a), float(b)) for a, b in rec[name]) if name == "link_outages" else rec[name])
-           for name in _OPTIONAL_FIELDS if name in rec},
     )
+    extra: dict[str, Any] = {name: rec[name] for name in _OPTIONAL_FIELDS if name in rec}
+    if "link_outages" in extra:
+        extra["link_outages"] = tuple((float(a), float(b)) for a, b in extra["link_outages"])
+    return dataclasses.replace(spec, **extra) if extra else spec
 
 
 @dataclass

@@ -241,6 +241,21 @@ def _rule_section(rep: dict[str, Any]) -> list[str]:
     return ["## Scoring rule", "", rep["rule"]["statement"], "", exposure_text(rep), ""]
 
 
+def table5_markdown(rep: dict[str, Any]) -> list[str]:
+    """Table 5 (ADR per test set, the paper's beside ours) as markdown lines, from the eval JSON."""
+    sets = list(PAPER_ADR)
+    rows = [["paper", *(f"{PAPER_ADR[s]:.0%}" for s in sets)]]
+    rows += [[f"ours: {f}", *(_pct(rep["adr"][f].get(s)) for s in sets)] for f in DETECTORS]
+    rows += [[f"ours: {f}, stealth off", *(_pct(rep["adr"]["stealth_off"][f].get(s)) for s in sets)]
+             for f in ("paper_rule", "combined")]
+    return _md_table(["detector", *sets], rows)
+
+
+def summary_markdown(rep: dict[str, Any]) -> list[str]:
+    """The per-detector table (ADR, CI, delays, FPR, false alarms with their bound) as markdown lines."""
+    return _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+
+
 def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
@@ -283,15 +298,11 @@ def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
     fig.savefig(out / "confusion.png", dpi=110)
     plt.close(fig)
     lines = ["# PCADS evaluation", "", *_rule_section(rep), "## Table 5 — ADR per test set (B–D stealth on)", ""]
-    rows = [["paper", *(f"{PAPER_ADR[s]:.0%}" for s in sets)]]
-    rows += [[f"ours: {f}", *(_pct(rep["adr"][f].get(s)) for s in sets)] for f in DETECTORS]
-    rows += [[f"ours: {f}, stealth off", *(_pct(rep["adr"]["stealth_off"][f].get(s)) for s in sets)]
-             for f in ("paper_rule", "combined")]
-    lines += _md_table(["detector", *sets], rows)
+    lines += table5_markdown(rep)
     lines += ["", "![ADR](adr.png)", "", "## Per detector", "",
               "ADR and delays over the B–D stealth sets; FPR on the clean held-out maneuvers (every attacked "
               "maneuver's clean twin among them); false alarms over all exposure.", ""]
-    lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    lines += summary_markdown(rep)
     lines += ["", f"{SENSITIVITY_TITLE}:", ""]
     lines += _md_table(["detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)], sensitivity_rows(rep))
     auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
@@ -344,7 +355,7 @@ def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -
              f"{rep['samples']['attacks']} attacks, each on the same held-out maneuvers per configuration, drawn "
              f"stratified over {', '.join(sel.get('maneuvers', CLASSES))} with seed {sel.get('seed', 0)}: {picked}. "
              "Their clean twins give the FPR.", "", "## Per detector", ""]
-    lines += _md_table(SUMMARY_COLUMNS, summary_rows(rep))
+    lines += summary_markdown(rep)
     lines += ["", f"{SENSITIVITY_TITLE}:", ""]
     lines += _md_table(["detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)], sensitivity_rows(rep))
     lines += ["", "![detectors](detectors.png)", "", "![delay](delay.png)", "", "## Per maneuver", ""]

@@ -15,6 +15,7 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.badinput import Throttle
 from tod_common.zenoh_io import make_config
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
@@ -130,6 +131,8 @@ def test_internal_errors_are_counted_logged_once_and_the_fleet_carries_on(
 
     monkeypatch.setattr(svc, "controls", broken_controls)
     monkeypatch.setattr(svc, "_handle", broken_handle)
+    # "once per cause per interval": an interval no slow machine outlasts (10 s did under heavy load)
+    monkeypatch.setattr(svc.metrics.errors, "_throttle", Throttle(3600.0))
     for seq in range(20):
         client.put(keys.vehicle_key("van-1", keys.CMD_VEHICLE),
                    tod_pb2.ControlCommand(header=codec.header("van-1", 100 + seq, 1.0)).SerializeToString())

@@ -134,7 +134,7 @@ def publish_good(endpoint: str, vehicles: list[str], seconds: float, time_scale:
 
 def publish_hostile(endpoint: str, vid: str, rate_hz: float, go: Any, done: Any) -> None:
     """Big missions, each with a new mission id, at ``rate_hz`` while ``go`` is set, until ``done`` is."""
-    base = big_mission("m-hostile-XXXXXX")
+    base = big_mission("m-hostile-@@@@@@")
     with zenoh.open(make_config("client", connect=[endpoint])) as s:
         pub = s.declare_publisher(keys.vehicle_key(vid, keys.MISSION))
         n = 0
@@ -144,7 +144,7 @@ def publish_hostile(endpoint: str, vid: str, rate_hz: float, go: Any, done: Any)
             t0, k = time.monotonic(), 0
             while go.is_set() and not done.is_set():
                 mid = f"m-hostile-{n:06d}"
-                pub.put(mission_message(vid, n, base.replace("m-hostile-XXXXXX", mid), mid))
+                pub.put(mission_message(vid, n, base.replace("m-hostile-@@@@@@", mid), mid))
                 n, k = n + 1, k + 1
                 time.sleep(max(0.0, t0 + k / rate_hz - time.monotonic()))
 

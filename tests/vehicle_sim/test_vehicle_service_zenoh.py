@@ -52,6 +52,20 @@ def _collect(client: Any, key: str) -> tuple[list[tod_pb2.Telemetry], Any]:
     return got, client.declare_subscriber(key, cb)
 
 
+def _join(client: Any, svc: VehicleSimService, *vehicle_ids: str) -> None:
+    """Put each vehicle's mission until it has joined: the service subscribes on its own thread, and a put
+    before that is not heard."""
+    missions = {vid: tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
+                                     geojson=json.dumps(to_geojson(m))).SerializeToString()
+                for vid in vehicle_ids for m in [generate_mission(3, vid)]}
+    deadline = time.monotonic() + 10
+    while len(svc.slots) < len(missions) and time.monotonic() < deadline:
+        for vid, payload in missions.items():
+            client.put(keys.vehicle_key(vid, keys.MISSION), payload)
+        time.sleep(0.1)
+    assert sorted(s.vehicle_id for s in svc.slots) == sorted(missions), "the vehicles did not join"
+
+
 def test_start_pose_is_on_the_right_hand_lane_of_the_route_start() -> None:
     m = generate_mission(3, "van-1")
     _origin, x, y, heading = start_pose(json.dumps(to_geojson(m)))
@@ -63,12 +77,9 @@ def test_start_pose_is_on_the_right_hand_lane_of_the_route_start() -> None:
 
 def test_joins_publishes_echoes_and_survives_bad_input(running: tuple[VehicleSimService, CollectorRegistry, Any]
                                                        ) -> None:
-    _svc, registry, client = running
+    svc, registry, client = running
     got, sub = _collect(client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
-    m = generate_mission(3, "van-1")
-    client.put(keys.vehicle_key("van-1", keys.MISSION),
-               tod_pb2.Mission(header=codec.header("van-1", 0, 0.0), mission_id=m.mission_id,
-                               geojson=json.dumps(to_geojson(m))).SerializeToString())
+    _join(client, svc, "van-1")
     cmd_key = keys.vehicle_key("van-1", keys.CMD_VEHICLE)
     deadline = time.monotonic() + 10
     while not got and time.monotonic() < deadline:
@@ -108,10 +119,7 @@ def test_internal_errors_are_counted_logged_once_and_the_fleet_carries_on(
 ) -> None:
     svc, registry, client = running
     got, sub = _collect(client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
-    m = generate_mission(3, "van-1")
-    client.put(keys.vehicle_key("van-1", keys.MISSION),
-               tod_pb2.Mission(header=codec.header("van-1", 0, 0.0), mission_id=m.mission_id,
-                               geojson=json.dumps(to_geojson(m))).SerializeToString())
+    _join(client, svc, "van-1")
 
     def wait(cond: Any, timeout: float = 10.0) -> bool:
         deadline = time.monotonic() + timeout
@@ -162,17 +170,11 @@ def test_failsafe_and_plant_profiles_in_the_service(zenoh_endpoint: str, zenoh_c
         th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
         th.start()
         try:
-            for vid in ("van-1", "van-2"):
-                m = generate_mission(3, vid)
-                zenoh_client.put(keys.vehicle_key(vid, keys.MISSION),
-                                 tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
-                                                 geojson=json.dumps(to_geojson(m))).SerializeToString())
-            deadline = time.monotonic() + 10
-            while len(svc.slots) < 2 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert [s.draw.profile for s in svc.slots] == ["adverse", "nominal"]
-            assert svc.slots[0].draw.params.tyre_model == "brush" and svc.slots[0].draw.payload_frac != 0.5
-            assert svc.slots[0].draw == draw_vehicle("ev2", "adverse", plant_seed(5, "van-1"))
+            _join(zenoh_client, svc, "van-1", "van-2")
+            slot = {s.vehicle_id: s for s in svc.slots}
+            assert {vid: s.draw.profile for vid, s in slot.items()} == {"van-1": "adverse", "van-2": "nominal"}
+            assert slot["van-1"].draw.params.tyre_model == "brush" and slot["van-1"].draw.payload_frac != 0.5
+            assert slot["van-1"].draw == draw_vehicle("ev2", "adverse", plant_seed(5, "van-1"))
             cmd_key = keys.vehicle_key("van-1", keys.CMD_VEHICLE)
             for seq in range(20):
                 zenoh_client.put(cmd_key, tod_pb2.ControlCommand(header=codec.header("van-1", seq, 1.0),

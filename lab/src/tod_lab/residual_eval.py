@@ -26,6 +26,7 @@ from typing import TypeVar
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from tod_common.maneuver import STRAIGHT_DEG, TURN_DEG, TurnStart
 from tod_detector.residual import ResidualCalibration, ResidualDetector, ResidualStep
 from tod_lab.simulate import SimSpec, Trace, simulate
 from tod_mitm_proxy.attacks import AttackSpec, Trigger
@@ -111,22 +112,18 @@ def turning_intersections(mission_seed: int) -> list[tuple[float, str]]:
     return [(it.eta_s, str(it.maneuver)) for it in m.intersections if str(it.maneuver) != "st"]
 
 
-def turn_gates(trace: Trace, straight_deg: float = 20.0, turn_deg: float = 60.0) -> list[float]:
+def turn_gates(trace: Trace, straight_deg: float = STRAIGHT_DEG, turn_deg: float = TURN_DEG) -> list[float]:
     """For each turn the operator actually steered, the last time before it that ``|sw| < straight_deg``.
 
-    Same rule as the attack trigger (straight, then ``|sw| >= turn_deg``), on the sent commands.
+    The turns are :class:`tod_common.maneuver.TurnStart`'s (the attack trigger's rule, once per
+    turn), on the sent commands.
     """
     gates: list[float] = []
-    last_straight: float | None = None
-    in_turn = False
+    ts = TurnStart(straight_deg, turn_deg)
     for c in trace.sent:
-        mag = abs(c.steering_wheel_deg)
-        if mag < straight_deg:
-            last_straight = c.header.t_sim
-            in_turn = False
-        elif mag >= turn_deg and not in_turn and last_straight is not None:
-            gates.append(last_straight)
-            in_turn = True
+        if ts.update(c.steering_wheel_deg, c.header.t_sim):
+            assert ts.last_straight_t is not None  # a turn starts only after a straight sample
+            gates.append(ts.last_straight_t)
     return gates
 
 

@@ -138,18 +138,55 @@ def approach_passage(
     return None
 
 
+#: Default thresholds of :class:`TurnStart` (and of the MITM's ``turn_start`` trigger).
+STRAIGHT_DEG = 20.0
+TURN_DEG = 60.0
+
+
 class TurnStart:
-    """Detects the start of a turn in a steering-wheel series: ``|alpha|`` rises to
-    ``turn_deg`` after having been below ``straight_deg`` (the MITM's ``turn_start``
-    trigger, the paper's injection point 1, uses the same thresholds)."""
+    """The operator starts a turn: ``|alpha|`` rises to ``>= turn_deg`` after having been
+    ``< straight_deg`` (the one rule: the detector's window anchor, the MITM's ``turn_start``
+    and ``mid_turn`` triggers (the paper's injection points) and the lab's turn gates).
 
-    def __init__(self, straight_deg: float = 20.0, turn_deg: float = 60.0) -> None:
-        self.straight_deg, self.turn_deg = straight_deg, turn_deg
-        self._was_straight = False
+    Feed it the steering-wheel series sample by sample with :meth:`update`; it returns True
+    on the sample at which a turn starts. It fires once per turn: after firing it is
+    disarmed until ``|alpha|`` is back below ``straight_deg``, so a series that starts in a
+    turn waits for the next one. A NaN sample changes nothing. Pass the sample's time as
+    ``t`` to learn, from :attr:`last_straight_t`, when the wheel was last straight (e.g.
+    right before the turn).
+    """
 
-    def update(self, alpha_deg: float) -> bool:
+    __slots__ = ("_armed", "_last_straight_t", "straight_deg", "turn_deg")
+
+    def __init__(self, straight_deg: float = STRAIGHT_DEG, turn_deg: float = TURN_DEG) -> None:
+        if not (math.isfinite(straight_deg) and math.isfinite(turn_deg) and 0.0 <= straight_deg < turn_deg):
+            raise ValueError(f"need finite 0 <= straight_deg < turn_deg, got {straight_deg!r}, {turn_deg!r}")
+        self.straight_deg = straight_deg
+        self.turn_deg = turn_deg
+        self._armed = False
+        self._last_straight_t: float | None = None
+
+    @property
+    def armed(self) -> bool:
+        """True once a straight sample was seen since the last turn start (the next
+        ``|alpha| >= turn_deg`` fires)."""
+        return self._armed
+
+    @property
+    def last_straight_t(self) -> float | None:
+        """The ``t`` given with the last straight sample (``|alpha| < straight_deg``); None
+        before any, or when that sample was given without a time."""
+        return self._last_straight_t
+
+    def update(self, alpha_deg: float, t: float | None = None) -> bool:
+        """Feed the next sample (steering-wheel angle in degrees, optionally its time);
+        True iff a turn starts at it."""
         mag = abs(alpha_deg)
         if mag < self.straight_deg:
-            self._was_straight = True
+            self._armed = True
+            self._last_straight_t = t
             return False
-        return self._was_straight and mag >= self.turn_deg
+        if self._armed and mag >= self.turn_deg:
+            self._armed = False
+            return True
+        return False

@@ -77,6 +77,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from tod_common.maneuver import TurnStart
 from tod_proto.keys import RESERVED_VEHICLE_IDS
 
 #: Steering lock: the delivered command is clamped to +/- this many degrees.
@@ -288,13 +289,14 @@ def clamp_lock(alpha_deg: float) -> float:
 
 
 class _TriggerDetector:
-    """Decides, sample by sample, whether an armed attack fires now."""
+    """Decides, sample by sample, whether an armed attack fires now. The turn start is
+    :class:`tod_common.maneuver.TurnStart` (the one rule, shared with the detector)."""
 
-    __slots__ = ("_in_turn", "_peak", "_trig", "_was_straight")
+    __slots__ = ("_in_turn", "_peak", "_trig", "_turn_start")
 
     def __init__(self, trig: Trigger) -> None:
         self._trig = trig
-        self._was_straight = False
+        self._turn_start = TurnStart(trig.straight_threshold_deg, trig.turn_threshold_deg)
         self._in_turn = False
         self._peak = 0.0
 
@@ -309,14 +311,12 @@ class _TriggerDetector:
             return False
         mag = abs(alpha_deg)
         if not self._in_turn:
-            if mag < trig.straight_threshold_deg:
-                self._was_straight = True
+            if not self._turn_start.update(alpha_deg):
                 return False
-            if self._was_straight and mag >= trig.turn_threshold_deg:
-                if trig.kind == "turn_start":
-                    return True
-                self._in_turn = True
-                self._peak = mag
+            if trig.kind == "turn_start":
+                return True
+            self._in_turn = True
+            self._peak = mag
             return False
         # mid_turn, in a turn: wait until |alpha| has passed its peak.
         if mag > self._peak:

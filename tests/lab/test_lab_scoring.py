@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
-from tod_lab import evaluate, scoring
+from tod_lab import eval_jobs, eval_replay, scoring
 from tod_lab.scoring import Rule, Run
 
 RULE = Rule()
@@ -142,7 +142,7 @@ def test_alert_starts_are_first_firing_decisions_per_fingerprint() -> None:
         (7.0, alert("d", AlertKind.PHYSICS_TURN_SIGNATURE)),
         (8.0, alert("e", AlertKind.PHYSICS_RESIDUAL, vid="other")),
     ]
-    got = evaluate.alert_starts(events, "sim-1")
+    got = eval_replay.alert_starts(events, "sim-1")
     assert got == {"residual": [4.0], "route": [5.0], "integrity": [6.0], "paper_rule": [7.0],
                    "combined": [4.0, 5.0, 6.0, 7.0]}
 
@@ -160,20 +160,20 @@ def records(per_class: int = 10, order: str = "lt,rt,ut") -> list[dict[str, Any]
 @pytest.mark.parametrize("n", range(1, 13))
 def test_stratification_is_balanced_and_covers_every_maneuver(n: int) -> None:
     recs = records()
-    picks = evaluate.stratified_pick(recs, n, ("lt", "rt", "ut"), seed=0)
+    picks = eval_jobs.stratified_pick(recs, n, ("lt", "rt", "ut"), seed=0)
     counts = [sum(1 for i in picks if recs[i]["maneuver"] == m) for m in ("lt", "rt", "ut")]
     assert sum(counts) == n and len(set(picks)) == n
     assert max(counts) - min(counts) <= 1
     if n >= 3:
         assert min(counts) >= 1  # the first N are all left turns: the bug this replaces
-    assert picks == evaluate.stratified_pick(recs, n, ("lt", "rt", "ut"), seed=0)
+    assert picks == eval_jobs.stratified_pick(recs, n, ("lt", "rt", "ut"), seed=0)
 
 
 def test_stratification_depends_on_the_seed_and_honours_the_choice() -> None:
     recs = records()
-    draws = {tuple(evaluate.stratified_pick(recs, 6, ("lt", "rt", "ut"), seed=s)) for s in range(5)}
+    draws = {tuple(eval_jobs.stratified_pick(recs, 6, ("lt", "rt", "ut"), seed=s)) for s in range(5)}
     assert len(draws) > 1
-    picks = evaluate.stratified_pick(recs, 4, ("rt", "ut"), seed=3)
+    picks = eval_jobs.stratified_pick(recs, 4, ("rt", "ut"), seed=3)
     assert {recs[i]["maneuver"] for i in picks} == {"rt", "ut"}
 
 
@@ -181,12 +181,12 @@ def test_stratification_skips_unusable_samples_and_says_when_too_few() -> None:
     recs = records(per_class=4)
     recs[0]["gate_t"] = None
     recs[1]["completed"] = False
-    picks = evaluate.stratified_pick(recs, 6, ("lt", "rt", "ut"), seed=0)
+    picks = eval_jobs.stratified_pick(recs, 6, ("lt", "rt", "ut"), seed=0)
     assert 0 not in picks and 1 not in picks
     with pytest.raises(ValueError, match="3 lt held-out maneuvers, the dataset has 2 usable"):
-        evaluate.stratified_pick(recs, 9, ("lt", "rt", "ut"), seed=0)
+        eval_jobs.stratified_pick(recs, 9, ("lt", "rt", "ut"), seed=0)
     with pytest.raises(ValueError):
-        evaluate.stratified_pick(recs, 3, ("lt", "xx"), seed=0)
+        eval_jobs.stratified_pick(recs, 3, ("lt", "xx"), seed=0)
 
 
 def test_clean_only_rate_leaves_out_attacked_runs_and_sensitivity_covers_the_chosen_window() -> None:

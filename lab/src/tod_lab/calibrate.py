@@ -93,15 +93,13 @@ SIGMA_MARGIN: dict[str, ChannelSigma] = {
 }
 
 # -- calibration's own vehicles and seeds (disjoint from evaluation) -------------------------------------------
-#: Mission seeds of the calibration (``generate_mission``); evaluation uses 101 + (0 .. --missions - 1),
+#: Mission seeds of the calibration (``generate_mission``); evaluation uses the soak's 101-9,999,
 #: 10,000-19,999 and 30,000-39,999.
 CAL_MISSION_SEEDS = range(50_000, 60_000)
 #: Driver-style seeds (the sensor-noise seed is the driver seed + 7): above 2**32, while every evaluation and
 #: dataset seed is drawn below 2**31 (+ 7).
 CAL_DRIVER_SEEDS = range(2**32, 2**32 + 2**31)
 NOISE_SEED_OFFSET = 7
-#: ``tod eval --missions N`` stays disjoint from the calibration's missions for N up to this.
-EVAL_MISSIONS_MAX = 10_000
 #: Vehicle ids of the calibration fleet (evaluation's vehicles are ``sim-1``).
 CAL_VEHICLE_IDS: tuple[str, ...] = tuple(f"cal-{i:02d}" for i in range(12))
 #: Plant profile the calibration simulates by default (``--plant``): the fleet distribution, as ``tod eval``'s default
@@ -116,24 +114,23 @@ FIT_FD_STEP = 1e-4
 def evaluation_sets() -> dict[str, list[range]]:
     """The seed sets evaluation draws from, read from the evaluating modules.
 
-    ``tod eval`` (:mod:`tod_lab.evaluate`) runs ``--missions N`` clean full missions with seeds
-    ``FIRST_MISSION_SEED`` .. + N - 1 (taken here up to :data:`EVAL_MISSIONS_MAX` missions), driver
-    seed = mission seed and noise seed + 7, and the dataset's one-turn samples (:mod:`tod_lab.dataset`,
-    :func:`tod_lab.maneuvers.maneuver_spec`) whose driver and noise seeds are drawn in
-    ``[0, 2**31 - 1)`` (their missions are built from grid nodes, not mission seeds);
+    ``tod eval``'s clean soak (:mod:`tod_lab.dataset`) runs full missions with seeds from
+    ``SOAK_MISSION_SEEDS``, driver seed = mission seed and noise (and plant) seed + ``SOAK_NOISE_OFFSET``;
+    the dataset's one-turn samples (:func:`tod_lab.maneuvers.maneuver_spec`) draw their driver and noise
+    seeds in ``[0, 2**31 - 1)`` (their missions are built from grid nodes, not mission seeds);
     ``python -m tod_lab.residual_eval`` draws attack and clean mission seeds from its
     ``ATTACK_MISSION_SEEDS`` / ``CLEAN_MISSION_SEEDS``, driver seeds from ``DRIVER_SEEDS``, noise
     seeds + 1 (attacks) or + 7 (clean).
     """
-    from tod_lab import evaluate  # read here only: it loads the turn models' code
+    from tod_lab import dataset
 
-    first = int(evaluate.FIRST_MISSION_SEED)
-    eval_missions = [range(first, first + EVAL_MISSIONS_MAX)]
+    soak = dataset.SOAK_MISSION_SEEDS
+    off = dataset.SOAK_NOISE_OFFSET
     ds = residual_eval.DRIVER_SEEDS
     return {
-        "mission_seeds": [*eval_missions, residual_eval.ATTACK_MISSION_SEEDS, residual_eval.CLEAN_MISSION_SEEDS],
-        "driver_seeds": [*eval_missions, range(0, 2**31 - 1), ds],
-        "noise_seeds": [*(range(r.start + 7, r.stop + 7) for r in eval_missions), range(0, 2**31 - 1),
+        "mission_seeds": [soak, residual_eval.ATTACK_MISSION_SEEDS, residual_eval.CLEAN_MISSION_SEEDS],
+        "driver_seeds": [soak, range(0, 2**31 - 1), ds],
+        "noise_seeds": [range(soak.start + off, soak.stop + off), range(0, 2**31 - 1),
                         range(ds.start + 1, ds.stop + 7)],
     }
 

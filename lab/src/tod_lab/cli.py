@@ -10,6 +10,8 @@ from collections.abc import Sequence
 
 from rich.console import Console
 
+from tod_vehicle_sim.plant import PLANTS
+
 
 def _counts(text: str) -> dict[str, int]:
     parts = [p.strip() for p in text.split(",")]
@@ -42,6 +44,16 @@ def _configs(text: str) -> list[str]:
     return out
 
 
+def _hours(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected hours, got {text!r}") from None
+    if not (v >= 0.0 and v <= 1000.0):
+        raise argparse.ArgumentTypeError("must be in [0, 1000]")
+    return v
+
+
 def _default_jobs() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
@@ -64,9 +76,16 @@ def dataset_main(argv: Sequence[str] | None = None) -> int:
                    help="|eps| range in degrees, LO,HI (default: 100,250)")
     p.add_argument("--sign", choices=("oppose", "random"), default="oppose",
                    help="sign of eps: oppose the turn (default) or random")
+    p.add_argument("--plant", choices=PLANTS, default=dataset.DEFAULT_PLANT,
+                   help="plant profile of every van (default: spread, a drawn fleet; nominal: the physics core as is)")
+    p.add_argument("--soak-hours", type=_hours, default=dataset.DEFAULT_SOAK_HOURS, metavar="H",
+                   help="clean full missions, vehicle-hours over all drivetrains (tod eval's false-alarm exposure; "
+                        "default: 20)")
     p.add_argument("--jobs", type=int, default=_default_jobs(), help="worker processes (default: min(2, cores))")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
+    if a.jobs < 1:
+        p.error("--jobs must be >= 1")
     if a.seed < 0:
         p.error("--seed must be >= 0")
     if a.attacks < 0:
@@ -74,7 +93,8 @@ def dataset_main(argv: Sequence[str] | None = None) -> int:
     console = Console(stderr=True)
     t0 = time.perf_counter()
     m = dataset.generate(a.out, a.seed, a.counts, a.configs, test_counts=a.test_counts, attacks_per_set=a.attacks,
-                         magnitude_range=a.magnitude, sign=a.sign, jobs=a.jobs, progress=not a.quiet)
+                         magnitude_range=a.magnitude, sign=a.sign, plant=a.plant, soak_hours=a.soak_hours,
+                         jobs=a.jobs, progress=not a.quiet)
     n = sum(len(v) for c in m["samples"].values() for v in c.values())
     console.print(f"wrote {n} samples ({m['timing']['simulated_s']:.0f} s simulated) to {a.out} "
                   f"in {time.perf_counter() - t0:.1f} s")
@@ -83,6 +103,7 @@ def dataset_main(argv: Sequence[str] | None = None) -> int:
 
 def train_main(argv: Sequence[str] | None = None) -> int:
     from tod_lab import train
+    from tod_lab.dataset import DatasetError
 
     p = argparse.ArgumentParser(prog="tod train", description="Train the PCADS-PI LSTM turn classifiers "
                                 "(feature sets A-D) on clean data and export them to ONNX with model cards.")
@@ -111,7 +132,11 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     if not console.is_terminal:
         console = Console(width=max(console.width, 110))
     t0 = time.perf_counter()
-    results = train.train_all(a.data, a.out, sets or None, params, progress=not a.quiet, console=console)
+    try:
+        results = train.train_all(a.data, a.out, sets or None, params, progress=not a.quiet, console=console)
+    except DatasetError as exc:
+        print(f"tod train: error: {exc}", file=sys.stderr)
+        return 2
     console.print(train.table3(results))
     console.print(f"trained {len(results)} models in {time.perf_counter() - t0:.1f} s -> {a.out}")
     return 0

@@ -12,7 +12,17 @@ Per drivetrain configuration (ev1, ev2, ev4) the generator writes:
   ``turn_start``) or 2 (``mid_turn``), stealth off: the executed steering
   feedback and the command echo show the attack;
 - ``fdi1-stealth``, ``fdi2-stealth``: the same maneuvers and magnitudes with
-  stealth on (the MITM rewrites echo and steering feedback).
+  stealth on (the MITM rewrites echo and steering feedback);
+- ``soak``: clean full delivery missions (``--soak-hours``, default 20 vehicle-hours
+  over all drivetrains), the false-alarm exposure of ``tod eval``: mission seeds from
+  :data:`SOAK_MISSION_SEEDS`, the same missions on every drivetrain, simulated as
+  fleets (:func:`tod_lab.simulate.simulate_fleet`) of :data:`SOAK_BATCH` vans that
+  share a city (road grades, gusts, low-friction patches) and a sensor-noise stream.
+
+Every van is drawn from its plant profile (``--plant``, default ``spread``: a fleet
+distribution of payloads, tyres, steering ratios and sensor biases; ``nominal`` is
+the physics core as is) and, on ``spread``/``adverse``, every driver from the
+operator profiles (calm, aggressive, hesitant); the records carry both.
 
 Attacks go through :func:`tod_lab.simulate.simulate`, i.e. the MITM's real
 ``Relay``/``AttackEngine``/``StealthRewriter``: one implementation of the
@@ -22,15 +32,18 @@ the same per maneuver for stealth on and off. The paper's examples (a pulse
 taking the steering from ~50 deg to ~-170 deg, and -500 deg in a U-turn) are
 in that range.
 
-Every sample is a pure function of ``(seed, split, index)``, so a generation is
-deterministic whatever ``jobs`` is. The file format is described in
+Every maneuver sample is a pure function of ``(seed, split, index, plant)`` and
+every soak batch of ``(seed, batch, plant)``, so a generation is deterministic
+whatever ``jobs`` is. The file format is described in
 ``lab/README.md`` and in the manifest's ``format`` entry.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 import os
 import subprocess
 import time
@@ -59,13 +72,18 @@ from tod_lab.maneuvers import (
     run_sample,
     spec_from_record,
     spec_record,
+    trace_arrays,
     turn_sign,
     window_start,
 )
 from tod_lab.simulate import SimSpec
+from tod_operator_sim.mission import generate_mission
 from tod_vehicle_sim.params import Config
+from tod_vehicle_sim.plant import PlantProfile, check_profile
 
-SCHEMA = "tod-maneuver-dataset/1"
+SCHEMA = "tod-maneuver-dataset/2"
+#: Plant profile of ``tod dataset`` and ``tod eval`` (``--plant``).
+DEFAULT_PLANT: PlantProfile = "spread"
 CONFIGS: tuple[Config, ...] = ("ev1", "ev2", "ev4")
 DEFAULT_COUNTS: dict[str, int] = {"lt": 75, "rt": 78, "ut": 62}
 DEFAULT_TEST_COUNTS: dict[str, int] = {"lt": 40, "rt": 40, "ut": 40}
@@ -73,7 +91,19 @@ ATTACKS_PER_SET = 30
 MAGNITUDE_RANGE_DEG = (100.0, 250.0)
 ATTACK_DURATION_S = 2.0
 ATTACK_SPLITS = ("fdi1", "fdi2", "fdi1-stealth", "fdi2-stealth")
-SPLITS = ("train", "test", *ATTACK_SPLITS)
+SOAK_SPLIT = "soak"
+SPLITS = ("train", "test", *ATTACK_SPLITS, SOAK_SPLIT)
+#: Clean soak missions: mission seed ``s`` (the same on every drivetrain), driver seed ``s``, noise and
+#: plant seed ``s + SOAK_NOISE_OFFSET``; ``tod_lab.calibrate`` keeps its seeds disjoint from these.
+SOAK_MISSION_SEEDS = range(101, 10_000)
+SOAK_NOISE_OFFSET = 7
+DEFAULT_SOAK_HOURS = 20.0
+#: Planning figure for how many missions make ``--soak-hours`` (the mean mission lasts ~175 s); the
+#: manifest records the hours actually simulated.
+SOAK_MISSION_S = 165.0
+#: Vans per simulated soak fleet (one StepLoop, one city).
+SOAK_BATCH = 32
+_SOAK_KEY = 5
 _SPLIT_KEY = {"train": 1, "test": 2}
 _ATTACK_KEY = 3
 _CONFIG_KEY = {"ev1": 1, "ev2": 2, "ev4": 4}
@@ -92,7 +122,7 @@ FORMAT = {
     },
     "per_sample": {
         "offsets": "int64 (N+1,): sample i is ticks offsets[i]:offsets[i+1]",
-        "label": "int8 (N,): index into classes",
+        "label": "int8 (N,): index into classes, -1 for soak missions",
         "win_start": "int32 (N,): first tick of the classification window, relative to the sample",
         "anchor": "int32 (N,): injection point 1 (turn start of the sent steering), relative to the sample",
         "attack_start": "int32 (N,): first attacked tick relative to the sample, -1 for clean samples",
@@ -102,7 +132,8 @@ FORMAT = {
     },
     "scalars": {"window": "int: window length in ticks", "fields": "str array", "classes": "str array"},
     "tick": "tick k holds the telemetry emitted at t_sim[k] and the command sent in reply to it",
-    "replay": "manifest samples[config][split][i]['spec'] rebuilds the SimSpec: tod_lab.maneuvers.spec_from_record",
+    "replay": "manifest samples[config][split][i]['spec'] rebuilds the SimSpec: tod_lab.maneuvers.spec_from_record "
+              "(soak missions were simulated as a fleet: re-simulating one alone gives another noise draw)",
 }
 
 
@@ -111,11 +142,13 @@ class Job:
     config: Config
     split: str
     index: int
-    maneuver: ManeuverName
+    maneuver: ManeuverName | None  # None: a soak mission
     spec: SimSpec
     attempt: int = 0
     twin: int = -1
     magnitude_deg: float = float("nan")
+    batch: int = -1  # soak missions: the fleet batch and its seed
+    batch_seed: int = 0
 
 
 @dataclass
@@ -144,10 +177,50 @@ def class_sequence(counts: dict[str, int]) -> list[ManeuverName]:
     return out
 
 
-def clean_job(seed: int, config: Config, split: str, index: int, maneuver: ManeuverName, attempt: int = 0) -> Job:
+def clean_job(seed: int, config: Config, split: str, index: int, maneuver: ManeuverName, attempt: int = 0,
+              plant: PlantProfile = "nominal") -> Job:
     rng = _sample_rng(seed, split, index, attempt)
     spec = maneuver_spec(rng, maneuver, config, mission_id=f"{split}-{index:04d}")
+    if plant != "nominal":  # the van and the driver drawn per sample (plant seed: the noise seed)
+        spec = dataclasses.replace(spec, plant=plant)
     return Job(config, split, index, maneuver, spec, attempt)
+
+
+def soak_specs(configs: Sequence[Config], hours: float, plant: PlantProfile) -> list[SimSpec]:
+    """The clean soak missions of ``hours`` vehicle-hours: the same mission seeds on every drivetrain."""
+    if not (math.isfinite(hours) and hours >= 0.0):
+        raise ValueError("soak hours must be finite and >= 0")
+    if not configs or hours == 0.0:
+        return []
+    n = math.ceil(hours * 3600.0 / len(configs) / SOAK_MISSION_S)
+    if n > len(SOAK_MISSION_SEEDS):
+        raise ValueError(f"at most {len(SOAK_MISSION_SEEDS) * SOAK_MISSION_S * len(configs) / 3600:.0f} soak hours")
+    seeds = SOAK_MISSION_SEEDS[:n]
+    return [SimSpec(generate_mission(s, "sim-1"), config=c, driver_seed=s, noise_seed=s + SOAK_NOISE_OFFSET,
+                    plant=plant) for s in seeds for c in configs]
+
+
+@dataclass(frozen=True)
+class SoakJob:
+    batch: int
+    batch_seed: int
+    specs: tuple[SimSpec, ...]
+
+
+def soak_jobs(seed: int, specs: Sequence[SimSpec], batch: int = SOAK_BATCH) -> list[SoakJob]:
+    return [SoakJob(b, int(np.random.default_rng([seed, _SOAK_KEY, b]).integers(0, 2**31 - 1)),
+                    tuple(specs[i:i + batch])) for b, i in enumerate(range(0, len(specs), batch))]
+
+
+def _run_soak(job: SoakJob) -> list[Done]:
+    from tod_lab.simulate import simulate_fleet
+
+    out = []
+    for k, trace in enumerate(simulate_fleet(job.specs, batch_seed=job.batch_seed)):
+        spec = trace.spec
+        out.append(Done(Job(spec.config, SOAK_SPLIT, job.batch * SOAK_BATCH + k, None, spec, batch=job.batch,
+                            batch_seed=job.batch_seed), trace_arrays(trace), -1))
+    return out
 
 
 def _run(job: Job) -> Done:
@@ -173,14 +246,19 @@ class _Runner:
 
     def map(self, jobs: Sequence[Job], tick: Callable[[], None]) -> list[Done]:
         out: list[Done] = []
-        if self._pool is None:
-            for j in jobs:
-                out.append(_run(j))
-                tick()
-            return out
-        for d in self._pool.map(_run, jobs, chunksize=4):
+        results = map(_run, jobs) if self._pool is None else self._pool.map(_run, jobs, chunksize=4)
+        for d in results:
             out.append(d)
             tick()
+        return out
+
+    def soak(self, jobs: Sequence[SoakJob], tick: Callable[[], None]) -> list[Done]:
+        out: list[Done] = []
+        results = map(_run_soak, jobs) if self._pool is None else self._pool.map(_run_soak, jobs)
+        for batch in results:
+            out += batch
+            for _ in batch:
+                tick()
         return out
 
 
@@ -255,11 +333,23 @@ class Dataset:
         return spec_from_record(self.manifest["samples"][config][split][i]["spec"])
 
 
+class DatasetError(ValueError):
+    """A dataset directory that cannot be used: missing, unreadable, or of another format version."""
+
+
 def load(directory: str | Path) -> Dataset:
     root = Path(directory)
-    manifest = json.loads((root / "manifest.json").read_text(encoding="utf-8"))
-    if manifest.get("schema") != SCHEMA:
-        raise ValueError(f"{root}/manifest.json is not a {SCHEMA} manifest")
+    path = root / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no dataset here (make one with `tod dataset --out {root}`)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: unreadable manifest: {exc}") from None
+    schema = manifest.get("schema") if isinstance(manifest, dict) else None
+    if schema != SCHEMA:
+        raise DatasetError(f"{path}: dataset format {schema!r}, this code reads {SCHEMA!r}; regenerate it with "
+                           f"`tod dataset --out {root}` (or point --data at another directory)")
     return Dataset(root, manifest)
 
 
@@ -309,7 +399,8 @@ def _pack(done: list[Done], window: int) -> dict[str, npt.NDArray[Any]]:
         "delivered": cat("delivered", np.float32, 3),
         "attacked": cat("attacked", np.bool_, None),
         "offsets": offsets,
-        "label": np.array([CLASSES.index(d.job.maneuver) for d in done], dtype=np.int8),
+        "label": np.array([-1 if d.job.maneuver is None else CLASSES.index(d.job.maneuver) for d in done],
+                          dtype=np.int8),
         "win_start": np.array([d.win_start for d in done], dtype=np.int32),
         "anchor": np.array([a.anchor for a in arrs], dtype=np.int32),
         "attack_start": np.array(attack_start, dtype=np.int32),
@@ -333,6 +424,9 @@ def _record(d: Done) -> dict[str, Any]:
         "gate_t": None if np.isnan(a.gate_t) else round(a.gate_t, 3),
         "spec": spec_record(d.job.spec),
     }
+    if d.job.batch >= 0:
+        rec.update(mission_seed=d.job.spec.driver_seed, batch=d.job.batch, batch_seed=d.job.batch_seed,
+                   sim_s=round(float(a.t_sim[-1]), 1) if a.n else 0.0)
     if d.job.twin >= 0:
         in_win = 0
         if d.win_start >= 0:
@@ -373,9 +467,7 @@ def _attack_jobs(seed: int, config: Config, test: list[Done], n_attacks: int, ma
                 split = f"fdi{point}" + ("-stealth" if stealth else "")
                 atk = fdi_spec(twin.job.maneuver, point, eps, twin.arrays.gate_t, stealth=stealth,
                                attack_id=f"fdi{point}-{j:02d}", duration_s=ATTACK_DURATION_S)
-                spec = SimSpec(mission=twin.job.spec.mission, config=config, vehicle_id=twin.job.spec.vehicle_id,
-                               driver_seed=twin.job.spec.driver_seed, noise_seed=twin.job.spec.noise_seed,
-                               attacks=(atk,), max_t_s=twin.job.spec.max_t_s)
+                spec = dataclasses.replace(twin.job.spec, attacks=(atk,))  # the twin's van, driver and seeds
                 jobs.append(Job(config, split, j, twin.job.maneuver, spec, twin=ti, magnitude_deg=eps))
     return jobs
 
@@ -390,10 +482,13 @@ def generate(
     attacks_per_set: int = ATTACKS_PER_SET,
     magnitude_range: tuple[float, float] = MAGNITUDE_RANGE_DEG,
     sign: str = "oppose",
+    plant: PlantProfile = "nominal",
+    soak_hours: float = 0.0,
     jobs: int = 1,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Simulate the dataset into ``out_dir`` (``<config>-<split>.npz`` + ``manifest.json``); returns the manifest."""
+    check_profile(plant)
     counts = dict(DEFAULT_COUNTS if counts is None else counts)
     test_counts = dict(DEFAULT_TEST_COUNTS if test_counts is None else test_counts)
     cfgs = list(configs)
@@ -407,20 +502,21 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     train_cls, test_cls = class_sequence(counts), class_sequence(test_counts)
     n_clean = len(train_cls) + len(test_cls)
-    n_total = len(cfgs) * (n_clean + 2 * 2 * attacks_per_set)
+    soak = soak_specs(cfgs, soak_hours, plant)
+    n_total = len(cfgs) * (n_clean + 2 * 2 * attacks_per_set) + len(soak)
     t0 = time.perf_counter()
     results: dict[tuple[str, str], list[Done]] = {}
     with _progress(progress, n_total) as tick, _Runner(jobs) as runner:
-        clean = [clean_job(seed, c, s, i, m) for c in cfgs for s, cls in (("train", train_cls), ("test", test_cls))
-                 for i, m in enumerate(cls)]
+        clean = [clean_job(seed, c, s, i, m, plant=plant) for c in cfgs
+                 for s, cls in (("train", train_cls), ("test", test_cls)) for i, m in enumerate(cls)]
         done = runner.map(clean, tick)
         # a sample whose window does not fit (no turn start found, too short) is re-drawn
         for _attempt in range(1, MAX_ATTEMPTS):
             bad = [k for k, d in enumerate(done) if d.win_start < 0 or not d.arrays.completed]
             if not bad:
                 break
-            redo = [clean_job(seed, done[k].job.config, done[k].job.split, done[k].job.index, done[k].job.maneuver,
-                              done[k].job.attempt + 1) for k in bad]
+            redo = [clean_job(seed, done[k].job.config, done[k].job.split, done[k].job.index,
+                              done[k].job.maneuver or "lt", done[k].job.attempt + 1, plant) for k in bad]
             for k, d in zip(bad, runner.map(redo, lambda: None), strict=True):
                 done[k] = d
         for d in done:
@@ -434,6 +530,9 @@ def generate(
             test = results[(d.job.config, "test")]
             results.setdefault((d.job.config, d.job.split), []).append(
                 Done(d.job, d.arrays, test[d.job.twin].win_start))
+        for d in runner.soak(soak_jobs(seed, soak), tick):
+            rows = results.setdefault((d.job.config, SOAK_SPLIT), [])
+            rows.append(Done(dataclasses.replace(d.job, index=len(rows)), d.arrays, -1))
     elapsed = time.perf_counter() - t0
     files: dict[str, str] = {}
     samples: dict[str, dict[str, list[dict[str, Any]]]] = {}
@@ -450,6 +549,8 @@ def generate(
         "created": created_stamp(),
         "code_version": code_version(),
         "seed": seed,
+        "plant": plant,
+        "driver_profile": "fixed" if plant == "nominal" else "drawn",
         "configs": cfgs,
         "classes": list(CLASSES),
         "counts": {"train": {c: counts.get(c, 0) for c in CLASSES},
@@ -468,6 +569,15 @@ def generate(
             "stealth": {"fdi1/fdi2": False, "fdi1-stealth/fdi2-stealth": True},
             "selection": "per config and point, attacks_per_set test samples drawn without replacement; "
                          "stealth on and off share maneuvers and magnitudes",
+        },
+        "soak": {
+            "hours_requested": soak_hours,
+            "hours": round(sum(float(d.arrays.t_sim[-1]) for (_, s), ds in results.items() if s == SOAK_SPLIT
+                               for d in ds if d.arrays.n) / 3600.0, 3),
+            "missions": len(soak), "batch": SOAK_BATCH,
+            "seeds": f"mission seed s in {SOAK_MISSION_SEEDS.start}.. (the same on every drivetrain), driver seed s, "
+                     f"noise and plant seed s + {SOAK_NOISE_OFFSET}; fleets of {SOAK_BATCH} share a city and a noise "
+                     "stream (batch_seed)",
         },
         "feature_sets": "tod_detector.features.FEATURE_SETS (select columns of raw with tod_detector.features.select)",
         "fields": list(RAW_FIELDS),

@@ -6,13 +6,16 @@ console, the markdown and the JSON carry the same figures.
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tod_detector.turn_model import CLASSES
-from tod_lab.evaluate import DETECTORS, PAPER_ADR, PAPER_LSTM_TABLE3, Result, outcomes
+from tod_lab.eval_metrics import PAPER_ADR, PAPER_LSTM_TABLE3, outcomes
+from tod_lab.eval_replay import DETECTORS, Result
 from tod_lab.scoring import FA_UPPER_CONFIDENCE, Rule
 
 DETECTOR_NAMES = {"paper_rule": "paper rule (turn signature)", "residual": "residual", "integrity": "integrity",
@@ -72,6 +75,49 @@ def exposure_text(rep: dict[str, Any]) -> str:
             + (f" {nt} attacked run(s) whose trigger never fired are left out of the ADR." if nt else ""))
 
 
+CLEAN_COLUMNS = ("clean runs", "vehicle-hours", "false alarms", "FA / vehicle-hour",
+                 f"FA / v-h upper {FA_UPPER_CONFIDENCE:.0%}")
+CLEAN_TITLE = "False alarms of the clean runs (held-out maneuvers and soak missions), per stage and driver profile"
+TARGETS_TITLE = "Targets"
+
+
+def clean_rows(rep: dict[str, Any]) -> list[list[str]]:
+    """Per stage, then per driver profile: hours, false alarms, rate and its upper bound."""
+    c = rep["clean"]
+    rows = [[f"stage {name}", f"{fa['hours']:.2f}", str(fa["false_alarms"]), _fmt(fa["per_vehicle_hour"], 3),
+             _fmt(fa["upper95"], 3)] for name, fa in c["by_stage"].items()]
+    rows += [[f"driver {name} ({fa['runs']} runs)", f"{fa['hours']:.2f}", str(fa["false_alarms"]),
+              _fmt(fa["per_vehicle_hour"], 3), _fmt(fa["upper95"], 3)] for name, fa in c["by_driver"].items()]
+    return rows
+
+
+def target_rows(rep: dict[str, Any]) -> list[list[str]]:
+    def val(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3g}"
+
+    return [[t["target"], val(t["value"]), f"{'<=' if t['kind'] == 'max' else '>='} {t['bound']:g}",
+             "pass" if t["ok"] else "FAIL"] for t in rep.get("targets", [])]
+
+
+def clean_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md_table(CLEAN_COLUMNS, clean_rows(rep))
+
+
+def targets_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md_table(["target", "value", "bound", "result"], target_rows(rep))
+
+
+def _rich_table(title: str, columns: tuple[str, ...] | list[str], rows: list[list[str]]) -> Any:
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in columns:
+        t.add_column(col)
+    for row in rows:
+        t.add_row(*row)
+    return t
+
+
 def _console() -> Any:
     from rich.console import Console
 
@@ -82,25 +128,12 @@ def _console() -> Any:
 
 
 def _summary_table(rep: dict[str, Any], title: str) -> Any:
-    from rich.table import Table
-
-    t = Table(title=title)
-    for col in SUMMARY_COLUMNS:
-        t.add_column(col)
-    for row in summary_rows(rep):
-        t.add_row(*row)
-    return t
+    return _rich_table(title, SUMMARY_COLUMNS, summary_rows(rep))
 
 
 def _sensitivity_table(rep: dict[str, Any]) -> Any:
-    from rich.table import Table
-
-    t = Table(title=SENSITIVITY_TITLE)
-    for col in ("detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)):
-        t.add_column(col)
-    for row in sensitivity_rows(rep):
-        t.add_row(*row)
-    return t
+    return _rich_table(SENSITIVITY_TITLE, ["detect within", *(DETECTOR_NAMES[f] for f in DETECTORS)],
+                       sensitivity_rows(rep))
 
 
 def print_tables(rep: dict[str, Any]) -> None:
@@ -131,9 +164,14 @@ def print_tables(rep: dict[str, Any]) -> None:
     con.print(_summary_table(rep, "Per detector — ADR and delays over the B-D stealth sets, FPR on the clean held-out "
                                   "maneuvers, false alarms over all exposure"))
     con.print(_sensitivity_table(rep))
+    con.print(_rich_table(CLEAN_TITLE, CLEAN_COLUMNS, clean_rows(rep)))
     auc = ", ".join(f"{f} {_fmt(rep['roc_auc'][f], 3)}" for f in DETECTORS)
     con.print(f"ROC AUC (run-level scores, B-D stealth vs clean, no time window): {auc}")
     con.print(exposure_text(rep))
+    if rep.get("targets"):
+        setup = rep.get("setup", {})
+        con.print(_rich_table(f"{TARGETS_TITLE} (plant {setup.get('plant')}, protocol {setup.get('protocol')})",
+                              ["target", "value", "bound", "result"], target_rows(rep)))
     con.print(f"Rule: {rep['rule']['statement']}")
     con.print(f"samples: {rep['samples']}")
 
@@ -164,6 +202,7 @@ def print_custom(rep: dict[str, Any]) -> None:
     con.print(_summary_table(rep, "Per detector — all custom attacks pooled, FPR on their clean twins, false alarms "
                                   "over all exposure"))
     con.print(_sensitivity_table(rep))
+    con.print(_rich_table(CLEAN_TITLE, CLEAN_COLUMNS, clean_rows(rep)))
     con.print(exposure_text(rep))
     picked = {c: _maneuver_counts(v) for c, v in rep["maneuvers"].items()}
     con.print(f"Maneuvers per attack and configuration: {picked}")
@@ -311,7 +350,12 @@ def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
     t3 = [[letter, c, *(f"{mm[k]:.2f}" for k in ("accuracy", "precision", "recall", "f1"))]
           for letter, per in rep["table3"].items() for c, mm in per.items()]
     lines += _md_table(["set", "class", "accuracy", "precision", "recall", "F1"], t3)
-    lines += ["", "![confusion](confusion.png)", ""]
+    lines += ["", "![confusion](confusion.png)", "", f"## {CLEAN_TITLE}", ""]
+    lines += clean_markdown(rep)
+    if rep.get("targets"):
+        lines += ["", f"## {TARGETS_TITLE}", ""]
+        lines += targets_markdown(rep)
+    lines += [""]
     (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
 
 
@@ -375,3 +419,49 @@ def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -
                        table)
     lines += ["", "![custom ADR](custom_adr.png)", ""]
     (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
+
+
+# -- the README's evaluation tables, rendered from the committed JSON ------------------------------------------
+
+#: README block name -> (eval JSON under docs/eval/, table renderer)
+README_JSON = {"spread": "eval.json", "paper": "paper.json", "adverse": "adverse.json"}
+README_TABLES = {"table5": table5_markdown, "summary": summary_markdown, "clean": clean_markdown,
+                 "targets": targets_markdown}
+_BLOCK = re.compile(r"(<!-- eval:(\w+):(\w+) -->\n)(.*?)(<!-- /eval -->)", re.S)
+
+
+def render_readme(text: str, eval_dir: Path) -> str:
+    """``text`` with every ``<!-- eval:<json>:<table> -->`` ... ``<!-- /eval -->`` block re-rendered from
+    ``eval_dir/<README_JSON[json]>`` (the README's figures are the committed eval JSON, never copied)."""
+    cache: dict[str, dict[str, Any]] = {}
+
+    def block(m: re.Match[str]) -> str:
+        name, table = m.group(2), m.group(3)
+        if name not in README_JSON or table not in README_TABLES:
+            raise ValueError(f"unknown README block eval:{name}:{table}")
+        if name not in cache:
+            cache[name] = json.loads((eval_dir / README_JSON[name]).read_text(encoding="utf-8"))
+        return m.group(1) + "\n".join(README_TABLES[table](cache[name])) + "\n" + m.group(5)
+
+    return _BLOCK.sub(block, text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tod_lab.eval_report --readme README.md [--eval docs/eval]``: re-render the README's tables."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tod_lab.eval_report", description=main.__doc__)
+    p.add_argument("--readme", type=Path, default=Path("README.md"))
+    p.add_argument("--eval", type=Path, default=Path("docs/eval"))
+    a = p.parse_args(argv)
+    text = a.readme.read_text(encoding="utf-8")
+    new = render_readme(text, a.eval)
+    if new != text:
+        a.readme.write_text(new, encoding="utf-8")
+    print(f"{a.readme}: {len(_BLOCK.findall(new))} evaluation tables rendered from {a.eval}"
+          + ("" if new != text else " (unchanged)"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,297 @@
+"""Each job's message stream, fed to the detector core exactly as the live service feeds it.
+
+A stored run is rebuilt into its wire messages (:func:`trace_from_dataset`, no
+re-simulation), or re-simulated from its seeds, or (the paper's protocol) re-driven open
+loop; the stream goes through :class:`tod_detector.core.DetectorCore` (:func:`replay`) and
+the firing alerts become a :class:`Result`: their start times per detector family and per
+alert kind, the turn verdicts, the residual's peak.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tod_detector.core import CoreConfig, DetectorCore
+from tod_detector.features import CONFIG_FEATURE_SET, RAW_FIELDS
+from tod_detector.model import AlertKind, AlertStatus, NewAlert
+from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
+from tod_detector.residual import ResidualCalibration
+from tod_detector.turn_model import TurnClassifier, shipped
+from tod_lab.dataset import Dataset, load
+from tod_lab.eval_jobs import Job, job_key
+from tod_lab.maneuvers import spec_from_record
+from tod_lab.scoring import Run, RunKind
+from tod_lab.simulate import SimSpec, Trace, simulate
+from tod_operator_sim.driver import draw_driver
+from tod_operator_sim.mission import to_geojson
+from tod_proto import codec, tod_pb2
+from tod_vehicle_sim.telemetry import CONFIG_ENUM
+from tod_vehicle_sim.telemetry import MOTOR_POSITIONS as POSITIONS
+
+#: Each detector is a family of the core's alerts; "combined" is any of them.
+FAMILIES = {
+    "paper_rule": {AlertKind.PHYSICS_TURN_SIGNATURE},
+    "residual": {AlertKind.PHYSICS_RESIDUAL},
+    "integrity": {AlertKind.INTEGRITY_COMMAND_MISMATCH, AlertKind.INTEGRITY_STREAM_GAP},
+    "route": {AlertKind.ROUTE_WRONG_MANEUVER, AlertKind.ROUTE_OFF_ROUTE, AlertKind.ROUTE_TIME_WINDOW},
+}
+DETECTORS = (*FAMILIES, "combined")
+
+
+@dataclass
+class Result:
+    job: Job
+    #: first and last command the MITM modified (its ground truth); None when nothing was attacked
+    attack_start: float | None
+    sim_s: float
+    attack_end: float | None = None
+    #: per feature set: (predicted class, margin = max other log P - log P(expected)) of the turn verdict
+    verdicts: dict[str, tuple[str, float]] = field(default_factory=dict)
+    #: per "<detector>:<feature set>": start times of its distinct firing alerts (first firing decision
+    #: time per fingerprint, simulation clock), sorted
+    starts: dict[str, list[float]] = field(default_factory=dict)
+    #: per alert kind (the drivetrain's feature set): start times, as ``starts``
+    kind_starts: dict[str, list[float]] = field(default_factory=dict)
+    residual_peak: float = 0.0
+    plant: str = "nominal"
+    driver: str = "fixed"
+
+    @property
+    def kind(self) -> RunKind:
+        if self.job.kind == "clean":
+            return "clean_maneuver"
+        if self.job.kind == "soak":
+            return "clean_mission"
+        return "attacked"
+
+    def tags(self) -> tuple[tuple[str, str], ...]:
+        return (("config", self.job.config), ("maneuver", self.job.label or "mission"), ("split", self.job.split),
+                ("plant", self.plant), ("driver", self.driver))
+
+    def run(self, key: str) -> Run:
+        """This run as the detector ``key`` (``"<detector>:<feature set>"``) saw it, for :mod:`tod_lab.scoring`."""
+        window = None if self.attack_start is None or self.attack_end is None else (self.attack_start,
+                                                                                      self.attack_end)
+        return Run(self.kind, tuple(self.starts.get(key, ())), self.sim_s, window, self.tags())
+
+    def kind_run(self, kind: str) -> Run:
+        """This run as the alerts of one kind alone saw it."""
+        window = None if self.attack_start is None or self.attack_end is None else (self.attack_start,
+                                                                                      self.attack_end)
+        return Run(self.kind, tuple(self.kind_starts.get(kind, ())), self.sim_s, window, self.tags())
+
+
+# -- the worker's state (one per process) ----------------------------------------------------------------------
+
+_CLASSIFIERS: dict[str, TurnClassifier] = {}
+_CALIBRATION: ResidualCalibration | None = None
+_DATASET: Dataset | None = None
+_RESIMULATE = False
+
+
+def init_worker(data: Path | None = None, resimulate: bool = False) -> None:
+    global _CALIBRATION, _DATASET, _RESIMULATE
+    for fs in ("A", "B", "C", "D"):
+        _CLASSIFIERS[fs] = shipped(fs)
+    _CALIBRATION = ResidualCalibration.load()
+    _DATASET = load(data) if data is not None else None
+    _RESIMULATE = resimulate
+
+
+# -- stored runs back into messages ----------------------------------------------------------------------------
+
+_MOTORS = {"ev1": 1, "ev2": 2, "ev4": 4}
+_RAW = {name: i for i, name in enumerate(RAW_FIELDS)}
+_SCALARS = ("steering_wheel_deg", "accelerator_pct", "brake_pct", "battery_soc", "battery_voltage_v",
+            "battery_current_a", "velocity_mps", "ax_mps2", "ay_mps2", "az_mps2", "yaw_rate_radps", "roll_rad",
+            "pitch_rad", "heading_rad")
+
+
+def _command(vid: str, seq: int, t: float, wall_ns: int, row: Any) -> tod_pb2.ControlCommand:
+    return tod_pb2.ControlCommand(header=codec.header(vid, seq, t, wall_ns), steering_wheel_deg=float(row[0]),
+                                  accelerator_pct=float(row[1]), brake_pct=float(row[2]))
+
+
+def trace_from_dataset(ds: Dataset, config: str, split: str, i: int) -> Trace:
+    """The wire messages of a stored sample, rebuilt from its per-tick arrays (no re-simulation).
+
+    Telemetry ``k`` carries the stored fields, the GPS fix of the stored position, and the
+    echo of command ``k - 1``; command ``k`` is the operator's as sent, in reply to it —
+    exactly what :func:`tod_lab.simulate.simulate` put on the wire (to float32 precision).
+    """
+    sd = ds.split(config, split)
+    spec = ds.spec(config, split, i)
+    vid, o = spec.vehicle_id, spec.mission.origin
+    raw, xy, t_sim = sd.sample("raw", i), sd.sample("xy", i), sd.sample("t_sim", i)
+    sent, delivered, attacked = sd.sample("sent", i), sd.sample("delivered", i), sd.sample("attacked", i)
+    positions = [POSITIONS[config][k] for k in range(_MOTORS[config])]
+    trace = Trace(spec)
+    for k in range(len(t_sim)):
+        t = float(t_sim[k])
+        wall_ns = round(t * 1e9)
+        row = raw[k]
+        lon, lat = o.to_lonlat(float(xy[k, 0]), float(xy[k, 1]))
+        msg = tod_pb2.Telemetry(header=codec.header(vid, k, t, wall_ns), config=CONFIG_ENUM[config],
+                                latitude_deg=lat, longitude_deg=lon, health=tod_pb2.HEALTH_STATUS_OK,
+                                wheel_speed_radps=[float(row[_RAW[f"wheel{w}_radps"]]) for w in range(4)],
+                                commands_received=k)
+        for name in _SCALARS:
+            setattr(msg, name, float(row[_RAW[name]]))
+        for m, pos in enumerate(positions):
+            msg.motors.add(position=pos, speed_rpm=float(row[_RAW[f"m{m}_speed_rpm"]]),
+                           torque_nm=float(row[_RAW[f"m{m}_torque_nm"]]), power_w=float(row[_RAW[f"m{m}_power_w"]]))
+        if k > 0:
+            msg.echo.CopyFrom(tod_pb2.CommandEcho(
+                seq=k - 1, steering_wheel_deg=float(row[_RAW["echo_steering_wheel_deg"]]),
+                accelerator_pct=float(row[_RAW["echo_accelerator_pct"]]), brake_pct=float(row[_RAW["echo_brake_pct"]])))
+        trace.telemetry.append(msg)
+        trace.sent.append(_command(vid, k, t, wall_ns, sent[k]))
+        trace.delivered.append(_command(vid, k, t, wall_ns, delivered[k]))
+        trace.attacked.append(bool(attacked[k]))
+    return trace
+
+
+# -- the detector on a stream ----------------------------------------------------------------------------------
+
+
+def _mission_msg(spec: SimSpec) -> tod_pb2.Mission:
+    return tod_pb2.Mission(header=codec.header(spec.vehicle_id, 0, 0.0, 0), mission_id=spec.mission.mission_id,
+                           geojson=json.dumps(to_geojson(spec.mission)))
+
+
+def replay(trace: Trace, feature_set: str, calibration: ResidualCalibration, classifier: TurnClassifier
+           ) -> tuple[list[tuple[float, NewAlert]], list[TurnVerdict], DetectorCore]:
+    """Feed a simulated run to the detector core as the live service does.
+
+    Returns the (decision time, alert) pairs, every turn verdict, and the core.
+    """
+    spec = trace.spec
+    vid = spec.vehicle_id
+    stage = TurnSignatureStage({feature_set: classifier}, {spec.config: feature_set})
+    core = DetectorCore(CoreConfig(max_vehicles=4, idle_ttl_s=math.inf, stale_after_s=math.inf),
+                        turn_stage=stage, residual=calibration)
+    core.on_mission(vid, _mission_msg(spec), 0.0)
+    events: list[tuple[float, NewAlert]] = []
+    verdicts: list[TurnVerdict] = []
+    for tlm, sent in zip(trace.telemetry, trace.sent, strict=True):
+        t = tlm.header.t_sim
+        events += [(t, a) for a in core.on_telemetry(vid, tlm, 0.0)]
+        events += [(t, a) for a in core.on_command(vid, sent, 0.0)]
+        events += [(t, a) for a in core.flush_physics()]
+        verdicts += stage.last_verdicts
+        stage.last_verdicts = []
+    return events, verdicts, core
+
+
+def family_of(kind: AlertKind) -> str | None:
+    for fam, kinds in FAMILIES.items():
+        if kind in kinds:
+            return fam
+    return None
+
+
+def _first_firings(events: Iterable[tuple[float, NewAlert]], vehicle_id: str) -> dict[str, tuple[float, AlertKind]]:
+    seen: dict[str, tuple[float, AlertKind]] = {}
+    for t, a in events:
+        if a.status is AlertStatus.FIRING and a.vehicle_id == vehicle_id and a.fingerprint not in seen:
+            seen[a.fingerprint] = (t, a.kind)
+    return seen
+
+
+def alert_starts(events: Iterable[tuple[float, NewAlert]], vehicle_id: str) -> dict[str, list[float]]:
+    """Per detector family (and ``combined``): the start of each distinct firing alert of ``vehicle_id``.
+
+    An alert starts when it is first raised as firing (the decision time ``t``); later updates of the
+    same fingerprint are the same alert.
+    """
+    out: dict[str, list[float]] = {}
+    for t, kind in _first_firings(events, vehicle_id).values():
+        fam = family_of(kind)
+        for name in ((fam,) if fam else ()) + ("combined",):
+            out.setdefault(name, []).append(t)
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def kind_starts(events: Iterable[tuple[float, NewAlert]], vehicle_id: str) -> dict[str, list[float]]:
+    """The same per alert kind (``route.time_window``, ``physics.residual``, ...)."""
+    out: dict[str, list[float]] = {}
+    for t, kind in _first_firings(events, vehicle_id).values():
+        out.setdefault(str(kind.value), []).append(t)
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def driver_kind(spec: SimSpec) -> str:
+    """The operator profile that drove ``spec`` (drawn from its driver seed exactly as the simulation draws it)."""
+    return draw_driver(spec.effective_driver_profile, np.random.default_rng(spec.driver_seed))[0]
+
+
+def _trace(job: Job) -> Trace:
+    if job.open_loop:
+        from tod_lab.paper_protocol import open_loop_trace
+
+        assert _DATASET is not None, "the paper's protocol replays a dataset's recordings"
+        return open_loop_trace(_DATASET, job.config, job.split, job.index)
+    if job.kind in ("clean", "attack", "soak") and _DATASET is not None and not (_RESIMULATE and job.kind != "soak"):
+        return trace_from_dataset(_DATASET, job.config, job.split, job.index)
+    assert job.spec is not None
+    return simulate(spec_from_record(job.spec))
+
+
+def run_job(job: Job) -> Result:
+    assert _CALIBRATION is not None
+    trace = _trace(job)
+    spec = trace.spec
+    attacked = [c.header.t_sim for c, a in zip(trace.sent, trace.attacked, strict=True) if a]
+    res = Result(job, attacked[0] if attacked else None, trace.telemetry[-1].header.t_sim,
+                 attacked[-1] if attacked else None, plant=spec.plant, driver=driver_kind(spec))
+    own = CONFIG_FEATURE_SET[job.config]
+    for fs in job.feature_sets:
+        events, verdicts, core = replay(trace, fs, _CALIBRATION, _CLASSIFIERS[fs])
+        if verdicts:
+            v = verdicts[0]
+            exp = str(v.intersection.maneuver)
+            margin = max(p for c, p in v.log_proba.items() if c != exp) - v.log_proba[exp]
+            res.verdicts[fs] = (v.predicted, float(margin))
+        for name, ts in alert_starts(events, spec.vehicle_id).items():
+            res.starts[f"{name}:{fs}"] = ts
+        if fs == own:
+            res.kind_starts = kind_starts(events, spec.vehicle_id)
+            tr = core.tracks.get(spec.vehicle_id)
+            res.residual_peak = tr.residual_peak if tr is not None else 0.0
+    return res
+
+
+def run(jobs: list[Job], workers: int, progress: bool = True, data: Path | None = None,
+        resimulate: bool = False) -> list[Result]:
+    """Every job on ``workers`` processes (a rich progress bar); results in job order."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    results: list[Result] = []
+    with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  disable=not progress) as bar:
+        task = bar.add_task("samples", total=len(jobs))
+        if workers <= 1:
+            init_worker(data, resimulate)
+            for j in jobs:
+                results.append(run_job(j))
+                bar.advance(task)
+        else:
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker,
+                                     initargs=(data, resimulate)) as pool:
+                futures = [pool.submit(run_job, j) for j in jobs]
+                for f in as_completed(futures):
+                    results.append(f.result())
+                    bar.advance(task)
+    # as_completed order depends on the workers; the figures must not
+    order = {job_key(j): n for n, j in enumerate(jobs)}
+    results.sort(key=lambda r: order[job_key(r.job)])
+    return results

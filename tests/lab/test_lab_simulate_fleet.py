@@ -110,7 +110,8 @@ def test_fleet_lanes_record_their_own_vehicle_commands_and_attacks() -> None:
         assert tr.spec is spec
         n = len(tr.telemetry)
         assert len(tr.sent) == len(tr.delivered) == len(tr.attacked) == len(tr.lost) == n
-        assert {m.header.vehicle_id for m in [*tr.telemetry, *tr.sent, *tr.delivered]} == {spec.vehicle_id}
+        ids = {m.header.vehicle_id for m in tr.telemetry} | {c.header.vehicle_id for c in [*tr.sent, *tr.delivered]}
+        assert ids == {spec.vehicle_id}
         assert [m.header.seq for m in tr.sent] == list(range(n))
         assert np.allclose(tr.t, 0.1 * np.arange(1, n + 1))
         # no failsafe in recorded data (a lane that stopped early is not commanded any more, unrecorded)
@@ -151,9 +152,10 @@ def test_fleet_lanes_share_one_command_timeout() -> None:
 
 
 def test_playback_of_a_closed_loop_recording_reproduces_it_exactly() -> None:
-    """Open loop fed the driver's own (float64) commands of a closed-loop run: the same run, attack and stealth
-    rewriting included, since the commands go through the relay and the vehicle's loop exactly as live."""
-    base = maneuver_spec(np.random.default_rng(5), "rt", "ev2")
+    """Open loop fed the driver's own (float64) commands of a closed-loop run (a spread van): the same run, attack
+    and stealth rewriting included, since the commands go through the relay and the vehicle's loop exactly as
+    live."""
+    base = dataclasses.replace(maneuver_spec(np.random.default_rng(5), "rt", "ev2"), plant="spread")
     for attacks in ((), (_pulse(20.0, -150.0, stealth=True),)):
         spec = dataclasses.replace(base, attacks=attacks)
         closed = simulate(spec)

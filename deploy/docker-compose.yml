@@ -124,6 +124,9 @@ services:
       - van-1:ev4
       - --vehicle
       - van-2:ev1
+      # the demo's plant: every van drawn from the fleet distribution (tod demo --plant)
+      - --plant
+      - spread
       - --log-level
       - INFO
     expose:
@@ -164,6 +167,9 @@ services:
       - van-1=1
       - --driver-seed
       - van-2=2
+      # each mission's driver drawn from the calm/aggressive/hesitant profiles, as on the spread plant
+      - --driver-profile
+      - drawn
       - --log-level
       - INFO
     expose:

@@ -55,7 +55,7 @@ class DemoOptions:
     live: bool = True
     max_wall_s: float = 900.0
     port: int = 0  # router port; 0 = a free one
-    plant: str = "nominal"  # vehicle-sim plant profile (tod_vehicle_sim.plant)
+    plant: str = "spread"  # vehicle-sim plant profile (tod_vehicle_sim.plant)
 
 
 def parse_args(argv: list[str]) -> DemoOptions:
@@ -68,10 +68,10 @@ def parse_args(argv: list[str]) -> DemoOptions:
     p.add_argument("--no-live", action="store_true", help="no live console table (periodic lines instead)")
     p.add_argument("--port", type=int, default=0,
                    help="loopback port of the embedded Zenoh router (default: a free port)")
-    p.add_argument("--plant", choices=PLANTS, default="nominal",
-                   help="vehicle plant profile: nominal (the physics model the detector was calibrated on, "
-                        "default), spread (each van drawn from a fleet distribution), adverse (spread plus low "
-                        "friction, gusts, grades, 3x sensor noise)")
+    p.add_argument("--plant", choices=PLANTS, default="spread",
+                   help="vehicle plant profile: spread (default: each van drawn from a fleet distribution, each "
+                        "operator's driving from the driver profiles), nominal (the bare physics core, one fixed "
+                        "driver style), adverse (spread plus low friction, gusts, grades, 3x sensor noise)")
     ns = p.parse_args(argv)
     if not (0 < ns.time_scale <= 100):
         p.error("--time-scale must be in (0, 100]")
@@ -154,8 +154,10 @@ class Stack:
         driver_seeds = {v[0]: v[3] for v in VEHICLES}
         for vid in self.missions:
             mission_args += ["--driver-seed", f"{vid}={driver_seeds.get(vid, 0)}"]
+        driver = "fixed" if self.opts.plant == "nominal" else "drawn"  # as tod eval's datasets drive
         self.procs.start("operator-sim", "tod_operator_sim",
-                         [*common, *mission_args, "--metrics-port", str(self.metrics_ports["operator-sim"])])
+                         [*common, *mission_args, "--driver-profile", driver,
+                          "--metrics-port", str(self.metrics_ports["operator-sim"])])
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
         self.procs.start("vehicle-sim", "tod_vehicle_sim",
                          [*common, *vehicle_args, "--plant", self.opts.plant,

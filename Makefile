@@ -40,6 +40,9 @@ typecheck: $(STAMP)
 		services/mitm-proxy/src/tod_mitm_proxy/relay.py services/mitm-proxy/src/tod_mitm_proxy/specwire.py \
 		services/mitm-proxy/src/tod_mitm_proxy/api.py services/mitm-proxy/src/tod_mitm_proxy/service.py \
 		proto/src/tod_proto/limits.py \
+		lab/src/tod_lab/simulate.py lab/src/tod_lab/paper_protocol.py lab/src/tod_lab/scoring.py \
+		lab/src/tod_lab/eval_jobs.py lab/src/tod_lab/eval_replay.py lab/src/tod_lab/eval_metrics.py \
+		lab/src/tod_lab/evaluate.py \
 		services/detector/src/tod_detector
 
 test: lint typecheck

@@ -122,6 +122,31 @@ def clean_false_alarms(results: Sequence[Result]) -> dict[str, Any]:
     return {"hours": hours, "runs": len(clean), "by_stage": stages, "by_driver": drivers, "by_kind": by_kind}
 
 
+def paper_rule_evidence(results: Sequence[Result], a_config: str) -> dict[str, Any]:
+    """Why the paper rule fires or not, per set: its turn verdict on the attacked runs and on the clean runs of
+    the same drivetrain (share classified as another maneuver, the margin ``max other log P - log P(expected)``
+    whose sign is the rule, and runs without a verdict, i.e. whose window was never anchored)."""
+
+    def summary(rs: list[Result], fs: str) -> dict[str, Any]:
+        judged = [r for r in rs if fs in r.verdicts]
+        margins = [r.verdicts[fs][1] for r in judged]
+        flipped = sum(1 for r in judged if r.verdicts[fs][0] != r.job.label)
+        return {"runs": len(rs), "no_verdict": len(rs) - len(judged), "classified_other": flipped,
+                "margin_median": scoring.quantile(margins, 0.5), "margin_p90": scoring.quantile(margins, 0.9),
+                "margin_max": max(margins) if margins else None}
+
+    out: dict[str, Any] = {}
+    for letter in "ABCD":
+        config, fs = fs_of_set(letter, a_config)
+        clean = [r for r in results if r.job.kind == "clean" and r.job.config == config]
+        for point in (1, 2):
+            split = f"fdi{point}" + ("-stealth" if letter != "A" else "")
+            rs = [r for r in results if r.job.kind == "attack" and r.job.config == config and r.job.split == split]
+            if rs:
+                out[f"{letter}.{point}"] = {"attacked": summary(rs, fs), "clean": summary(clean, fs)}
+    return out
+
+
 def aggregate(results: list[Result], a_config: str, rule: Rule | None = None) -> dict[str, Any]:
     """The paper's test sets scored with ``rule``: Table 5 per set, and per detector over the B-D stealth sets
     (ADR, delays), the clean held-out maneuvers (FPR), and all exposure (false alarms per vehicle-hour)."""
@@ -191,6 +216,7 @@ def aggregate(results: list[Result], a_config: str, rule: Rule | None = None) ->
         "exposure_hours": detectors["combined"]["exposure_hours"],
         "roc_auc": auc,
         "table3": table3,
+        "paper_rule_evidence": paper_rule_evidence(results, a_config),
         "paper": {"adr": PAPER_ADR, "table3_lstm": PAPER_LSTM_TABLE3},
         "samples": {"clean": len(clean), "attack": len(attacks), "missions": len(soak)},
     }

@@ -292,7 +292,7 @@ class WaveformPoint(_message.Message):
     def __init__(self, t_rel_s: _Optional[float] = ..., offset_deg: _Optional[float] = ...) -> None: ...
 
 class AttackSpec(_message.Message):
-    __slots__ = ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "trigger", "period_s", "waveform", "stealth", "direction")
+    __slots__ = ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "trigger", "period_s", "waveform", "stealth", "direction", "channel", "carrier", "magnitude_pct", "max_rate_deg_s", "max_rate_pct_s", "spoof_hold_s", "spoof_fault", "spoof_config", "forge_kind", "forge_radius_m")
     ID_FIELD_NUMBER: _ClassVar[int]
     VEHICLE_ID_FIELD_NUMBER: _ClassVar[int]
     PROFILE_FIELD_NUMBER: _ClassVar[int]
@@ -303,6 +303,16 @@ class AttackSpec(_message.Message):
     WAVEFORM_FIELD_NUMBER: _ClassVar[int]
     STEALTH_FIELD_NUMBER: _ClassVar[int]
     DIRECTION_FIELD_NUMBER: _ClassVar[int]
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
+    CARRIER_FIELD_NUMBER: _ClassVar[int]
+    MAGNITUDE_PCT_FIELD_NUMBER: _ClassVar[int]
+    MAX_RATE_DEG_S_FIELD_NUMBER: _ClassVar[int]
+    MAX_RATE_PCT_S_FIELD_NUMBER: _ClassVar[int]
+    SPOOF_HOLD_S_FIELD_NUMBER: _ClassVar[int]
+    SPOOF_FAULT_FIELD_NUMBER: _ClassVar[int]
+    SPOOF_CONFIG_FIELD_NUMBER: _ClassVar[int]
+    FORGE_KIND_FIELD_NUMBER: _ClassVar[int]
+    FORGE_RADIUS_M_FIELD_NUMBER: _ClassVar[int]
     id: str
     vehicle_id: str
     profile: str
@@ -313,7 +323,17 @@ class AttackSpec(_message.Message):
     waveform: _containers.RepeatedCompositeFieldContainer[WaveformPoint]
     stealth: bool
     direction: str
-    def __init__(self, id: _Optional[str] = ..., vehicle_id: _Optional[str] = ..., profile: _Optional[str] = ..., magnitude_deg: _Optional[float] = ..., duration_s: _Optional[float] = ..., trigger: _Optional[_Union[AttackTrigger, _Mapping]] = ..., period_s: _Optional[float] = ..., waveform: _Optional[_Iterable[_Union[WaveformPoint, _Mapping]]] = ..., stealth: _Optional[bool] = ..., direction: _Optional[str] = ...) -> None: ...
+    channel: str
+    carrier: str
+    magnitude_pct: float
+    max_rate_deg_s: float
+    max_rate_pct_s: float
+    spoof_hold_s: float
+    spoof_fault: str
+    spoof_config: str
+    forge_kind: str
+    forge_radius_m: float
+    def __init__(self, id: _Optional[str] = ..., vehicle_id: _Optional[str] = ..., profile: _Optional[str] = ..., magnitude_deg: _Optional[float] = ..., duration_s: _Optional[float] = ..., trigger: _Optional[_Union[AttackTrigger, _Mapping]] = ..., period_s: _Optional[float] = ..., waveform: _Optional[_Iterable[_Union[WaveformPoint, _Mapping]]] = ..., stealth: _Optional[bool] = ..., direction: _Optional[str] = ..., channel: _Optional[str] = ..., carrier: _Optional[str] = ..., magnitude_pct: _Optional[float] = ..., max_rate_deg_s: _Optional[float] = ..., max_rate_pct_s: _Optional[float] = ..., spoof_hold_s: _Optional[float] = ..., spoof_fault: _Optional[str] = ..., spoof_config: _Optional[str] = ..., forge_kind: _Optional[str] = ..., forge_radius_m: _Optional[float] = ...) -> None: ...
 
 class AttackList(_message.Message):
     __slots__ = ("attacks",)

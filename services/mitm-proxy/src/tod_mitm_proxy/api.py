@@ -115,7 +115,9 @@ def create_app(
     app = FastAPI(
         title="PCADS MITM proxy",
         version="0.2.0",
-        description="Arms and stops FDI attacks on the steering command relayed from cmd/operator to cmd/vehicle.",
+        description="Arms and stops FDI attacks on the commands relayed from cmd/operator to cmd/vehicle (steering, "
+        "accelerator or brake), with the adaptive attacker's telemetry and context spoofs (health_spoof, "
+        "config_spoof, replay, context_forge; see proto/README.md).",
     )
     app.add_middleware(InternalErrors, errors=errs)
     app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)

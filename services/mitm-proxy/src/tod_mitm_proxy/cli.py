@@ -6,6 +6,10 @@ Examples::
     tod attack start --vehicle van-1 --profile maneuver_swap --magnitude 360 --duration 6
         --trigger at_time --at 40
     tod attack start --vehicle van-1 --profile custom --waveform 0:0,0.5:120,1.5:120,2:0 --stealth
+    tod attack start --vehicle van-1 --channel brake --profile pulse --magnitude-pct 40 --trigger turn_start
+    tod attack start --vehicle van-1 --profile drift --magnitude 60 --max-rate 1.5 --duration 60 --stealth
+    tod attack start --vehicle van-1 --profile health_spoof --magnitude 120 --trigger mid_turn --hold 10
+    tod attack start --vehicle van-1 --profile context_forge --carrier bias --magnitude 200 --forge-kind weather
     tod attack start --spec attack.json          # an AttackSpec (or - for stdin): snake_case JSON,
                                                  # the proto3 JSON mapping, or binary tod.v1.AttackSpec
     tod attack list
@@ -29,7 +33,7 @@ from typing import Any
 import httpx
 
 from tod_mitm_proxy import specwire
-from tod_mitm_proxy.attacks import PROFILES, AttackSpec, valid_id
+from tod_mitm_proxy.attacks import CHANNELS, FORGE_KINDS, PROFILES, SHAPES, SPOOF_CONFIGS, AttackSpec, valid_id
 from tod_mitm_proxy.specwire import SpecError
 
 DEFAULT_URL = "http://127.0.0.1:8082"
@@ -52,12 +56,28 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--id", help="attack id (default: assigned by the proxy, atk-<n>)")
     s.add_argument("--vehicle", dest="vehicle_id")
     s.add_argument("--profile", choices=PROFILES)
+    s.add_argument("--channel", choices=CHANNELS, help="the command field attacked (default steering)")
+    s.add_argument("--carrier", choices=SHAPES,
+                   help="adaptive profiles: the FDI waveform they carry on the channel (default pulse)")
     s.add_argument("--magnitude", dest="magnitude_deg", type=float, help="epsilon, degrees of steering wheel")
+    s.add_argument("--magnitude-pct", dest="magnitude_pct", type=float,
+                   help="epsilon, percent of pedal (channel accelerator or brake)")
     s.add_argument("--duration", dest="duration_s", type=float, help="window length, sim seconds (default 2)")
     s.add_argument("--trigger", choices=("now", "at_time", "turn_start", "mid_turn"))
     s.add_argument("--at", dest="t_sim", type=float, help="sim time: trigger time for at_time, earliest for turns")
     s.add_argument("--period", dest="period_s", type=float, help="sine period, seconds")
     s.add_argument("--waveform", help="custom profile: 't:offset,t:offset,...' or a JSON file of [t, offset] pairs")
+    s.add_argument("--max-rate", dest="max_rate", type=float,
+                   help="drift: rate cap, deg/s on the steering (default 2), %%/s on a pedal (default 1)")
+    s.add_argument("--hold", dest="spoof_hold_s", type=float,
+                   help="adaptive profiles: keep the telemetry/context spoof this long after the window, s")
+    s.add_argument("--fault", dest="spoof_fault", help="health_spoof: the fault reported (default per channel)")
+    s.add_argument("--config", dest="spoof_config", choices=SPOOF_CONFIGS,
+                   help="config_spoof: the drivetrain config reported (default unknown)")
+    s.add_argument("--forge-kind", dest="forge_kind", choices=FORGE_KINDS,
+                   help="context_forge: kind of the forged context event (default weather)")
+    s.add_argument("--radius", dest="forge_radius_m", type=float,
+                   help="context_forge: radius of the forged event around the vehicle, m (default 150)")
     s.add_argument("--stealth", action="store_true", default=None, help="also rewrite the telemetry echo")
     s.add_argument("--direction", choices=("absolute", "with", "oppose"),
                    help="sign of --magnitude relative to the turn at the trigger (default absolute)")
@@ -92,11 +112,15 @@ def build_spec(ns: argparse.Namespace) -> AttackSpec:
     if ns.spec:
         data = sys.stdin.buffer.read() if ns.spec == "-" else Path(ns.spec).read_bytes()
         body.update(specwire.body_from_bytes(data))
-    for name in ("id", "vehicle_id", "profile", "magnitude_deg", "duration_s", "period_s", "stealth",
-                 "direction"):
+    for name in ("id", "vehicle_id", "profile", "channel", "carrier", "magnitude_deg", "magnitude_pct",
+                 "duration_s", "period_s", "stealth", "direction", "spoof_hold_s", "spoof_fault", "spoof_config",
+                 "forge_kind", "forge_radius_m"):
         value = getattr(ns, name)
         if value is not None:
             body[name] = value
+    if ns.max_rate is not None:  # the rate field of the channel (as given or from --spec)
+        pedal = body.get("channel", "steering") != "steering"
+        body["max_rate_pct_s" if pedal else "max_rate_deg_s"] = ns.max_rate
     if ns.trigger is not None or ns.t_sim is not None:
         trig = dict(body.get("trigger") or {})
         if ns.trigger is not None:
@@ -129,7 +153,7 @@ def _fmt(v: Any) -> str:
 
 
 def _table(attacks: list[dict[str, Any]]) -> str:
-    cols = ("id", "vehicle_id", "profile", "state", "t_start", "t_end", "stealth", "modified")
+    cols = ("id", "vehicle_id", "profile", "channel", "state", "t_start", "t_end", "stealth", "modified", "spoofed")
     rows = [[_fmt(a.get(c)) for c in cols] for a in attacks]
     widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True))]

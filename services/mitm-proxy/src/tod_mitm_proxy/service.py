@@ -6,7 +6,8 @@ Threads:
   (one per direction; overflow is counted) or a query into a bounded queue; they
   never block and never call Zenoh.
 - ``mitm-cmd`` drains ``tod/*/cmd/operator`` -> :meth:`Relay.on_command` -> ``tod/<v>/cmd/vehicle``.
-- ``mitm-tel`` drains ``tod/*/telemetry/raw`` -> :meth:`Relay.on_telemetry` -> ``tod/<v>/telemetry``.
+- ``mitm-tel`` drains ``tod/*/telemetry/raw`` -> :meth:`Relay.on_telemetry` -> ``tod/<v>/telemetry``,
+  plus the extra messages the relay asks for (a ``context_forge`` attack's forged ``tod/<v>/context``).
   One worker per direction keeps every key in order and keeps telemetry off the command path.
 - ``mitm-ctl`` answers queries on ``tod/mitm/**`` (JSON, same objects as REST):
 
@@ -293,11 +294,16 @@ class MitmService:
             try:
                 out = handle(item.key, item.payload)
                 if out is not None:
-                    pub, evicted = publishers.touch(out.key, partial(declare_publisher, self.session, out.key))
-                    self._undeclare(evicted, where)
-                    pub.put(out.payload)
+                    self._put(publishers, out.key, out.payload, where)
+                    for extra in out.extra:  # e.g. a forged ContextEvent (context_forge)
+                        self._put(publishers, extra.key, extra.payload, where)
             except Exception as exc:  # one bad sample must not stop the relay
                 self.metrics.errors.report(where, exc, item.key[:80])
+
+    def _put(self, publishers: IdleLru[str, Any], key: str, payload: bytes, where: str) -> None:
+        pub, evicted = publishers.touch(key, partial(declare_publisher, self.session, key))
+        self._undeclare(evicted, where)
+        pub.put(payload)
 
     def _undeclare(self, evicted: list[Any], where: str) -> None:
         for ev in evicted:

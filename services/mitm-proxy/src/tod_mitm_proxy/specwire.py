@@ -5,7 +5,9 @@ Accepted everywhere a spec comes in (REST body, Zenoh ``tod/mitm/attacks/start``
 
 (a) **snake_case JSON**, the REST schema: ``{"vehicle_id", "profile", "magnitude_deg",
     "duration_s", "trigger": {"kind", "t_sim", ...}, "period_s", "waveform": [[t_rel_s,
-    offset_deg], ...], "stealth", "direction"}``;
+    offset_deg], ...], "stealth", "direction", and the adaptive attacker's "channel", "carrier",
+    "magnitude_pct", "max_rate_deg_s", "max_rate_pct_s", "spoof_hold_s", "spoof_fault",
+    "spoof_config", "forge_kind", "forge_radius_m"}``;
 (b) **the proto3 JSON mapping** of ``tod.v1.AttackSpec``, as written by
     ``google.protobuf.json_format.MessageToJson``: lowerCamelCase names
     (``vehicleId``, ``magnitudeDeg``, ``trigger.tSim``, ...), waveform points as objects
@@ -21,7 +23,10 @@ mixed document is read as (b).)
 Proto semantics (b, c) mapped onto AttackSpec: a field absent or at its proto default
 takes the AttackSpec default: ``id ""`` -> assigned by the proxy, ``duration_s 0`` ->
 2 s, ``period_s 0`` -> absent, no waveform -> absent, no trigger -> ``now``,
-``trigger.kind ""`` -> ``now``, ``direction ""`` -> ``absolute``. ``trigger.t_sim`` 0 means "at 0" for ``at_time`` and
+``trigger.kind ""`` -> ``now``, ``direction ""`` -> ``absolute``, ``channel ""`` -> ``steering``, and every other
+adaptive field at 0 or ``""`` -> absent (its default: ``carrier`` pulse, ``magnitude_pct`` 0, the drift rate
+2 deg/s or 1 %/s, no hold, the channel's fault, ``unknown`` config, ``weather`` within 150 m).
+``trigger.t_sim`` 0 means "at 0" for ``at_time`` and
 "no gate" otherwise (the same behaviour as an absent gate). The trigger thresholds
 have explicit presence (``optional``), so 0 is kept. Then the AttackSpec rules apply,
 and the errors name the AttackSpec field (snake_case) that is wrong.
@@ -54,6 +59,9 @@ PROTO_JSON_NAMES = _camel_names(
     tod_pb2.AttackSpec.DESCRIPTOR, tod_pb2.AttackTrigger.DESCRIPTOR, tod_pb2.WaveformPoint.DESCRIPTOR
 )
 _TRIGGER_OPTIONAL = ("turn_threshold_deg", "straight_threshold_deg", "peak_drop_frac")
+#: Adaptive fields with implicit presence: the proto default (0 / "") means absent.
+_ADAPTIVE_STRINGS = ("channel", "carrier", "spoof_fault", "spoof_config", "forge_kind")
+_ADAPTIVE_NUMBERS = ("magnitude_pct", "max_rate_deg_s", "max_rate_pct_s", "spoof_hold_s", "forge_radius_m")
 
 
 def _number_names(d: Any) -> frozenset[str]:
@@ -124,6 +132,16 @@ def to_proto(spec: AttackSpec) -> tod_pb2.AttackSpec:
         period_s=spec.period_s or 0.0,
         stealth=spec.stealth,
         direction=spec.direction,
+        channel="" if spec.channel == "steering" else spec.channel,
+        carrier=spec.carrier or "",
+        magnitude_pct=spec.magnitude_pct,
+        max_rate_deg_s=spec.max_rate_deg_s or 0.0,
+        max_rate_pct_s=spec.max_rate_pct_s or 0.0,
+        spoof_hold_s=spec.spoof_hold_s or 0.0,
+        spoof_fault=spec.spoof_fault or "",
+        spoof_config=spec.spoof_config or "",
+        forge_kind=spec.forge_kind or "",
+        forge_radius_m=spec.forge_radius_m or 0.0,
         trigger=tod_pb2.AttackTrigger(
             kind=t.kind,
             t_sim=t.t_sim or 0.0,
@@ -155,6 +173,12 @@ def proto_body(msg: tod_pb2.AttackSpec) -> dict[str, Any]:
         body["waveform"] = [[p.t_rel_s, p.offset_deg] for p in msg.waveform]
     if msg.direction:
         body["direction"] = msg.direction
+    for name in _ADAPTIVE_STRINGS:
+        if getattr(msg, name):
+            body[name] = getattr(msg, name)
+    for name in _ADAPTIVE_NUMBERS:
+        if getattr(msg, name) != 0.0:
+            body[name] = getattr(msg, name)
     if msg.HasField("trigger"):
         t = msg.trigger
         kind = t.kind or "now"

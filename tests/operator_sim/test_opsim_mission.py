@@ -6,15 +6,27 @@ import copy
 import itertools
 import json
 import math
+import re
 from typing import Any
 
+import numpy as np
 import pytest
 
 from tod_common.maneuver import Maneuver
+from tod_operator_sim import driver
 from tod_operator_sim.cli import dump_geojson, load_mission, mission_main, shipped_mission_paths
 from tod_operator_sim.context import RoadClosure, closure_after_intersection
 from tod_operator_sim.grid import edge_key, maneuver_at
-from tod_operator_sim.mission import from_geojson, generate_mission, to_geojson
+from tod_operator_sim.mission import (
+    FLEET_FAST,
+    FLEET_SLOW,
+    MIN_WINDOW_S,
+    WINDOW_MARGIN,
+    from_geojson,
+    generate_mission,
+    to_geojson,
+)
+from tod_operator_sim.planner import PathGeometry, build_reference_path
 
 
 def test_generator_is_deterministic_by_seed() -> None:
@@ -47,10 +59,37 @@ def test_generated_missions_are_well_formed(seed: int) -> None:
     for it in its:
         assert it.maneuver is maneuver_at(nodes[it.route_index - 1], it.node, nodes[it.route_index + 1])
         assert (it.x, it.y) == m.grid.xy(it.node)
-        assert it.window_s == pytest.approx(max(20.0, 0.15 * it.eta_s), abs=0.06)
+        assert it.window_s >= MIN_WINDOW_S
+    # each window holds the fleet's fastest and slowest plan, widened by the margin
+    fast = build_reference_path(m.grid, nodes, FLEET_FAST, PathGeometry())
+    slow = build_reference_path(m.grid, nodes, FLEET_SLOW, PathGeometry())
+    for it in its:
+        t_fast = fast.travel_time_to(fast.node_s[it.route_index])
+        t_slow = slow.travel_time_to(slow.node_s[it.route_index])
+        assert it.eta_s - it.window_s <= (1 - WINDOW_MARGIN) * t_fast + 0.1
+        assert it.eta_s + it.window_s >= (1 + WINDOW_MARGIN) * t_slow - 0.1
+        assert it.eta_s + it.window_s <= (1 + WINDOW_MARGIN) * t_slow + 2 * MIN_WINDOW_S
     etas = [it.eta_s for it in its]
     assert etas == sorted(etas) and etas[0] > 5.0
-    assert 100.0 < etas[-1] < 300.0  # the whole mission takes about 2-5 minutes
+    assert 100.0 < etas[-1] < 400.0  # the whole mission takes about 2-6 minutes
+
+
+def test_the_fleet_envelope_covers_every_driver_profile() -> None:
+    """The time windows are sized on FLEET_FAST/FLEET_SLOW: every operator profile must drive inside them."""
+    kinds = {**driver._KIND_RANGES, "fixed": {  # DriverStyle.sample's ranges
+        "cruise_kmh": (30.0, 40.0), "turn_kmh": (12.0, 18.0), "uturn_kmh": (6.0, 8.0), "decel_mps2": (1.5, 2.0),
+        "accel_mps2": (1.0, 1.8)}}
+    rng = np.random.default_rng(0)
+    assert all(FLEET_SLOW.cruise_mps * 3.6 <= driver.DriverStyle.sample(rng).cruise_kmh <= FLEET_FAST.cruise_mps
+               * 3.6 for _ in range(200))
+    for kind, r in kinds.items():
+        for name, plan_name in (("cruise_kmh", "cruise_mps"), ("turn_kmh", "turn_mps"), ("uturn_kmh", "uturn_mps")):
+            lo, hi = r[name]
+            assert getattr(FLEET_SLOW, plan_name) * 3.6 <= lo + 1e-9 and hi <= getattr(FLEET_FAST, plan_name) * 3.6 \
+                + 1e-9, (kind, name)
+        for name in ("decel_mps2", "accel_mps2"):
+            lo, hi = r[name]
+            assert getattr(FLEET_SLOW, name) <= lo and hi <= getattr(FLEET_FAST, name), (kind, name)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3, 11])
@@ -151,7 +190,7 @@ def test_too_many_features_and_non_objects() -> None:
         with pytest.raises(ValueError):
             from_geojson(junk)
     # NaN straight from JSON text (Python's json accepts the NaN literal)
-    text = json.dumps(_doc()).replace('"eta_s": 15.8', '"eta_s": NaN', 1)
+    text = re.sub(r"\"eta_s\": [0-9.]+", "\"eta_s\": NaN", json.dumps(_doc()), count=1)
     assert "NaN" in text
     with pytest.raises(ValueError, match="finite"):
         from_geojson(json.loads(text))

@@ -40,6 +40,17 @@ VEHICLE_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 MISSION_ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 INTERSECTION_ID_RE = re.compile(r"^I[0-9]{2,5}$")
 
+#: The operator centre's driving envelope: the fastest and the slowest plan its drivers follow (the extremes
+#: of the driver profiles of :mod:`tod_operator_sim.driver`; a test keeps them covering every profile).
+FLEET_FAST = SpeedPlan(cruise_mps=50.0 / 3.6, turn_mps=21.0 / 3.6, uturn_mps=9.0 / 3.6, decel_mps2=2.8,
+                       accel_mps2=2.4)
+FLEET_SLOW = SpeedPlan(cruise_mps=30.0 / 3.6, turn_mps=10.0 / 3.6, uturn_mps=5.0 / 3.6, decel_mps2=1.2,
+                       accel_mps2=0.7)
+#: A time window spans the envelope's arrivals widened by this fraction (reaction times, imperfect speed
+#: control) and is never narrower than MIN_WINDOW_S on either side.
+WINDOW_MARGIN = 0.15
+MIN_WINDOW_S = 20.0
+
 
 @dataclass(frozen=True, slots=True)
 class Intersection:
@@ -86,20 +97,25 @@ def build_mission(
     route_nodes: Sequence[Node],
     grid: GridSpec | None = None,
     origin: GeoOrigin = DEFAULT_ORIGIN,
-    speed: SpeedPlan | None = None,
 ) -> Mission:
     """A mission along ``route_nodes`` with every interior node as an intersection.
 
-    ETAs come from the reference path's speed plan (a vehicle starting at rest);
-    the window is ``max(20 s, 15 % of the ETA)``.
+    Each intersection's time window spans the arrival of the fleet's fastest and slowest plausible
+    driver (:data:`FLEET_FAST`, :data:`FLEET_SLOW`, a vehicle starting at rest), widened by
+    :data:`WINDOW_MARGIN`: ``eta_s`` is its centre and ``window_s`` its half-width (at least
+    :data:`MIN_WINDOW_S`).
     """
     grid = grid or GridSpec()
     nodes = tuple(route_nodes)
     _check_route(grid, nodes)
-    path = build_reference_path(grid, nodes, speed or SpeedPlan(), PathGeometry())
+    geometry = PathGeometry()
+    fast = build_reference_path(grid, nodes, FLEET_FAST, geometry)
+    slow = build_reference_path(grid, nodes, FLEET_SLOW, geometry)
     its: list[Intersection] = []
     for k in range(1, len(nodes) - 1):
-        eta = round(path.travel_time_to(path.node_s[k]), 1)
+        lo = (1.0 - WINDOW_MARGIN) * fast.travel_time_to(fast.node_s[k])
+        hi = (1.0 + WINDOW_MARGIN) * slow.travel_time_to(slow.node_s[k])
+        eta, half = 0.5 * (lo + hi), max(MIN_WINDOW_S, 0.5 * (hi - lo))
         x, y = grid.xy(nodes[k])
         its.append(
             Intersection(
@@ -108,8 +124,8 @@ def build_mission(
                 x=x,
                 y=y,
                 maneuver=maneuver_at(nodes[k - 1], nodes[k], nodes[k + 1]),
-                eta_s=eta,
-                window_s=round(max(20.0, 0.15 * eta), 1),
+                eta_s=round(eta, 1),
+                window_s=round(half, 1),
                 route_index=k,
             )
         )

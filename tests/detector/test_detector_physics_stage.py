@@ -133,3 +133,37 @@ def test_features_of_values_beyond_float32_are_rejected_without_a_warning() -> N
     msg = _tlm("v1", 1, 1e300)  # pytest turns a numpy overflow warning into an error
     with pytest.raises(ValueError, match="non-finite"):
         telemetry_features(msg, "D")
+
+
+class ShapeCheckingClassifier(RecordingClassifier):
+    """A classifier for one feature set: refuses windows of another width, as the ONNX models do."""
+
+    def __init__(self, feature_set: str) -> None:
+        super().__init__()
+        self.width = len(feature_names(feature_set))
+
+    def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        w = np.asarray(windows)
+        if w.shape[2] != self.width:
+            raise ValueError(f"windows must have width {self.width}, got {w.shape}")
+        self.calls.append(w.shape)
+        return np.tile(np.array([-0.1, -3.0, -5.0], dtype=np.float32), (w.shape[0], 1))
+
+
+def test_a_window_built_before_a_config_change_is_judged_by_its_own_model() -> None:
+    """A ready window of feature set D, then telemetry of another drivetrain (a config change: the attacker
+    writes that field) before the flush: the window goes to D's model, never to the new set's."""
+    d, c = ShapeCheckingClassifier("D"), ShapeCheckingClassifier("C")
+    st = TurnSignatureStage({"D": d, "C": c})
+    _drive(st, "v1", range(30), 0.2)
+    st.approach("v1", _it(Maneuver.LEFT), t_sim=3.0)
+    _drive(st, "v1", range(30, 32), 0.2, sw=0.0)
+    _drive(st, "v1", range(32, 52), 0.2, sw=90.0)  # the window is complete: waiting for the flush
+    msg = _tlm("v1", 52, 0.2)
+    msg.config = tod_pb2.DRIVETRAIN_CONFIG_EV2
+    del msg.motors[2:]
+    st.on_telemetry("v1", "ev2", msg)
+    errors: list[tuple[str, BaseException]] = []
+    (v,) = st.flush(on_error=lambda where, exc: errors.append((where, exc)))
+    assert errors == [] and v.predicted == "lt"
+    assert d.calls == [(1, 40, len(feature_names("D")))] and c.calls == []

@@ -127,7 +127,8 @@ class TurnSignatureStage:
         self.classifiers = dict(classifiers)
         self.feature_set_of = dict(feature_set_of)
         self.vehicles: dict[str, _Vehicle] = {}
-        self._ready: list[tuple[str, _Pending, npt.NDArray[np.float32]]] = []
+        #: windows waiting for :meth:`flush`: (vehicle, the feature set its rows were taken in, pending, window)
+        self._ready: list[tuple[str, str, _Pending, npt.NDArray[np.float32]]] = []
         #: Every verdict of the last :meth:`flush` (anomalous or not): live state and evaluation read it.
         self.last_verdicts: list[TurnVerdict] = []
 
@@ -160,7 +161,7 @@ class TurnSignatureStage:
                 continue
             w = v.ring.window_ending_at(p.t_due, clf.window)
             if w is not None:
-                self._ready.append((vid, p, w.copy()))
+                self._ready.append((vid, v.feature_set, p, w.copy()))
         v.pending = still
 
     def approach(self, vid: str, intersection: RefIntersection, t_sim: float) -> None:
@@ -210,10 +211,11 @@ class TurnSignatureStage:
         ready, self._ready = self._ready, []
         out: list[TurnVerdict] = []
         by_set: dict[str, list[tuple[str, _Pending, npt.NDArray[np.float32]]]] = {}
-        for item in ready:
-            v = self.vehicles.get(item[0])
-            if v is not None:
-                by_set.setdefault(v.feature_set, []).append(item)
+        for vid, fs, p, w in ready:
+            # grouped by the set the window was built in: a vehicle whose drivetrain changed since (a new
+            # config in its telemetry) still has its earlier window judged by the model of that window
+            if vid in self.vehicles:
+                by_set.setdefault(fs, []).append((vid, p, w))
         for fs, items in by_set.items():
             try:
                 out.extend(self._classify(fs, items))

@@ -58,6 +58,9 @@ class _Zone:
     headings: list[float] = field(default_factory=list)
     best_d: float = math.inf
     t_center: float = 0.0
+    #: False when the vehicle's first sample was already inside: it was never seen entering (a mission that
+    #: starts on a node the route passes again later), so the passage is not a maneuver of the route
+    entered: bool = True
 
 
 @dataclass
@@ -94,7 +97,13 @@ class RouteMonitor:
 
     def approaching(self, x: float, y: float, heading: float, within_m: float) -> RefIntersection | None:
         """The unvisited route intersection the vehicle is driving into along the route's approach street
-        (closer than ``within_m``, not yet reached, heading within the approach tolerance); earliest first."""
+        (closer than ``within_m``, not yet reached, heading within the approach tolerance); earliest first.
+
+        None while the vehicle is inside an intersection zone: mid-maneuver its heading sweeps through other
+        approach headings (a U-turn passes east on its way from south to north), which must not gate the
+        intersection the route reaches that node from later."""
+        if self._zone is not None:
+            return None
         best: RefIntersection | None = None
         for it in self._near(x, y, within_m):
             if it.id in self.visited:
@@ -120,7 +129,7 @@ class RouteMonitor:
         if z is None and centre is not None:
             h0 = self._prev[3] if self._prev is not None else heading
             t0 = self._prev[0] if self._prev is not None else t
-            z = self._zone = _Zone(centre, h0, t0, [h0])
+            z = self._zone = _Zone(centre, h0, t0, [h0], entered=self._prev is not None)
         if z is not None:
             if len(z.headings) < MAX_ZONE_SAMPLES:
                 z.headings.append(heading)
@@ -129,7 +138,7 @@ class RouteMonitor:
                 z.best_d, z.t_center = d, t
             if centre != z.centre:  # left the zone
                 self._zone = None
-                obs = self._classify(z, x, y)
+                obs = self._classify(z, x, y) if z.entered else None
                 if obs is not None:
                     maneuvers.append(obs)
         off.extend(self._corridor(t, x, y))

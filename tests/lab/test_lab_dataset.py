@@ -11,6 +11,7 @@ import pytest
 
 from tod_detector.features import RAW_FIELDS, feature_names
 from tod_lab import dataset
+from tod_lab.cli import dataset_main
 from tod_lab.maneuvers import WINDOW, spec_from_record, trace_arrays
 from tod_lab.simulate import simulate
 from tod_mitm_proxy.attacks import AttackSpec, apply_to_series
@@ -147,3 +148,23 @@ def test_a_spec_record_round_trips_plant_driver_and_link() -> None:
     assert (back.plant, back.plant_seed, back.driver_profile, back.link_outages) == (
         "adverse", 9, "hesitant", ((1.0, 2.5),))
     assert spec_from_record(spec_record(base)) == base
+
+
+def test_the_dataset_command_records_its_plant_and_soak(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "d"
+    assert dataset_main(["--out", str(out), "--configs", "ev4", "--counts", "1,0,0", "--test-counts", "1,0,0",
+                         "--attacks", "0", "--plant", "adverse", "--soak-hours", "0.04", "--jobs", "1",
+                         "--quiet"]) == 0
+    assert "wrote 3 samples" in capsys.readouterr().err  # train, test and one soak mission
+    ds = dataset.load(out)
+    assert ds.manifest["plant"] == "adverse" and ds.manifest["driver_profile"] == "drawn"
+    assert ds.manifest["schema"] == dataset.SCHEMA and ds.manifest["soak"]["missions"] == 1
+    soak = ds.manifest["samples"]["ev4"]["soak"]
+    assert len(soak) == 1 and soak[0]["spec"]["plant"] == "adverse" and soak[0]["sim_s"] > 60.0
+    assert int(ds.split("ev4", "soak").labels[0]) == -1
+    assert ds.manifest["samples"]["ev4"]["train"][0]["spec"]["plant"] == "adverse"
+    for bad in (["--plant", "icy"], ["--soak-hours", "-1"], ["--soak-hours", "x"], ["--jobs", "0"]):
+        with pytest.raises(SystemExit) as ei:
+            dataset_main(["--out", str(tmp_path / "never"), *bad])
+        assert ei.value.code == 2, bad
+    assert not (tmp_path / "never").exists()

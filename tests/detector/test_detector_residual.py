@@ -14,6 +14,8 @@ import pytest
 from tod_detector.residual import (
     CHANNELS,
     DEFAULT_PATH,
+    GAIN_BOUNDS,
+    GAIN_PRIOR_SD,
     MODEL_VERSION,
     RESYNC_SAMPLES,
     ChannelSigma,
@@ -77,10 +79,11 @@ def test_batch_prediction_equals_the_live_predictor() -> None:
     model = ResidualModel(params, CAL)
     live = []
     for o in obs:
+        g = model.gain  # the van's learned gain scales the fleet model's outputs (the batch predictor's)
         model.score_one(o)
         r = model.last
         assert r is not None
-        live.append((r.yaw_pred, r.ay_pred, r.delta_pred_rad, r.delta_rate_radps, r.valid, r.wheel_yaw_meas))
+        live.append((r.yaw_pred / g, r.ay_pred / g, r.delta_pred_rad, r.delta_rate_radps, r.valid, r.wheel_yaw_meas))
     a = np.array(live)
     t = np.array([[o.t_sim for o in obs]])
     sw = np.array([[math.nan if o.sent_sw_deg is None else o.sent_sw_deg for o in obs]])
@@ -339,3 +342,60 @@ def test_a_non_finite_state_resets_the_predictor_and_is_counted() -> None:
     assert model.score_one(Observation(1.0, 10.0, 5.0, 0.0, 0.0)) == 0.0
     assert model.numeric_resets == 1 and model.last is None
     assert model.r == 0.0 and math.isfinite(model.score_one(Observation(1.1, 10.0, 5.0, 0.0, 0.0)))
+
+
+# -- the per-van response gain ------------------------------------------------------------------------------
+
+
+def _van(obs: list[Observation], factor: float) -> list[Observation]:
+    """The same drive on a van whose yaw and lateral response is ``factor`` x the fleet model's."""
+    return [dataclasses.replace(o, yaw_rate_radps=o.yaw_rate_radps * factor, ay_mps2=o.ay_mps2 * factor,
+                                wheel_speed_radps=()) for o in obs]
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.15])
+def test_a_van_off_the_fleet_model_is_learned_and_stops_scoring(factor: float) -> None:
+    obs, times = drive("ev2", weave, v0=6.0, accel=15.0, seconds=120.0, seed=4)
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    own, fleet = [], []  # |yaw residual| against the learned van and against the fleet model, late in the drive
+    for o, ti in zip(_van(obs, factor), times, strict=True):
+        g = model.gain
+        model.score_one(o)
+        r = model.last
+        if ti > 60.0 and r is not None and r.valid:
+            own.append(abs(r.yaw_meas - r.yaw_pred))
+            fleet.append(abs(r.yaw_meas - r.yaw_pred / g))
+    assert model.gain == pytest.approx(factor, abs=0.05)
+    assert np.mean(own) < 0.5 * np.mean(fleet)  # the learned gain takes the van's bias out of the residual
+
+
+def test_the_gain_is_bounded_and_learns_nothing_from_samples_no_van_would_give() -> None:
+    obs, _ = drive("ev2", weave, v0=6.0, accel=15.0, seconds=60.0, seed=4)
+    far = ResidualModel(CAL.models["ev2"], CAL)
+    for o in _van(obs, 0.4):  # no van of the fleet answers at 40 %: that is not learned away
+        far.score_one(o)
+    assert far.gain == 1.0 and GAIN_BOUNDS[0] > 0.4
+    edge = ResidualModel(CAL.models["ev2"], CAL)
+    for o in _van(obs, 0.72):
+        edge.score_one(o)
+    assert GAIN_BOUNDS[0] <= edge.gain < 0.8
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    clean = _van(obs, 1.0)
+    for o in clean[:300]:
+        model.score_one(o)
+    g = model.gain
+    attacked = _van(obs[300:], -1.0)  # the van answers the opposite of the command (as under an FDI)
+    scores = [model.score_one(o) for o in attacked]
+    assert model.gain == g and max(scores) > CAL.cusum_k
+
+
+def test_the_unknown_gain_widens_the_sigmas_until_the_van_has_turned() -> None:
+    obs, _ = drive("ev2", weave, v0=6.0, accel=15.0, seconds=60.0, seed=4)
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    sds = []
+    for o in obs:
+        model.score_one(o)
+        if model.last is not None and model.last.valid:
+            sds.append(model.last.gain_sd)
+    assert sds[0] == pytest.approx(GAIN_PRIOR_SD) and max(sds) <= GAIN_PRIOR_SD
+    assert sds[-1] < 0.3 * GAIN_PRIOR_SD

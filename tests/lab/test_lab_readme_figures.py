@@ -5,20 +5,37 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tod_lab.eval_report import summary_markdown, table5_markdown
+import pytest
+
+from tod_lab.eval_report import README_JSON, render_readme, summary_markdown, table5_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
+EVAL = ROOT / "docs/eval"
 
 
 def test_the_readme_evaluation_tables_equal_the_committed_eval_json() -> None:
-    rep = json.loads((ROOT / "docs/eval/eval.json").read_text(encoding="utf-8"))
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    for table in (table5_markdown(rep), summary_markdown(rep)):
-        assert "\n".join(table) in readme, "README table differs from docs/eval/eval.json:\n" + "\n".join(table)
+    for name in README_JSON:
+        assert f"<!-- eval:{name}:" in readme, f"the README shows no table of docs/eval/{README_JSON[name]}"
+    # `python -m tod_lab.eval_report --readme README.md` re-renders them; it must change nothing
+    assert render_readme(readme, EVAL) == readme, "README tables differ from docs/eval/*.json: re-render them"
 
 
-def test_the_committed_report_is_the_one_the_json_renders() -> None:
-    rep = json.loads((ROOT / "docs/eval/eval.json").read_text(encoding="utf-8"))
-    report = (ROOT / "docs/eval/report.md").read_text(encoding="utf-8")
+def test_a_drifted_table_is_caught(tmp_path: Path) -> None:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    rep = json.loads((EVAL / "eval.json").read_text(encoding="utf-8"))
+    rep["adr"]["combined"]["B.1"] = 0.123
+    for file in README_JSON.values():
+        (tmp_path / file).write_bytes((EVAL / file).read_bytes())
+    (tmp_path / "eval.json").write_text(json.dumps(rep), encoding="utf-8")
+    assert render_readme(readme, tmp_path) != readme
+    with pytest.raises(ValueError, match="unknown README block"):
+        render_readme("<!-- eval:spread:nope -->\nx\n<!-- /eval -->", tmp_path)
+
+
+@pytest.mark.parametrize("name", list(README_JSON))
+def test_the_committed_reports_are_the_ones_the_json_renders(name: str) -> None:
+    rep = json.loads((EVAL / README_JSON[name]).read_text(encoding="utf-8"))
+    report = (EVAL / name / "report.md").read_text(encoding="utf-8")
     assert "\n".join(table5_markdown(rep)) in report and "\n".join(summary_markdown(rep)) in report
     assert rep["rule"]["statement"] in report

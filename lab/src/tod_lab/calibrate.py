@@ -193,6 +193,8 @@ class RunData:
     hours: float
     vehicle_id: str = "cal-00"
     log: LogArrays | None = None
+    #: (n,): the predictor's relative gain uncertainty per sample (tod_detector.residual.GAIN_PRIOR_SD)
+    gain_sd: np.ndarray | None = None
 
 
 def sim_spec(mission_seed: int, config: Config, driver_seed: int, vehicle_id: str,
@@ -222,7 +224,7 @@ def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
     lg = run.log
     assert lg is not None
     model = ResidualModel(params)
-    rows: list[tuple[float, float, float, float, float, float, float, float]] = []
+    rows: list[tuple[float, float, float, float, float, float, float, float, float]] = []
     for i in range(lg.t.shape[0]):
         sw = float(lg.sw[i])
         obs = Observation(t_sim=float(lg.t[i]), sent_sw_deg=None if math.isnan(sw) else sw,
@@ -233,9 +235,9 @@ def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
         r = model.last
         if r is not None and r.valid:
             rows.append((r.t_sim, r.yaw_meas, r.ay_meas, r.wheel_yaw_meas, r.yaw_pred, r.ay_pred, r.yaw_pred,
-                         r.delta_rate_radps))
-    a = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
-    return dataclasses.replace(run, t=a[:, 0], meas=a[:, 1:4], pred=a[:, 4:7], rate=a[:, 7])
+                         r.delta_rate_radps, r.gain_sd))
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 9)
+    return dataclasses.replace(run, t=a[:, 0], meas=a[:, 1:4], pred=a[:, 4:7], rate=a[:, 7], gain_sd=a[:, 8])
 
 
 # -- identification ------------------------------------------------------------------------------------------
@@ -432,7 +434,9 @@ def scores_of(run: RunData, sigmas: dict[str, ChannelSigma], cap: float) -> np.n
     total = np.zeros(run.t.shape[0])
     for i, ch in enumerate(CHANNELS):
         s = sigmas[ch]
-        sig = np.sqrt(s.floor**2 + (s.gain * run.pred[:, i]) ** 2 + (s.rate_gain * run.rate) ** 2)
+        u = run.gain_sd if run.gain_sd is not None else 0.0
+        sig = np.sqrt(s.floor**2 + (s.gain * run.pred[:, i]) ** 2 + (s.rate_gain * run.rate) ** 2
+                      + (u * run.pred[:, i]) ** 2)
         z = (run.meas[:, i] - run.pred[:, i]) / sig
         total += np.where(np.isfinite(z), z * z, 0.0)
     out: np.ndarray = np.minimum(total, cap)

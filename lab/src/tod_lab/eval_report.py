@@ -99,6 +99,25 @@ def target_rows(rep: dict[str, Any]) -> list[list[str]]:
              "pass" if t["ok"] else "FAIL"] for t in rep.get("targets", [])]
 
 
+EVIDENCE_COLUMNS = ("set", "attacked runs", "classified as another maneuver", "margin median (p90, max)",
+                    "clean runs", "clean: another maneuver", "clean margin median (p90, max)")
+EVIDENCE_TITLE = ("The paper rule's evidence: its turn verdict on the attacked windows and on the clean ones of the "
+                  "same drivetrain (margin = max other log P - log P(expected); the rule fires when it is > 0)")
+
+
+def evidence_rows(rep: dict[str, Any]) -> list[list[str]]:
+    def m(e: dict[str, Any]) -> str:
+        return f"{_fmt(e['margin_median'], 1)} ({_fmt(e['margin_p90'], 1)}, {_fmt(e['margin_max'], 1)})"
+
+    return [[s, str(e["attacked"]["runs"]), str(e["attacked"]["classified_other"]), m(e["attacked"]),
+             str(e["clean"]["runs"]), str(e["clean"]["classified_other"]), m(e["clean"])]
+            for s, e in rep.get("paper_rule_evidence", {}).items()]
+
+
+def evidence_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md_table(EVIDENCE_COLUMNS, evidence_rows(rep))
+
+
 def clean_markdown(rep: dict[str, Any]) -> list[str]:
     return _md_table(CLEAN_COLUMNS, clean_rows(rep))
 
@@ -352,6 +371,9 @@ def write_report(rep: dict[str, Any], out: Path, results: list[Result]) -> None:
     lines += _md_table(["set", "class", "accuracy", "precision", "recall", "F1"], t3)
     lines += ["", "![confusion](confusion.png)", "", f"## {CLEAN_TITLE}", ""]
     lines += clean_markdown(rep)
+    if rep.get("paper_rule_evidence"):
+        lines += ["", f"## {EVIDENCE_TITLE}", ""]
+        lines += evidence_markdown(rep)
     if rep.get("targets"):
         lines += ["", f"## {TARGETS_TITLE}", ""]
         lines += targets_markdown(rep)
@@ -426,7 +448,7 @@ def write_custom_report(rep: dict[str, Any], out: Path, results: list[Result]) -
 #: README block name -> (eval JSON under docs/eval/, table renderer)
 README_JSON = {"spread": "eval.json", "paper": "paper.json", "adverse": "adverse.json"}
 README_TABLES = {"table5": table5_markdown, "summary": summary_markdown, "clean": clean_markdown,
-                 "targets": targets_markdown}
+                 "targets": targets_markdown, "evidence": evidence_markdown}
 _BLOCK = re.compile(r"(<!-- eval:(\w+):(\w+) -->\n)(.*?)(<!-- /eval -->)", re.S)
 
 

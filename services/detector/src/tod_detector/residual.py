@@ -21,6 +21,21 @@ sample in sub-steps of 20 ms:
   the yaw rate seen by the left/right wheel speed differential (rear axle; ``cos delta``
   on the front axle, scaled by the identified ``wheel_yaw_gain``), a second yaw-rate sensor.
 
+Per-van response gain (``learn`` inside :meth:`ResidualModel.score_one`): the parameters are the
+fleet's, but each van has its own payload, tyres and steering (the plant profile ``spread`` draws
+cornering stiffness +-20 %, payload 0-100 %), so its steady yaw response can sit 20-30 % off the
+fleet model for a whole mission. A least-squares gain ``g = sum(r_meas r_pred) / sum(r_pred^2)``
+over the van's own turning samples (``|r_pred| >= GAIN_MIN_YAW_RADPS``, exponentially forgotten with
+a time constant of ``GAIN_TAU_S`` turning seconds) scales the predicted yaw rate, lateral
+acceleration and wheel yaw, bounded to ``GAIN_BOUNDS`` and used once ``GAIN_MIN_EXCITATION`` of
+turning is seen. Until then the van's gain is unknown: the prediction carries the fleet's spread
+``GAIN_PRIOR_SD`` as an extra relative uncertainty in every channel's sigma, shrinking as the
+estimate gathers excitation (``gain_sd = GAIN_PRIOR_SD / sqrt(1 + excitation / GAIN_MIN_EXCITATION)``).
+It learns only from samples whose measured/predicted yaw ratio is itself a plausible van
+(inside ``GAIN_BOUNDS``): an attacked sample (the vehicle answers another command) mostly is not,
+and a 2 s pulse moves the estimate by far less than its time constant allows. What a slow drift
+attack can do against it is bounded by ``GAIN_BOUNDS``.
+
 Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
 with the size of the predicted response and with the actuator rate (model error
 scales with excitation); the calibration stores them. The score is capped so one
@@ -52,7 +67,15 @@ from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exp
 from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
-MODEL_VERSION = "residual/2"
+MODEL_VERSION = "residual/4"
+#: Per-van response gain (see the module docstring).
+GAIN_TAU_S = 60.0
+GAIN_MIN_YAW_RADPS = 0.04
+GAIN_MIN_EXCITATION = 0.04**2 * 30  # sum r_pred^2 dt: ~3 s of turning at 0.1 rad/s
+GAIN_BOUNDS = (0.7, 1.3)
+#: Relative spread of the steady yaw gain across the fleet (spread profile: cornering stiffness +-20 %,
+#: steering ratio +-5 %, payload 0-100 %, CoG height +-10 %), before a van's own gain is learned.
+GAIN_PRIOR_SD = 0.10
 _EPS = 1e-9
 #: A gap in telemetry longer than this re-initialises the predictor from the measurement.
 MAX_GAP_S = 1.0
@@ -184,6 +207,7 @@ class Residual:
     delta_pred_rad: float
     delta_rate_radps: float  # peak predicted road-wheel rate during the sample period
     valid: bool  # False while re-synchronising (unknown seq, gap, start)
+    gain_sd: float = 0.0  # relative uncertainty of the van's response gain in the sigmas (see GAIN_PRIOR_SD)
 
 
 class ResidualModel:
@@ -197,6 +221,29 @@ class ResidualModel:
         #: Times the numeric guard reset the predictor (arithmetic error or non-finite state/score).
         self.numeric_resets = 0
         self.reset()
+        self.reset_gain()
+
+    def reset_gain(self) -> None:
+        """Forget the van's learned response gain (a new vehicle, a new drivetrain)."""
+        self._g_num = 0.0  # sum r_meas r_pred dt, forgotten with GAIN_TAU_S
+        self._g_den = 0.0  # sum r_pred^2 dt
+        self.gain = 1.0
+
+    @property
+    def gain_sd(self) -> float:
+        """Relative uncertainty of the learned gain: the fleet's spread until the van has turned enough."""
+        return GAIN_PRIOR_SD / math.sqrt(1.0 + self._g_den / GAIN_MIN_EXCITATION)
+
+    def _learn_gain(self, r_meas: float, r_pred: float, dt: float) -> None:
+        lo, hi = GAIN_BOUNDS
+        if not (math.isfinite(r_meas) and abs(r_pred) >= GAIN_MIN_YAW_RADPS and 0.0 < dt <= MAX_GAP_S
+                and lo <= r_meas / r_pred <= hi):
+            return
+        keep = math.exp(-dt / GAIN_TAU_S)
+        self._g_num = keep * self._g_num + r_meas * r_pred * dt
+        self._g_den = keep * self._g_den + r_pred * r_pred * dt
+        if self._g_den >= GAIN_MIN_EXCITATION:
+            self.gain = min(hi, max(lo, self._g_num / self._g_den))
 
     def reset(self) -> None:
         self._t: float | None = None
@@ -297,7 +344,10 @@ class ResidualModel:
         if math.isfinite(obs.t_sim):
             self._t = obs.t_sim
         self._v = v
-        return self._score(obs, rate)
+        score = self._score(obs, rate)
+        if self.last is not None and self.last.valid:
+            self._learn_gain(obs.yaw_rate_radps, self.r, dt)
+        return score
 
     def _score(self, obs: Observation, rate: float) -> float:
         s = self.spec
@@ -308,21 +358,22 @@ class ResidualModel:
             cd = max(math.cos(self.delta), 0.3)
             wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
         meas = (obs.yaw_rate_radps, obs.ay_mps2, wheel_yaw)
-        pred = (self.r, self.ay, self.r)
+        g, u = self.gain, self.gain_sd
+        pred = (g * self.r, g * self.ay, g * self.r)
         z = [0.0, 0.0, 0.0]
         total = 0.0
         for i, (y, yhat, sg) in enumerate(zip(meas, pred, self._sig, strict=True)):
             if not math.isfinite(y):
                 continue
-            z[i] = (y - yhat) / max(sg.sigma(yhat, rate), _EPS)
+            z[i] = (y - yhat) / max(math.hypot(sg.sigma(yhat, rate), u * yhat), _EPS)
             total += z[i] * z[i]
         valid = self._resync <= 0
         if not valid:
             self._resync -= 1
             total = 0.0
         score = min(total, self.cal.score_cap)  # inf -> the cap; NaN stays NaN (the guard resets)
-        self.last = Residual(obs.t_sim, score, self.r, obs.yaw_rate_radps, self.ay, obs.ay_mps2, wheel_yaw,
-                             (z[0], z[1], z[2]), self.delta, rate, valid)
+        self.last = Residual(obs.t_sim, score, pred[0], obs.yaw_rate_radps, pred[1], obs.ay_mps2, wheel_yaw,
+                             (z[0], z[1], z[2]), self.delta, rate, valid, u)
         return score
 
 

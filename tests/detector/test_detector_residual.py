@@ -17,6 +17,7 @@ from tod_detector.residual import (
     GAIN_BOUNDS,
     GAIN_PRIOR_SD,
     MODEL_VERSION,
+    NOISE_MAX,
     RESYNC_SAMPLES,
     ChannelSigma,
     Cusum,
@@ -399,3 +400,42 @@ def test_the_unknown_gain_widens_the_sigmas_until_the_van_has_turned() -> None:
             sds.append(model.last.gain_sd)
     assert sds[0] == pytest.approx(GAIN_PRIOR_SD) and max(sds) <= GAIN_PRIOR_SD
     assert sds[-1] < 0.3 * GAIN_PRIOR_SD
+
+
+# -- the per-van sensor noise -------------------------------------------------------------------------------
+
+
+def _noisy(obs: list[Observation], extra: float, seed: int) -> list[Observation]:
+    """The same drive with ``extra`` x the yaw floor of white noise added to the yaw rate."""
+    rng = np.random.default_rng(seed)
+    fl = CAL.sigmas["yaw"].floor
+    return [dataclasses.replace(o, yaw_rate_radps=o.yaw_rate_radps + float(rng.normal(0.0, extra * fl)),
+                                wheel_speed_radps=()) for o in obs]
+
+
+def test_a_noisier_van_is_learned_and_unknown_noise_is_taken_as_the_worst() -> None:
+    obs, _ = drive("ev2", lambda t: 0.0 if t < 20.0 else weave(t), v0=6.0, accel=15.0, seconds=60.0, seed=5)
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    first = None
+    for o in _noisy(obs, 3.0, 1):
+        model.score_one(o)
+        if first is None and model.last is not None and model.last.valid:
+            first = model.last.noise
+    assert first == (NOISE_MAX, NOISE_MAX, NOISE_MAX)  # nothing learned yet: conservative
+    assert 2.5 < model.noise[0] < 3.8  # the van's yaw noise: the floor's own ~1 plus 3 x added
+    quiet = ResidualModel(CAL.models["ev2"], CAL)
+    for o in _noisy(obs, 0.0, 1):
+        quiet.score_one(o)
+    assert quiet.noise[0] < 1.6
+
+
+def test_attack_residuals_do_not_inflate_the_noise_level() -> None:
+    obs, times = drive("ev2", lambda t: 0.0, v0=6.0, accel=15.0, seconds=40.0, seed=6)
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    for o, t in zip(obs, times, strict=True):
+        if t >= 20.0:  # a steady 0.2 rad/s yaw the command never asked for: every sample far outside the gate
+            o = dataclasses.replace(o, yaw_rate_radps=o.yaw_rate_radps + 0.2)
+        model.score_one(o)
+        if t < 20.0:
+            before = model.noise[0]
+    assert model.noise[0] == before

@@ -195,6 +195,8 @@ class RunData:
     log: LogArrays | None = None
     #: (n,): the predictor's relative gain uncertainty per sample (tod_detector.residual.GAIN_PRIOR_SD)
     gain_sd: np.ndarray | None = None
+    #: (n, 3): the van's learned noise level per channel and sample (x the floor; tod_detector.residual.NOISE_MAX)
+    noise: np.ndarray | None = None
 
 
 def sim_spec(mission_seed: int, config: Config, driver_seed: int, vehicle_id: str,
@@ -224,7 +226,7 @@ def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
     lg = run.log
     assert lg is not None
     model = ResidualModel(params)
-    rows: list[tuple[float, float, float, float, float, float, float, float, float]] = []
+    rows: list[tuple[float, ...]] = []
     for i in range(lg.t.shape[0]):
         sw = float(lg.sw[i])
         obs = Observation(t_sim=float(lg.t[i]), sent_sw_deg=None if math.isnan(sw) else sw,
@@ -235,9 +237,10 @@ def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
         r = model.last
         if r is not None and r.valid:
             rows.append((r.t_sim, r.yaw_meas, r.ay_meas, r.wheel_yaw_meas, r.yaw_pred, r.ay_pred, r.yaw_pred,
-                         r.delta_rate_radps, r.gain_sd))
-    a = np.asarray(rows, dtype=np.float64).reshape(-1, 9)
-    return dataclasses.replace(run, t=a[:, 0], meas=a[:, 1:4], pred=a[:, 4:7], rate=a[:, 7], gain_sd=a[:, 8])
+                         r.delta_rate_radps, r.gain_sd, *r.noise))
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 12)
+    return dataclasses.replace(run, t=a[:, 0], meas=a[:, 1:4], pred=a[:, 4:7], rate=a[:, 7], gain_sd=a[:, 8],
+                               noise=a[:, 9:12])
 
 
 # -- identification ------------------------------------------------------------------------------------------
@@ -435,7 +438,8 @@ def scores_of(run: RunData, sigmas: dict[str, ChannelSigma], cap: float) -> np.n
     for i, ch in enumerate(CHANNELS):
         s = sigmas[ch]
         u = run.gain_sd if run.gain_sd is not None else 0.0
-        sig = np.sqrt(s.floor**2 + (s.gain * run.pred[:, i]) ** 2 + (s.rate_gain * run.rate) ** 2
+        noise = run.noise[:, i] if run.noise is not None else 1.0
+        sig = np.sqrt((noise * s.floor) ** 2 + (s.gain * run.pred[:, i]) ** 2 + (s.rate_gain * run.rate) ** 2
                       + (u * run.pred[:, i]) ** 2)
         z = (run.meas[:, i] - run.pred[:, i]) / sig
         total += np.where(np.isfinite(z), z * z, 0.0)

@@ -36,6 +36,12 @@ It learns only from samples whose measured/predicted yaw ratio is itself a plaus
 and a 2 s pulse moves the estimate by far less than its time constant allows. What a slow drift
 attack can do against it is bounded by ``GAIN_BOUNDS``.
 
+Per-van sensor noise: the calibrated floors are one fleet's sensors in one weather; each van's
+own noise level per channel (``ResidualModel.noise``, x the floor, between 1 and ``NOISE_MAX``)
+is learned from the samples where the floor dominates the sigma (standing, straights), with a
+robust gate so an attack's residuals do not inflate it, and is taken as ``NOISE_MAX`` until
+``NOISE_MIN_S`` of such samples are seen.
+
 Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
 with the size of the predicted response and with the actuator rate (model error
 scales with excitation); the calibration stores them. The score is capped so one
@@ -67,7 +73,7 @@ from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exp
 from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
-MODEL_VERSION = "residual/4"
+MODEL_VERSION = "residual/5"
 #: Per-van response gain (see the module docstring).
 GAIN_TAU_S = 60.0
 GAIN_MIN_YAW_RADPS = 0.04
@@ -76,6 +82,15 @@ GAIN_BOUNDS = (0.7, 1.3)
 #: Relative spread of the steady yaw gain across the fleet (spread profile: cornering stiffness +-20 %,
 #: steering ratio +-5 %, payload 0-100 %, CoG height +-10 %), before a van's own gain is learned.
 GAIN_PRIOR_SD = 0.10
+#: Per-van sensor noise: each channel's floor is scaled by the van's own noise level, learned from the
+#: samples where the floor dominates its sigma (at standstill, on straights), robustly (only residuals
+#: within NOISE_GATE of the current level), over NOISE_TAU_S of such samples; never below the calibrated
+#: floor and at most NOISE_MAX times it. Until NOISE_MIN_S of such samples are seen (the first seconds of
+#: a van, usually standing at its start) the level is unknown and taken as NOISE_MAX: conservative.
+NOISE_TAU_S = 30.0
+NOISE_GATE = 4.0
+NOISE_MAX = 4.0
+NOISE_MIN_S = 3.0  # seconds of floor-dominated samples before the estimate is used
 _EPS = 1e-9
 #: A gap in telemetry longer than this re-initialises the predictor from the measurement.
 MAX_GAP_S = 1.0
@@ -120,9 +135,10 @@ class ChannelSigma:
     gain: float = 0.0
     rate_gain: float = 0.0
 
-    def sigma(self, predicted: float, delta_rate: float) -> float:
+    def sigma(self, predicted: float, delta_rate: float, noise: float = 1.0) -> float:
+        """``noise`` scales the floor (the sensor noise): the van's own, learned online (1 = calibrated)."""
         # hypot: no OverflowError (``x ** 2`` raises for |x| > ~1e154), inf at worst
-        return math.hypot(self.floor, self.gain * predicted, self.rate_gain * delta_rate)
+        return math.hypot(noise * self.floor, self.gain * predicted, self.rate_gain * delta_rate)
 
 
 def _default_sigmas() -> dict[str, ChannelSigma]:
@@ -208,6 +224,7 @@ class Residual:
     delta_rate_radps: float  # peak predicted road-wheel rate during the sample period
     valid: bool  # False while re-synchronising (unknown seq, gap, start)
     gain_sd: float = 0.0  # relative uncertainty of the van's response gain in the sigmas (see GAIN_PRIOR_SD)
+    noise: tuple[float, float, float] = (1.0, 1.0, 1.0)  # the van's noise level per channel (x the floor)
 
 
 class ResidualModel:
@@ -228,6 +245,23 @@ class ResidualModel:
         self._g_num = 0.0  # sum r_meas r_pred dt, forgotten with GAIN_TAU_S
         self._g_den = 0.0  # sum r_pred^2 dt
         self.gain = 1.0
+        self._n_sum = [0.0, 0.0, 0.0]  # sum (residual / floor)^2 dt per channel, forgotten with NOISE_TAU_S
+        self._n_w = [0.0, 0.0, 0.0]  # sum dt
+        self.noise = [NOISE_MAX, NOISE_MAX, NOISE_MAX]
+
+    def _learn_noise(self, i: int, e: float, floor: float, sigma: float, dt: float) -> None:
+        if not (math.isfinite(e) and 0.0 < dt <= MAX_GAP_S and floor > 0.0):
+            return
+        if self.noise[i] * floor < 0.7 * sigma:  # the model-error terms dominate: not a noise sample
+            return
+        x = e / floor
+        if abs(x) > NOISE_GATE * self.noise[i]:
+            return
+        keep = math.exp(-dt / NOISE_TAU_S)
+        self._n_sum[i] = keep * self._n_sum[i] + x * x * dt
+        self._n_w[i] = keep * self._n_w[i] + dt
+        if self._n_w[i] >= NOISE_MIN_S:
+            self.noise[i] = min(NOISE_MAX, max(1.0, math.sqrt(self._n_sum[i] / self._n_w[i])))
 
     @property
     def gain_sd(self) -> float:
@@ -345,8 +379,14 @@ class ResidualModel:
             self._t = obs.t_sim
         self._v = v
         score = self._score(obs, rate)
-        if self.last is not None and self.last.valid:
+        last = self.last
+        if last is not None and last.valid:
             self._learn_gain(obs.yaw_rate_radps, self.r, dt)
+            for i, (y, yhat) in enumerate(((last.yaw_meas, last.yaw_pred), (last.ay_meas, last.ay_pred),
+                                           (last.wheel_yaw_meas, last.yaw_pred))):
+                sg = self._sig[i]
+                self._learn_noise(i, y - yhat, sg.floor,
+                                  math.hypot(sg.sigma(yhat, rate, self.noise[i]), self.gain_sd * yhat), dt)
         return score
 
     def _score(self, obs: Observation, rate: float) -> float:
@@ -365,7 +405,7 @@ class ResidualModel:
         for i, (y, yhat, sg) in enumerate(zip(meas, pred, self._sig, strict=True)):
             if not math.isfinite(y):
                 continue
-            z[i] = (y - yhat) / max(math.hypot(sg.sigma(yhat, rate), u * yhat), _EPS)
+            z[i] = (y - yhat) / max(math.hypot(sg.sigma(yhat, rate, self.noise[i]), u * yhat), _EPS)
             total += z[i] * z[i]
         valid = self._resync <= 0
         if not valid:
@@ -373,7 +413,8 @@ class ResidualModel:
             total = 0.0
         score = min(total, self.cal.score_cap)  # inf -> the cap; NaN stays NaN (the guard resets)
         self.last = Residual(obs.t_sim, score, pred[0], obs.yaw_rate_radps, pred[1], obs.ay_mps2, wheel_yaw,
-                             (z[0], z[1], z[2]), self.delta, rate, valid, u)
+                             (z[0], z[1], z[2]), self.delta, rate, valid, u,
+                             (self.noise[0], self.noise[1], self.noise[2]))
         return score
 
 

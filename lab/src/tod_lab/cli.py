@@ -44,7 +44,8 @@ def _configs(text: str) -> list[str]:
     return out
 
 
-def _hours(text: str) -> float:
+def hours_arg(text: str) -> float:
+    """argparse type of ``--soak-hours`` (tod dataset, tod eval): hours in [0, 1000]."""
     try:
         v = float(text)
     except ValueError:
@@ -78,7 +79,7 @@ def dataset_main(argv: Sequence[str] | None = None) -> int:
                    help="sign of eps: oppose the turn (default) or random")
     p.add_argument("--plant", choices=PLANTS, default=dataset.DEFAULT_PLANT,
                    help="plant profile of every van (default: spread, a drawn fleet; nominal: the physics core as is)")
-    p.add_argument("--soak-hours", type=_hours, default=dataset.DEFAULT_SOAK_HOURS, metavar="H",
+    p.add_argument("--soak-hours", type=hours_arg, default=dataset.DEFAULT_SOAK_HOURS, metavar="H",
                    help="clean full missions, vehicle-hours over all drivetrains (tod eval's false-alarm exposure; "
                         "default: 20)")
     p.add_argument("--jobs", type=int, default=_default_jobs(), help="worker processes (default: min(2, cores))")

@@ -51,6 +51,7 @@ from pathlib import Path
 
 from tod_detector.turn_model import CLASSES
 from tod_lab import scoring
+from tod_lab.cli import hours_arg
 from tod_lab.dataset import DEFAULT_PLANT, DEFAULT_SOAK_HOURS, Dataset, DatasetError, generate, load
 from tod_lab.eval_jobs import (
     DEFAULT_A_CONFIG,
@@ -87,16 +88,6 @@ def _seconds(text: str) -> float:
     return v
 
 
-def _hours(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected hours, got {text!r}") from None
-    if not (v >= 0.0 and v <= 1000.0):
-        raise argparse.ArgumentTypeError("must be in [0, 1000]")
-    return v
-
-
 def _positive(text: str) -> int:
     try:
         v = int(text)
@@ -121,7 +112,7 @@ def parser() -> argparse.ArgumentParser:
                    help="an alert detects an attack only when it starts between the first attacked command and "
                         "S seconds after the last one (default 5)")
     p.add_argument("--jobs", type=_positive, default=2, help="worker processes")
-    p.add_argument("--soak-hours", type=_hours, default=DEFAULT_SOAK_HOURS, metavar="H",
+    p.add_argument("--soak-hours", type=hours_arg, default=DEFAULT_SOAK_HOURS, metavar="H",
                    help="clean full missions (false-alarm exposure), vehicle-hours over all drivetrains, taken from "
                         "the dataset's soak (default 20; 0: none)")
     p.add_argument("--plant", choices=PLANTS, default=DEFAULT_PLANT,

@@ -83,12 +83,6 @@ class Result:
                                                                                       self.attack_end)
         return Run(self.kind, tuple(self.starts.get(key, ())), self.sim_s, window, self.tags())
 
-    def kind_run(self, kind: str) -> Run:
-        """This run as the alerts of one kind alone saw it."""
-        window = None if self.attack_start is None or self.attack_end is None else (self.attack_start,
-                                                                                      self.attack_end)
-        return Run(self.kind, tuple(self.kind_starts.get(kind, ())), self.sim_s, window, self.tags())
-
 
 # -- the worker's state (one per process) ----------------------------------------------------------------------
 
@@ -240,7 +234,10 @@ def _trace(job: Job) -> Trace:
 
         assert _DATASET is not None, "the paper's protocol replays a dataset's recordings"
         return open_loop_trace(_DATASET, job.config, job.split, job.index)
-    if job.kind in ("clean", "attack", "soak") and _DATASET is not None and not (_RESIMULATE and job.kind != "soak"):
+    # stored runs replay as recorded; --resimulate re-simulates the maneuvers (a soak mission was one lane
+    # of a fleet: alone it would draw other noise, so it always replays)
+    stored = job.kind == "soak" or (job.kind in ("clean", "attack") and not _RESIMULATE)
+    if stored and _DATASET is not None:
         return trace_from_dataset(_DATASET, job.config, job.split, job.index)
     assert job.spec is not None
     return simulate(spec_from_record(job.spec))

@@ -77,6 +77,7 @@ RANGES: Final[dict[str, dict[str, tuple[float, float]]]] = {
         "latitude_deg": _LAT,
         "longitude_deg": _LON,
         "commands_received": _SEQ,
+        "commands_rejected_auth": _SEQ,
     },
     "Motor": {"speed_rpm": (-50_000.0, 50_000.0), "torque_nm": (-20_000.0, 20_000.0),
               "power_w": (-2e6, 2e6)},
@@ -96,6 +97,7 @@ MAX_STR: Final[dict[str, dict[str, int]]] = {
     "Telemetry": {"faults": 256},
     "GridEdge": {"from_node": 64, "to_node": 64},
     "ContextEvent": {"event_id": 256, "intersection_id": 256},
+    "Authenticator": {"key_id": 64, "alg": 32},
 }
 
 M = TypeVar("M", bound=Message)

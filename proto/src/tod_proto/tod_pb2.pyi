@@ -95,17 +95,31 @@ class Header(_message.Message):
     t_wall_ns: int
     def __init__(self, schema_version: _Optional[int] = ..., vehicle_id: _Optional[str] = ..., seq: _Optional[int] = ..., t_sim: _Optional[float] = ..., t_wall_ns: _Optional[int] = ...) -> None: ...
 
+class Authenticator(_message.Message):
+    __slots__ = ("key_id", "alg", "epoch", "tag")
+    KEY_ID_FIELD_NUMBER: _ClassVar[int]
+    ALG_FIELD_NUMBER: _ClassVar[int]
+    EPOCH_FIELD_NUMBER: _ClassVar[int]
+    TAG_FIELD_NUMBER: _ClassVar[int]
+    key_id: str
+    alg: str
+    epoch: int
+    tag: bytes
+    def __init__(self, key_id: _Optional[str] = ..., alg: _Optional[str] = ..., epoch: _Optional[int] = ..., tag: _Optional[bytes] = ...) -> None: ...
+
 class ControlCommand(_message.Message):
-    __slots__ = ("header", "steering_wheel_deg", "accelerator_pct", "brake_pct")
+    __slots__ = ("header", "steering_wheel_deg", "accelerator_pct", "brake_pct", "auth")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     STEERING_WHEEL_DEG_FIELD_NUMBER: _ClassVar[int]
     ACCELERATOR_PCT_FIELD_NUMBER: _ClassVar[int]
     BRAKE_PCT_FIELD_NUMBER: _ClassVar[int]
+    AUTH_FIELD_NUMBER: _ClassVar[int]
     header: Header
     steering_wheel_deg: float
     accelerator_pct: float
     brake_pct: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., steering_wheel_deg: _Optional[float] = ..., accelerator_pct: _Optional[float] = ..., brake_pct: _Optional[float] = ...) -> None: ...
+    auth: Authenticator
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., steering_wheel_deg: _Optional[float] = ..., accelerator_pct: _Optional[float] = ..., brake_pct: _Optional[float] = ..., auth: _Optional[_Union[Authenticator, _Mapping]] = ...) -> None: ...
 
 class Motor(_message.Message):
     __slots__ = ("position", "speed_rpm", "torque_nm", "power_w")
@@ -132,7 +146,7 @@ class CommandEcho(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., steering_wheel_deg: _Optional[float] = ..., accelerator_pct: _Optional[float] = ..., brake_pct: _Optional[float] = ...) -> None: ...
 
 class Telemetry(_message.Message):
-    __slots__ = ("header", "config", "battery_soc", "battery_voltage_v", "battery_current_a", "velocity_mps", "ax_mps2", "ay_mps2", "az_mps2", "yaw_rate_radps", "roll_rad", "pitch_rad", "heading_rad", "steering_wheel_deg", "accelerator_pct", "brake_pct", "motors", "wheel_speed_radps", "latitude_deg", "longitude_deg", "health", "faults", "echo", "commands_received")
+    __slots__ = ("header", "config", "battery_soc", "battery_voltage_v", "battery_current_a", "velocity_mps", "ax_mps2", "ay_mps2", "az_mps2", "yaw_rate_radps", "roll_rad", "pitch_rad", "heading_rad", "steering_wheel_deg", "accelerator_pct", "brake_pct", "motors", "wheel_speed_radps", "latitude_deg", "longitude_deg", "health", "faults", "echo", "commands_received", "auth", "commands_rejected_auth")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     BATTERY_SOC_FIELD_NUMBER: _ClassVar[int]
@@ -157,6 +171,8 @@ class Telemetry(_message.Message):
     FAULTS_FIELD_NUMBER: _ClassVar[int]
     ECHO_FIELD_NUMBER: _ClassVar[int]
     COMMANDS_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    AUTH_FIELD_NUMBER: _ClassVar[int]
+    COMMANDS_REJECTED_AUTH_FIELD_NUMBER: _ClassVar[int]
     header: Header
     config: DrivetrainConfig
     battery_soc: float
@@ -181,17 +197,21 @@ class Telemetry(_message.Message):
     faults: _containers.RepeatedScalarFieldContainer[str]
     echo: CommandEcho
     commands_received: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., config: _Optional[_Union[DrivetrainConfig, str]] = ..., battery_soc: _Optional[float] = ..., battery_voltage_v: _Optional[float] = ..., battery_current_a: _Optional[float] = ..., velocity_mps: _Optional[float] = ..., ax_mps2: _Optional[float] = ..., ay_mps2: _Optional[float] = ..., az_mps2: _Optional[float] = ..., yaw_rate_radps: _Optional[float] = ..., roll_rad: _Optional[float] = ..., pitch_rad: _Optional[float] = ..., heading_rad: _Optional[float] = ..., steering_wheel_deg: _Optional[float] = ..., accelerator_pct: _Optional[float] = ..., brake_pct: _Optional[float] = ..., motors: _Optional[_Iterable[_Union[Motor, _Mapping]]] = ..., wheel_speed_radps: _Optional[_Iterable[float]] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., health: _Optional[_Union[HealthStatus, str]] = ..., faults: _Optional[_Iterable[str]] = ..., echo: _Optional[_Union[CommandEcho, _Mapping]] = ..., commands_received: _Optional[int] = ...) -> None: ...
+    auth: Authenticator
+    commands_rejected_auth: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., config: _Optional[_Union[DrivetrainConfig, str]] = ..., battery_soc: _Optional[float] = ..., battery_voltage_v: _Optional[float] = ..., battery_current_a: _Optional[float] = ..., velocity_mps: _Optional[float] = ..., ax_mps2: _Optional[float] = ..., ay_mps2: _Optional[float] = ..., az_mps2: _Optional[float] = ..., yaw_rate_radps: _Optional[float] = ..., roll_rad: _Optional[float] = ..., pitch_rad: _Optional[float] = ..., heading_rad: _Optional[float] = ..., steering_wheel_deg: _Optional[float] = ..., accelerator_pct: _Optional[float] = ..., brake_pct: _Optional[float] = ..., motors: _Optional[_Iterable[_Union[Motor, _Mapping]]] = ..., wheel_speed_radps: _Optional[_Iterable[float]] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., health: _Optional[_Union[HealthStatus, str]] = ..., faults: _Optional[_Iterable[str]] = ..., echo: _Optional[_Union[CommandEcho, _Mapping]] = ..., commands_received: _Optional[int] = ..., auth: _Optional[_Union[Authenticator, _Mapping]] = ..., commands_rejected_auth: _Optional[int] = ...) -> None: ...
 
 class Mission(_message.Message):
-    __slots__ = ("header", "mission_id", "geojson")
+    __slots__ = ("header", "mission_id", "geojson", "auth")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     MISSION_ID_FIELD_NUMBER: _ClassVar[int]
     GEOJSON_FIELD_NUMBER: _ClassVar[int]
+    AUTH_FIELD_NUMBER: _ClassVar[int]
     header: Header
     mission_id: str
     geojson: str
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., mission_id: _Optional[str] = ..., geojson: _Optional[str] = ...) -> None: ...
+    auth: Authenticator
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., mission_id: _Optional[str] = ..., geojson: _Optional[str] = ..., auth: _Optional[_Union[Authenticator, _Mapping]] = ...) -> None: ...
 
 class GridEdge(_message.Message):
     __slots__ = ("from_node", "to_node")
@@ -202,7 +222,7 @@ class GridEdge(_message.Message):
     def __init__(self, from_node: _Optional[str] = ..., to_node: _Optional[str] = ...) -> None: ...
 
 class ContextEvent(_message.Message):
-    __slots__ = ("header", "event_id", "kind", "intersection_id", "latitude_deg", "longitude_deg", "radius_m", "t_start", "t_end", "active", "closed_edges", "description")
+    __slots__ = ("header", "event_id", "kind", "intersection_id", "latitude_deg", "longitude_deg", "radius_m", "t_start", "t_end", "active", "closed_edges", "description", "auth")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     EVENT_ID_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
@@ -215,6 +235,7 @@ class ContextEvent(_message.Message):
     ACTIVE_FIELD_NUMBER: _ClassVar[int]
     CLOSED_EDGES_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTION_FIELD_NUMBER: _ClassVar[int]
+    AUTH_FIELD_NUMBER: _ClassVar[int]
     header: Header
     event_id: str
     kind: ContextKind
@@ -227,7 +248,8 @@ class ContextEvent(_message.Message):
     active: bool
     closed_edges: _containers.RepeatedCompositeFieldContainer[GridEdge]
     description: str
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., event_id: _Optional[str] = ..., kind: _Optional[_Union[ContextKind, str]] = ..., intersection_id: _Optional[str] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., radius_m: _Optional[float] = ..., t_start: _Optional[float] = ..., t_end: _Optional[float] = ..., active: _Optional[bool] = ..., closed_edges: _Optional[_Iterable[_Union[GridEdge, _Mapping]]] = ..., description: _Optional[str] = ...) -> None: ...
+    auth: Authenticator
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., event_id: _Optional[str] = ..., kind: _Optional[_Union[ContextKind, str]] = ..., intersection_id: _Optional[str] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., radius_m: _Optional[float] = ..., t_start: _Optional[float] = ..., t_end: _Optional[float] = ..., active: _Optional[bool] = ..., closed_edges: _Optional[_Iterable[_Union[GridEdge, _Mapping]]] = ..., description: _Optional[str] = ..., auth: _Optional[_Union[Authenticator, _Mapping]] = ...) -> None: ...
 
 class Alert(_message.Message):
     __slots__ = ("header", "id", "fingerprint", "kind", "severity", "status", "starts_at_sim", "ends_at_sim", "starts_at_wall_ns", "ends_at_wall_ns", "latitude_deg", "longitude_deg", "intersection_id", "expected", "observed", "summary", "evidence_json", "suppressed_reason")

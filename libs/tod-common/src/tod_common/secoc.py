@@ -1,0 +1,434 @@
+"""Message authentication in the manner of AUTOSAR SecOC: authenticator, freshness, verification.
+
+Every ControlCommand, Telemetry, Mission and ContextEvent may carry an ``Authenticator``
+(field 30: ``key_id``, ``alg``, ``epoch``, ``tag``). The tag covers (:func:`auth_input`)::
+
+    "tod-secoc/1" 0x00 | lp(message type) | lp(binding) | lp(key_id) | lp(alg) | epoch (8 bytes, BE)
+                       | the message serialized deterministically with the auth field cleared
+
+(``lp`` = 4-byte big-endian length, then the UTF-8 bytes). The **binding** is
+``tod/<vehicle>/<stream family>``: ``cmd`` for ``cmd/operator`` and ``cmd/vehicle``,
+``telemetry`` for ``telemetry/raw`` and ``telemetry``, ``mission``, ``context``. It binds
+the vehicle and the stream, not the literal key, so that the relay hop (the MITM forwards
+``cmd/operator`` to ``cmd/vehicle`` and ``telemetry/raw`` to ``telemetry``) keeps a
+message it did not change valid, while a payload of another type, of another vehicle or
+on another stream fails. The header's ``seq`` and ``t_sim`` are inside the serialized
+message, so they are authenticated: they are the freshness value.
+
+Algorithms and roles (:data:`POLICY`): commands are signed by the ``operator`` and
+telemetry by the ``vehicle`` with ``hmac-sha256-128`` (HMAC-SHA256 truncated to 16 bytes,
+under the per-vehicle key derived from the role's master, :mod:`tod_common.keyring`);
+missions by the ``operator`` and context events by the ``operator`` or the
+``infrastructure`` with ``ed25519``, so that the detector and the vehicles, which hold
+only public keys of those roles in principle, cannot forge them.
+
+Freshness (:class:`Freshness`): per stream (binding + signer role) the verifier keeps the
+current ``epoch`` (random 63-bit per publisher start), its last accepted ``seq``, the
+newest ``t_sim`` and the newest ``t_wall_ns``. It rejects as ``stale``:
+
+- ``seq <= last`` in the current epoch (a replay; missions accept ``seq == last``: the
+  queryable re-delivers the same mission);
+- ``t_sim`` more than :data:`T_SIM_WINDOW_S` (5 s of simulation time) behind the newest
+  ``t_sim`` of that epoch;
+- a new epoch whose ``t_wall_ns`` is older than the previous epoch's newest ``t_wall_ns``
+  minus :data:`EPOCH_SKEW_S` (2 s), or one of the last :data:`RETIRED_EPOCHS` retired
+  epochs (a replay of an earlier run);
+- the first message of a stream the verifier does not know (first contact, or its state
+  was evicted) or of a new epoch whose ``t_wall_ns`` is more than :data:`MAX_AGE_S` (60 s)
+  older than the receiver's clock (missions excepted: a mission is a document, queried
+  long after it was issued).
+
+State is bounded (LRU of ``max_streams``); it is updated only by messages whose tag
+verified, so forgeries cannot poison it. Failures have a bounded reason
+(:data:`REASONS`): ``missing`` (no authenticator where one is required), ``unknown_key``
+(key id not held, wrong algorithm or a role that may not sign this type), ``bad_tag``,
+``stale``. Services reject them with reason ``auth`` and count the detail.
+
+``python -m tod_common.secoc --bench`` prints the cost of signing and verifying.
+"""
+
+from __future__ import annotations
+
+import hmac
+import os
+import struct
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from cryptography.exceptions import InvalidSignature
+from google.protobuf.message import Message
+
+from tod_common.keyring import ALG_ED25519, ALG_HMAC, Key, Keyring
+
+DOMAIN: Final = b"tod-secoc/1\x00"
+TAG_BYTES: Final = {ALG_HMAC: 16, ALG_ED25519: 64}
+#: Bounded failure reasons (label values of ``tod_<service>_auth_failures_total{reason}``).
+REASONS: Final = ("missing", "unknown_key", "bad_tag", "stale")
+#: The rejection reason services count in ``tod_<service>_rejected_messages_total{reason}``.
+REJECT_REASON: Final = "auth"
+AUTH_FIELD: Final = "auth"
+#: Who may sign what, with which algorithm: message type -> (algorithm, roles).
+POLICY: Final[dict[str, tuple[str, frozenset[str]]]] = {
+    "tod.v1.ControlCommand": (ALG_HMAC, frozenset({"operator"})),
+    "tod.v1.Telemetry": (ALG_HMAC, frozenset({"vehicle"})),
+    "tod.v1.Mission": (ALG_ED25519, frozenset({"operator"})),
+    "tod.v1.ContextEvent": (ALG_ED25519, frozenset({"operator", "infrastructure"})),
+}
+#: Stream (key suffix after tod/<vehicle>/) -> its family in the binding.
+FAMILIES: Final = {"cmd/operator": "cmd", "cmd/vehicle": "cmd", "telemetry/raw": "telemetry",
+                   "telemetry": "telemetry", "mission": "mission", "context": "context"}
+T_SIM_WINDOW_S: Final = 5.0
+EPOCH_SKEW_S: Final = 2.0
+MAX_AGE_S: Final = 60.0
+RETIRED_EPOCHS: Final = 8
+#: Types whose current message may be delivered again (same seq): the mission put and its queryable.
+REPEATABLE: Final = frozenset({"tod.v1.Mission"})
+EPOCH_MAX: Final = 2**63 - 1
+
+
+class AuthError(Exception):
+    """A message that failed authentication; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        assert reason in REASONS, reason
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def new_epoch() -> int:
+    """A random non-zero 63-bit epoch (fits every signed 64-bit integer)."""
+    return (int.from_bytes(os.urandom(8), "big") & EPOCH_MAX) or 1
+
+
+def binding(vehicle_id: str, stream: str) -> str:
+    """``tod/<vehicle>/<family>`` of a stream (ValueError for a stream that is not authenticated)."""
+    fam = FAMILIES.get(stream)
+    if fam is None:
+        raise ValueError(f"stream {stream!r} carries no authenticator")
+    return f"tod/{vehicle_id}/{fam}"
+
+
+def _lp(data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + data
+
+
+def auth_input(type_name: str, bind: str, key_id: str, alg: str, epoch: int, body: bytes) -> bytes:
+    """The byte string the tag covers (see the module doc)."""
+    return b"".join((DOMAIN, _lp(type_name.encode()), _lp(bind.encode()), _lp(key_id.encode()),
+                     _lp(alg.encode()), struct.pack(">Q", epoch), body))
+
+
+def _body(msg: Message) -> bytes:
+    """The message serialized deterministically without its authenticator (``msg`` is left as it was)."""
+    if not msg.HasField(AUTH_FIELD):
+        return msg.SerializeToString(deterministic=True)
+    saved = getattr(msg, AUTH_FIELD).SerializeToString()
+    msg.ClearField(AUTH_FIELD)
+    try:
+        return msg.SerializeToString(deterministic=True)
+    finally:
+        getattr(msg, AUTH_FIELD).ParseFromString(saved)
+
+
+def _mac(keyring: Keyring, key: Key, vehicle_id: str, data: bytes) -> bytes:
+    return hmac.digest(keyring.hmac_key(key, vehicle_id), data, "sha256")[: TAG_BYTES[ALG_HMAC]]
+
+
+def _header(msg: Message) -> Any:
+    m: Any = msg
+    return m.header
+
+
+def _header_vehicle(msg: Message) -> str:
+    return str(_header(msg).vehicle_id)
+
+
+# -- signing ---------------------------------------------------------------------------------------
+
+class Signer:
+    """Signs the messages of one publisher role; one epoch per instance (i.e. per publisher start).
+
+    ``sign(msg, stream)`` sets ``msg.auth`` (the vehicle comes from ``msg.header.vehicle_id``);
+    ``payload(msg, stream)`` signs and serializes. ``resign`` (the MITM's ``insider``) recomputes
+    the tag of a message it changed under the key id, algorithm and epoch it already carries.
+    """
+
+    def __init__(self, keyring: Keyring, role: str, *, epoch: int | None = None) -> None:
+        self.keyring = keyring
+        self.role = role
+        self.epoch = new_epoch() if epoch is None else epoch
+        if not 0 <= self.epoch <= EPOCH_MAX:
+            raise ValueError("epoch must be in [0, 2^63 - 1]")
+
+    def can_sign(self, type_name: str) -> bool:
+        alg, roles = POLICY[type_name]
+        return self.role in roles and self.keyring.signing_key(self.role, alg) is not None
+
+    def sign(self, msg: Message, stream: str) -> None:
+        type_name = msg.DESCRIPTOR.full_name
+        alg, roles = POLICY[type_name]
+        if self.role not in roles:
+            raise ValueError(f"role {self.role} may not sign {type_name}")
+        key = self.keyring.signing_key(self.role, alg)
+        if key is None:
+            raise ValueError(f"no current {alg} signing key of role {self.role} in the keyring")
+        self._tag(msg, stream, key, self.epoch)
+
+    def payload(self, msg: Message, stream: str) -> bytes:
+        self.sign(msg, stream)
+        return msg.SerializeToString()
+
+    def _tag(self, msg: Message, stream: str, key: Key, epoch: int) -> None:
+        type_name = msg.DESCRIPTOR.full_name
+        vid = _header_vehicle(msg)
+        msg.ClearField(AUTH_FIELD)
+        data = auth_input(type_name, binding(vid, stream), key.id, key.alg, epoch,
+                          msg.SerializeToString(deterministic=True))
+        if key.alg == ALG_HMAC:
+            tag = _mac(self.keyring, key, vid, data)
+        else:
+            assert key.private is not None
+            tag = key.private.sign(data)
+        auth = getattr(msg, AUTH_FIELD)
+        auth.key_id, auth.alg, auth.epoch, auth.tag = key.id, key.alg, epoch, tag
+
+
+def resign(keyring: Keyring, msg: Message, stream: str) -> bool:
+    """Recompute the tag of ``msg`` (changed by an insider holding the symmetric keys) under the key id and
+    epoch it carries; True if re-signed. Only HMAC keys are used: an insider of the link holds what a vehicle
+    or the operator's link endpoint holds, never the Ed25519 signing keys of missions and context events."""
+    if not msg.HasField(AUTH_FIELD):
+        return False
+    auth = getattr(msg, AUTH_FIELD)
+    key = keyring.get(str(auth.key_id))
+    if key is None or key.alg != ALG_HMAC or key.secret is None:
+        return False
+    Signer(keyring, key.role, epoch=int(auth.epoch))._tag(msg, stream, key, int(auth.epoch))
+    return True
+
+
+# -- freshness -------------------------------------------------------------------------------------
+
+@dataclass(slots=True)
+class _Stream:
+    epoch: int
+    last_seq: int
+    newest_t_sim: float
+    newest_wall_ns: int
+    retired: deque[int] = field(default_factory=lambda: deque(maxlen=RETIRED_EPOCHS))
+
+
+class Freshness:
+    """Per-stream replay and staleness state (see the module doc); not thread-safe (the verifier locks)."""
+
+    def __init__(self, max_streams: int, *, window_s: float = T_SIM_WINDOW_S, skew_s: float = EPOCH_SKEW_S,
+                 max_age_s: float | None = MAX_AGE_S, clock_ns: Callable[[], int] = time.time_ns) -> None:
+        if max_streams < 1:
+            raise ValueError("max_streams must be >= 1")
+        self.max_streams = max_streams
+        self.window_s = window_s
+        self.skew_ns = int(skew_s * 1e9)
+        self.max_age_ns = None if max_age_s is None else int(max_age_s * 1e9)
+        self._clock_ns = clock_ns
+        self._streams: OrderedDict[tuple[str, str], _Stream] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._streams)
+
+    def _too_old(self, wall_ns: int, repeatable: bool) -> bool:
+        return (not repeatable and self.max_age_ns is not None
+                and wall_ns < self._clock_ns() - self.max_age_ns)
+
+    def check(self, stream: tuple[str, str], epoch: int, seq: int, t_sim: float, wall_ns: int,
+              repeatable: bool = False) -> str | None:
+        """None if fresh (and then recorded), else why not (a detail for the log)."""
+        st = self._streams.get(stream)
+        if st is None:
+            if self._too_old(wall_ns, repeatable):
+                return "first message of the stream is older than the receiver's clock allows"
+            self._streams[stream] = _Stream(epoch, seq, t_sim, wall_ns)
+            while len(self._streams) > self.max_streams:
+                self._streams.popitem(last=False)
+            return None
+        self._streams.move_to_end(stream)
+        if epoch != st.epoch:
+            if epoch in st.retired:
+                return f"epoch {epoch} was retired"
+            if wall_ns < st.newest_wall_ns - self.skew_ns or self._too_old(wall_ns, repeatable):
+                return f"new epoch {epoch} is older than the current one"
+            st.retired.append(st.epoch)
+            st.epoch, st.last_seq, st.newest_t_sim = epoch, seq, t_sim
+            st.newest_wall_ns = max(st.newest_wall_ns, wall_ns)
+            return None
+        if seq < st.last_seq or (seq == st.last_seq and not repeatable):
+            return f"seq {seq} <= last accepted {st.last_seq}"
+        if t_sim < st.newest_t_sim - self.window_s:
+            return f"t_sim {t_sim:.3f} more than {self.window_s:g} s behind {st.newest_t_sim:.3f}"
+        st.last_seq = seq
+        st.newest_t_sim = max(st.newest_t_sim, t_sim)
+        st.newest_wall_ns = max(st.newest_wall_ns, wall_ns)
+        return None
+
+
+# -- verification ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """An accepted message: ``role`` is the verified signer role, None when it carried no (checked) authenticator
+    and authentication is not required."""
+
+    role: str | None
+    key_id: str | None = None
+
+    @property
+    def authenticated(self) -> bool:
+        return self.role is not None
+
+
+UNAUTHENTICATED: Final = Verdict(None)
+
+
+class Verifier:
+    """Checks authenticators and freshness (thread-safe).
+
+    ``keyring`` None = authentication off: every message is accepted unauthenticated (``require``
+    must then be False). With a keyring, a message that carries an authenticator is always checked;
+    one without is accepted unauthenticated unless ``require`` (then ``missing``).
+    """
+
+    def __init__(self, keyring: Keyring | None, *, require: bool, max_streams: int = 4096,
+                 window_s: float = T_SIM_WINDOW_S, skew_s: float = EPOCH_SKEW_S,
+                 max_age_s: float | None = MAX_AGE_S, clock_ns: Callable[[], int] = time.time_ns) -> None:
+        if require and keyring is None:
+            raise ValueError("require_auth needs a keyring (a key file)")
+        self.keyring = keyring
+        self.require = require
+        self.freshness = Freshness(max_streams, window_s=window_s, skew_s=skew_s, max_age_s=max_age_s,
+                                   clock_ns=clock_ns)
+        self._lock = threading.Lock()
+
+    @property
+    def enabled(self) -> bool:
+        return self.keyring is not None
+
+    def verify(self, msg: Message, stream: str) -> Verdict:
+        """The verdict on a decoded message that arrived on ``tod/<msg.header.vehicle_id>/<stream>``;
+        raises :class:`AuthError` when it must be rejected. ``msg`` is not modified."""
+        keyring = self.keyring
+        if keyring is None:
+            return UNAUTHENTICATED
+        if not msg.HasField(AUTH_FIELD):
+            if self.require:
+                raise AuthError("missing", f"{msg.DESCRIPTOR.name} without an authenticator")
+            return UNAUTHENTICATED
+        type_name = msg.DESCRIPTOR.full_name
+        auth: Any = getattr(msg, AUTH_FIELD)
+        key_id, alg, epoch, tag = str(auth.key_id), str(auth.alg), int(auth.epoch), bytes(auth.tag)
+        want_alg, roles = POLICY[type_name]
+        key = keyring.get(key_id)
+        if key is None:
+            raise AuthError("unknown_key", f"key id {key_id[:64]!r} is not held")
+        if key.alg != alg or alg != want_alg or key.role not in roles:
+            raise AuthError("unknown_key", f"key {key_id} ({key.role}, {key.alg}) may not sign a "
+                                           f"{msg.DESCRIPTOR.name} as {alg[:32]}")
+        if len(tag) != TAG_BYTES[alg]:
+            raise AuthError("bad_tag", f"tag of {len(tag)} bytes, expected {TAG_BYTES[alg]}")
+        vid = _header_vehicle(msg)
+        bind = binding(vid, stream)
+        data = auth_input(type_name, bind, key_id, alg, epoch, _body(msg))
+        if alg == ALG_HMAC:
+            if not hmac.compare_digest(_mac(keyring, key, vid, data), tag):
+                raise AuthError("bad_tag", f"{msg.DESCRIPTOR.name} tag does not verify on {bind}")
+        else:
+            assert key.public is not None
+            try:
+                key.public.verify(tag, data)
+            except InvalidSignature:
+                raise AuthError("bad_tag", f"{msg.DESCRIPTOR.name} signature does not verify on {bind}") from None
+        h = _header(msg)
+        with self._lock:
+            why = self.freshness.check((bind, key.role), epoch, int(h.seq), float(h.t_sim), int(h.t_wall_ns),
+                                       repeatable=type_name in REPEATABLE)
+        if why is not None:
+            raise AuthError("stale", f"{bind}: {why}")
+        return Verdict(key.role, key_id)
+
+
+# -- benchmark -------------------------------------------------------------------------------------
+
+def _median_us(fn: Callable[[], object], n: int) -> float:
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        fn()
+        times.append(time.perf_counter_ns() - t0)
+    times.sort()
+    return times[n // 2] / 1000.0
+
+
+def bench(n: int = 2000) -> dict[str, float]:
+    """Median sign / verify cost (us per message) of a telemetry sample (HMAC) and a context event (Ed25519)."""
+    from tod_common.keyring import generate, parse_keyring
+    from tod_proto import codec, tod_pb2  # the bench needs real messages
+
+    ring = parse_keyring(generate())
+    out: dict[str, float] = {}
+    tel = tod_pb2.Telemetry(header=codec.header("van-1", 0, 0.1), config=tod_pb2.DRIVETRAIN_CONFIG_EV4,
+                            battery_soc=0.8, velocity_mps=8.3, yaw_rate_radps=0.12, latitude_deg=48.1,
+                            longitude_deg=11.5, wheel_speed_radps=[26.0, 26.1, 26.0, 26.2],
+                            echo=tod_pb2.CommandEcho(seq=1, steering_wheel_deg=12.0, accelerator_pct=20.0))
+    for _ in range(4):
+        tel.motors.add(position=tod_pb2.MOTOR_POSITION_FRONT_LEFT, speed_rpm=3000.0, torque_nm=50.0, power_w=1e4)
+    ev = tod_pb2.ContextEvent(header=codec.header("van-1", 0, 1.0), event_id="ev-1",
+                              kind=tod_pb2.CONTEXT_KIND_WEATHER, latitude_deg=48.1, longitude_deg=11.5,
+                              radius_m=150.0, t_start=1.0, description="rain")
+    for name, msg, role, stream in (("telemetry_hmac", tel, "vehicle", "telemetry"),
+                                    ("context_ed25519", ev, "operator", "context")):
+        out.update(_bench_one(name, ring, msg, role, stream, n))
+    return out
+
+
+def _bench_one(name: str, ring: Keyring, msg: Any, role: str, stream: str, n: int) -> dict[str, float]:
+    from tod_proto import codec
+
+    signer = Signer(ring, role)
+    seq = iter(range(10**9))
+
+    def sign() -> bytes:
+        msg.header.seq = next(seq)
+        return signer.payload(msg, stream)
+
+    out = {f"{name}_sign_us": _median_us(sign, n)}
+    payloads = [sign() for _ in range(n)]
+    ver = Verifier(ring, require=True)
+    it = iter(payloads)
+    cls = type(msg)
+    out[f"{name}_decode_verify_us"] = _median_us(
+        lambda: ver.verify(codec.decode(cls, next(it), key_vehicle="van-1"), stream), n)
+    out[f"{name}_decode_us"] = _median_us(lambda: codec.decode(cls, payloads[0], key_vehicle="van-1"), n)
+    out[f"{name}_verify_us"] = out[f"{name}_decode_verify_us"] - out[f"{name}_decode_us"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tod_common.secoc", description=__doc__.splitlines()[0])
+    p.add_argument("--bench", action="store_true", help="print the median sign/verify cost per message")
+    p.add_argument("-n", type=int, default=2000, help="messages per figure")
+    ns = p.parse_args(argv)
+    if not ns.bench:
+        p.print_help()
+        return 0
+    for k, v in bench(max(10, ns.n)).items():
+        print(f"{k:32s} {v:9.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

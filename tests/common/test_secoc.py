@@ -1,0 +1,317 @@
+"""SecOC-style authentication (tod_common.secoc) and its key file (tod_common.keyring): pure, no I/O but tmp files."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import stat
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tod_common import keyring as kr
+from tod_common import secoc
+from tod_proto import codec, tod_pb2
+
+DOC = kr.generate()
+RING = kr.parse_keyring(DOC)
+
+
+def _cmd(seq: int = 1, t: float = 1.0, vid: str = "van-1", sw: float = 12.5) -> tod_pb2.ControlCommand:
+    return tod_pb2.ControlCommand(header=codec.header(vid, seq, t), steering_wheel_deg=sw, accelerator_pct=20.0)
+
+
+def _tel(seq: int = 1, t: float = 1.0, vid: str = "van-1") -> tod_pb2.Telemetry:
+    m = tod_pb2.Telemetry(header=codec.header(vid, seq, t), config=tod_pb2.DRIVETRAIN_CONFIG_EV4, velocity_mps=8.0,
+                          yaw_rate_radps=0.1, wheel_speed_radps=[1.0, 2.0, 3.0, 4.0], faults=["x"],
+                          echo=tod_pb2.CommandEcho(seq=3, steering_wheel_deg=4.0), health=tod_pb2.HEALTH_STATUS_OK)
+    m.motors.add(position=tod_pb2.MOTOR_POSITION_REAR, speed_rpm=100.0)
+    return m
+
+
+def _ev(seq: int = 0, vid: str = "van-1") -> tod_pb2.ContextEvent:
+    return tod_pb2.ContextEvent(header=codec.header(vid, seq, 2.0), event_id="e1", kind=tod_pb2.CONTEXT_KIND_WEATHER,
+                                radius_m=100.0, active=True)
+
+
+def _mission(seq: int = 0) -> tod_pb2.Mission:
+    return tod_pb2.Mission(header=codec.header("van-1", seq, 0.0), mission_id="m1", geojson='{"type": "x"}')
+
+
+def _verifier(**kw: Any) -> secoc.Verifier:
+    return secoc.Verifier(RING, require=kw.pop("require", True), **kw)
+
+
+def _reason(v: secoc.Verifier, msg: Any, stream: str) -> str:
+    with pytest.raises(secoc.AuthError) as err:
+        v.verify(msg, stream)
+    return err.value.reason
+
+
+def _decoded(payload: bytes, cls: Any) -> Any:
+    return codec.decode(cls, payload, key_vehicle=None)
+
+
+@pytest.mark.parametrize(("make", "role", "stream", "recv"), [
+    (_cmd, "operator", "cmd/operator", "cmd/vehicle"),
+    (_tel, "vehicle", "telemetry/raw", "telemetry"),
+    (_ev, "operator", "context", "context"),
+    (_ev, "infrastructure", "context", "context"),
+    (_mission, "operator", "mission", "mission"),
+])
+def test_signed_messages_verify_across_the_relay_hop(make: Any, role: str, stream: str, recv: str) -> None:
+    signer = secoc.Signer(RING, role)
+    payload = signer.payload(make(), stream)
+    msg = _decoded(payload, type(make()))
+    before = msg.SerializeToString()
+    verdict = _verifier().verify(msg, recv)
+    assert verdict.role == role and verdict.authenticated
+    assert verdict.key_id == msg.auth.key_id
+    assert msg.SerializeToString() == before  # the verifier does not change the message
+    alg = secoc.POLICY[msg.DESCRIPTOR.full_name][0]
+    assert msg.auth.alg == alg and len(msg.auth.tag) == secoc.TAG_BYTES[alg] and msg.auth.epoch == signer.epoch
+
+
+_SIGNED_CMD = secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator")
+
+
+@settings(max_examples=300, deadline=None)
+@given(bit=st.integers(0, len(_SIGNED_CMD) * 8 - 1))
+def test_any_bit_flip_is_rejected(bit: int) -> None:
+    payload = _SIGNED_CMD
+    flipped = bytearray(payload)
+    flipped[bit // 8] ^= 1 << (bit % 8)
+    try:
+        msg = codec.decode(tod_pb2.ControlCommand, bytes(flipped))
+    except codec.BadMessage:
+        return  # rejected before authentication (malformed, out of range, ...): also never accepted
+    with pytest.raises(secoc.AuthError) as err:
+        _verifier(max_age_s=None).verify(msg, "cmd/vehicle")
+    assert err.value.reason in ("bad_tag", "unknown_key", "missing")
+
+
+def test_a_value_bit_flip_is_a_bad_tag() -> None:
+    payload = bytearray(secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator"))
+    i = payload.index(b"\x11") + 1  # field 2 (steering, double): flip its lowest mantissa bit
+    payload[i] ^= 1
+    msg = codec.decode(tod_pb2.ControlCommand, bytes(payload))
+    assert msg.steering_wheel_deg != 12.5
+    assert _reason(_verifier(), msg, "cmd/vehicle") == "bad_tag"
+
+
+def test_a_payload_of_another_type_another_vehicle_or_stream_fails() -> None:
+    v = _verifier()
+    # signed telemetry read as a command: the vehicle's HMAC key may not sign commands
+    tel_bytes = secoc.Signer(RING, "vehicle").payload(_tel(), "telemetry/raw")
+    as_cmd = codec.decode(tod_pb2.ControlCommand, tel_bytes)
+    assert as_cmd.HasField("auth")
+    assert _reason(v, as_cmd, "cmd/vehicle") == "unknown_key"
+    cmd_bytes = secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator")
+    # another vehicle: the header names van-2 (so the codec's key check passes on tod/van-2/...)
+    m = _decoded(cmd_bytes, tod_pb2.ControlCommand)
+    m.header.vehicle_id = "van-2"
+    assert _reason(v, m, "cmd/vehicle") == "bad_tag"
+    # the same ContextEvent signed for the context stream does not verify as ... a mission stream binding
+    ev = _decoded(secoc.Signer(RING, "operator").payload(_ev(), "context"), tod_pb2.ContextEvent)
+    assert _reason(v, ev, "mission") == "bad_tag"
+    with pytest.raises(ValueError, match="carries no authenticator"):
+        v.verify(ev, "alerts")
+
+
+def test_replays_and_stale_messages_are_rejected() -> None:
+    v = _verifier()
+    s = secoc.Signer(RING, "operator")
+    first = s.payload(_cmd(seq=5, t=10.0), "cmd/operator")
+    v.verify(_decoded(first, tod_pb2.ControlCommand), "cmd/vehicle")
+    assert _reason(v, _decoded(first, tod_pb2.ControlCommand), "cmd/vehicle") == "stale"  # replay
+    older = s.payload(_cmd(seq=4, t=9.9), "cmd/operator")
+    assert _reason(v, _decoded(older, tod_pb2.ControlCommand), "cmd/vehicle") == "stale"
+    late = s.payload(_cmd(seq=6, t=10.0 - secoc.T_SIM_WINDOW_S - 0.1), "cmd/operator")
+    assert _reason(v, _decoded(late, tod_pb2.ControlCommand), "cmd/vehicle") == "stale"
+    ok = s.payload(_cmd(seq=7, t=10.0 - secoc.T_SIM_WINDOW_S + 0.1), "cmd/operator")
+    assert v.verify(_decoded(ok, tod_pb2.ControlCommand), "cmd/vehicle").role == "operator"
+    # streams are separate: another vehicle's seq 0 is fine
+    other = s.payload(_cmd(seq=0, t=0.0, vid="van-2"), "cmd/operator")
+    v.verify(_decoded(other, tod_pb2.ControlCommand), "cmd/vehicle")
+    # a forged message never updates the state: the stream goes on at seq 8
+    forged = _decoded(s.payload(_cmd(seq=1000, t=10.0), "cmd/operator"), tod_pb2.ControlCommand)
+    forged.steering_wheel_deg = 100.0
+    assert _reason(v, forged, "cmd/vehicle") == "bad_tag"
+    v.verify(_decoded(s.payload(_cmd(seq=8, t=10.1), "cmd/operator"), tod_pb2.ControlCommand), "cmd/vehicle")
+
+
+def test_missions_may_be_delivered_again_but_not_rolled_back() -> None:
+    v = _verifier()
+    s = secoc.Signer(RING, "operator")
+    m1 = s.payload(_mission(seq=1), "mission")
+    v.verify(_decoded(m1, tod_pb2.Mission), "mission")
+    v.verify(_decoded(m1, tod_pb2.Mission), "mission")  # the queryable answers the same mission
+    assert _reason(v, _decoded(s.payload(_mission(seq=0), "mission"), tod_pb2.Mission), "mission") == "stale"
+    old = _mission(seq=3)
+    old.header.t_wall_ns -= 3600 * 10**9  # issued an hour ago, asked now: accepted (a mission is a document)
+    assert secoc.Verifier(RING, require=True).verify(
+        _decoded(secoc.Signer(RING, "operator").payload(old, "mission"), tod_pb2.Mission), "mission").authenticated
+
+
+def test_epochs_restart_forward_only() -> None:
+    now = [10**18]
+    v = _verifier(clock_ns=lambda: now[0])
+
+    def cmd(s: secoc.Signer, seq: int, wall: int) -> tod_pb2.ControlCommand:
+        c = _cmd(seq=seq, t=0.1 * seq)
+        c.header.t_wall_ns = wall
+        return _decoded(s.payload(c, "cmd/operator"), tod_pb2.ControlCommand)
+
+    a, b, c = (secoc.Signer(RING, "operator") for _ in range(3))
+    v.verify(cmd(a, 100, now[0]), "cmd/vehicle")
+    recorded = cmd(a, 101, now[0] + 1)
+    v.verify(cmd(b, 0, now[0] + 2), "cmd/vehicle")  # the operator restarted: seq and t_sim start again
+    assert _reason(v, recorded, "cmd/vehicle") == "stale"  # the previous run replayed: retired epoch
+    skew = int(secoc.EPOCH_SKEW_S * 1e9)
+    assert _reason(v, cmd(c, 0, now[0] + 2 - skew - 1), "cmd/vehicle") == "stale"  # older than the current epoch
+    # first contact with a stream: not older than MAX_AGE_S by the receiver's clock
+    fresh = secoc.Verifier(RING, require=True, clock_ns=lambda: now[0])
+    old = cmd(secoc.Signer(RING, "operator"), 0, now[0] - int(secoc.MAX_AGE_S * 1e9) - 1)
+    assert _reason(fresh, old, "cmd/vehicle") == "stale"
+
+
+def test_missing_unknown_and_wrong_role() -> None:
+    plain = _cmd()
+    assert _reason(_verifier(), plain, "cmd/vehicle") == "missing"
+    assert _verifier(require=False).verify(plain, "cmd/vehicle") is secoc.UNAUTHENTICATED
+    assert secoc.Verifier(None, require=False).verify(plain, "cmd/vehicle").role is None
+    with pytest.raises(ValueError, match="needs a keyring"):
+        secoc.Verifier(None, require=True)
+    # a signed message is checked even when auth is not required
+    signed = _decoded(secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator"), tod_pb2.ControlCommand)
+    signed.auth.key_id = "nope"
+    assert _reason(_verifier(require=False), signed, "cmd/vehicle") == "unknown_key"
+    signed = _decoded(secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator"), tod_pb2.ControlCommand)
+    signed.auth.tag = signed.auth.tag[:8]
+    assert _reason(_verifier(), signed, "cmd/vehicle") == "bad_tag"
+    # the vehicle may not sign commands, the detector/vehicles cannot sign context events with HMAC
+    with pytest.raises(ValueError, match="may not sign"):
+        secoc.Signer(RING, "vehicle").sign(_cmd(), "cmd/operator")
+    veh_key = RING.signing_key("vehicle", kr.ALG_HMAC)
+    assert veh_key is not None
+    forged = _cmd()
+    secoc.Signer(RING, "vehicle")._tag(forged, "cmd/operator", veh_key, 1)
+    assert _reason(_verifier(), forged, "cmd/vehicle") == "unknown_key"
+    ev = _ev()
+    secoc.Signer(RING, "operator")._tag(ev, "context", veh_key, 1)  # an HMAC tag on a context event
+    assert _reason(_verifier(), ev, "context") == "unknown_key"
+
+
+def test_public_keys_verify_but_cannot_sign_and_the_insider_resigns_only_hmac() -> None:
+    pub = kr.parse_keyring(kr.public_only(DOC))
+    assert pub.signing_key("operator", kr.ALG_ED25519) is None
+    assert pub.signing_key("operator", kr.ALG_HMAC) is not None
+    ev = _decoded(secoc.Signer(RING, "infrastructure").payload(_ev(), "context"), tod_pb2.ContextEvent)
+    assert secoc.Verifier(pub, require=True).verify(ev, "context").role == "infrastructure"
+    assert not secoc.Signer(pub, "operator").can_sign("tod.v1.Mission")
+    # insider: a rewritten command re-signed under its own key id and epoch verifies; a context event does not
+    s = secoc.Signer(RING, "operator")
+    cmd = _decoded(s.payload(_cmd(), "cmd/operator"), tod_pb2.ControlCommand)
+    cmd.steering_wheel_deg = 200.0
+    assert secoc.resign(RING, cmd, "cmd/vehicle")
+    assert cmd.auth.epoch == s.epoch
+    assert _verifier().verify(cmd, "cmd/vehicle").role == "operator"
+    ev.radius_m = 50_000.0
+    assert not secoc.resign(RING, ev, "context")
+    assert not secoc.resign(RING, _cmd(), "cmd/vehicle")  # nothing to re-sign
+
+
+def test_rotation_keeps_old_keys_for_verification() -> None:
+    old_payload = secoc.Signer(RING, "vehicle").payload(_tel(), "telemetry/raw")
+    doc2 = kr.rotate(DOC)
+    ring2 = kr.parse_keyring(doc2)
+    assert len(ring2.keys) == 2 * len(RING.keys)
+    new_payload = secoc.Signer(ring2, "vehicle").payload(_tel(seq=2, t=1.1), "telemetry/raw")
+    new_key = _decoded(new_payload, tod_pb2.Telemetry).auth.key_id
+    assert new_key != _decoded(old_payload, tod_pb2.Telemetry).auth.key_id
+    v = secoc.Verifier(ring2, require=True)
+    v.verify(_decoded(old_payload, tod_pb2.Telemetry), "telemetry")
+    v.verify(_decoded(new_payload, tod_pb2.Telemetry), "telemetry")
+    assert _reason(_verifier(), _decoded(new_payload, tod_pb2.Telemetry), "telemetry") == "unknown_key"
+
+
+def test_hmac_keys_are_diversified_per_vehicle() -> None:
+    key = RING.signing_key("vehicle", kr.ALG_HMAC)
+    assert key is not None and key.secret is not None
+    k1, k2 = RING.hmac_key(key, "van-1"), RING.hmac_key(key, "van-2")
+    assert k1 != k2 and len(k1) == 32 and k1 != key.secret
+    assert k1 == kr.derive_hmac_key(key.secret, key.id, "van-1")
+
+
+def test_freshness_state_is_bounded() -> None:
+    v = _verifier(max_streams=3)
+    s = secoc.Signer(RING, "vehicle")
+    for i in range(10):
+        v.verify(_decoded(s.payload(_tel(vid=f"van-{i}"), "telemetry/raw"), tod_pb2.Telemetry), "telemetry")
+    assert len(v.freshness) == 3
+
+
+# -- key file ----------------------------------------------------------------------------------------
+
+def test_key_file_round_trip_mode_and_env(tmp_path: Path) -> None:
+    path = tmp_path / "keys.json"
+    kr.write_key_file(path, DOC)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert kr.mode_warning(path) is None
+    with pytest.raises(FileExistsError):
+        kr.write_key_file(path, DOC)
+    ring = kr.read_key_file(path)
+    assert ring.ids() == RING.ids()
+    assert kr.load_keyring(environ={}) is None
+    assert kr.load_keyring(environ={kr.ENV_FILE: str(path)}).ids() == RING.ids()  # type: ignore[union-attr]
+    assert kr.load_keyring(environ={kr.ENV_INLINE: json.dumps(DOC)}).ids() == RING.ids()  # type: ignore[union-attr]
+    os.chmod(path, 0o644)
+    assert "chmod 600" in (kr.mode_warning(path) or "")
+    text = json.dumps(kr.describe(ring))
+    for entry in DOC["keys"]:  # describe never shows a secret
+        for part in ("secret", "private"):
+            if part in entry:
+                assert entry[part] not in text
+
+
+@pytest.mark.parametrize(("mutate", "match"), [
+    (lambda d: d.update(schema="x"), "not a key file"),
+    (lambda d: d.update(keys=[]), "non-empty"),
+    (lambda d: d["keys"][0].update(id="bad id!"), "id must match"),
+    (lambda d: d["keys"][0].update(role="root"), "role must be"),
+    (lambda d: d["keys"][0].update(alg="md5"), "alg must be"),
+    (lambda d: d["keys"][0].update(secret="***"), "not valid base64"),
+    (lambda d: d["keys"][0].update(secret=base64.b64encode(b"short").decode()), "must be 32 bytes"),
+    (lambda d: d["keys"][0].update(extra=1), "unknown fields"),
+    (lambda d: d["keys"].append(dict(d["keys"][0])), "duplicate key id"),
+    (lambda d: d["current"]["operator"].update({"hmac-sha256-128": d["keys"][1]["id"]}), "not a listed"),
+    (lambda d: d["keys"][2].update(public=d["keys"][3]["public"]), "does not belong"),
+    (lambda d: d["keys"][2].pop("private") and d["keys"][2].pop("public"), "needs its public"),
+])
+def test_bad_key_files_say_why(mutate: Any, match: str) -> None:
+    doc = json.loads(json.dumps(DOC))
+    mutate(doc)
+    with pytest.raises(kr.KeyFileError, match=match) as err:
+        kr.parse_keyring(doc)
+    for entry in DOC["keys"]:
+        assert entry.get("secret", "\0") not in str(err.value)
+
+
+def test_unreadable_key_files(tmp_path: Path) -> None:
+    with pytest.raises(kr.KeyFileError, match="No such file"):
+        kr.read_key_file(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{nope")
+    with pytest.raises(kr.KeyFileError, match="not JSON"):
+        kr.read_key_file(tmp_path / "bad.json")
+    with pytest.raises(kr.KeyFileError, match="TOD_KEYS: not JSON"):
+        kr.load_keyring(environ={kr.ENV_INLINE: "{"})
+
+
+def test_bench_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    assert secoc.main(["--bench", "-n", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "telemetry_hmac_verify_us" in out and "context_ed25519_sign_us" in out

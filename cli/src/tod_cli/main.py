@@ -15,6 +15,7 @@ commands:
   train     train the LSTM turn classifiers (A-D) and export them to ONNX with model cards
   calibrate calibrate the physics residual detector on clean runs
   eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
+  keys      generate, rotate and show the message-authentication key file; `tod keys bench`
   bench     benchmarks: `tod bench physics`, `tod bench relay`, `tod bench fuzz`, `tod bench missions`
 
 `tod <command> --help` shows the options of a command.
@@ -63,6 +64,12 @@ def _eval(argv: list[str]) -> int:
     return eval_main(argv)
 
 
+def _keys(argv: list[str]) -> int:
+    from tod_cli.keys import keys_main
+
+    return keys_main(argv)
+
+
 def _bench(argv: list[str]) -> int:
     if not argv or argv[0] not in ("physics", "relay", "fuzz", "missions"):
         print("usage: tod bench {physics,relay,fuzz,missions} [options]", file=sys.stderr)
@@ -92,6 +99,7 @@ COMMANDS: dict[str, Callable[[list[str]], int]] = {
     "train": _train,
     "calibrate": _calibrate,
     "eval": _eval,
+    "keys": _keys,
     "bench": _bench,
 }
 

@@ -49,20 +49,28 @@ verified, so forgeries cannot poison it. Failures have a bounded reason
 
 from __future__ import annotations
 
+import argparse
 import hmac
+import logging
 import os
 import struct
+import sys
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Final
 
 from cryptography.exceptions import InvalidSignature
 from google.protobuf.message import Message
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from pydantic import Field
+from pydantic_settings import BaseSettings
 
-from tod_common.keyring import ALG_ED25519, ALG_HMAC, Key, Keyring
+from tod_common.badinput import RejectCounter
+from tod_common.keyring import ALG_ED25519, ALG_HMAC, ENV_FILE, Key, KeyFileError, Keyring, load_keyring, mode_warning
 
 DOMAIN: Final = b"tod-secoc/1\x00"
 TAG_BYTES: Final = {ALG_HMAC: 16, ALG_ED25519: 64}
@@ -359,6 +367,125 @@ class Verifier:
         return Verdict(key.role, key_id)
 
 
+# -- the service edge: settings, config, metrics ---------------------------------------------------
+
+class AuthSettings(BaseSettings):
+    """Mixed into each service's settings (its own env prefix applies: ``TOD_<SERVICE>_KEYS_FILE``, ...)."""
+
+    keys_file: Path | None = Field(
+        default=None, description="key file (tod-keys/1); unset: $TOD_KEYS_FILE, then $TOD_KEYS (inline JSON), "
+                                  "then authentication off")
+    require_auth: bool | None = Field(
+        default=None, description="reject messages without an authenticator (default: true iff keys are configured)")
+
+
+def add_auth_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("message authentication")
+    g.add_argument("--keys-file", type=Path, help="key file (tod keys generate); default $TOD_KEYS_FILE / $TOD_KEYS")
+    g.add_argument("--require-auth", action=argparse.BooleanOptionalAction, default=None,
+                   help="reject messages without an authenticator (default: on iff keys are configured)")
+
+
+@dataclass(frozen=True, slots=True)
+class AuthConfig:
+    """What a process holds: its keyring (None = authentication off) and whether receivers require it."""
+
+    keyring: Keyring | None
+    require: bool
+
+    @property
+    def enabled(self) -> bool:
+        return self.keyring is not None
+
+    def signer(self, role: str) -> Signer | None:
+        return Signer(self.keyring, role) if self.keyring is not None else None
+
+    def verifier(self, max_streams: int) -> Verifier:
+        return Verifier(self.keyring, require=self.require, max_streams=max_streams)
+
+
+AUTH_OFF: Final = AuthConfig(None, False)
+
+
+def load_auth(keys_file: Path | None = None, require_auth: bool | None = None,
+              environ: Mapping[str, str] | None = None) -> AuthConfig:
+    """The keyring (explicit file, ``$TOD_KEYS_FILE``, ``$TOD_KEYS``) and the require flag (default: keys given);
+    :class:`~tod_common.keyring.KeyFileError` when the keys cannot be used or auth is required without keys."""
+    ring = load_keyring(keys_file, environ)
+    require = ring is not None if require_auth is None else require_auth
+    if require and ring is None:
+        raise KeyFileError("require_auth is set but no key file is configured (--keys-file, TOD_KEYS_FILE, TOD_KEYS)")
+    return AuthConfig(ring, require)
+
+
+def load_auth_or_exit(settings: AuthSettings, prog: str, logger: logging.Logger | None = None) -> AuthConfig:
+    """:func:`load_auth` of a service's settings; a key file that cannot be used exits with status 2."""
+    try:
+        cfg = load_auth(settings.keys_file, settings.require_auth)
+    except KeyFileError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    path = settings.keys_file or (Path(os.environ[ENV_FILE]) if os.environ.get(ENV_FILE) else None)
+    warning = mode_warning(path) if path is not None else None
+    if logger is not None:
+        if warning:
+            logger.warning("%s", warning)
+        logger.info("message authentication %s%s", "on" if cfg.enabled else "off",
+                    " (required)" if cfg.require else " (not required)" if cfg.enabled else "")
+    return cfg
+
+
+VERIFY_BUCKETS: Final = (5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 5e-3)
+
+
+class AuthGate:
+    """A receiver's verification: the :class:`Verifier`, ``<prefix>_auth_failures_total{stream,reason}``,
+    ``<prefix>_auth_verify_seconds`` and the rejection (reason ``auth``) in the service's RejectCounter.
+
+    ``check(msg, stream)`` returns the :class:`Verdict` or raises :class:`AuthError` after counting it.
+    """
+
+    def __init__(self, cfg: AuthConfig, registry: CollectorRegistry, prefix: str, rejected: RejectCounter,
+                 streams: Sequence[str], *, max_streams: int) -> None:
+        self.cfg = cfg
+        self.verifier = cfg.verifier(max_streams)
+        self._rejected = rejected
+        self.failures = Counter(f"{prefix}_auth_failures_total",
+                                "Messages that failed authentication (rejected with reason auth), by stream and why",
+                                ["stream", "reason"], registry=registry)
+        self.verified = Counter(f"{prefix}_auth_verified_total", "Messages whose authenticator verified, by stream",
+                                ["stream"], registry=registry)
+        self.seconds = Histogram(f"{prefix}_auth_verify_seconds", "Time to verify one authenticator",
+                                 buckets=VERIFY_BUCKETS, registry=registry)
+        for stream in streams:
+            self.verified.labels(stream=stream)
+            for reason in REASONS:
+                self.failures.labels(stream=stream, reason=reason)
+
+    @property
+    def enabled(self) -> bool:
+        return self.cfg.enabled
+
+    def check(self, msg: Message, stream: str) -> Verdict:
+        if not self.cfg.enabled:
+            return UNAUTHENTICATED
+        t0 = time.perf_counter()
+        try:
+            verdict = self.verifier.verify(msg, stream)
+        except AuthError as exc:
+            self.failures.labels(stream=stream, reason=exc.reason).inc()
+            self._rejected.reject(REJECT_REASON, f"{stream}: {exc}")
+            raise
+        finally:
+            self.seconds.observe(time.perf_counter() - t0)
+        if verdict.authenticated:
+            self.verified.labels(stream=stream).inc()
+        return verdict
+
+    def failure_count(self, stream: str, reason: str) -> float:
+        return float(self.failures.labels(stream=stream, reason=reason)._value.get())
+
+
 # -- benchmark -------------------------------------------------------------------------------------
 
 def _median_us(fn: Callable[[], object], n: int) -> float:
@@ -416,8 +543,6 @@ def _bench_one(name: str, ring: Keyring, msg: Any, role: str, stream: str, n: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m tod_common.secoc", description=__doc__.splitlines()[0])
     p.add_argument("--bench", action="store_true", help="print the median sign/verify cost per message")
     p.add_argument("-n", type=int, default=2000, help="messages per figure")

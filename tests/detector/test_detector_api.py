@@ -17,6 +17,7 @@ import httpx
 import pytest
 from prometheus_client import CollectorRegistry
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_detector.api import create_app
 from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
 from tod_detector.repository import AlertQuery
@@ -25,6 +26,7 @@ from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_detector.views import MissionProgress, VehicleState, VehicleSummary
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
+TOKEN = "test-detector-token-0123456789ab"
 HOSTILE = "<script>alert(1)</script>"
 HOSTILE_SEGMENT = "<img src=x onerror=alert(1)>"  # no '/': stays one path segment
 
@@ -86,7 +88,8 @@ def api(tmp_path: Path) -> Iterator[Api]:
     vehicles = MemoryVehicles()
     checks = {"zenoh": True, "database": True}
     registry = CollectorRegistry()
-    app = create_app(repo=repo, vehicles=vehicles, readiness=lambda: dict(checks), registry=registry)
+    app = create_app(repo=repo, vehicles=vehicles, readiness=lambda: dict(checks), registry=registry,
+                     auth=WriteAuth("detector", TokenConfig(TOKEN.encode()), registry))
     server = ApiServer(app, "127.0.0.1", 0)
     server.start()
     try:
@@ -166,7 +169,9 @@ def test_one_alert_and_404(api: Api) -> None:
     for path in ("/api/v1/nothing", "/api/v1/alerts/a/b"):
         r = api.client.get(path)
         assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
-    r = api.client.delete(f"/api/v1/alerts/{api.ids[0]}")
+    r = api.client.delete(f"/api/v1/alerts/{api.ids[0]}")  # a write without the token: refused before routing
+    assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+    r = api.client.delete(f"/api/v1/alerts/{api.ids[0]}", headers={"Authorization": f"Bearer {TOKEN}"})
     assert r.status_code == 405 and r.json()["status"] == 405 and r.headers["allow"] == "GET"
 
 
@@ -336,7 +341,8 @@ def test_metrics_count_requests_by_route_template(api: Api) -> None:
     api.client.get("/api/v1/alerts/alr-unknown")
     api.client.get("/api/v1/alerts", params={"limit": "0"})
     api.client.get("/no/such/path/van-1")
-    api.client.request("BREW", "/api/v1/alerts")
+    api.client.request("BREW", "/api/v1/alerts", headers={"Authorization": f"Bearer {TOKEN}"})
+    api.client.request("BREW", "/api/v1/alerts")  # unknown methods need the token too: refused before routing
     r = api.client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     text = r.text
@@ -345,6 +351,8 @@ def test_metrics_count_requests_by_route_template(api: Api) -> None:
     assert 'tod_detector_http_requests_total{method="GET",route="/api/v1/alerts",status="422"} 1.0' in text
     assert 'tod_detector_http_requests_total{method="GET",route="unmatched",status="404"} 1.0' in text
     assert 'tod_detector_http_requests_total{method="OTHER",route="/api/v1/alerts",status="405"} 1.0' in text
+    assert 'tod_detector_http_requests_total{method="OTHER",route="unmatched",status="401"} 1.0' in text
+    assert 'tod_detector_http_auth_failures_total{reason="missing"} 1.0' in text
     assert 'tod_detector_http_request_seconds_bucket{le="+Inf",route="/api/v1/alerts/{alert_id}"} 2.0' in text
     assert api.ids[0] not in text and "alr-unknown" not in text and "van-1" not in text  # bounded labels
 

@@ -719,8 +719,14 @@ def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
     return cond()
 
 
+TOKEN = "test-adaptive-token-0123456789ab"  # the REST writes need the proxy's token
+
+
 @pytest.fixture
-def service() -> Iterator[tuple[MitmService, zenoh.Session, zenoh.Session, dict[str, Collector]]]:
+def service(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[MitmService, zenoh.Session, zenoh.Session,
+                                                                 dict[str, Collector]]]:
+    monkeypatch.delenv("TOD_MITM_TOKEN_FILE", raising=False)
+    monkeypatch.setenv("TOD_MITM_TOKEN", TOKEN)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(make_config("router", listen=[endpoint]))
     sessions = [zenoh.open(make_config("client", connect=[endpoint])) for _ in range(3)]
@@ -753,7 +759,7 @@ def test_adaptive_attacks_armed_over_rest_act_over_zenoh(
     # warm-up: routes in place end to end (a command far before the attacks' trigger)
     assert wait_until(lambda: (cmd_pub.put(cmd_msg(0).SerializeToString()), bool(got["cmd"].snapshot()))[1])
     assert mitm.api is not None
-    with httpx.Client(base_url=mitm.api.url, timeout=5.0) as c:
+    with httpx.Client(base_url=mitm.api.url, timeout=5.0, headers={"Authorization": f"Bearer {TOKEN}"}) as c:
         r = c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "context_forge", "channel": "brake",
                                             "magnitude_pct": 50.0, "forge_kind": "road_closure",
                                             "trigger": {"kind": "at_time", "t_sim": 2.0}, "spoof_hold_s": 5.0})

@@ -11,11 +11,14 @@ import pytest
 from google.protobuf import json_format
 from prometheus_client import CollectorRegistry
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
 from tod_proto import tod_pb2
+
+TOKEN = "test-mitm-token-0123456789abcdef"  # writes need it (tests/robustness/test_write_tokens.py: without)
 
 
 @pytest.fixture
@@ -23,10 +26,10 @@ def api() -> Iterator[tuple[httpx.Client, AttackController]]:
     reg = CollectorRegistry()
     ctl = AttackController(max_live=3)
     RelayMetrics(reg, ctl, logging.getLogger("test.mitm.api"))
-    server = ApiServer(create_app(ctl, reg), "127.0.0.1", 0)
+    server = ApiServer(create_app(ctl, reg, auth=WriteAuth("mitm", TokenConfig(TOKEN.encode()), reg)), "127.0.0.1", 0)
     server.start()
     try:
-        with httpx.Client(base_url=server.url, timeout=5.0) as client:
+        with httpx.Client(base_url=server.url, timeout=5.0, headers={"Authorization": f"Bearer {TOKEN}"}) as client:
             yield client, ctl
     finally:
         server.stop()

@@ -11,6 +11,7 @@ import pytest
 from google.protobuf import json_format
 from prometheus_client import CollectorRegistry
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_common.zenoh_io import free_port
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
@@ -20,13 +21,17 @@ from tod_mitm_proxy.bench import percentile
 from tod_mitm_proxy.cli import attack_main
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
 
+TOKEN = "test-cli-token-0123456789abcdef"
+
 
 @pytest.fixture
-def mitm() -> Iterator[tuple[str, AttackController]]:
+def mitm(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[str, AttackController]]:
     reg = CollectorRegistry()
     ctl = AttackController()
     RelayMetrics(reg, ctl, logging.getLogger("test.mitm.cli"))
-    server = ApiServer(create_app(ctl, reg), "127.0.0.1", 0)
+    monkeypatch.delenv("TOD_MITM_TOKEN_FILE", raising=False)
+    monkeypatch.setenv("TOD_MITM_TOKEN", TOKEN)  # what `tod attack` sends
+    server = ApiServer(create_app(ctl, reg, auth=WriteAuth("mitm", TokenConfig(TOKEN.encode()), reg)), "127.0.0.1", 0)
     server.start()
     try:
         yield server.url, ctl

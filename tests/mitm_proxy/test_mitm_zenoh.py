@@ -91,8 +91,13 @@ class Stack:
         raise AssertionError(f"no reply on {key}")
 
 
+TOKEN = "test-mitm-zenoh-token-0123456789"  # the REST writes need the proxy's token
+
+
 @pytest.fixture
-def stack() -> Iterator[Stack]:
+def stack(monkeypatch: pytest.MonkeyPatch) -> Iterator[Stack]:
+    monkeypatch.delenv("TOD_MITM_TOKEN_FILE", raising=False)
+    monkeypatch.setenv("TOD_MITM_TOKEN", TOKEN)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(make_config("router", listen=[endpoint]))
@@ -206,7 +211,7 @@ def test_malformed_payloads_counted_relay_carries_on(stack: Stack) -> None:
 
 def test_rest_api_served_by_the_service(stack: Stack) -> None:
     assert stack.mitm.api is not None
-    with httpx.Client(base_url=stack.mitm.api.url, timeout=5.0) as c:
+    with httpx.Client(base_url=stack.mitm.api.url, timeout=5.0, headers={"Authorization": f"Bearer {TOKEN}"}) as c:
         assert c.get("/healthz").status_code == 200
         assert c.get("/readyz").json() == {"started": True, "zenoh": True}
         r = c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "freeze", "trigger": {"kind": "turn_start"}})

@@ -16,6 +16,7 @@ import pytest
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_common.zenoh_io import free_port, make_config
 from tod_mitm_proxy.__main__ import zenoh_config
 from tod_mitm_proxy.api import MAX_BODY_BYTES, ApiServer, create_app
@@ -210,12 +211,17 @@ def test_internal_errors_are_counted_and_logged_once_per_cause(
 # -- 2. request bodies bounded however they are sent -----------------------------------------------
 
 
+TOKEN = "test-robust-token-0123456789abcd"  # writes need it; the size limits hold for authorised clients
+AUTH = f"Authorization: Bearer {TOKEN}\r\n".encode()
+
+
 @pytest.fixture
 def api() -> Iterator[tuple[ApiServer, AttackController]]:
     reg = CollectorRegistry()
     ctl = AttackController()
     metrics = RelayMetrics(reg, ctl, logging.getLogger("test.mitm.robust.api"))
-    server = ApiServer(create_app(ctl, reg, errors=metrics.errors), "127.0.0.1", 0)
+    server = ApiServer(create_app(ctl, reg, errors=metrics.errors,
+                                  auth=WriteAuth("mitm", TokenConfig(TOKEN.encode()), reg)), "127.0.0.1", 0)
     server.start()
     try:
         yield server, ctl
@@ -227,8 +233,8 @@ def _chunked_post(server: ApiServer, body: bytes, chunk: int = 16 * 1024) -> tup
     """POST ``body`` with Transfer-Encoding: chunked (no Content-Length) on a raw socket."""
     with socket.create_connection((server.host, server.port), timeout=10.0) as s:
         s.sendall(
-            b"POST /api/v1/attacks HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-            b"Transfer-Encoding: chunked\r\n\r\n"
+            b"POST /api/v1/attacks HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n" + AUTH
+            + b"Transfer-Encoding: chunked\r\n\r\n"
         )
         for i in range(0, len(body), chunk):
             part = body[i : i + chunk]
@@ -276,7 +282,7 @@ def test_httpx_generator_bodies_are_bounded_too(api: tuple[ApiServer, AttackCont
             sent += 8192
         yield b"}"
 
-    with httpx.Client(base_url=server.url, timeout=10.0) as client:
+    with httpx.Client(base_url=server.url, timeout=10.0, headers={"Authorization": f"Bearer {TOKEN}"}) as client:
         r = client.post("/api/v1/attacks", content=gen(2000), headers={"content-type": "application/json"})
         assert r.status_code == 201, r.text
         r = client.post("/api/v1/attacks", content=gen(MAX_BODY_BYTES + 8192),
@@ -291,7 +297,7 @@ def test_a_content_length_over_the_limit_is_refused_before_the_body_is_read(
     server, _ = api
     with socket.create_connection((server.host, server.port), timeout=10.0) as s:
         s.sendall(
-            b"POST /api/v1/attacks HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"POST /api/v1/attacks HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n" + AUTH
             + f"Content-Length: {MAX_BODY_BYTES + 1}\r\n\r\n".encode()
             + b"{}"  # the rest never comes: the answer must not wait for it
         )

@@ -25,9 +25,11 @@ import schemathesis
 from prometheus_client import CollectorRegistry
 from schemathesis.checks import positive_data_acceptance
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_mitm_proxy.api import ApiServer, create_app
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
 
+TOKEN = "test-schemathesis-token-012345678"  # sent with every case; `ignored_auth` checks the writes without it
 MAX_EXAMPLES = 100  # per operation, fuzzing phase (the examples and coverage phases add their own)
 
 
@@ -51,7 +53,8 @@ def mitm() -> Iterator[Mitm]:
     registry = CollectorRegistry()
     controller = AttackController(max_live=8, max_history=16)
     metrics = RelayMetrics(registry, controller, logging.getLogger("test.schemathesis.mitm"))
-    app = create_app(controller, registry, lambda: {"started": True, "zenoh": True}, errors=metrics.errors)
+    app = create_app(controller, registry, lambda: {"started": True, "zenoh": True}, errors=metrics.errors,
+                     auth=WriteAuth("mitm", TokenConfig(TOKEN.encode()), registry))
     server = ApiServer(app, "127.0.0.1", 0)
     server.start()
     try:
@@ -83,7 +86,7 @@ def _unstateable_422(case: Any, response: Any) -> bool:
 
 @schema.parametrize()
 def test_mitm_api_conforms_and_never_fails(case: Any, mitm: Mitm) -> None:
-    response = case.call(base_url=mitm.url)
+    response = case.call(base_url=mitm.url, headers={"Authorization": f"Bearer {TOKEN}"})
     excluded = [positive_data_acceptance] if _unstateable_422(case, response) else []
     case.validate_response(response, excluded_checks=excluded)
     if len(mitm.controller.list()) >= 20:  # keep arming possible: stop what the fuzzer armed

@@ -13,7 +13,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Awaitable, Callable, Mapping, MutableMapping
 from http import HTTPStatus
 from typing import Any
 
@@ -28,11 +28,14 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
-async def send_problem(send: Send, status: int, detail: str, title: str | None = None) -> None:
+async def send_problem(send: Send, status: int, detail: str, title: str | None = None,
+                       headers: Mapping[str, str] | None = None) -> None:
     body = json.dumps({"type": "about:blank", "title": title or HTTPStatus(status).phrase, "status": status,
                        "detail": detail}).encode()
+    extra = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()]
     await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", PROBLEM.encode()), (b"content-length", str(len(body)).encode())]})
+                "headers": [(b"content-type", PROBLEM.encode()), (b"content-length", str(len(body)).encode()),
+                            *extra]})
     await send({"type": "http.response.body", "body": body, "more_body": False})
 
 

@@ -11,6 +11,15 @@
 - ``GET /healthz`` (liveness), ``GET /readyz`` (200 iff every check is true, else
   503; the body is the checks), ``GET /metrics``, ``/docs``, ``/openapi.json``
 
+Reads are open (the SOC's dashboards and tools query them). Every request with a
+method that writes (anything but GET/HEAD/OPTIONS) needs ``Authorization: Bearer
+<token>`` (``TOD_DETECTOR_TOKEN`` or the file named by ``TOD_DETECTOR_TOKEN_FILE``;
+see :mod:`tod_common.tokens`), checked before routing: 401 without or with a
+malformed header, 403 with a wrong token or when none is configured (then writes are
+refused unless ``TOD_DETECTOR_INSECURE_NO_TOKEN=1``). This API has no write endpoint
+yet; the guard makes the next one (acknowledging alerts, say) protected from its first
+line. Failures count in ``tod_detector_http_auth_failures_total{reason}``.
+
 Errors are RFC 9457 problem details (``application/problem+json``): 404 for an
 unknown id or route, 405 for another method, 422 naming each bad parameter in
 ``detail`` and in ``errors: [{"name", "reason"}]`` (one shape for every 422: a
@@ -44,6 +53,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from tod_common.asgi import InternalErrors
 from tod_common.badinput import ErrorLog
+from tod_common.tokens import WriteAuth, WriteGuard
 from tod_detector.model import Alert, AlertKind, AlertStatus, Severity
 from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, AlertRepository, exact_ns
 from tod_detector.views import (
@@ -189,12 +199,16 @@ def create_app(
     readiness: Callable[[], dict[str, bool]],
     registry: CollectorRegistry,
     errors: ErrorLog | None = None,
+    auth: WriteAuth | None = None,
 ) -> FastAPI:
     """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it).
 
     An unexpected exception answers a 500 problem, counted in ``errors`` (``where="api"``; by
     default ``tod_detector_internal_errors_total`` in ``registry``) and logged once per cause per interval.
+    ``auth`` guards every write (default: from the environment, ``TOD_DETECTOR_TOKEN`` ..., its metrics in
+    ``registry``).
     """
+    guard = auth if auth is not None else WriteAuth.from_env("detector", registry, logger=_log)
     app = FastAPI(
         title="PCADS detector",
         version=_package_version(),
@@ -349,5 +363,6 @@ def create_app(
         "tod_detector_http_request_seconds", "REST request latency, by route template", ["route"], registry=registry
     )
     app.add_middleware(InternalErrors, errors=errors or ErrorLog(registry, "tod_detector_internal_errors_total", _log))
+    app.add_middleware(WriteGuard, auth=guard)  # inside HttpMetrics: refused writes are counted as requests too
     app.add_middleware(HttpMetrics, routes=lambda: app.routes, requests=requests, latency=latency)
     return app

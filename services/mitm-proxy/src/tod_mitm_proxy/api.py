@@ -11,6 +11,17 @@
   ``GET /readyz``: readiness, 200 iff every check is true (started, Zenoh connected
   to a router or peer right now), else 503; the body maps each check to its result
 
+Writes (``POST``, ``DELETE``, any method but GET/HEAD/OPTIONS) need ``Authorization:
+Bearer <token>``, the token from ``TOD_MITM_TOKEN`` or the file named by
+``TOD_MITM_TOKEN_FILE`` (see :mod:`tod_common.tokens`): 401 without or with a malformed
+header, 403 with a wrong one, checked before the body is read; with no token
+configured every write is refused unless ``TOD_MITM_INSECURE_NO_TOKEN=1`` (local
+development only). Failures count in ``tod_mitm_http_auth_failures_total{reason}``.
+Reads stay open (they show attack state, never keys or tokens). The Zenoh control
+path ``tod/mitm/**`` is not covered by the token: the router's access control
+(deploy/zenoh/zenohd.json5, :func:`tod_common.zenoh_io.acl_config`) lets only the
+``attack-control`` certificate query it.
+
 Errors are RFC 9457 problem details (``application/problem+json``); a 422 lists
 the offending fields as dotted paths (e.g. ``trigger.t_sim``) in ``errors``. Every
 request body is limited to :data:`MAX_BODY_BYTES` on the bytes actually received
@@ -28,7 +39,7 @@ from collections.abc import Callable
 from typing import Any
 
 import uvicorn
-from fastapi import FastAPI, Request, Response
+from fastapi import Depends, FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
@@ -37,6 +48,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from tod_common.asgi import BodyLimit, InternalErrors
 from tod_common.badinput import ErrorLog
+from tod_common.tokens import WriteAuth, WriteGuard
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController
@@ -105,13 +117,18 @@ def create_app(
     *,
     live: Callable[[], bool] | None = None,
     errors: ErrorLog | None = None,
+    auth: WriteAuth | None = None,
 ) -> FastAPI:
     """The REST app over ``controller``; ``/metrics`` exposes ``registry``.
 
     ``ready`` returns the readiness checks (``/readyz``), ``live`` the liveness
-    (``/healthz``); ``errors`` counts internal errors (a private one when None).
+    (``/healthz``); ``errors`` counts internal errors (a private one when None);
+    ``auth`` guards the writes (default: from the environment, ``TOD_MITM_TOKEN`` ...,
+    its metrics in ``registry``).
     """
     errs = errors if errors is not None else ErrorLog(CollectorRegistry(), "tod_mitm_internal_errors", _log)
+    guard = auth if auth is not None else WriteAuth.from_env("mitm", registry, logger=_log)
+    writes = [Depends(guard.dependency())]
     app = FastAPI(
         title="PCADS MITM proxy",
         version="0.2.0",
@@ -121,6 +138,7 @@ def create_app(
     )
     app.add_middleware(InternalErrors, errors=errs)
     app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
+    app.add_middleware(WriteGuard, auth=guard)  # outermost: refused before the body is read
 
     @app.exception_handler(RequestValidationError)
     async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -151,7 +169,8 @@ def create_app(
         status_code=201,
         summary="Arm an attack",
         openapi_extra=_START_BODY,
-        responses=_problems(409, 413, 415, 422),
+        responses=_problems(401, 403, 409, 413, 415, 422),
+        dependencies=writes,
     )
     async def start_attack(request: Request) -> Any:
         data = await request.body()
@@ -180,14 +199,16 @@ def create_app(
             return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks/{attack_id}", summary="Stop one attack", responses=_problems(404))
+    @app.delete("/api/v1/attacks/{attack_id}", summary="Stop one attack", responses=_problems(401, 403, 404),
+                dependencies=writes)
     def stop_attack(attack_id: str) -> Any:
         view = controller.stop(attack_id)
         if view is None:
             return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks", summary="Stop every live attack")
+    @app.delete("/api/v1/attacks", summary="Stop every live attack", responses=_problems(401, 403),
+                dependencies=writes)
     def stop_all() -> dict[str, Any]:
         return {"stopped": [a.to_json() for a in controller.stop_all()]}
 

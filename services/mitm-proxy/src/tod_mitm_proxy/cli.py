@@ -17,8 +17,14 @@ Examples::
     tod attack stop atk-1                          # or: tod attack stop --all
 
 The URL comes from ``--url``, else ``TOD_MITM_URL``, else http://127.0.0.1:8082.
-Exit codes: 0 ok, 1 rejected by the proxy (problem details printed), 2 bad usage or
-an invalid spec (checked locally first, same rules as the proxy), 3 proxy unreachable.
+Writes (start, stop) send ``Authorization: Bearer <token>``, the token read from
+``--token-file``, else ``TOD_MITM_TOKEN``, else the file named by ``TOD_MITM_TOKEN_FILE``
+(the proxy's own variables; never a command-line value, which ``ps`` would show);
+reads send it too when there is one. A token over plain http to a host other than
+loopback draws a warning (anyone on the path can read it).
+Exit codes: 0 ok, 1 rejected by the proxy (problem details printed; 401/403 with a hint
+about the token), 2 bad usage, an invalid spec (checked locally first, same rules as the
+proxy) or an unusable token, 3 proxy unreachable.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from typing import Any
 
 import httpx
 
+from tod_common.tokens import TokenConfigError, token_config
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import CHANNELS, FORGE_KINDS, PROFILES, SHAPES, SPOOF_CONFIGS, AttackSpec, valid_id
 from tod_mitm_proxy.specwire import SpecError
@@ -45,6 +52,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--url", default=os.environ.get("TOD_MITM_URL", DEFAULT_URL), help="MITM REST API base URL")
     p.add_argument("--timeout", type=float, default=5.0, help="HTTP timeout in seconds")
     p.add_argument("--json", action="store_true", help="print the raw JSON responses")
+    p.add_argument("--token-file", type=Path,
+                   help="file holding the proxy's bearer token (default: $TOD_MITM_TOKEN, else $TOD_MITM_TOKEN_FILE)")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("start", help="arm an attack")
@@ -133,6 +142,24 @@ def build_spec(ns: argparse.Namespace) -> AttackSpec:
     return specwire.validate(body)  # the proxy's rules exactly
 
 
+def read_token(token_file: Path | None, environ: dict[str, str] | None = None) -> str | None:
+    """The bearer token to send: ``--token-file``, else ``TOD_MITM_TOKEN`` / ``TOD_MITM_TOKEN_FILE``
+    (validated like the proxy does; raises TokenConfigError)."""
+    env = dict(os.environ if environ is None else environ)
+    if token_file is not None:
+        env.pop("TOD_MITM_TOKEN", None)
+        env["TOD_MITM_TOKEN_FILE"] = str(token_file)
+    env.pop("TOD_MITM_INSECURE_NO_TOKEN", None)  # the server's opt-out, meaningless for a client
+    token = token_config("mitm", env).token
+    return None if token is None else token.decode()
+
+
+def _exposed(url: str) -> bool:
+    """Whether a token sent to ``url`` would cross a network in clear text."""
+    u = httpx.URL(url)
+    return u.scheme == "http" and u.host not in ("127.0.0.1", "localhost", "::1")
+
+
 def _print_problem(resp: httpx.Response) -> None:
     try:
         p = resp.json()
@@ -142,6 +169,9 @@ def _print_problem(resp: httpx.Response) -> None:
     print(f"error: HTTP {resp.status_code} {p.get('title', '')}: {p.get('detail', '')}", file=sys.stderr)
     for e in p.get("errors", [])[:20]:
         print(f"  {e.get('field')}: {e.get('message')}", file=sys.stderr)
+    if resp.status_code in (401, 403):
+        print("  hint: the proxy's token goes in TOD_MITM_TOKEN, TOD_MITM_TOKEN_FILE or --token-file",
+              file=sys.stderr)
 
 
 def _fmt(v: Any) -> str:
@@ -183,9 +213,17 @@ def attack_main(argv: list[str]) -> int:
         print("error: attack ids match [A-Za-z0-9_-]{1,64}", file=sys.stderr)
         return EXIT_USAGE
 
-    base = ns.url.rstrip("/")
     try:
-        with httpx.Client(base_url=base, timeout=ns.timeout) as client:
+        token = read_token(ns.token_file)
+    except TokenConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    base = ns.url.rstrip("/")
+    headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
+    try:
+        if token is not None and _exposed(base):
+            print(f"warning: sending the bearer token in clear text to {base}", file=sys.stderr)
+        with httpx.Client(base_url=base, timeout=ns.timeout, headers=headers) as client:
             return _run(client, ns, spec)
     except httpx.HTTPError as exc:
         print(f"error: cannot reach the MITM proxy at {base}: {exc}", file=sys.stderr)

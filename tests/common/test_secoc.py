@@ -67,13 +67,15 @@ def test_signed_messages_verify_across_the_relay_hop(make: Any, role: str, strea
     signer = secoc.Signer(RING, role)
     payload = signer.payload(make(), stream)
     msg = _decoded(payload, type(make()))
-    before = msg.SerializeToString()
-    verdict = _verifier().verify(msg, recv)
-    assert verdict.role == role and verdict.authenticated
-    assert verdict.key_id == msg.auth.key_id
-    assert msg.SerializeToString() == before  # the verifier does not change the message
     alg = secoc.POLICY[msg.DESCRIPTOR.full_name][0]
     assert msg.auth.alg == alg and len(msg.auth.tag) == secoc.TAG_BYTES[alg] and msg.auth.epoch == signer.epoch
+    key_id = msg.auth.key_id
+    plain = type(msg)()
+    plain.CopyFrom(msg)
+    plain.ClearField("auth")
+    verdict = _verifier().verify(msg, recv)
+    assert verdict.role == role and verdict.authenticated and verdict.key_id == key_id
+    assert msg == plain  # the authenticator is consumed, nothing else changes
 
 
 _SIGNED_CMD = secoc.Signer(RING, "operator").payload(_cmd(), "cmd/operator")
@@ -116,10 +118,10 @@ def test_a_payload_of_another_type_another_vehicle_or_stream_fails() -> None:
     m.header.vehicle_id = "van-2"
     assert _reason(v, m, "cmd/vehicle") == "bad_tag"
     # the same ContextEvent signed for the context stream does not verify as ... a mission stream binding
-    ev = _decoded(secoc.Signer(RING, "operator").payload(_ev(), "context"), tod_pb2.ContextEvent)
-    assert _reason(v, ev, "mission") == "bad_tag"
+    ev_bytes = secoc.Signer(RING, "operator").payload(_ev(), "context")
+    assert _reason(v, _decoded(ev_bytes, tod_pb2.ContextEvent), "mission") == "bad_tag"
     with pytest.raises(ValueError, match="carries no authenticator"):
-        v.verify(ev, "alerts")
+        v.verify(_decoded(ev_bytes, tod_pb2.ContextEvent), "alerts")
 
 
 def test_replays_and_stale_messages_are_rejected() -> None:

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hashlib
+import hmac
 import json
 import os
 import re
@@ -95,6 +97,7 @@ class Keyring:
         self.keys = dict(keys)
         self.current = dict(current)
         self._derived: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._macs: OrderedDict[tuple[str, str], Any] = OrderedDict()  # keyed HMAC-SHA256 states, copied per use
         self._lock = threading.Lock()
 
     def get(self, key_id: str) -> Key | None:
@@ -122,8 +125,32 @@ class Keyring:
                 self._derived.popitem(last=False)
         return derived
 
+    def mac(self, key: Key, vehicle_id: str, data: bytes) -> bytes:
+        """HMAC-SHA256 of ``data`` under the per-vehicle key of ``key`` (the keyed state is cached, so a
+        message costs one copy and the hashing of ``data``)."""
+        ck = (key.id, vehicle_id)
+        with self._lock:
+            state = self._macs.get(ck)
+            if state is not None:
+                self._macs.move_to_end(ck)
+        if state is None:
+            state = hmac.new(self.hmac_key(key, vehicle_id), digestmod=hashlib.sha256)
+            with self._lock:
+                self._macs[ck] = state
+                while len(self._macs) > DERIVED_CACHE:
+                    self._macs.popitem(last=False)
+        h = state.copy()
+        h.update(data)
+        return h.digest()
+
     def ids(self) -> list[str]:
         return sorted(self.keys)
+
+
+def symmetric_only(ring: Keyring) -> Keyring:
+    """The HMAC keys of ``ring`` (what an insider of the link holds: never an Ed25519 signing key)."""
+    keys = {k: v for k, v in ring.keys.items() if v.alg == ALG_HMAC}
+    return Keyring(keys, {ra: kid for ra, kid in ring.current.items() if kid in keys})
 
 
 def derive_hmac_key(master: bytes, key_id: str, vehicle_id: str) -> bytes:

@@ -131,20 +131,8 @@ def auth_input(type_name: str, bind: str, key_id: str, alg: str, epoch: int, bod
                      _lp(alg.encode()), struct.pack(">Q", epoch), body))
 
 
-def _body(msg: Message) -> bytes:
-    """The message serialized deterministically without its authenticator (``msg`` is left as it was)."""
-    if not msg.HasField(AUTH_FIELD):
-        return msg.SerializeToString(deterministic=True)
-    saved = getattr(msg, AUTH_FIELD).SerializeToString()
-    msg.ClearField(AUTH_FIELD)
-    try:
-        return msg.SerializeToString(deterministic=True)
-    finally:
-        getattr(msg, AUTH_FIELD).ParseFromString(saved)
-
-
 def _mac(keyring: Keyring, key: Key, vehicle_id: str, data: bytes) -> bytes:
-    return hmac.digest(keyring.hmac_key(key, vehicle_id), data, "sha256")[: TAG_BYTES[ALG_HMAC]]
+    return keyring.mac(key, vehicle_id, data)[: TAG_BYTES[ALG_HMAC]]
 
 
 def _header(msg: Message) -> Any:
@@ -326,7 +314,8 @@ class Verifier:
 
     def verify(self, msg: Message, stream: str) -> Verdict:
         """The verdict on a decoded message that arrived on ``tod/<msg.header.vehicle_id>/<stream>``;
-        raises :class:`AuthError` when it must be rejected. ``msg`` is not modified."""
+        raises :class:`AuthError` when it must be rejected. The authenticator is consumed: ``msg.auth`` is
+        cleared once it was read (what it said is in the verdict), nothing else of ``msg`` changes."""
         keyring = self.keyring
         if keyring is None:
             return UNAUTHENTICATED
@@ -335,8 +324,11 @@ class Verifier:
                 raise AuthError("missing", f"{msg.DESCRIPTOR.name} without an authenticator")
             return UNAUTHENTICATED
         type_name = msg.DESCRIPTOR.full_name
+        vid = _header_vehicle(msg)
+        bind = binding(vid, stream)
         auth: Any = getattr(msg, AUTH_FIELD)
         key_id, alg, epoch, tag = str(auth.key_id), str(auth.alg), int(auth.epoch), bytes(auth.tag)
+        msg.ClearField(AUTH_FIELD)
         want_alg, roles = POLICY[type_name]
         key = keyring.get(key_id)
         if key is None:
@@ -346,9 +338,7 @@ class Verifier:
                                            f"{msg.DESCRIPTOR.name} as {alg[:32]}")
         if len(tag) != TAG_BYTES[alg]:
             raise AuthError("bad_tag", f"tag of {len(tag)} bytes, expected {TAG_BYTES[alg]}")
-        vid = _header_vehicle(msg)
-        bind = binding(vid, stream)
-        data = auth_input(type_name, bind, key_id, alg, epoch, _body(msg))
+        data = auth_input(type_name, bind, key_id, alg, epoch, msg.SerializeToString(deterministic=True))
         if alg == ALG_HMAC:
             if not hmac.compare_digest(_mac(keyring, key, vid, data), tag):
                 raise AuthError("bad_tag", f"{msg.DESCRIPTOR.name} tag does not verify on {bind}")

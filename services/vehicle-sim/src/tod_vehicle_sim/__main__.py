@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import threading
 
@@ -12,11 +13,14 @@ from prometheus_client import CollectorRegistry
 from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
+from tod_common.secoc import AuthConfig, add_auth_args, load_auth_or_exit
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_vehicle_sim.plant import PLANTS
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
+
+log = logging.getLogger("tod.vehicle_sim")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -31,16 +35,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--telemetry-direct", action="store_true", default=None,
                    help="publish on tod/<v>/telemetry (no MITM relay in the path)")
     add_common_args(p)
+    add_auth_args(p)
     return p.parse_args(argv)
 
 
-def main(settings: VehicleSimSettings, stop: threading.Event) -> None:
+def main(settings: VehicleSimSettings, stop: threading.Event, auth: AuthConfig | None = None) -> None:
+    """``auth``: the keys (loaded from the settings when None)."""
+    if auth is None:
+        auth = load_auth_or_exit(settings, "tod-vehicle-sim", log)
     registry = CollectorRegistry()
     server = serve_metrics(registry, settings.metrics_port, settings.metrics_addr) if settings.metrics_port else None
     conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
     try:
         with zenoh.open(conf) as session:
-            VehicleSimService(settings, session, registry).run(stop)
+            VehicleSimService(settings, session, registry, auth=auth).run(stop)
     finally:
         if server is not None:
             server.shutdown()
@@ -49,8 +57,9 @@ def main(settings: VehicleSimSettings, stop: threading.Event) -> None:
 def cli(argv: list[str] | None = None) -> int:
     settings = settings_or_exit(VehicleSimSettings, parse_args(argv), "tod-vehicle-sim")
     setup_logging("vehicle-sim", settings.log_level)
+    auth = load_auth_or_exit(settings, "tod-vehicle-sim", log)
     stop = stop_on_signals()
-    main(settings, stop)
+    main(settings, stop, auth)
     return 0
 
 

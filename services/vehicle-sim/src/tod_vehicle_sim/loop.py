@@ -40,6 +40,8 @@ class VehicleSlot:
     t_sim: float = 0.0
     seq: int = 0
     commands_received: int = 0
+    #: Commands refused because they failed authentication (reported in Telemetry.commands_rejected_auth).
+    commands_rejected_auth: int = 0
     last_cmd: tod_pb2.ControlCommand | None = None
     last_cmd_t_sim: float = 0.0
     started: bool = False
@@ -73,6 +75,11 @@ class StepLoop:
         s.last_cmd_t_sim = s.t_sim
         s.commands_received += 1
         return True
+
+    def command_rejected(self, i: int) -> None:
+        """A command for vehicle ``i`` failed authentication: not executed (as if it was lost), counted in its
+        telemetry's ``commands_rejected_auth``."""
+        self.slots[i].commands_rejected_auth += 1
 
     def controls(self) -> Controls:
         """What each vehicle executes this tick (its last command, or the failsafe)."""
@@ -114,7 +121,7 @@ class StepLoop:
                                            accelerator_pct=c.accelerator_pct, brake_pct=c.brake_pct)
             msg = build_telemetry(sig, i, vehicle_id=s.vehicle_id, config=s.config, seq=s.seq, t_sim=s.t_sim,
                                   origin=s.origin, echo=echo, commands_received=s.commands_received,
-                                  faults=s.faults)
+                                  faults=s.faults, commands_rejected_auth=s.commands_rejected_auth)
             if t_wall_ns is not None:
                 msg.header.t_wall_ns = t_wall_ns
             s.seq += 1

@@ -13,6 +13,13 @@ it publishes the Telemetry.
 Commands that stop arriving for ``command_timeout_s`` (sim) trigger a failsafe:
 steering held, accelerator released, moderate braking, health DEGRADED.
 
+Authentication (:mod:`tod_common.secoc`, with a key file): telemetry is signed with the
+vehicle role's key; commands and missions are verified. A command that fails is not
+executed: the vehicle behaves as if it was lost (the failsafe after ``command_timeout_s``
+still applies), it is counted in ``tod_vehicle_sim_rejected_messages_total{reason="auth"}``,
+``tod_vehicle_sim_auth_failures_total{stream,reason}`` and in the vehicle's
+``Telemetry.commands_rejected_auth``, so the detector sees it.
+
 Each vehicle announces itself with a Zenoh liveliness token ``tod/<v>/alive``,
 declared when it joins the fleet (mission received, telemetry starts) and
 undeclared on shutdown; it also vanishes when the process dies or loses its router.
@@ -40,6 +47,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
+from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_proto import codec, keys, tod_pb2
 from tod_vehicle_sim.loop import FAILSAFE_BRAKE_PCT, StepLoop, VehicleSlot
@@ -117,7 +125,8 @@ def start_pose(geojson_text: str) -> tuple[GeoOrigin, float, float, float]:
 
 
 class VehicleSimService:
-    def __init__(self, settings: VehicleSimSettings, session: zenoh.Session, registry: CollectorRegistry) -> None:
+    def __init__(self, settings: VehicleSimSettings, session: zenoh.Session, registry: CollectorRegistry,
+                 auth: AuthConfig = AUTH_OFF) -> None:
         self.settings = settings
         self.session = session
         self.metrics = Metrics(registry)
@@ -129,6 +138,12 @@ class VehicleSimService:
         self.index: dict[str, int] = {}
         self._subs: list[Any] = []
         self._tlm_stream = keys.TELEMETRY if settings.telemetry_direct else keys.TELEMETRY_RAW
+        self.auth = AuthGate(auth, registry, "tod_vehicle_sim", self.metrics.rejected, (keys.CMD_VEHICLE, keys.MISSION),
+                             max_streams=4 * settings.max_vehicles)
+        self.signer = auth.signer("vehicle")
+        if self.signer is not None and not self.signer.can_sign("tod.v1.Telemetry"):
+            log.warning("the key file has no current vehicle HMAC key: telemetry goes out unsigned")
+            self.signer = None
 
     @property
     def slots(self) -> list[VehicleSlot]:
@@ -179,6 +194,10 @@ class VehicleSimService:
         try:
             if stream == keys.MISSION:
                 mission = codec.decode(tod_pb2.Mission, item.payload, key_vehicle=vid)
+                try:
+                    self.auth.check(mission, keys.MISSION)
+                except AuthError:
+                    return
                 if vid in self.wanted and vid not in self.index:
                     try:
                         self._join(vid, mission)
@@ -191,6 +210,13 @@ class VehicleSimService:
             self.metrics.commands.labels(result="rejected").inc()
             return
         i = self.index.get(vid)
+        try:
+            self.auth.check(cmd, keys.CMD_VEHICLE)
+        except AuthError:
+            self.metrics.commands.labels(result="rejected_auth").inc()
+            if i is not None:
+                self.loop.command_rejected(i)  # not executed: as if it was lost
+            return
         if i is None:
             self.metrics.commands.labels(result="unknown_vehicle").inc()
             return
@@ -217,8 +243,9 @@ class VehicleSimService:
             return
         t0 = time.perf_counter()
         messages = self.loop.tick(self.controls())
+        signer = self.signer
         for outlet, msg in zip(self.outlets, messages, strict=True):
-            outlet.publisher.put(msg.SerializeToString())
+            outlet.publisher.put(msg.SerializeToString() if signer is None else signer.payload(msg, self._tlm_stream))
             self.metrics.telemetry.inc()
         self.metrics.step_seconds.observe(time.perf_counter() - t0)
 

@@ -7,13 +7,14 @@ from typing import cast
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from tod_common.secoc import AuthSettings
 from tod_common.settings import ServiceSettings
 from tod_proto.keys import valid_vehicle_id
 from tod_vehicle_sim.params import CONFIGS, Config
 from tod_vehicle_sim.plant import PLANTS, PlantProfile
 
 
-class VehicleSimSettings(ServiceSettings):
+class VehicleSimSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_VEHICLE_SIM_")
 
     vehicles: list[str] = Field(

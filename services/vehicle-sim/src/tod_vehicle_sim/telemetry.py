@@ -39,6 +39,7 @@ def build_telemetry(
     echo: tod_pb2.CommandEcho | None,
     commands_received: int,
     faults: list[str],
+    commands_rejected_auth: int = 0,
 ) -> tod_pb2.Telemetry:
     lon, lat = origin.to_lonlat(float(sig.x[i]), float(sig.y[i]))
     msg = tod_pb2.Telemetry(
@@ -64,6 +65,7 @@ def build_telemetry(
         health=tod_pb2.HEALTH_STATUS_DEGRADED if faults else tod_pb2.HEALTH_STATUS_OK,
         faults=faults,
         commands_received=commands_received,
+        commands_rejected_auth=commands_rejected_auth,
     )
     for slot, position in enumerate(MOTOR_POSITIONS[config]):
         msg.motors.add(

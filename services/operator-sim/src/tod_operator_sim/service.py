@@ -5,6 +5,11 @@ every delivered telemetry sample it lets the closed-loop driver react and
 publishes one ControlCommand on ``tod/<v>/cmd/operator`` (so commands run at the
 10 Hz of the telemetry). Road-closure context events on ``tod/<v>/context`` make
 the driver re-plan. Zenoh callbacks only enqueue; one worker thread does the rest.
+
+Authentication (:mod:`tod_common.secoc`, with a key file): commands are signed with the
+operator role's HMAC key, the mission (put and queryable replies) with its Ed25519 key;
+telemetry and context events are verified, and one that fails is dropped (the driver
+does not react to it), counted with reason ``auth``.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
+from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_operator_sim.cli import load_mission
 from tod_operator_sim.driver import Driver, DriverStyle, Observation
@@ -96,10 +102,18 @@ class OperatorSimService:
         session: zenoh.Session,
         registry: CollectorRegistry,
         missions: dict[str, Mission],
+        auth: AuthConfig = AUTH_OFF,
     ) -> None:
         self.settings = settings
         self.session = session
         self.metrics = Metrics(registry)
+        self.auth = AuthGate(auth, registry, "tod_operator_sim", self.metrics.rejected,
+                             (keys.TELEMETRY, keys.CONTEXT), max_streams=max(4 * len(missions), 64))
+        self.signer = auth.signer("operator")
+        if self.signer is not None:
+            for type_name in ("tod.v1.ControlCommand", "tod.v1.Mission"):
+                if not self.signer.can_sign(type_name):
+                    raise ValueError(f"the key file has no current operator key to sign {type_name} with")
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.ops: dict[str, Operator] = {}
         self._decl: list[Any] = []
@@ -113,7 +127,7 @@ class OperatorSimService:
             self.ops[vid] = Operator(
                 m,
                 driver,
-                msg.SerializeToString(),
+                msg.SerializeToString() if self.signer is None else self.signer.payload(msg, keys.MISSION),
                 declare_publisher(session, keys.vehicle_key(vid, keys.CMD_OPERATOR)),
             )
 
@@ -145,11 +159,18 @@ class OperatorSimService:
             return
         try:
             if item.stream == keys.CONTEXT:
-                self.on_context(op, codec.decode(tod_pb2.ContextEvent, item.payload, key_vehicle=vid))
+                ev = codec.decode(tod_pb2.ContextEvent, item.payload, key_vehicle=vid)
+                self.auth.check(ev, keys.CONTEXT)
+                self.on_context(op, ev)
             else:
-                self.on_telemetry(op, codec.decode(tod_pb2.Telemetry, item.payload, key_vehicle=vid))
+                tel = codec.decode(tod_pb2.Telemetry, item.payload, key_vehicle=vid)
+                self.auth.check(tel, keys.TELEMETRY)
+                self.on_telemetry(op, tel)
         except codec.BadMessage as exc:
             self.metrics.rejected.reject(exc.reason, exc.detail)
+            self.metrics.messages.labels(stream=item.stream, result="rejected").inc()
+            return
+        except AuthError:  # counted by the gate
             self.metrics.messages.labels(stream=item.stream, result="rejected").inc()
             return
         self.metrics.messages.labels(stream=item.stream, result="accepted").inc()
@@ -190,7 +211,7 @@ class OperatorSimService:
             accelerator_pct=cmd.accel_pct,
             brake_pct=cmd.brake_pct,
         )
-        op.cmd_pub.put(msg.SerializeToString())
+        op.cmd_pub.put(msg.SerializeToString() if self.signer is None else self.signer.payload(msg, keys.CMD_OPERATOR))
         op.seq += 1
         self.metrics.commands.inc()
         self.metrics.reaction.observe(max(0.0, (time.time_ns() - t.header.t_wall_ns) / 1e9))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from tod_common.secoc import AuthSettings
 from tod_common.settings import ServiceSettings
 from tod_operator_sim.driver import DriverProfile
 from tod_proto.keys import valid_vehicle_id
@@ -22,7 +23,7 @@ def _pairs(value: list[str], what: str) -> dict[str, str]:
     return out
 
 
-class OperatorSimSettings(ServiceSettings):
+class OperatorSimSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_OPERATOR_SIM_")
 
     missions: list[str] = Field(

@@ -9,8 +9,10 @@ from pathlib import Path
 import zenoh
 from prometheus_client import CollectorRegistry
 
+from tod_common.keyring import KeyFileError, Keyring
 from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
+from tod_common.secoc import add_auth_args, load_auth
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_mitm_proxy.service import MitmService, load_attacks_file
@@ -35,7 +37,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help='AttackSpec to arm at start-up: JSON list or {"attacks": [...]} (snake_case or proto JSON), '
         "or a binary tod.v1.AttackList",
     )
+    p.add_argument("--insider", action="store_true", default=None,
+                   help="hold the symmetric keys (--keys-file / TOD_KEYS_FILE) and re-sign what the attacks modify")
     add_common_args(p)
+    add_auth_args(p)
     return p.parse_args(argv)
 
 
@@ -56,10 +61,20 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, SpecError) as exc:
             print(f"tod-mitm-proxy: invalid --attacks-file {settings.attacks_file}: {exc}", file=sys.stderr)
             return 2
+    insider: Keyring | None = None
+    if settings.insider:
+        try:
+            insider = load_auth(settings.keys_file, False).keyring
+        except KeyFileError as exc:
+            print(f"tod-mitm-proxy: {exc}", file=sys.stderr)
+            return 2
+        if insider is None:
+            print("tod-mitm-proxy: --insider needs the keys (--keys-file, TOD_KEYS_FILE or TOD_KEYS)", file=sys.stderr)
+            return 2
     stop = stop_on_signals()
     registry = CollectorRegistry()
     with zenoh.open(zenoh_config(settings)) as session:
-        MitmService(settings, session, registry).run(stop)
+        MitmService(settings, session, registry, insider=insider).run(stop)
     return 0
 
 

@@ -246,6 +246,10 @@ def apply_spoofs(tel: tod_pb2.Telemetry, plan: TelemetryPlan) -> tod_pb2.Telemet
         else:
             out.ClearField("echo")
         out.commands_received = tel.commands_received
+        if tel.HasField("auth"):  # the live authenticator (an insider re-signs under it)
+            out.auth.CopyFrom(tel.auth)
+        else:
+            out.ClearField("auth")
     if plan.faults:
         out.health = tod_pb2.HEALTH_STATUS_DEGRADED
         for f in plan.faults:

@@ -17,6 +17,16 @@ relay applies them to the telemetry it forwards. A ``context_forge`` makes the
 relay return an *extra* message to publish (:attr:`Outgoing.extra`, key +
 payload): the functional core only says what to publish, the shell publishes it.
 
+Message authentication (:mod:`tod_common.secoc`): the relay holds no keys by default and
+forwards what it does not change byte for byte, so the authenticator the operator or the
+vehicle made still verifies downstream (the tag binds the vehicle and the stream family,
+not the literal key of the hop); whatever it rewrites keeps the original authenticator
+and fails verification. With an ``insider`` keyring (an attacker who extracted the
+symmetric keys of a vehicle or of the operator's link) it re-signs every command and
+telemetry sample it modifies under the key id and epoch they carried, so that only
+physics and context can reveal the attack. It never holds the Ed25519 signing keys: its
+forged context events carry no authenticator.
+
 Per-vehicle state is bounded and never locks a vehicle out: a vehicle is recorded
 only after one of its payloads decoded and validated (garbage never takes a slot),
 in an :class:`IdleLru` (last-seen time, least recently seen evicted first when the
@@ -39,6 +49,8 @@ from typing import Any, Generic, TypeVar
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
 from tod_common.badinput import ErrorLog, RejectCounter
+from tod_common.keyring import Keyring
+from tod_common.secoc import resign
 from tod_mitm_proxy.adaptive import (
     SPOOF_GRACE_S,
     ReplayRecorder,
@@ -569,6 +581,11 @@ class RelayMetrics:
             self.evictions.labels(reason=r)
         self.vehicles = Gauge("tod_mitm_vehicles", "Vehicles in the relay's table (heard from recently)",
                               registry=registry)
+        self.resigned = Counter(
+            "tod_mitm_resigned_messages", "Insider: modified messages re-signed with the held keys, by stream",
+            ["stream"], registry=registry)
+        for st in ("cmd", "telemetry"):
+            self.resigned.labels(stream=st)
 
 
 class Relay:
@@ -582,8 +599,12 @@ class Relay:
         max_vehicles: int = 1024,
         idle_s: float = DEFAULT_IDLE_S,
         clock: Callable[[], float] = time.monotonic,
+        insider: Keyring | None = None,
     ) -> None:
+        """``insider``: the symmetric keys to re-sign modified commands and telemetry with (None: the relay
+        holds no keys and what it rewrites fails verification downstream)."""
         self.controller = controller
+        self.insider = insider
         self.metrics = metrics
         self._log = logger
         self._vehicles: IdleLru[str, None] = IdleLru(max_vehicles, idle_s, clock)
@@ -665,6 +686,8 @@ class Relay:
                 entry.update(accel_pct=res.accel_pct, accel_hat_pct=res.accel_hat_pct, brake_pct=res.brake_pct,
                              brake_hat_pct=res.brake_hat_pct)
             self._log.info(json.dumps(entry))
+        if self.insider is not None and resign(self.insider, cmd, keys.CMD_VEHICLE):
+            self.metrics.resigned.labels(stream="cmd").inc()
         return Outgoing(out_key, cmd.SerializeToString(), True)
 
     def on_telemetry(self, key: str, payload: bytes) -> Outgoing | None:
@@ -702,6 +725,8 @@ class Relay:
             for kind in self._spoof_kinds(plan):
                 self.metrics.spoofed.labels(kind=kind).inc()
         self.metrics.telemetry.labels(result="rewritten").inc()
+        if self.insider is not None and resign(self.insider, tel, keys.TELEMETRY):
+            self.metrics.resigned.labels(stream="telemetry").inc()
         return Outgoing(out_key, tel.SerializeToString(), True, extra)
 
     @staticmethod

@@ -48,6 +48,7 @@ from typing import Any
 import zenoh
 from prometheus_client import CollectorRegistry, Counter
 
+from tod_common.keyring import Keyring, symmetric_only
 from tod_common.zenoh_io import Inbox, connected, declare_publisher
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app
@@ -154,14 +155,17 @@ class MitmService:
         registry: CollectorRegistry | None = None,
         controller: AttackController | None = None,
         serve_api: bool = True,
+        insider: Keyring | None = None,
     ) -> None:
+        """``insider``: the symmetric keys the relay re-signs what it modifies with (None: it holds no keys)."""
         self.settings = settings
         self.session = session
         self.registry = registry if registry is not None else CollectorRegistry()
         self.controller = controller or AttackController(settings.max_live_attacks, settings.max_attack_history)
         self.metrics = RelayMetrics(self.registry, self.controller, log)
         self.relay = Relay(
-            self.controller, self.metrics, log, max_vehicles=settings.max_vehicles, idle_s=settings.vehicle_idle_s
+            self.controller, self.metrics, log, max_vehicles=settings.max_vehicles, idle_s=settings.vehicle_idle_s,
+            insider=None if insider is None else symmetric_only(insider),
         )
         self.queries = Counter(
             "tod_mitm_control_queries", "Zenoh control queries, by result", ["result"], registry=self.registry

@@ -7,10 +7,11 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from tod_common.secoc import AuthSettings
 from tod_common.settings import ServiceSettings
 
 
-class MitmSettings(ServiceSettings):
+class MitmSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_MITM_")
 
     api_host: str = Field(default="127.0.0.1", description="bind address of the REST API")
@@ -27,6 +28,11 @@ class MitmSettings(ServiceSettings):
     max_live_attacks: int = Field(default=64, ge=1)
     max_attack_history: int = Field(default=256, ge=0)
     inbox_size: int = Field(default=10_000, ge=16, description="per-direction queue between Zenoh and the workers")
+    insider: bool = Field(
+        default=False,
+        description="an attacker holding the symmetric keys (--keys-file / TOD_KEYS_FILE): re-sign the commands and "
+        "telemetry it modifies, so that only physics and context reveal the attack (never the Ed25519 keys)",
+    )
     attacks_file: Path | None = Field(
         default=None,
         description="AttackSpec to arm at start-up: a JSON list (snake_case or proto JSON mapping), "

@@ -15,6 +15,7 @@ from tod_common.badinput import ErrorLog
 from tod_common.clock import SIM_DT
 from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
+from tod_common.secoc import AuthConfig, add_auth_args, load_auth_or_exit
 from tod_common.settings import add_common_args
 from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
@@ -40,6 +41,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
     p.add_argument("--alert-max-rows", type=int, help="retention: keep at most this many alerts (0 = no limit)")
     add_common_args(p)
+    add_auth_args(p)
     return p.parse_args(argv)
 
 
@@ -51,7 +53,10 @@ def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
     return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
 
 
-def main(settings: DetectorSettings, stop: threading.Event) -> None:
+def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | None = None) -> None:
+    """``auth``: the keys (loaded from the settings when None)."""
+    if auth is None:
+        auth = load_auth_or_exit(settings, "tod-detector", log)
     registry = CollectorRegistry()
     errors = ErrorLog(registry, "tod_detector_internal_errors_total", log)
     repo = SqliteAlertRepository(settings.db, max_age_s=settings.alert_max_age_days * 86_400.0,
@@ -64,7 +69,7 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
         with zenoh.open(zenoh_config(settings)) as session:
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
-                                      mission_duty=settings.mission_parse_share)
+                                      mission_duty=settings.mission_parse_share, auth=auth)
             app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry, errors=errors)
@@ -77,8 +82,9 @@ def main(settings: DetectorSettings, stop: threading.Event) -> None:
 def cli(argv: list[str] | None = None) -> int:
     settings = settings_or_exit(DetectorSettings, parse_args(argv), "tod-detector")
     setup_logging("detector", settings.log_level)
+    auth = load_auth_or_exit(settings, "tod-detector", log)
     stop = stop_on_signals()
-    main(settings, stop)
+    main(settings, stop, auth)
     return 0
 
 

@@ -10,6 +10,13 @@ never holds the lock longer than a message's checks; it only installs the parsed
 reference. The REST API reads the repository and, through the lock, the live
 vehicle state.
 
+Authentication (:mod:`tod_common.secoc`): with a key file, every command, telemetry sample,
+context event and mission is verified after decoding and before the core sees it; one that
+fails is rejected with reason ``auth`` (``tod_detector_auth_failures_total{stream,reason}``
+says why) and the core raises a deduplicated ``integrity.auth_failure`` alert
+(``DetectorCore.on_auth_failure``). Messages that verified reach the core marked
+authenticated (telemetry, commands) or with their signer role (context events).
+
 Errors: input the service refuses is counted in
 ``tod_detector_rejected_messages_total{reason}``; an exception the code did not
 expect (a bug) is counted in ``tod_detector_internal_errors_total{where}`` and
@@ -23,13 +30,14 @@ import logging
 import queue
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import Any
 
 import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
+from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate, Verdict
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
@@ -59,6 +67,10 @@ WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.hando
 MISSION_ASK_INTERVAL_S = 10.0
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
 INGEST_STALL_S = 10.0
+#: Streams whose messages are authenticated (label values of tod_detector_auth_failures_total{stream}).
+AUTH_STREAMS = (*STREAMS, keys.MISSION)
+#: Mission authentication failures waiting for the ingest worker's alert (the mission worker finds them).
+MAX_PENDING_AUTH_FAILURES = 1024
 
 
 class Metrics:
@@ -95,9 +107,11 @@ class Metrics:
 class DetectorService:
     def __init__(self, session: zenoh.Session, core: DetectorCore, repo: AlertRepository,
                  registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1,
-                 errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY) -> None:
+                 errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
+                 auth: AuthConfig = AUTH_OFF) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
-        ``mission_duty``: the share of one core the mission worker may spend parsing."""
+        ``mission_duty``: the share of one core the mission worker may spend parsing.
+        ``auth``: the keyring and whether authentication is required (off by default)."""
         self.tick_s = tick_s
         self.session = session
         self.core = core
@@ -121,6 +135,11 @@ class DetectorService:
             self.metrics.mission_parse.observe, duty=mission_duty)
         self._declared = False
         self._heartbeat = 0.0  # monotonic time of the ingest loop's last turn (0 = not running)
+        self.auth = AuthGate(auth, registry, "tod_detector", self.metrics.rejected, AUTH_STREAMS,
+                             max_streams=max(8 * core.config.max_vehicles, 1024))
+        # mission auth failures found by the mission worker, alerted by the ingest worker: (vid, reason, wall ns)
+        self._auth_failures: deque[tuple[str, str, int]] = deque(maxlen=MAX_PENDING_AUTH_FAILURES)
+        self._auth_failures_lock = threading.Lock()
 
     # -- readiness ---------------------------------------------------------------------------------
     def readiness(self) -> dict[str, bool]:
@@ -177,6 +196,13 @@ class DetectorService:
 
     # -- missions (parsed by the mission worker, installed here) -----------------------------------
     def _on_parsed(self, parsed: Parsed) -> None:  # mission worker thread
+        try:
+            self.auth.check(parsed.mission, keys.MISSION)
+        except AuthError as exc:
+            self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+            with self._auth_failures_lock:
+                self._auth_failures.append((parsed.vehicle_id, exc.reason, time.time_ns()))
+            return
         with self._parsed_lock:
             if parsed.vehicle_id in self._parsed:
                 self.metrics.messages.labels(stream=keys.MISSION, result="superseded").inc()
@@ -191,12 +217,13 @@ class DetectorService:
         self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
 
     def install_missions(self) -> list[Alert]:
-        """Install the references parsed since the last call (cheap: no parsing under the lock)."""
+        """Install the references parsed since the last call (cheap: no parsing under the lock), and alert the
+        missions that failed authentication."""
+        out = self._mission_auth_failures()
         with self._parsed_lock:
             if not self._parsed:
-                return []
+                return out
             ready, self._parsed = list(self._parsed.values()), {}
-        out: list[Alert] = []
         for p in ready:
             t0 = time.perf_counter()
             try:
@@ -216,6 +243,34 @@ class DetectorService:
             self.metrics.processing.observe(time.perf_counter() - t0)
         return out
 
+    def _mission_auth_failures(self) -> list[Alert]:
+        with self._auth_failures_lock:
+            if not self._auth_failures:
+                return []
+            failed, self._auth_failures = list(self._auth_failures), deque(maxlen=MAX_PENDING_AUTH_FAILURES)
+        out: list[Alert] = []
+        for vid, reason, wall_ns in failed:
+            out += self.auth_failure(vid, keys.MISSION, reason, wall_ns)
+        return out
+
+    def auth_failure(self, vid: str, stream: str, reason: str, wall_ns: int) -> list[Alert]:
+        """The core's deduplicated ``integrity.auth_failure`` alert for a message that failed authentication."""
+        try:
+            with self.lock:
+                new = self.core.on_auth_failure(vid, stream, reason, time.monotonic(), t_wall_ns=wall_ns)
+                self.metrics.vehicles.set(len(self.core.tracks))
+        except TooManyVehicles:
+            self.metrics.rejected.reject("too_many_vehicles", vid)
+            return []
+        return self.raise_alerts(new)
+
+    def _verify(self, msg: Any, stream: str) -> Verdict | str:
+        """The message's verdict, or the failure reason (already counted)."""
+        try:
+            return self.auth.check(msg, stream)
+        except AuthError as exc:
+            return exc.reason
+
     # -- the ingest worker ---------------------------------------------------------------------------
     def handle(self, item: Received) -> list[Alert]:
         stream = item.stream
@@ -234,17 +289,23 @@ class DetectorService:
             self.metrics.rejected.reject(exc.reason, exc.detail)
             self.metrics.messages.labels(stream=stream, result="rejected").inc()
             return []
+        verdict = self._verify(msg, stream)
+        if isinstance(verdict, str):
+            self.metrics.messages.labels(stream=stream, result="rejected").inc()
+            stored = self.auth_failure(vid, stream, verdict, item.recv_ns)
+            self.metrics.processing.observe(time.perf_counter() - t0)
+            return stored
         self.metrics.ingest_lag.observe(max(0.0, (time.time_ns() - msg.header.t_wall_ns) / 1e9))
         now = time.monotonic()
         try:
             with self.lock:
                 known = vid in self.core.tracks
                 if stream == keys.TELEMETRY:
-                    new = self.core.on_telemetry(vid, msg, now)
+                    new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated)
                 elif stream == keys.CMD_OPERATOR:
-                    new = self.core.on_command(vid, msg, now)
+                    new = self.core.on_command(vid, msg, now, authenticated=verdict.authenticated)
                 else:
-                    new = self.core.on_context(vid, msg, now)
+                    new = self.core.on_context(vid, msg, now, publisher_role=verdict.role)
                 tr = self.core.tracks.get(vid)
                 needs_mission = tr is not None and tr.ref is None
                 self.metrics.vehicles.set(len(self.core.tracks))

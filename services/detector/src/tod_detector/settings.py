@@ -7,10 +7,11 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from tod_common.secoc import AuthSettings
 from tod_common.settings import ServiceSettings
 
 
-class DetectorSettings(ServiceSettings):
+class DetectorSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_DETECTOR_")
 
     api_host: str = "127.0.0.1"

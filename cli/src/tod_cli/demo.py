@@ -5,6 +5,13 @@ multicast scouting off); every service is a client of it. It generates the two
 missions, starts the MITM proxy, the vehicle and operator simulators (and the
 detector when it is installed), plays the scenario of :mod:`tod_cli.scenario`,
 shows a live table, and writes a JSON summary at the end.
+
+Message authentication is on by default: the launcher writes a key file into the log
+directory (``keys.json``, mode 0600) and hands it to every service (``TOD_KEYS_FILE``);
+the MITM runs as an ``insider`` holding the symmetric keys, so that its attacks are
+re-signed and the detector's physics and context stages stay under test (``--outsider``:
+a MITM without keys, whose every rewrite is rejected as ``auth``; ``--no-auth``: no keys).
+The launcher's road closures are signed as the ``infrastructure`` role.
 """
 
 from __future__ import annotations
@@ -33,7 +40,9 @@ from tod_cli.metrics import histogram_summary
 from tod_cli.observer import Observer, VehicleView
 from tod_cli.processes import ProcessGroup
 from tod_cli.scenario import VEHICLES, Director, node_id, plan_for
+from tod_common import keyring
 from tod_common.maneuver import approach_passage
+from tod_common.secoc import Signer
 from tod_common.zenoh_io import declare_publisher, free_port, make_config
 from tod_operator_sim.grid import Node
 from tod_operator_sim.mission import Intersection, Mission, generate_mission, to_geojson
@@ -56,6 +65,8 @@ class DemoOptions:
     max_wall_s: float = 900.0
     port: int = 0  # router port; 0 = a free one
     plant: str = "spread"  # vehicle-sim plant profile (tod_vehicle_sim.plant)
+    auth: bool = True  # message authentication (a key file in log_dir for every service)
+    insider: bool = True  # with auth: the MITM holds the symmetric keys and re-signs what it modifies
 
 
 def parse_args(argv: list[str]) -> DemoOptions:
@@ -72,13 +83,19 @@ def parse_args(argv: list[str]) -> DemoOptions:
                    help="vehicle plant profile: spread (default: each van drawn from a fleet distribution, each "
                         "operator's driving from the driver profiles), nominal (the bare physics core, one fixed "
                         "driver style), adverse (spread plus low friction, gusts, grades, 3x sensor noise)")
+    p.add_argument("--no-auth", action="store_true",
+                   help="no message authentication (default: a key file in the log directory for every service)")
+    p.add_argument("--outsider", action="store_true",
+                   help="the MITM holds no keys: whatever it rewrites fails verification (default: insider)")
     ns = p.parse_args(argv)
+    if ns.no_auth and ns.outsider:
+        p.error("--outsider needs authentication (drop --no-auth)")
     if not (0 < ns.time_scale <= 100):
         p.error("--time-scale must be in (0, 100]")
     if ns.duration is not None and ns.duration <= 0:
         p.error("--duration must be positive")
     return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live, port=ns.port,
-                       plant=ns.plant)
+                       plant=ns.plant, auth=not ns.no_auth, insider=not ns.outsider)
 
 
 def mission_completed(view: VehicleView) -> bool:
@@ -132,20 +149,34 @@ class Stack:
         self.context_pubs: dict[str, Any] = {}
         self.context_seq = 0
         self.has_detector = _installed("tod_detector.__main__")
+        self.keys_path = opts.log_dir / "keys.json"
+        self.context_signer: Signer | None = None
 
     @property
     def mitm_url(self) -> str:
         return f"http://127.0.0.1:{self.mitm_api_port}"
 
+    def write_keys(self) -> dict[str, str]:
+        """A fresh key file in the log directory (mode 0600); the environment that hands it to a service."""
+        if not self.opts.auth:
+            return {"TOD_KEYS_FILE": "", "TOD_KEYS": ""}
+        self.opts.log_dir.mkdir(parents=True, exist_ok=True)
+        keyring.write_key_file(self.keys_path, keyring.generate(), overwrite=True)
+        self.context_signer = Signer(keyring.read_key_file(self.keys_path), "infrastructure")
+        return {"TOD_KEYS_FILE": str(self.keys_path), "TOD_KEYS": ""}
+
     def start(self) -> None:
+        env = self.write_keys()
         self.session = zenoh.open(make_config("router", listen=[self.endpoint]))
         self.observer = Observer(self.session, self.missions)
         self.observer.start()
         common = ["--connect", self.endpoint, "--time-scale", str(self.opts.time_scale)]
-        self.procs.start("mitm-proxy", "tod_mitm_proxy", [*common, "--api-port", str(self.mitm_api_port)])
+        insider = ["--insider"] if self.opts.auth and self.opts.insider else []
+        self.procs.start("mitm-proxy", "tod_mitm_proxy", [*common, "--api-port", str(self.mitm_api_port), *insider],
+                         env=env)
         if self.has_detector:
             self.procs.start("detector", "tod_detector", [*common, "--api-port", str(self.detector_api_port),
-                                                           "--db", str(self.opts.log_dir / "alerts.sqlite")])
+                                                           "--db", str(self.opts.log_dir / "alerts.sqlite")], env=env)
         mission_args: list[str] = []
         for vid, m in self.missions.items():
             path = self.opts.log_dir / f"mission-{vid}.geojson"
@@ -157,11 +188,11 @@ class Stack:
         driver = "fixed" if self.opts.plant == "nominal" else "drawn"  # as tod eval's datasets drive
         self.procs.start("operator-sim", "tod_operator_sim",
                          [*common, *mission_args, "--driver-profile", driver,
-                          "--metrics-port", str(self.metrics_ports["operator-sim"])])
+                          "--metrics-port", str(self.metrics_ports["operator-sim"])], env=env)
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
         self.procs.start("vehicle-sim", "tod_vehicle_sim",
                          [*common, *vehicle_args, "--plant", self.opts.plant,
-                          "--metrics-port", str(self.metrics_ports["vehicle-sim"])])
+                          "--metrics-port", str(self.metrics_ports["vehicle-sim"])], env=env)
         (self.opts.log_dir / "pids.json").write_text(json.dumps(
             {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
              "zenoh": self.endpoint, "mitm_api": self.mitm_url,
@@ -201,7 +232,8 @@ class Stack:
             description=f"road closed after {it.id} (roadworks)",
         )
         self.context_seq += 1
-        pub.put(ev.SerializeToString())
+        signer = self.context_signer
+        pub.put(ev.SerializeToString() if signer is None else signer.payload(ev, keys.CONTEXT))
 
     def start_attack(self, spec: dict[str, Any]) -> str:
         r = self.http.post(f"{self.mitm_url}/api/v1/attacks", json=spec)
@@ -234,10 +266,26 @@ class Stack:
             return {}
         out: dict[str, Any] = {}
         for key, name in (("ingest_lag_s", "tod_detector_ingest_lag_seconds"),
-                          ("processing_s", "tod_detector_processing_seconds")):
+                          ("processing_s", "tod_detector_processing_seconds"),
+                          ("auth_verify_s", "tod_detector_auth_verify_seconds")):
             summary = histogram_summary(text, name)
             if summary is not None:
                 out[key] = {k: (round(v, 7) if isinstance(v, float) else v) for k, v in summary.items()}
+        return out
+
+    def auth_failures(self) -> dict[str, dict[str, float]]:
+        """Messages each receiver rejected as ``auth``, by ``stream/reason`` (read off their /metrics)."""
+        urls = {"vehicle-sim": f"http://127.0.0.1:{self.metrics_ports['vehicle-sim']}/metrics",
+                "operator-sim": f"http://127.0.0.1:{self.metrics_ports['operator-sim']}/metrics"}
+        if self.has_detector:
+            urls["detector"] = f"http://127.0.0.1:{self.detector_api_port}/metrics"
+        out: dict[str, dict[str, float]] = {}
+        for name, url in urls.items():
+            try:
+                text = self.http.get(url).text
+            except httpx.HTTPError:
+                continue
+            out[name] = auth_failures_from_metrics(text, f"tod_{name.replace('-', '_')}_auth_failures_total")
         return out
 
     def stop(self) -> None:
@@ -247,6 +295,18 @@ class Stack:
         if self.session is not None:
             self.session.close()
         self.http.close()
+
+
+def auth_failures_from_metrics(text: str, name: str) -> dict[str, float]:
+    """``{"<stream>/<reason>": count}`` of the non-zero series of ``name`` in a /metrics text."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out: dict[str, float] = {}
+    for fam in text_string_to_metric_families(text):
+        for sample in fam.samples:
+            if sample.name == name and sample.value > 0:
+                out[f"{sample.labels.get('stream')}/{sample.labels.get('reason')}"] = sample.value
+    return out
 
 
 def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Director]) -> Table:
@@ -315,6 +375,8 @@ def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors
         "mitm": {"forwarded": status.get("forwarded", 0), "modified": status.get("modified", 0),
                  "attacks": attacks},
         "alerts": alerts,
+        "auth": {"enabled": stack.opts.auth, "mitm": ("insider" if stack.opts.insider else "outsider")
+                 if stack.opts.auth else "no keys"},
     }
 
 
@@ -339,6 +401,7 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
     status: dict[str, Any] = {}
     alerts: list[dict[str, Any]] = []
     detector_figures: dict[str, Any] = {}
+    auth_failures: dict[str, dict[str, float]] = {}
     directors: dict[str, Director] = {}
     try:
         stack.start()
@@ -386,12 +449,14 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
         status = stack.mitm_status() or status
         alerts = stack.alerts()
         detector_figures = stack.detector_metrics()
+        auth_failures = stack.auth_failures()
     finally:
         stack.stop()
         for s, h in previous.items():
             signal.signal(s, h)
     summary = build_summary(stack, time.monotonic() - t0, status, directors, alerts)
     summary["detector"] = detector_figures
+    summary["auth"]["failures"] = auth_failures
     write_trajectories(stack, opts.log_dir)
     if opts.summary is not None:
         opts.summary.parent.mkdir(parents=True, exist_ok=True)
@@ -416,10 +481,17 @@ def demo_main(argv: list[str]) -> int:
                     else "" if it["executed"] == it["expected"] else "   <-- deviation")
             console.print(f"   {it['id']}: expected {it['expected']}, executed {it['executed']}{mark}")
     console.print(f"mitm: forwarded={summary['mitm']['forwarded']} modified={summary['mitm']['modified']}")
+    auth = summary["auth"]
+    failures = {k: v for k, v in auth.get("failures", {}).items() if v}
+    console.print(f"auth: {'on' if auth['enabled'] else 'off'} (mitm {auth['mitm']}); rejected as auth: "
+                  + (", ".join(f"{svc} {k}={int(n)}" for svc, f in failures.items() for k, n in f.items())
+                     or "none"))
     for a in summary["alerts"]:
         why = f"  ({a['suppressed_reason']})" if a.get("suppressed_reason") else ""
         console.print(f"alert {a['status']:<10} {a['kind']:<28} {a['summary']}{why}")
     for key, fig in summary.get("detector", {}).items():
+        if not fig.get("count"):
+            continue
         console.print(f"detector {key}: n={fig['count']} mean={fig['mean'] * 1e3:.3f} ms "
                       f"p50={fig['p50'] * 1e3:.3f} ms p99={fig['p99'] * 1e3:.3f} ms")
     if opts.summary:

@@ -210,6 +210,15 @@ class Driver:
     arrive_m = 6.0
     #: weight of a new position fix against the dead-reckoned one (perception smoothing)
     position_gain = 0.25
+    #: pulling away: while the van does not move, the driver presses the accelerator further at
+    #: this rate (percent per s), up to launch_max_pct over the usual pedal (a hill start)
+    launch_rate_pct_s = 15.0
+    launch_max_pct = 40.0
+    #: stopping at the route end: the brake a driver holds however slowly the van still rolls
+    #: (a downhill stop), percent
+    stop_brake_pct = 30.0
+    #: the speed the driver aims for is the plan's this far ahead at least (m): pulling away it is not 0
+    preview_min_m = 2.0
 
     def __init__(
         self,
@@ -236,6 +245,7 @@ class Driver:
         self._sw = 0.0
         self._noise = 0.0
         self._integ = 0.0
+        self._launch = 0.0
         self._last_replan_t = -math.inf
         self.passed_route_index = 0
         self._set_plan(list(self._route), list(range(len(self._route))), v_start=0.0)
@@ -430,7 +440,8 @@ class Driver:
         self._sw = sw
 
         # --- speed
-        preview = v * (st.reaction_delay_s + 0.6)
+        # at least a couple of metres: from standstill the plan's own speed is 0 at the van's position
+        preview = max(v * (st.reaction_delay_s + 0.6), self.preview_min_m)
         v_ref = 0.0 if remaining < 4.0 else self.path.v_at(min(self._s + preview, self.path.length - 4.0))
         if abs(pr.cte) > self.offpath_soft_m or abs(herr) > math.radians(45.0):
             v_ref = min(v_ref, self._speed.turn_mps)  # lost: slow down while recovering
@@ -438,18 +449,24 @@ class Driver:
         a_ff = (self.path.v_at(s_ahead) ** 2 - self.path.v_at(self._s + preview) ** 2) / 6.0
         err = v_ref - v
         a_des = st.speed_kp * err + a_ff
-        if v_ref <= 0.0 and v < 1.0:  # stopping / holding at standstill
-            self._integ = 0.0
-            return DriverCommand(sw, 0.0, 30.0)
+        if v_ref <= 0.0:  # stopping at the end / holding at standstill: a firm brake, downhill too
+            self._integ = self._launch = 0.0
+            brake = st.brake_pct_per_mps2 * (-a_des - 0.5 * st.coast_decel_mps2)
+            return DriverCommand(sw, 0.0, max(brake, self.stop_brake_pct))
         # One-pedal feel: the accelerator position that holds a speed rises with speed
         # (learned by the driver, corrected by the integral term); releasing it regenerates.
         hold = min(st.pedal_hold_pct_per_mps * v, st.pedal_hold_max_pct)
         if a_des > -st.coast_decel_mps2:
             if abs(err) < 2.0 and v > 0.5:
                 self._integ = min(max(self._integ + st.speed_ki * err * dt, -15.0), 15.0)
-            accel = hold + self._integ + st.accel_pct_per_mps2 * a_des
+            if v < 0.5:  # not moving yet (uphill): press further until it does
+                self._launch = min(self._launch + self.launch_rate_pct_s * dt, self.launch_max_pct)
+            else:
+                self._launch *= math.exp(-dt / 1.0)
+            accel = hold + self._integ + self._launch + st.accel_pct_per_mps2 * a_des
             return DriverCommand(sw, max(accel, 0.0), 0.0)
         self._integ *= math.exp(-dt / 3.0)
+        self._launch = 0.0
         return DriverCommand(sw, 0.0, st.brake_pct_per_mps2 * (-a_des - 0.5 * st.coast_decel_mps2))
 
     def _replan_from_pose(self, o: Observation) -> bool:

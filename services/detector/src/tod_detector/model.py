@@ -22,6 +22,9 @@ class AlertKind(StrEnum):
     ROUTE_TIME_WINDOW = "route.time_window"
     INTEGRITY_COMMAND_MISMATCH = "integrity.command_mismatch"
     INTEGRITY_STREAM_GAP = "integrity.stream_gap"
+    INTEGRITY_AUTH_FAILURE = "integrity.auth_failure"
+    INTEGRITY_UNKNOWN_CONFIG = "integrity.unknown_config"
+    INTEGRITY_CONFIG_CHANGE = "integrity.config_change"
     PHYSICS_TURN_SIGNATURE = "physics.turn_signature"
     PHYSICS_RESIDUAL = "physics.residual"
 

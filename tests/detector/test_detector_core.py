@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 from datetime import UTC, datetime
+from typing import Any
 
 import pytest
 
@@ -53,26 +54,30 @@ class Run:
         self.core.on_mission(vid, tod_pb2.Mission(header=codec.header(vid, 0, 0.0), geojson=mission_geojson()), 0.0)
 
     def telemetry(self, x: float, y: float, h: float, *, health: int = tod_pb2.HEALTH_STATUS_OK,
-                  echo: tuple[int, float] | None = None) -> None:
+                  echo: tuple[int, float] | None = None, faults: tuple[str, ...] = (),
+                  authenticated: bool = False) -> None:
         lon, lat = ORIGIN.to_lonlat(x, y)
         t = tod_pb2.Telemetry(header=codec.header(self.vid, self.seq, self.t, 1_000_000_000 + self.seq), health=health,
-                              latitude_deg=lat, longitude_deg=lon, heading_rad=h, velocity_mps=10.0)
+                              latitude_deg=lat, longitude_deg=lon, heading_rad=h, velocity_mps=10.0,
+                              config=tod_pb2.DRIVETRAIN_CONFIG_EV1, faults=list(faults))
         if echo is not None:
             t.echo.CopyFrom(tod_pb2.CommandEcho(seq=echo[0], steering_wheel_deg=echo[1]))
-        self.alerts += self.core.on_telemetry(self.vid, t, 0.0)
+        self.alerts += self.core.on_telemetry(self.vid, t, 0.0, authenticated=authenticated)
         self.seq += 1
         self.t = round(self.t + 0.1, 3)
 
-    def path(self, path: list[tuple[float, float]], **kw: int) -> None:
+    def path(self, path: list[tuple[float, float]], **kw: Any) -> None:
         for x, y, h in drive(path):
             self.telemetry(x, y, h, **kw)
 
-    def context(self, intersection_id: str, x: float, y: float, radius: float = 150.0) -> None:
+    def context(self, intersection_id: str, x: float, y: float, radius: float = 150.0,
+                publisher_role: str | None = "operator") -> None:
         lon, lat = ORIGIN.to_lonlat(x, y)
-        self.core.on_context(self.vid, tod_pb2.ContextEvent(
+        self.alerts += self.core.on_context(self.vid, tod_pb2.ContextEvent(
             header=codec.header(self.vid, 0, self.t), event_id=f"closure-{intersection_id}",
             kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=intersection_id, latitude_deg=lat,
-            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks"), 0.0)
+            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks"), 0.0,
+            publisher_role=publisher_role)
 
     def kinds(self, status: AlertStatus | None = None) -> list[tuple[str, str | None]]:
         return [(str(a.kind), a.intersection_id) for a in self.alerts if status is None or a.status is status]
@@ -131,7 +136,8 @@ def test_closure_suppresses_the_detour_and_keeps_it_auditable() -> None:
     assert r.kinds(AlertStatus.FIRING) == []
     sup = [a for a in r.alerts if a.status is AlertStatus.SUPPRESSED]
     assert (str(AlertKind.ROUTE_WRONG_MANEUVER), "I01") in r.kinds(AlertStatus.SUPPRESSED)
-    assert all("closure-I01" in (a.suppressed_reason or "") for a in sup if a.kind is AlertKind.ROUTE_WRONG_MANEUVER)
+    assert all("closure-I01" in (a.suppressed_reason or "") and "from operator" in (a.suppressed_reason or "")
+               for a in sup if a.kind is AlertKind.ROUTE_WRONG_MANEUVER)
 
 
 def test_factor_elsewhere_does_not_suppress() -> None:
@@ -141,11 +147,14 @@ def test_factor_elsewhere_does_not_suppress() -> None:
     assert (str(AlertKind.ROUTE_WRONG_MANEUVER), "I01") in r.kinds(AlertStatus.FIRING)
 
 
-def test_degraded_health_suppresses() -> None:
+def test_authenticated_plausible_degraded_health_suppresses_route_checks() -> None:
+    """A command timeout the detector cannot contradict (it sees no operator command), authenticated."""
     r = Run()
-    r.path([(0.0, 0.0), (120.0, 0.0), (120.0, -120.0)], health=tod_pb2.HEALTH_STATUS_DEGRADED)
+    r.path([(0.0, 0.0), (120.0, 0.0), (120.0, -120.0)], health=tod_pb2.HEALTH_STATUS_DEGRADED,
+           faults=("command_timeout",), authenticated=True)
     a = next(a for a in r.alerts if a.kind is AlertKind.ROUTE_WRONG_MANEUVER)
-    assert a.status is AlertStatus.SUPPRESSED and "health degraded" in (a.suppressed_reason or "")
+    assert a.status is AlertStatus.SUPPRESSED and "health degraded (command_timeout)" in (a.suppressed_reason or "")
+    assert "authenticated and plausible" in (a.suppressed_reason or "")
 
 
 @pytest.mark.parametrize(("start_delay", "fires"), [(0.0, False), (5.5, False), (6.5, True), (-6.5, True)])
@@ -197,7 +206,8 @@ def test_state_is_bounded() -> None:
 
 def _tlm(vid: str, seq: int, t: float = 0.0) -> tod_pb2.Telemetry:
     return tod_pb2.Telemetry(header=codec.header(vid, seq, t, 1_000_000_000), latitude_deg=ORIGIN.lat,
-                             longitude_deg=ORIGIN.lon, health=tod_pb2.HEALTH_STATUS_OK)
+                             longitude_deg=ORIGIN.lon, health=tod_pb2.HEALTH_STATUS_OK,
+                             config=tod_pb2.DRIVETRAIN_CONFIG_EV1)
 
 
 def test_a_new_vehicle_is_admitted_at_the_cap_by_evicting_the_least_recently_seen_idle_one() -> None:

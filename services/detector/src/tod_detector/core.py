@@ -24,6 +24,32 @@ Robustness contract:
 - Alert times are possible: wall times clamped to the store's range
   (:func:`wall`), a firing alert has no end, an end is never before its start.
 
+Trust (issue 8, DESIGN §5: nothing an attacker can write alone may silence a check):
+
+- Suppression: each alert kind admits only the excuses :data:`tod_detector.factors.EXCUSES`
+  lists (health: route checks only; context: route checks and the turn signature; nothing
+  excuses the residual or integrity alerts). A context event excuses only when it came
+  authenticated from an ``operator`` or ``infrastructure`` publisher (``on_context``'s
+  ``publisher_role``); others are kept per vehicle (bounded), counted in
+  :attr:`DetectorCore.context_events`, and noted in the evidence of an alert they would have
+  suppressed (``ignored_excuses``). A health report excuses only when it came in authenticated
+  telemetry and is plausible (:func:`tod_detector.factors.health_excuse`).
+- Authentication failures (``on_auth_failure``, and a rise of the vehicle's own
+  ``commands_rejected_auth`` count in telemetry) open one ``integrity.auth_failure`` episode
+  per vehicle: one firing alert (re-sent with its counts at most every ``AUTH_UPDATE_S``),
+  resolved after ``AUTH_QUIET_S`` (monotonic) without a failure. A vehicle that has no
+  established stream raises it only after ``stale_min_samples`` failures (one-message garbage
+  ids raise none); every failure is counted (:attr:`DetectorCore.auth_failures_total`).
+- Drivetrain: pinned per vehicle (:class:`tod_detector.integrity.ConfigPin`). An unknown report
+  raises ``integrity.unknown_config``, a known one other than the pin ``integrity.config_change``
+  (one alert per episode, resolved after ``CONFIG_QUIET_S`` of conforming reports, once the stream
+  is established); the residual runs on the pinned model, or on the conservative default
+  (:class:`tod_detector.physics_stage.PinnedResidual`) until a known config is pinned; the turn
+  stage uses the pinned config and is off without one.
+- Once a vehicle's operator stream has been seen authenticated, unauthenticated operator
+  commands are ignored (counted in :attr:`DetectorCore.commands_ignored_unauthenticated`): they
+  would otherwise overwrite the sent commands the echo and the residual are checked against.
+
 State is keyed by vehicle id only, so vehicles can be partitioned across detector instances.
 """
 
@@ -42,13 +68,32 @@ import numpy as np
 from tod_common.badinput import Throttle
 from tod_common.maneuver import Maneuver
 from tod_common.seq import SeqTracker
-from tod_detector.factors import Factor, Factors, suppression_reason
-from tod_detector.integrity import CommandIntegrity, MismatchEpisode
+from tod_detector.factors import COMMAND_TIMEOUT_FAULT as TIMEOUT_FAULT
+from tod_detector.factors import (
+    EXCUSING_ROLES,
+    MAX_UNTRUSTED_FACTORS_PER_VEHICLE,
+    CommandEvidence,
+    Decision,
+    Factor,
+    Factors,
+    HealthReport,
+    decide,
+    health_excuse,
+)
+from tod_detector.integrity import (
+    AUTH_QUIET_S,
+    AuthEpisode,
+    AuthFailures,
+    CommandIntegrity,
+    ConfigEpisode,
+    ConfigPin,
+    MismatchEpisode,
+)
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
+from tod_detector.physics_stage import CONSERVATIVE, PinnedResidual, TurnSignatureStage, TurnVerdict
 from tod_detector.physics_stage import GATE_M as TURN_GATE_M
-from tod_detector.physics_stage import TurnSignatureStage, TurnVerdict
 from tod_detector.reference import Reference, parse_reference
-from tod_detector.residual import ResidualCalibration, ResidualDetector
+from tod_detector.residual import ResidualCalibration
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
 from tod_proto import codec, tod_pb2
 
@@ -65,6 +110,10 @@ CONFIG = {tod_pb2.DRIVETRAIN_CONFIG_EV1: "ev1", tod_pb2.DRIVETRAIN_CONFIG_EV2: "
           tod_pb2.DRIVETRAIN_CONFIG_EV4: "ev4"}
 CONTEXT_KIND = {tod_pb2.CONTEXT_KIND_ROAD_CLOSURE: "road_closure", tod_pb2.CONTEXT_KIND_DETOUR: "detour",
                 tod_pb2.CONTEXT_KIND_EMERGENCY_VEHICLE: "emergency_vehicle", tod_pb2.CONTEXT_KIND_WEATHER: "weather"}
+#: Whether the proto has the vehicle's count of commands it rejected for a bad authenticator (additive field).
+HAS_REJECTED_AUTH = "commands_rejected_auth" in tod_pb2.Telemetry.DESCRIPTOR.fields_by_name
+#: The bounded keys of :attr:`DetectorCore.context_events`.
+CONTEXT_TRUST = ("trusted", "unauthenticated", "untrusted_role")
 MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Maneuver.RIGHT: "right turn",
                   Maneuver.UTURN: "U-turn"}
 
@@ -148,6 +197,7 @@ class LastTelemetry:
     health: str
     faults: list[str]
     config: str
+    authenticated: bool = False  # the sample came in authenticated telemetry
 
 
 @dataclass
@@ -155,7 +205,9 @@ class VehicleTrack:
     vehicle_id: str
     ref: Reference | None = None
     monitor: RouteMonitor | None = None
-    factors: Factors = field(default_factory=Factors)
+    factors: Factors = field(default_factory=Factors)  # trusted context events (may excuse)
+    untrusted: Factors = field(  # the others, kept for audit (never excuse)
+        default_factory=lambda: Factors(MAX_UNTRUSTED_FACTORS_PER_VEHICLE))
     commands: CommandIntegrity = field(default_factory=CommandIntegrity)
     seqs: dict[str, SeqTracker] = field(default_factory=dict)
     last: LastTelemetry | None = None
@@ -166,10 +218,21 @@ class VehicleTrack:
     stale_alert: NewAlert | None = None  # the open stale alert, resolved when telemetry returns
     deviations: deque[tuple[float, str]] = field(  # (t_sim, what) for later lateness
         default_factory=lambda: deque(maxlen=MAX_DEVIATIONS))
-    residual: ResidualDetector | None = None
+    residual: PinnedResidual | None = None
     residual_episode: ResidualEpisode | None = None
     residual_episodes: int = 0
     residual_peak: float = 0.0  # highest CUSUM statistic relative to its threshold seen so far
+    auth: AuthFailures = field(default_factory=AuthFailures)
+    rejected_auth_last: int | None = None  # the vehicle's commands_rejected_auth last reported
+    pin: ConfigPin = field(default_factory=ConfigPin)
+    config_alerts: dict[str, NewAlert] = field(default_factory=dict)  # announced open config episodes
+    ops_authenticated: bool = False  # an authenticated operator command was seen
+    # what bears on a command-timeout claim (sim times), see tod_detector.factors.health_excuse
+    last_operator_cmd_t: float | None = None
+    last_echo_seq: int | None = None
+    last_echo_advance_t: float | None = None
+    claim_since_t: float | None = None
+    claim_speed_min: float = 0.0
 
 
 #: Deviations remembered per vehicle (they explain later lateness).
@@ -215,6 +278,16 @@ class DetectorCore:
         self.on_error: ErrorHandler = on_error if on_error is not None else LogErrors()
         #: Times a residual detector's numeric guard reset its predictor (non-finite or overflowing arithmetic).
         self.numeric_resets = 0
+        #: Context events received, by trust (:data:`CONTEXT_TRUST`): only "trusted" ones may excuse.
+        self.context_events: dict[str, int] = dict.fromkeys(CONTEXT_TRUST, 0)
+        #: Authentication failures counted (reported by the shell, or by the vehicles in telemetry).
+        self.auth_failures_total = 0
+        #: Unauthenticated operator commands ignored because the vehicle's operator stream is authenticated.
+        self.commands_ignored_unauthenticated = 0
+        #: Vehicles with an open auth-failure episode, in order of their last failure (oldest first).
+        self._auth_open: OrderedDict[str, VehicleTrack] = OrderedDict()
+        #: (t_wall_ns, now_mono) of the latest telemetry: wall times of events that carry none.
+        self._wall_anchor: tuple[int, float] | None = None
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -227,7 +300,7 @@ class DetectorCore:
                 self._make_room(vehicle_id, now_mono)
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
             if self.residual_calibration is not None:
-                tr.residual = ResidualDetector(self.residual_calibration)
+                tr.residual = PinnedResidual(self.residual_calibration)
             if (open_stale := self._gone.pop(vehicle_id, None)) is not None:
                 tr.stale, tr.stale_alert = True, open_stale  # its first telemetry resolves it
         tr.last_seen_mono = now_mono
@@ -247,6 +320,9 @@ class DetectorCore:
         self._evicted.append(vid)
         if not tr.stale and self._established(tr):
             self._build("sweep", self._outbox, self._mark_stale, tr)
+        if self._auth_open.pop(vid, None) is not None and tr.auth.open is not None and tr.auth.open.announced:
+            ep, tr.auth.open = tr.auth.open, None
+            self._outbox.append(self._auth_alert(tr, ep, ep.t_last_mono, closed=True, evicted=True))
         if tr.stale_alert is not None:
             self._gone[vid] = tr.stale_alert
             while len(self._gone) > self._memory:
@@ -336,26 +412,111 @@ class DetectorCore:
         tr.deviations.clear()
         return self._drain()
 
-    def on_context(self, vid: str, ev: tod_pb2.ContextEvent, now_mono: float) -> list[NewAlert]:
+    def on_context(self, vid: str, ev: tod_pb2.ContextEvent, now_mono: float, *,
+                   publisher_role: str | None = None) -> list[NewAlert]:
+        """``publisher_role``: the role whose key authenticated the event, None when it was not
+        authenticated. Only ``operator`` and ``infrastructure`` events may excuse an anomaly; the others
+        are kept (bounded) and counted for audit, and cancel only their own kind."""
         tr = self.track(vid, now_mono)
-        self._guard("context", self._context, tr, ev)
+        self._guard("context", self._context, tr, ev, publisher_role)
         return self._drain()
 
-    def _context(self, tr: VehicleTrack, ev: tod_pb2.ContextEvent) -> None:
+    def _context(self, tr: VehicleTrack, ev: tod_pb2.ContextEvent, publisher_role: str | None) -> None:
+        role = publisher_role[:32] if isinstance(publisher_role, str) else None
+        trusted = role in EXCUSING_ROLES
+        self.context_events["trusted" if trusted else "unauthenticated" if role is None else "untrusted_role"] += 1
+        factors = tr.factors if trusted else tr.untrusted
         if not ev.active:
-            tr.factors.cancel(ev.event_id[:128], ev.header.t_sim)
+            factors.cancel(ev.event_id[:128], ev.header.t_sim)
             return
         origin = tr.ref.origin if tr.ref is not None else None
         x, y = origin.to_xy(ev.longitude_deg, ev.latitude_deg) if origin is not None else (math.inf, math.inf)
-        tr.factors.add(Factor(
+        factors.add(Factor(
             event_id=ev.event_id[:128], kind=CONTEXT_KIND.get(ev.kind, "unspecified"),
             intersection_id=ev.intersection_id[:64], x=x, y=y, radius_m=ev.radius_m,
             t_start=ev.t_start, t_end=ev.t_end if ev.t_end > 0 else math.inf, description=ev.description[:200],
+            publisher_role=role,
         ))
 
-    def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float) -> list[NewAlert]:
+    # -- authentication failures ---------------------------------------------------------------------
+    def on_auth_failure(self, vid: str, stream: str, reason: str, now_mono: float, *,
+                        t_wall_ns: int | None = None) -> list[NewAlert]:
+        """A message of ``vid`` on ``stream`` failed verification for ``reason`` (the shell rejected it).
+
+        Counted, and one deduplicated ``integrity.auth_failure`` alert per episode (see the module
+        docstring); admission as for any message (:class:`TooManyVehicles` at the cap). ``t_wall_ns``:
+        the wall time of the failure when the shell has one (else estimated from the last telemetry)."""
         tr = self.track(vid, now_mono)
         alerts = self._drain()
+        self._guard("check.integrity", self._auth, tr, str(stream), str(reason), now_mono, t_wall_ns, 1, alerts)
+        return alerts
+
+    def _estimate_wall(self, tr: VehicleTrack, now_mono: float) -> int:
+        anchor = (tr.last.t_wall_ns, tr.last_telemetry_mono) if tr.last is not None else self._wall_anchor
+        if anchor is None:
+            return 0
+        dt = now_mono - anchor[1]
+        return anchor[0] + (int(dt * 1e9) if math.isfinite(dt) and abs(dt) < 1e9 else 0)
+
+    def _auth(self, tr: VehicleTrack, stream: str, reason: str, now_mono: float, t_wall_ns: int | None, n: int,
+              alerts: list[NewAlert]) -> None:
+        self.auth_failures_total += n
+        t_sim = tr.last.t_sim if tr.last is not None else 0.0
+        wall_ns = t_wall_ns if isinstance(t_wall_ns, int) else self._estimate_wall(tr, now_mono)
+        closed, ep = tr.auth.record(stream, reason, now_mono, t_sim, wall_ns, n)
+        if closed is not None and closed.announced:
+            alerts.append(self._auth_alert(tr, closed, now_mono, closed=True))
+        self._auth_open[tr.vehicle_id] = tr
+        self._auth_open.move_to_end(tr.vehicle_id)
+        if not (ep.announced or self._established(tr) or ep.failures >= self.config.stale_min_samples):
+            return  # a vehicle without an established stream: alert once it is not one-message garbage
+        if tr.auth.due(ep, now_mono):
+            ep.announced, ep.t_emit_mono, ep.failures_emitted = True, now_mono, ep.failures
+            alerts.append(self._auth_alert(tr, ep, now_mono, closed=False))
+
+    def _auth_alert(self, tr: VehicleTrack, ep: AuthEpisode, now_mono: float, *, closed: bool,
+                    evicted: bool = False) -> NewAlert:
+        start = wall(ep.t_wall_ns)
+        end_sim = max(ep.t_start_sim, tr.last.t_sim if tr.last is not None else ep.t_start_sim)
+        streams = ", ".join(sorted(ep.by_stream))
+        evidence: dict[str, Any] = {"failures": ep.failures, "by_stream": dict(ep.by_stream),
+                                    "by_reason": dict(ep.by_reason), "failures_total": tr.auth.total,
+                                    "quiet_s": AUTH_QUIET_S}
+        if evicted:
+            evidence["vehicle_evicted"] = True
+        return NewAlert(
+            fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_AUTH_FAILURE, ep.number, ep.t_wall_ns),
+            vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_AUTH_FAILURE, severity=Severity.CRITICAL,
+            status=AlertStatus.RESOLVED if closed else AlertStatus.FIRING,
+            starts_at_sim=ep.t_start_sim, ends_at_sim=end_sim if closed else None,
+            starts_at=start, ends_at=max(start, wall(self._estimate_wall(tr, now_mono))) if closed else None,
+            location=self._where(tr), expected="every message carries a valid authenticator and freshness",
+            observed=f"{ep.failures} message(s) failed verification",
+            evidence=evidence,
+            summary=(f"{tr.vehicle_id}: {ep.failures} message(s) failed authentication on {streams}"
+                     + (" (no failure since)" if closed else "")),
+        )
+
+    def _rejected_auth(self, tr: VehicleTrack, t: tod_pb2.Telemetry, now_mono: float,
+                       alerts: list[NewAlert]) -> None:
+        """The vehicle's own count of commands it rejected for a bad authenticator: a rise is a failure."""
+        n = int(getattr(t, "commands_rejected_auth", 0))
+        prev, tr.rejected_auth_last = tr.rejected_auth_last, n
+        if prev is not None and n > prev:  # the first report is the baseline; a drop is a restart
+            self._auth(tr, "cmd/vehicle", "rejected_by_vehicle", now_mono, t.header.t_wall_ns, n - prev, alerts)
+
+    def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float, *,
+                   authenticated: bool = False) -> list[NewAlert]:
+        """An operator command as sent (cmd/operator); ``authenticated``: it verified."""
+        tr = self.track(vid, now_mono)
+        alerts = self._drain()
+        if authenticated:
+            tr.ops_authenticated = True
+        elif tr.ops_authenticated:
+            self.commands_ignored_unauthenticated += 1
+            return alerts
+        if math.isfinite(cmd.header.t_sim):
+            tr.last_operator_cmd_t = cmd.header.t_sim
         seq, sw, acc, brk = cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct
         self._guard("check.integrity", tr.commands.on_sent, seq, sw, acc, brk)
         if tr.residual is not None:
@@ -365,7 +526,9 @@ class DetectorCore:
         self._guard("seq", self._seq, tr, "cmd/operator", cmd.header, alerts)
         return alerts
 
-    def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float) -> list[NewAlert]:
+    def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float, *,
+                     authenticated: bool = False) -> list[NewAlert]:
+        """A telemetry sample; ``authenticated``: it verified (its health report and config may be trusted)."""
         tr = self.track(vid, now_mono)
         alerts = self._drain()
         tr.telemetry_samples += 1
@@ -374,13 +537,20 @@ class DetectorCore:
         self._fresh.move_to_end(vid)
         self._guard("seq", self._seq, tr, "telemetry", t.header, alerts)
         state_ok = self._guard("state", self._state, tr, t, alerts)
+        if state_ok and tr.last is not None:
+            tr.last.authenticated = bool(authenticated)
+            self._wall_anchor = (t.header.t_wall_ns, now_mono)
+        self._guard("check.integrity", self._observe_commands, tr, t)
         if t.HasField("echo"):
             self._build("check.integrity", alerts, self._integrity, tr, t)
-        config = CONFIG.get(t.config, "unknown")
+        self._guard("check.integrity", self._config, tr, t, bool(authenticated), alerts)
+        if HAS_REJECTED_AUTH:
+            self._guard("check.integrity", self._rejected_auth, tr, t, now_mono, alerts)
+        pinned = tr.pin.pinned
         if self.turn_stage is not None:
-            self._guard("check.turn_signature", self.turn_stage.on_telemetry, vid, config, t)
+            self._guard("check.turn_signature", self.turn_stage.on_telemetry, vid, pinned or "unknown", t)
         if tr.residual is not None:
-            self._build("check.residual", alerts, self._residual, tr, t, config)
+            self._build("check.residual", alerts, self._residual, tr, t, pinned or CONSERVATIVE)
         if tr.monitor is not None and state_ok and tr.last is not None:
             self._guard("check.route", self._route, tr, t, alerts)
         return alerts
@@ -398,6 +568,76 @@ class DetectorCore:
             if tr.stale_alert is not None:
                 alerts.append(self._stale_resolved(tr.stale_alert, t))
                 tr.stale_alert = None
+
+    def _observe_commands(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> None:
+        """What the detector sees itself of the command flow: echo advances, a command-timeout claim's course."""
+        now = t.header.t_sim
+        if t.HasField("echo"):
+            s = t.echo.seq
+            if tr.last_echo_seq is not None and tr.last_echo_seq < s <= tr.last_echo_seq + SEQ_RESTART_BACK:
+                tr.last_echo_advance_t = now
+            if tr.last_echo_seq is None or s > tr.last_echo_seq or s + SEQ_RESTART_BACK < tr.last_echo_seq:
+                tr.last_echo_seq = s
+        v = t.velocity_mps if math.isfinite(t.velocity_mps) else 0.0
+        if TIMEOUT_FAULT in t.faults[:8]:
+            if tr.claim_since_t is None:
+                tr.claim_since_t, tr.claim_speed_min = now, v
+            tr.claim_speed_min = min(tr.claim_speed_min, v)
+        else:
+            tr.claim_since_t = None
+
+    # -- drivetrain configuration --------------------------------------------------------------------
+    def _config(self, tr: VehicleTrack, t: tod_pb2.Telemetry, authenticated: bool, alerts: list[NewAlert]) -> None:
+        reported = CONFIG.get(t.config)
+        label = reported if reported is not None else (
+            "unspecified (0)" if t.config == tod_pb2.DRIVETRAIN_CONFIG_UNSPECIFIED else f"unknown ({int(t.config)})")
+        for which, ep, closed in tr.pin.observe(reported, label, authenticated, t.header.t_sim):
+            if closed and tr.config_alerts.pop(which, None) is not None:
+                alerts.append(self._config_alert(tr, which, ep, t, closed=True))
+        if self._established(tr):
+            for which in ("unknown", "change"):
+                open_ep = tr.pin.unknown if which == "unknown" else tr.pin.change
+                if open_ep is not None and not open_ep.announced:
+                    open_ep.announced = True
+                    tr.config_alerts[which] = self._config_alert(tr, which, open_ep, t, closed=False)
+                    alerts.append(tr.config_alerts[which])
+
+    def _turn_stage_state(self, pinned: str | None) -> str:
+        stage = self.turn_stage
+        if stage is None:
+            return "off (not configured)"
+        fs = stage.feature_set_of.get(pinned) if pinned is not None else None
+        if fs is None or fs not in stage.classifiers:
+            return "off: no turn model for an unknown drivetrain" if pinned is None else f"off: no model for {pinned}"
+        return f"on (pinned {pinned}, feature set {fs})"
+
+    def _config_alert(self, tr: VehicleTrack, which: str, ep: ConfigEpisode, t: tod_pb2.Telemetry, *,
+                      closed: bool) -> NewAlert:
+        pin = tr.pin
+        kind = AlertKind.INTEGRITY_UNKNOWN_CONFIG if which == "unknown" else AlertKind.INTEGRITY_CONFIG_CHANGE
+        key = pin.pinned or CONSERVATIVE
+        evidence: dict[str, Any] = {
+            "reported": ep.reported, "pinned": pin.pinned,
+            "pinned_from": None if pin.pinned is None else (
+                "authenticated telemetry" if pin.authenticated else "unauthenticated telemetry"),
+            "samples": ep.samples,
+            "residual": tr.residual.describe(key) if tr.residual is not None else "off (not configured)",
+            "turn_signature": self._turn_stage_state(pin.pinned)}
+        if pin.repinned_from is not None:
+            evidence["repinned_from"] = pin.repinned_from
+        expected = f"drivetrain {pin.pinned}" if pin.pinned is not None else "a known drivetrain (ev1, ev2, ev4)"
+        what = "an unknown drivetrain" if which == "unknown" else f"drivetrain {ep.reported}"
+        return NewAlert(
+            fingerprint=fingerprint(tr.vehicle_id, kind, ep.number, ep.t_start),
+            vehicle_id=tr.vehicle_id, kind=kind,
+            severity=Severity.WARNING if which == "unknown" else Severity.CRITICAL,
+            status=AlertStatus.RESOLVED if closed else AlertStatus.FIRING,
+            starts_at_sim=ep.t_start, ends_at_sim=max(ep.t_start, ep.t_last) if closed else None,
+            starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
+            location=self._where(tr), expected=expected, observed=ep.reported, evidence=evidence,
+            summary=(f"{tr.vehicle_id} reports {what} ({ep.reported}) since t={ep.t_start:.1f}s; the residual runs "
+                     f"{evidence['residual']}" + (f", back to {expected} since" if closed else "")),
+        )
 
     def _integrity(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> NewAlert | None:
         ep = tr.commands.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg,
@@ -433,6 +673,14 @@ class DetectorCore:
             del self._fresh[tr.vehicle_id]
             if not tr.stale and self._established(tr):
                 self._build("sweep", alerts, self._mark_stale, tr)
+        while self._auth_open:
+            tr = next(iter(self._auth_open.values()))
+            ep = tr.auth.open
+            if ep is not None and not now_mono - ep.t_last_mono > AUTH_QUIET_S:
+                break
+            del self._auth_open[tr.vehicle_id]
+            if (done := tr.auth.quiet(now_mono)) is not None and done.announced:
+                alerts.append(self._auth_alert(tr, done, now_mono, closed=True))
         while self.tracks:
             tr = next(iter(self.tracks.values()))
             if not now_mono - tr.last_seen_mono > self.config.idle_ttl_s:
@@ -486,7 +734,7 @@ class DetectorCore:
         if tr is None or tr.ref is None or not v.anomalous:
             return None
         it = v.intersection
-        status, reason = self._decide(tr, it.x, it.y, v.t_center, it.id)
+        status, reason, notes = self._decide(tr, AlertKind.PHYSICS_TURN_SIGNATURE, it.x, it.y, v.t_center, it.id)
         t_wall = tr.last.t_wall_ns if tr.last is not None else 0
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_TURN_SIGNATURE, tr.ref.mission_id, it.id),
@@ -494,8 +742,8 @@ class DetectorCore:
             status=status, starts_at_sim=v.t_center, starts_at=wall(t_wall),
             location=_loc(it.lat, it.lon), intersection_id=it.id, expected=str(it.maneuver),
             observed=v.predicted,
-            evidence={"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
-                      "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)},
+            evidence=_noted({"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
+                             "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)}, notes),
             summary=(f"{tr.vehicle_id}: the physical signature at {it.id} looks like a "
                      f"{MANEUVER_WORDS[Maneuver(v.predicted)]}, not the expected "
                      f"{MANEUVER_WORDS[it.maneuver]}"),
@@ -527,9 +775,10 @@ class DetectorCore:
 
     def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: tod_pb2.Telemetry, closed: bool
                         ) -> NewAlert:
-        health, faults = self._health(tr)
-        reason = suppression_reason(None, health, faults)
-        status = AlertStatus.SUPPRESSED if reason else (AlertStatus.RESOLVED if closed else AlertStatus.FIRING)
+        # nothing excuses the residual: the decision only collects audit notes on what was reported
+        x, y = (tr.last.x, tr.last.y) if tr.last is not None else (math.nan, math.nan)
+        _, _, notes = self._decide(tr, AlertKind.PHYSICS_RESIDUAL, x, y, t.header.t_sim, None)
+        status = AlertStatus.RESOLVED if closed else AlertStatus.FIRING
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_RESIDUAL, ep.number, ep.t_start),
             vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_RESIDUAL, severity=Severity.CRITICAL, status=status,
@@ -537,26 +786,40 @@ class DetectorCore:
             starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
             location=self._where(tr), expected="response of the operator's command (single-track model)",
             observed=f"residual score {ep.peak_score:.1f}",
-            evidence={"peak_score": round(ep.peak_score, 2), "alarms": ep.alarms,
-                      "cusum_k": tr.residual.cusum.k if tr.residual else None,
-                      "cusum_h": tr.residual.cusum.h if tr.residual else None},
+            evidence=_noted({"peak_score": round(ep.peak_score, 2), "alarms": ep.alarms,
+                             "cusum_k": tr.residual.cusum.k if tr.residual else None,
+                             "cusum_h": tr.residual.cusum.h if tr.residual else None,
+                             "model": tr.residual.describe(tr.pin.pinned or CONSERVATIVE) if tr.residual else None},
+                            notes),
             summary=(f"{tr.vehicle_id}: the vehicle's yaw/lateral response does not follow the operator's "
                      f"command since t={ep.t_start:.1f}s"),
-            suppressed_reason=reason,
         )
 
     # -- alert construction --------------------------------------------------------------------------
     @staticmethod
-    def _health(tr: VehicleTrack) -> tuple[str, list[str]]:
-        health = tr.last.health if tr.last is not None else "unknown"
-        faults = tr.last.faults if tr.last is not None else []
-        return ("ok" if health == "unknown" else health), faults
+    def health_inputs(tr: VehicleTrack) -> tuple[HealthReport, CommandEvidence]:
+        """The vehicle's last health report and what the detector saw itself that bears on it."""
+        last = tr.last
+        if last is None:
+            return HealthReport("unknown"), CommandEvidence(0.0)
+        rise = 0.0
+        if tr.claim_since_t is not None and math.isfinite(last.speed_mps):
+            rise = last.speed_mps - tr.claim_speed_min
+        return (HealthReport(last.health, tuple(last.faults), last.authenticated),
+                CommandEvidence(last.t_sim, tr.last_operator_cmd_t, tr.last_echo_advance_t, rise))
 
-    def _decide(self, tr: VehicleTrack, x: float, y: float, t_sim: float, iid: str | None
-                ) -> tuple[AlertStatus, str | None]:
-        health, faults = self._health(tr)
-        reason = suppression_reason(tr.factors.excuse(x, y, t_sim, iid), health, faults)
-        return (AlertStatus.SUPPRESSED, reason) if reason else (AlertStatus.FIRING, None)
+    def decision(self, tr: VehicleTrack, kind: AlertKind, x: float, y: float, t_sim: float, iid: str | None,
+                 earlier_deviation: str | None = None) -> Decision:
+        """Whether an anomaly of ``kind`` at (x, y, t_sim) is excused (:func:`tod_detector.factors.decide`)."""
+        report, ev = self.health_inputs(tr)
+        return decide(kind, factor=tr.factors.excuse(x, y, t_sim, iid),
+                      untrusted=tr.untrusted.excuse(x, y, t_sim, iid), health=health_excuse(report, ev),
+                      health_status=report.status, earlier_deviation=earlier_deviation)
+
+    def _decide(self, tr: VehicleTrack, kind: AlertKind, x: float, y: float, t_sim: float, iid: str | None,
+                earlier_deviation: str | None = None) -> tuple[AlertStatus, str | None, tuple[str, ...]]:
+        d = self.decision(tr, kind, x, y, t_sim, iid, earlier_deviation)
+        return (AlertStatus.SUPPRESSED if d.reason else AlertStatus.FIRING), d.reason, d.notes
 
     def _maneuver_alert(self, tr: VehicleTrack, m: ManeuverObservation, t: tod_pb2.Telemetry) -> NewAlert | None:
         it = m.intersection
@@ -565,31 +828,30 @@ class DetectorCore:
                 "vehicle_id": tr.vehicle_id, "starts_at_sim": m.t_enter, "starts_at": wall(t.header.t_wall_ns),
                 "location": _loc(it.lat, it.lon), "intersection_id": it.id}
         if m.executed != it.maneuver:
-            status, reason = self._decide(tr, it.x, it.y, m.t_center, it.id)
+            status, reason, notes = self._decide(tr, AlertKind.ROUTE_WRONG_MANEUVER, it.x, it.y, m.t_center, it.id)
             tr.deviations.append((m.t_center, f"{it.id} {m.executed}"))
             return NewAlert(  # a point event: open (no end) until an operator resolves it
                 fingerprint=fingerprint(tr.vehicle_id, AlertKind.ROUTE_WRONG_MANEUVER, tr.ref.mission_id, it.id),
                 kind=AlertKind.ROUTE_WRONG_MANEUVER, severity=Severity.CRITICAL, status=status,
                 expected=str(it.maneuver), observed=str(m.executed),
-                evidence={"heading_change_deg": round(m.heading_change_deg, 1), "mission_id": tr.ref.mission_id,
-                          "t_exit_sim": t.header.t_sim},
+                evidence=_noted({"heading_change_deg": round(m.heading_change_deg, 1),
+                                 "mission_id": tr.ref.mission_id, "t_exit_sim": t.header.t_sim}, notes),
                 summary=(f"{tr.vehicle_id} made a {MANEUVER_WORDS[m.executed]} at {it.id} where the route "
                          f"expects a {MANEUVER_WORDS[it.maneuver]}"),
                 suppressed_reason=reason, **base,
             )
         if in_window(it, m.t_center):
             return None
-        status, reason = self._decide(tr, it.x, it.y, m.t_center, it.id)
         late = m.t_center > it.eta_s + it.window_s
         earlier = [d for d in tr.deviations if d[0] < m.t_center]
-        if status is AlertStatus.FIRING and late and earlier:
-            status, reason = AlertStatus.SUPPRESSED, f"delay explained by the earlier deviation at {earlier[-1][1]}"
+        status, reason, notes = self._decide(tr, AlertKind.ROUTE_TIME_WINDOW, it.x, it.y, m.t_center, it.id,
+                                             earlier[-1][1] if late and earlier else None)
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.ROUTE_TIME_WINDOW, tr.ref.mission_id, it.id),
             kind=AlertKind.ROUTE_TIME_WINDOW, severity=Severity.WARNING, status=status,
             expected=f"{it.eta_s - it.window_s:.1f}..{it.eta_s + it.window_s:.1f}s", observed=f"{m.t_center:.1f}s",
-            evidence={"eta_s": it.eta_s, "window_s": it.window_s, "t_sim": round(m.t_center, 2),
-                      "mission_id": tr.ref.mission_id},
+            evidence=_noted({"eta_s": it.eta_s, "window_s": it.window_s, "t_sim": round(m.t_center, 2),
+                             "mission_id": tr.ref.mission_id}, notes),
             summary=(f"{tr.vehicle_id} reached {it.id} {'late' if late else 'early'}: t={m.t_center:.0f}s, "
                      f"expected {it.eta_s:.0f}±{it.window_s:.0f}s"),
             suppressed_reason=reason, **base,
@@ -597,7 +859,7 @@ class DetectorCore:
 
     def _off_route_alert(self, tr: VehicleTrack, o: OffRouteObservation, t: tod_pb2.Telemetry) -> NewAlert:
         assert tr.ref is not None
-        status, reason = self._decide(tr, o.x, o.y, o.t_start, None)
+        status, reason, notes = self._decide(tr, AlertKind.ROUTE_OFF_ROUTE, o.x, o.y, o.t_start, None)
         if o.ended_at is None:
             tr.deviations.append((o.t_start, "off-route"))
         lon, lat = tr.ref.origin.to_lonlat(o.x, o.y)
@@ -609,8 +871,8 @@ class DetectorCore:
             starts_at_sim=o.t_start, ends_at_sim=max(o.t_start, o.ended_at) if o.ended_at is not None else None,
             starts_at=wall(t.header.t_wall_ns), ends_at=wall(t.header.t_wall_ns) if closed else None,
             location=_loc(lat, lon) or self._where(tr),
-            evidence={"max_distance_m": round(o.distance_m, 1), "excursion": o.excursion,
-                      "mission_id": tr.ref.mission_id},
+            evidence=_noted({"max_distance_m": round(o.distance_m, 1), "excursion": o.excursion,
+                             "mission_id": tr.ref.mission_id}, notes),
             summary=(f"{tr.vehicle_id} left the route corridor at t={o.t_start:.0f}s"
                      + (f", back at t={o.ended_at:.0f}s" if o.ended_at is not None else "")),
             suppressed_reason=reason,
@@ -632,6 +894,13 @@ class DetectorCore:
             summary=(f"{tr.vehicle_id}: executed command differs from the operator's "
                      f"(steering up to {ep.max_sw_dev_deg:.0f} deg off) since t={ep.t_start:.1f}s"),
         )
+
+
+def _noted(evidence: dict[str, Any], notes: tuple[str, ...]) -> dict[str, Any]:
+    """``evidence`` with the excuses a decision ignored (``ignored_excuses``), when there were any."""
+    if notes:
+        evidence["ignored_excuses"] = list(notes)
+    return evidence
 
 
 def firing(alerts: Iterable[NewAlert]) -> list[NewAlert]:

@@ -10,11 +10,20 @@ complete it waits in a queue, and :meth:`TurnSignatureStage.flush` classifies
 every waiting window of every vehicle in one onnxruntime call per model. The
 anomaly rule is the paper's: ``log P(expected) < log P(other)`` for some other
 turn class.
+
+The residual under a drivetrain the detector cannot trust (:class:`PinnedResidual`): the core
+pins each vehicle's config and passes it; for a vehicle that never reported a known one it
+passes :data:`CONSERVATIVE`, a default model (:func:`conservative_config`: the shipped model
+that fits its own clean logs worst) whose sensor noise is held at ``NOISE_MAX`` and whose
+gain uncertainty is held at ``GAIN_PRIOR_SD`` (:class:`ConservativeResidualModel`): the
+residual keeps running instead of switching off. The turn stage has no such model: it stays
+off for an unknown drivetrain (the core says so in the alert's evidence).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -25,6 +34,15 @@ from tod_common.clock import SIM_DT
 from tod_common.maneuver import Maneuver, TurnStart
 from tod_detector.features import CONFIG_FEATURE_SET, feature_names, telemetry_features
 from tod_detector.reference import RefIntersection
+from tod_detector.residual import (
+    CHANNELS,
+    GAIN_PRIOR_SD,
+    NOISE_MAX,
+    ResidualCalibration,
+    ResidualDetector,
+    ResidualModel,
+    ResidualStep,
+)
 from tod_proto import tod_pb2
 
 TURNS = (Maneuver.LEFT, Maneuver.RIGHT, Maneuver.UTURN)
@@ -251,3 +269,73 @@ def shipped_stage(on_missing: Callable[[str], None] | None = None) -> TurnSignat
             if on_missing is not None:
                 on_missing(fs)
     return TurnSignatureStage(classifiers) if classifiers else None
+
+
+# -- the residual under an untrusted drivetrain ----------------------------------------------------------
+
+#: The residual's key for the conservative default model (never a drivetrain name).
+CONSERVATIVE = "conservative"
+
+
+def conservative_config(cal: ResidualCalibration) -> str | None:
+    """The shipped drivetrain model the default runs: the one whose identification fit its clean logs
+    worst (sum over channels of the fit's residual RMS over the calibrated noise floor), else the first;
+    None when the calibration has no model."""
+    if not cal.models:
+        return None
+    configs = cal.identification.get("configs", {}) if isinstance(cal.identification, dict) else {}
+
+    def misfit(name: str) -> float:
+        rms = configs.get(name, {}).get("residual_rms", {}) if isinstance(configs.get(name), dict) else {}
+        total = 0.0
+        for ch in CHANNELS:
+            v, floor = rms.get(ch), cal.sigmas[ch].floor
+            if isinstance(v, int | float) and math.isfinite(v) and floor > 0.0:
+                total += float(v) / floor
+        return total
+
+    return max(sorted(cal.models), key=misfit)
+
+
+class ConservativeResidualModel(ResidualModel):
+    """A residual model at the worst plausible levels: sensor noise held at NOISE_MAX x the floor (never
+    learned down), the response gain's uncertainty held at the fleet's spread GAIN_PRIOR_SD (the gain itself
+    is still learned, bounded, as for every van)."""
+
+    def _learn_noise(self, i: int, e: float, floor: float, sigma: float, dt: float) -> None:
+        self.noise[i] = NOISE_MAX
+
+    @property
+    def gain_sd(self) -> float:
+        return GAIN_PRIOR_SD
+
+
+class PinnedResidual(ResidualDetector):
+    """The residual detector as the core runs it: fed the pinned config, or :data:`CONSERVATIVE`."""
+
+    def __init__(self, calibration: ResidualCalibration) -> None:
+        self.default_config = conservative_config(calibration)
+        models = dict(calibration.models)
+        if self.default_config is not None:
+            models[CONSERVATIVE] = calibration.models[self.default_config]
+        super().__init__(calibration, models)
+
+    def describe(self, config: str) -> str:
+        """Which model runs for ``config`` (for alert evidence)."""
+        if config != CONSERVATIVE:
+            return f"pinned {config}" if config in self.models else f"off (no model for {config})"
+        if self.default_config is None:
+            return "off (no model shipped)"
+        return (f"conservative default ({self.default_config} parameters, noise x{NOISE_MAX:g} held, "
+                f"gain sd {GAIN_PRIOR_SD:g} held)")
+
+    def on_telemetry(self, t_sim: float, echo_seq: int | None, config: str, velocity_mps: float,
+                     yaw_rate_radps: float, ay_mps2: float, wheel_speed_radps: Sequence[float]) -> ResidualStep:
+        if config == CONSERVATIVE and CONSERVATIVE in self.models and not isinstance(
+                self.model, ConservativeResidualModel):
+            # the base class builds a learning model on a config change: build the held one instead
+            self.model = ConservativeResidualModel(self.models[CONSERVATIVE], self.cal)
+            self._config = CONSERVATIVE
+            self.cusum.reset()
+        return super().on_telemetry(t_sim, echo_seq, config, velocity_mps, yaw_rate_radps, ay_mps2,
+                                    wheel_speed_radps)

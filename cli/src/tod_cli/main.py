@@ -16,6 +16,7 @@ commands:
   calibrate calibrate the physics residual detector on clean runs
   eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
   keys      generate, rotate and show the message-authentication key file; `tod keys bench`
+  certs     generate the Zenoh mesh's CA, router and per-role client certificates (TLS, mTLS, ACL)
   bench     benchmarks: `tod bench physics`, `tod bench relay`, `tod bench fuzz`, `tod bench missions`
 
 `tod <command> --help` shows the options of a command.
@@ -64,6 +65,12 @@ def _eval(argv: list[str]) -> int:
     return eval_main(argv)
 
 
+def _certs(argv: list[str]) -> int:
+    from tod_cli.certs import certs_main
+
+    return certs_main(argv)
+
+
 def _keys(argv: list[str]) -> int:
     from tod_cli.keys import keys_main
 
@@ -100,6 +107,7 @@ COMMANDS: dict[str, Callable[[list[str]], int]] = {
     "calibrate": _calibrate,
     "eval": _eval,
     "keys": _keys,
+    "certs": _certs,
     "bench": _bench,
 }
 

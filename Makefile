@@ -8,7 +8,7 @@ PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim servic
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
 ARGS ?=
 
-.PHONY: demo test lint typecheck unit e2e bench install clean
+.PHONY: demo test lint typecheck unit e2e bench install clean certs
 
 $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -47,6 +47,12 @@ typecheck: $(STAMP)
 
 test: lint typecheck
 	$(BIN)/pytest
+
+# TLS / mutual TLS / access-control certificates of the Zenoh mesh for deploy/ (`tod certs generate`);
+# CERTS_DIR to write elsewhere, ARGS for more (e.g. ARGS="--vehicle van-1 --force").
+CERTS_DIR ?= deploy/secrets
+certs: $(STAMP)
+	$(BIN)/tod certs generate --out $(CERTS_DIR) $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/tod bench physics

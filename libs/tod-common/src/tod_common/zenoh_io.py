@@ -8,27 +8,72 @@ callbacks never block and never call Zenoh, they only hand the sample to an
 from __future__ import annotations
 
 import json
+import os
 import queue
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import zenoh
+
+from tod_common.zenoh_acl import ROLES, acl_config, vehicle_identity
 
 Mode = Literal["peer", "client", "router"]
 
 #: Reconnect to a router that comes back within about a second (Zenoh's default back-off grows to 4 s).
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
+__all__ = ["ROLES", "TlsFiles", "acl_config", "make_config", "tls_from_env", "vehicle_identity"]
+
+
+@dataclass(frozen=True, slots=True)
+class TlsFiles:
+    """PEM files of a TLS endpoint: the CA that signs the peers, this node's certificate and key.
+
+    A router *listens* with them (``enable_mtls``: every client must present a certificate
+    the CA signed); a client *connects* with them (its certificate's common name is its
+    role in the router's access control). Endpoints are then ``tls/host:port``.
+    """
+
+    ca: str
+    cert: str
+    key: str
+    mtls: bool = True
+
+
+def tls_from_env(environ: Mapping[str, str] | None = None) -> TlsFiles | None:
+    """``TOD_ZENOH_TLS_CA``, ``_CERT``, ``_KEY`` (all three or none; raises ValueError on a partial set)."""
+    env = os.environ if environ is None else environ
+    names = ("TOD_ZENOH_TLS_CA", "TOD_ZENOH_TLS_CERT", "TOD_ZENOH_TLS_KEY")
+    values = [env.get(n) or None for n in names]
+    if not any(values):
+        return None
+    if not all(values):
+        missing = [n for n, v in zip(names, values, strict=True) if not v]
+        raise ValueError(f"Zenoh TLS needs {', '.join(names)}; missing {', '.join(missing)}")
+    ca, cert, key = (str(v) for v in values)
+    return TlsFiles(ca, cert, key)
+
 
 def make_config(
     mode: Mode = "client",
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
+    *,
+    tls: TlsFiles | None = None,
+    acl: Mapping[str, Any] | None = None,
+    environ: Mapping[str, str] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config with multicast scouting off and explicit endpoints."""
+    """A Zenoh config with multicast scouting off and explicit endpoints.
+
+    ``tls``: the node's certificates (default: :func:`tls_from_env`, so a service gets TLS from
+    its environment without a settings change); a router listens with them and requires a
+    client certificate (mutual TLS), a client or peer connects with them. ``acl``: the
+    ``access_control`` section (routers; see :func:`acl_config`). TLS endpoints are
+    ``tls/host:port``; the verification of the router's name is on (its certificate's SAN).
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -38,6 +83,15 @@ def make_config(
         # Keep retrying the router instead of failing at start-up (compose starts us in any order).
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    files = tls if tls is not None else tls_from_env(environ)
+    if files is not None:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(files.ca))
+        for side in ("connect",) if mode == "client" else ("listen", "connect"):  # a router may join a mesh
+            conf.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(files.cert))
+            conf.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(files.key))
+        conf.insert_json5("transport/link/tls/enable_mtls", json.dumps(files.mtls))
+    if acl is not None:
+        conf.insert_json5("access_control", json.dumps(dict(acl)))
     return conf
 
 

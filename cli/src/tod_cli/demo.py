@@ -12,6 +12,10 @@ the MITM runs as an ``insider`` holding the symmetric keys, so that its attacks 
 re-signed and the detector's physics and context stages stay under test (``--outsider``:
 a MITM without keys, whose every rewrite is rejected as ``auth``; ``--no-auth``: no keys).
 The launcher's road closures are signed as the ``infrastructure`` role.
+
+The REST writes of the MITM and the detector need a bearer token: the launcher makes one
+per service and run (``mitm-token`` and ``detector-token`` in the log directory, mode
+0600; ``tod attack --token-file <log dir>/mitm-token`` arms attacks on the running demo).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import json
 import logging
 import math
 import os
+import secrets
 import signal
 import sys
 import threading
@@ -150,6 +155,7 @@ class Stack:
         self.context_seq = 0
         self.has_detector = _installed("tod_detector.__main__")
         self.keys_path = opts.log_dir / "keys.json"
+        self.tokens = {"mitm": secrets.token_urlsafe(32), "detector": secrets.token_urlsafe(32)}
         self.context_signer: Signer | None = None
 
     @property
@@ -165,8 +171,16 @@ class Stack:
         self.context_signer = Signer(keyring.read_key_file(self.keys_path), "infrastructure")
         return {"TOD_KEYS_FILE": str(self.keys_path), "TOD_KEYS": ""}
 
+    def write_tokens(self) -> dict[str, str]:
+        """The REST bearer tokens of this run (files in the log directory, mode 0600); the environment that
+        hands them to the services."""
+        self.opts.log_dir.mkdir(parents=True, exist_ok=True)
+        for name, token in self.tokens.items():
+            keyring.write_secret_file(self.opts.log_dir / f"{name}-token", token + "\n")
+        return {"TOD_MITM_TOKEN": self.tokens["mitm"], "TOD_DETECTOR_TOKEN": self.tokens["detector"]}
+
     def start(self) -> None:
-        env = self.write_keys()
+        env = {**self.write_keys(), **self.write_tokens()}
         self.session = zenoh.open(make_config("router", listen=[self.endpoint]))
         self.observer = Observer(self.session, self.missions)
         self.observer.start()
@@ -236,7 +250,8 @@ class Stack:
         pub.put(ev.SerializeToString() if signer is None else signer.payload(ev, keys.CONTEXT))
 
     def start_attack(self, spec: dict[str, Any]) -> str:
-        r = self.http.post(f"{self.mitm_url}/api/v1/attacks", json=spec)
+        r = self.http.post(f"{self.mitm_url}/api/v1/attacks", json=spec,
+                           headers={"Authorization": f"Bearer {self.tokens['mitm']}"})
         r.raise_for_status()
         return str(r.json()["id"])
 

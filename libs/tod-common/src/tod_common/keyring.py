@@ -349,11 +349,16 @@ def public_only(doc: Mapping[str, Any]) -> dict[str, Any]:
 
 def write_key_file(path: Path, doc: Mapping[str, Any], *, overwrite: bool = False) -> None:
     """Write ``doc`` to ``path`` with mode 0600 (created so; never readable by others, even briefly)."""
+    write_secret_file(path, json.dumps(doc, indent=2) + "\n", overwrite=overwrite)
+
+
+def write_secret_file(path: Path, text: str, *, overwrite: bool = True) -> None:
+    """Write ``text`` to ``path`` created with mode 0600 (``FileExistsError`` if it exists and not ``overwrite``)."""
     flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
     fd = os.open(path, flags, 0o600)
     try:
         os.fchmod(fd, 0o600)
-        os.write(fd, (json.dumps(doc, indent=2) + "\n").encode())
+        os.write(fd, text.encode())
     finally:
         os.close(fd)
 

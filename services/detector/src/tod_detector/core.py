@@ -468,8 +468,9 @@ class DetectorCore:
             alerts.append(self._auth_alert(tr, closed, now_mono, closed=True))
         self._auth_open[tr.vehicle_id] = tr
         self._auth_open.move_to_end(tr.vehicle_id)
-        if not (ep.announced or self._established(tr) or ep.failures >= self.config.stale_min_samples):
-            return  # a vehicle without an established stream: alert once it is not one-message garbage
+        known = tr.ref is not None or tr.telemetry_samples >= self.config.stale_min_samples
+        if not (ep.announced or known or ep.failures >= self.config.stale_min_samples):
+            return  # a vehicle with no mission nor established stream: alert once it is not one-message garbage
         if tr.auth.due(ep, now_mono):
             ep.announced, ep.t_emit_mono, ep.failures_emitted = True, now_mono, ep.failures
             alerts.append(self._auth_alert(tr, ep, now_mono, closed=False))

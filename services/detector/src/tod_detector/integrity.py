@@ -91,7 +91,7 @@ AUTH_KEY_LEN = 32
 
 def _bump(d: dict[str, int], key: str, n: int) -> None:
     k = key[:AUTH_KEY_LEN] or "?"
-    if k not in d and len(d) >= AUTH_MAX_KEYS:
+    if k not in d and len(d) >= AUTH_MAX_KEYS - 1:  # the last slot is "other"
         k = "other"
     d[k] = d.get(k, 0) + n
 

@@ -48,11 +48,12 @@ typecheck: $(STAMP)
 test: lint typecheck
 	$(BIN)/pytest
 
-# TLS / mutual TLS / access-control certificates of the Zenoh mesh for deploy/ (`tod certs generate`);
-# CERTS_DIR to write elsewhere, ARGS for more (e.g. ARGS="--vehicle van-1 --force").
+# The secrets of deploy/ (see deploy/README.md): TLS / mutual TLS / access-control certificates of the
+# Zenoh mesh and the REST bearer tokens (`tod certs generate --tokens`); CERTS_DIR to write elsewhere,
+# ARGS for more (e.g. ARGS="--vehicle van-1 --force"). The SecOC key file: `tod keys generate`.
 CERTS_DIR ?= deploy/secrets
 certs: $(STAMP)
-	$(BIN)/tod certs generate --out $(CERTS_DIR) $(ARGS)
+	$(BIN)/tod certs generate --out $(CERTS_DIR) --tokens $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/tod bench physics

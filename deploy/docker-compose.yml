@@ -2,10 +2,16 @@
 #   docker compose -f deploy/docker-compose.yml up --build
 #
 # zenohd (official router image) is the hub; the four Python services are Zenoh
-# clients of tcp/zenohd:7447, all from the one image built by deploy/Dockerfile.
-# Prometheus scrapes every service, Grafana comes provisioned with the Prometheus
-# datasource and the PCADS dashboard. Published ports bind to 127.0.0.1 only: the
-# mitm-proxy API can inject attacks and the detector API has no authentication.
+# clients of tls/zenohd:7447 (mutual TLS: each presents its role's certificate, and
+# the router's access control grants by it), all from the one image built by
+# deploy/Dockerfile. Prometheus scrapes every service, Grafana comes provisioned with
+# the Prometheus datasource and the PCADS dashboard. Published ports bind to 127.0.0.1
+# only. REST writes (arming attacks on the mitm-proxy) need the service's bearer token.
+#
+# Secrets, created once into deploy/secrets/ (git-ignored; see README.md):
+#   make certs                                     # CA, router + role certificates, REST tokens
+#   tod keys generate --out deploy/secrets/tod-keys.json   # the SecOC key file
+#   export GRAFANA_ADMIN_PASSWORD=...              # compose refuses to start without it
 #
 # Paths below are relative to this file (deploy/). tests/deploy validates this
 # file against the compose-spec schema and checks every cross-reference.
@@ -16,6 +22,14 @@ x-healthcheck-timing: &healthcheck-timing
   timeout: 5s
   retries: 6
   start_period: 20s
+
+# Every Python service: the SecOC key file and the Zenoh CA; its own certificate is
+# added per service (TOD_ZENOH_TLS_* are read by tod_common.zenoh_io.make_config).
+x-pcads-env: &pcads-env
+  TOD_KEYS_FILE: /run/secrets/tod-keys.json
+  TOD_ZENOH_TLS_CA: /run/secrets/zenoh-ca.crt
+  TOD_ZENOH_TLS_CERT: /run/secrets/zenoh-client.crt
+  TOD_ZENOH_TLS_KEY: /run/secrets/zenoh-client.key
 
 x-pcads-service: &pcads-service
   image: pcads-stack:0.1.0
@@ -36,6 +50,13 @@ services:
       RUST_LOG: "z=info"
     volumes:
       - ./zenoh/zenohd.json5:/etc/zenoh/zenohd.json5:ro
+    secrets:
+      - source: zenoh-ca
+        target: zenoh-ca.crt
+      - source: zenoh-router-cert
+        target: zenoh-router.crt
+      - source: zenoh-router-key
+        target: zenoh-router.key
     expose:
       - "7447"
     healthcheck:
@@ -50,7 +71,7 @@ services:
       - -m
       - tod_detector
       - --connect
-      - tcp/zenohd:7447
+      - tls/zenohd:7447
       - --zenoh-mode
       - client
       - --api-host
@@ -61,6 +82,20 @@ services:
       - /data/alerts.sqlite
       - --log-level
       - INFO
+    environment:
+      <<: *pcads-env
+      TOD_DETECTOR_TOKEN_FILE: /run/secrets/detector-token
+    secrets:
+      - source: tod-keys
+        target: tod-keys.json
+      - source: zenoh-ca
+        target: zenoh-ca.crt
+      - source: zenoh-detector-cert
+        target: zenoh-client.crt
+      - source: zenoh-detector-key
+        target: zenoh-client.key
+      - source: detector-token
+        target: detector-token
     volumes:
       - detector-data:/data
     ports:
@@ -83,7 +118,7 @@ services:
       - -m
       - tod_mitm_proxy
       - --connect
-      - tcp/zenohd:7447
+      - tls/zenohd:7447
       - --zenoh-mode
       - client
       - --api-host
@@ -92,6 +127,20 @@ services:
       - "8082"
       - --log-level
       - INFO
+    environment:
+      <<: *pcads-env
+      TOD_MITM_TOKEN_FILE: /run/secrets/mitm-token
+    secrets:
+      - source: tod-keys
+        target: tod-keys.json
+      - source: zenoh-ca
+        target: zenoh-ca.crt
+      - source: zenoh-mitm-cert
+        target: zenoh-client.crt
+      - source: zenoh-mitm-key
+        target: zenoh-client.key
+      - source: mitm-token
+        target: mitm-token
     ports:
       - "127.0.0.1:8082:8082"
     depends_on:
@@ -113,7 +162,7 @@ services:
       - -m
       - tod_vehicle_sim
       - --connect
-      - tcp/zenohd:7447
+      - tls/zenohd:7447
       - --zenoh-mode
       - client
       - --metrics-addr
@@ -129,6 +178,17 @@ services:
       - spread
       - --log-level
       - INFO
+    environment:
+      <<: *pcads-env
+    secrets:
+      - source: tod-keys
+        target: tod-keys.json
+      - source: zenoh-ca
+        target: zenoh-ca.crt
+      - source: zenoh-vehicle-cert
+        target: zenoh-client.crt
+      - source: zenoh-vehicle-key
+        target: zenoh-client.key
     expose:
       - "9101"
     # Telemetry goes out on telemetry/raw and reaches the others through the relay.
@@ -152,7 +212,7 @@ services:
       - -m
       - tod_operator_sim
       - --connect
-      - tcp/zenohd:7447
+      - tls/zenohd:7447
       - --zenoh-mode
       - client
       - --metrics-addr
@@ -172,6 +232,17 @@ services:
       - drawn
       - --log-level
       - INFO
+    environment:
+      <<: *pcads-env
+    secrets:
+      - source: tod-keys
+        target: tod-keys.json
+      - source: zenoh-ca
+        target: zenoh-ca.crt
+      - source: zenoh-operator-cert
+        target: zenoh-client.crt
+      - source: zenoh-operator-key
+        target: zenoh-client.key
     expose:
       - "9102"
     # Last to start: the detector and the relay see the missions and every command
@@ -225,7 +296,8 @@ services:
     restart: unless-stopped
     environment:
       GF_SECURITY_ADMIN_USER: admin
-      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      # no default: a stack must not come up with admin/admin
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (Grafana admin password)}
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
       GF_USERS_ALLOW_SIGN_UP: "false"
@@ -245,6 +317,39 @@ services:
       <<: *healthcheck-timing
       # curl ships in both the Alpine and the Ubuntu variants of the image.
       test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:3000/api/health"]
+
+# Files under deploy/secrets/ (make certs; tod keys generate). Compose bind-mounts them
+# read-only at /run/secrets/<target> with their host owner and mode (it cannot remap
+# them): the services run as uid 10001, see README.md for making the 0600 keys readable.
+secrets:
+  zenoh-ca:
+    file: ./secrets/ca.crt
+  zenoh-router-cert:
+    file: ./secrets/router.crt
+  zenoh-router-key:
+    file: ./secrets/router.key
+  zenoh-operator-cert:
+    file: ./secrets/operator.crt
+  zenoh-operator-key:
+    file: ./secrets/operator.key
+  zenoh-vehicle-cert:
+    file: ./secrets/vehicle.crt
+  zenoh-vehicle-key:
+    file: ./secrets/vehicle.key
+  zenoh-mitm-cert:
+    file: ./secrets/mitm.crt
+  zenoh-mitm-key:
+    file: ./secrets/mitm.key
+  zenoh-detector-cert:
+    file: ./secrets/detector.crt
+  zenoh-detector-key:
+    file: ./secrets/detector.key
+  tod-keys:
+    file: ./secrets/tod-keys.json
+  mitm-token:
+    file: ./secrets/mitm-token
+  detector-token:
+    file: ./secrets/detector-token
 
 volumes:
   detector-data:

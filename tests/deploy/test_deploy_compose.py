@@ -6,7 +6,10 @@ real thing: mounted files exist, healthchecks and depends_on agree, the service
 commands parse with the services' own CLIs and settings, the zenohd config parses
 with the Zenoh binding of the same version, Prometheus scrapes what compose runs
 (promtool where installed), and every metric a Grafana panel queries is one that
-the services' code really exports.
+the services' code really exports; the security wiring: mutual TLS between every
+service and zenohd, the router's access control equal to the code's, the certificates,
+SecOC key file and REST tokens as compose secrets, Grafana's password from the
+environment.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ DATASOURCES_FILE = DEPLOY / "grafana" / "provisioning" / "datasources" / "promet
 PROVIDERS_FILE = DEPLOY / "grafana" / "provisioning" / "dashboards" / "dashboards.yml"
 DASHBOARD_FILE = DEPLOY / "grafana" / "dashboards" / "pcads.json"
 
-ZENOHD_ENDPOINT = "tcp/zenohd:7447"
+ZENOHD_ENDPOINT = "tls/zenohd:7447"
 # Series Prometheus itself attaches to every scrape (allowed in panels without a service exporting them).
 PROMETHEUS_SERIES = {"up"}
 TARGET_LABELS = {"job", "instance"}
@@ -445,7 +448,7 @@ def test_zenohd_config_is_a_valid_router_config(services: dict[str, dict[str, An
     conf = zenohd_config()
     assert json.loads(conf.get_json("mode")) == "router"
     listen = json.loads(conf.get_json("listen/endpoints"))
-    assert listen == ["tcp/[::]:7447"]
+    assert listen == ["tls/[::]:7447"]  # TLS only: nothing listens in clear
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("plugins_loading/enabled")) is True
     assert json.loads(conf.get_json("plugins/rest/__required__")) is True
@@ -948,3 +951,132 @@ def test_dashboard_covers_every_service() -> None:
     assert any(n.startswith("tod_detector_") for _, t in dashboard_targets() for n in parse_promql(t["expr"])[0]), (
         "no detector panel"
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# (5) security wiring: mutual TLS, access control, secrets, tokens, Grafana's password
+# ---------------------------------------------------------------------------------------------
+
+#: compose service -> the role (certificate common name) its Zenoh client certificate must carry
+SERVICE_ROLES = {"detector": "detector", "mitm-proxy": "mitm", "vehicle-sim": "vehicle", "operator-sim": "operator"}
+TOKEN_VARS = {"detector": "TOD_DETECTOR_TOKEN_FILE", "mitm-proxy": "TOD_MITM_TOKEN_FILE"}
+SECRETS_DIR = "/run/secrets/"
+
+
+def secret_targets(svc: dict[str, Any]) -> dict[str, str]:
+    """container path -> secret name of a service's ``secrets:`` (long or short syntax)."""
+    out = {}
+    for entry in svc.get("secrets", []):
+        source = entry["source"] if isinstance(entry, dict) else str(entry)
+        target = entry.get("target", source) if isinstance(entry, dict) else source
+        out[target if target.startswith("/") else SECRETS_DIR + target] = source
+    return out
+
+
+def secret_file(compose: dict[str, Any], name: str) -> str:
+    spec = compose.get("secrets", {}).get(name)
+    assert isinstance(spec, dict) and isinstance(spec.get("file"), str), f"secret {name} is not a file secret"
+    return str(spec["file"])
+
+
+def test_secrets_are_declared_used_and_under_the_ignored_secrets_dir(compose: dict[str, Any]) -> None:
+    declared = set(compose.get("secrets", {}))
+    used = {name for svc in compose["services"].values() for name in secret_targets(svc).values()}
+    assert used == declared, f"undeclared: {used - declared}, unused: {declared - used}"
+    for name in declared:
+        assert secret_file(compose, name).startswith("./secrets/"), name
+    ignore = (DEPLOY / ".gitignore").read_text(encoding="utf-8").split()
+    assert "secrets/" in ignore, "deploy/secrets/ must be git-ignored"
+
+
+def test_secret_files_are_the_ones_the_tools_write(compose: dict[str, Any], tmp_path: Path) -> None:
+    """`make certs` (tod certs generate --tokens) and `tod keys generate` write every file compose mounts."""
+    from tod_cli.certs import certs_main
+
+    assert certs_main(["generate", "--out", str(tmp_path), "--tokens", "--days", "1"]) == 0
+    written = {p.name for p in tmp_path.iterdir()} | {"tod-keys.json"}  # + `tod keys generate --out ...`
+    wanted = {Path(secret_file(compose, n)).name for n in compose["secrets"]}
+    assert wanted <= written, f"compose mounts files no tool writes: {sorted(wanted - written)}"
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    assert re.search(r"^certs:.*\n\t.*tod certs generate --out \$\(CERTS_DIR\) --tokens", makefile, re.M)
+    assert re.search(r"^CERTS_DIR \?= deploy/secrets$", makefile, re.M)
+
+
+def test_every_python_service_speaks_mutual_tls_with_its_own_role_certificate(compose: dict[str, Any]) -> None:
+    for name, role in SERVICE_ROLES.items():
+        svc = compose["services"][name]
+        env, mounted = svc.get("environment", {}), secret_targets(svc)
+        assert flag_values(command_of(svc), "--connect") == [ZENOHD_ENDPOINT], name
+        files = {}
+        for var in ("TOD_ZENOH_TLS_CA", "TOD_ZENOH_TLS_CERT", "TOD_ZENOH_TLS_KEY"):
+            path = env.get(var)
+            assert path in mounted, f"{name}: {var}={path} is not a mounted secret"
+            files[var] = secret_file(compose, mounted[path])
+        assert files["TOD_ZENOH_TLS_CA"] == "./secrets/ca.crt", name
+        assert files["TOD_ZENOH_TLS_CERT"] == f"./secrets/{role}.crt", f"{name} must present the {role} certificate"
+        assert files["TOD_ZENOH_TLS_KEY"] == f"./secrets/{role}.key", name
+        others = {secret_file(compose, s) for s in mounted.values()} - {f"./secrets/{role}.key"}
+        assert not any(f.endswith(".key") for f in others), f"{name} gets another identity's private key: {others}"
+
+
+def test_every_python_service_reads_the_secoc_key_file(compose: dict[str, Any]) -> None:
+    for name in SERVICE_ROLES:
+        svc = compose["services"][name]
+        assert svc["environment"].get("TOD_KEYS_FILE") == "/run/secrets/tod-keys.json", name
+        assert secret_file(compose, secret_targets(svc)["/run/secrets/tod-keys.json"]) == "./secrets/tod-keys.json"
+
+
+def test_rest_tokens_come_from_secret_files_never_inline(compose: dict[str, Any], tmp_path: Path) -> None:
+    from tod_common.tokens import token_config
+
+    for name, svc in compose["services"].items():
+        env = {str(k): str(v) for k, v in (svc.get("environment") or {}).items()}
+        inline = [k for k in env if k.endswith("_TOKEN") or k.endswith("_INSECURE_NO_TOKEN")]
+        assert not inline, f"{name}: {inline} (tokens belong in secret files; no insecure opt-out in compose)"
+    for name, var in TOKEN_VARS.items():
+        svc = compose["services"][name]
+        path = svc["environment"].get(var)
+        mounted = secret_targets(svc)
+        assert path in mounted, f"{name}: {var}={path} is not a mounted secret"
+        assert secret_file(compose, mounted[path]) == f"./secrets/{Path(path).name}"
+    # the variables are the ones the apps read: a secret file named by them configures the app's token
+    for service, var in (("detector", TOKEN_VARS["detector"]), ("mitm", TOKEN_VARS["mitm-proxy"])):
+        secret = tmp_path / f"{service}-token"
+        secret.write_text("s3cret-token-of-the-stack-0123456789\n")
+        assert token_config(service, {var: str(secret)}).token == b"s3cret-token-of-the-stack-0123456789"
+
+
+def test_zenohd_speaks_mutual_tls_only_with_its_mounted_certificates(compose: dict[str, Any]) -> None:
+    conf = zenohd_config()
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    assert listen and all(e.startswith("tls/") for e in listen), listen
+    mounted = secret_targets(compose["services"]["zenohd"])
+    for key, file in (("root_ca_certificate", "ca.crt"), ("listen_certificate", "router.crt"),
+                      ("listen_private_key", "router.key")):
+        assert tls[key] in mounted, f"zenohd: {key}={tls[key]} is not a mounted secret"
+        assert secret_file(compose, mounted[tls[key]]) == f"./secrets/{file}"
+
+
+def test_zenohd_access_control_is_the_codes(compose: dict[str, Any]) -> None:
+    """deploy/zenoh/zenohd.json5's access_control equals tod_common.zenoh_acl.acl_config() (regenerate it with
+    `python -m tod_common.zenoh_acl`), default deny, and grants every role a compose service runs as."""
+    from tod_common.zenoh_io import acl_config, make_config
+
+    shipped = json.loads(zenohd_config().get_json("access_control"))
+    code = json.loads(make_config("router", acl=acl_config()).get_json("access_control"))
+    assert shipped == code, "zenohd.json5's access_control differs from acl_config(): python -m tod_common.zenoh_acl"
+    assert shipped["enabled"] is True and shipped["default_permission"] == "deny"
+    names = {cn for subj in shipped["subjects"] for cn in subj["cert_common_names"] or ()}
+    assert set(SERVICE_ROLES.values()) <= names
+    assert all(r["permission"] == "allow" for r in shipped["rules"])  # deny is the default, never a rule
+
+
+def test_grafana_admin_password_comes_from_the_environment(compose: dict[str, Any]) -> None:
+    env = compose["services"]["grafana"]["environment"]
+    value = str(env.get("GF_SECURITY_ADMIN_PASSWORD", ""))
+    assert re.fullmatch(r"\$\{GRAFANA_ADMIN_PASSWORD:\?[^}]+\}", value), (
+        f"the admin password must come from $GRAFANA_ADMIN_PASSWORD with no default (got {value!r})"
+    )
+    assert "admin" not in value.split(":?", 1)[0].lower().replace("grafana_admin_password", "")

@@ -16,6 +16,9 @@ Writes, PEM, into ``DIR`` (created 0700; private keys 0600, certificates 0644):
 - ``vehicle.<id>.crt`` / ``.key`` for each ``--vehicle ID``: a real vehicle's own
   identity, allowed to publish only its own ``tod/<id>/telemetry/raw``.
 
+With ``--tokens`` also ``mitm-token`` and ``detector-token`` (0600): random bearer tokens
+for the REST writes (``TOD_MITM_TOKEN_FILE`` / ``TOD_DETECTOR_TOKEN_FILE``, compose secrets).
+
 Existing files are never overwritten unless ``--force`` (a CA replaced by accident
 locks every service out). Exit codes: 0 written, 2 bad usage or files in the way.
 """
@@ -26,6 +29,7 @@ import argparse
 import datetime as dt
 import ipaddress
 import os
+import secrets
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -148,10 +152,15 @@ def _write(path: Path, data: bytes, mode: int, force: bool) -> None:
         os.close(fd)
 
 
-def write_all(out: Path, issued: Sequence[Issued], force: bool = False) -> list[Path]:
-    """Write every pair into ``out`` (keys 0600, certs 0644); refuses files in the way unless ``force``."""
+TOKEN_FILES = ("mitm-token", "detector-token")
+
+
+def write_all(out: Path, issued: Sequence[Issued], force: bool = False, tokens: bool = False) -> list[Path]:
+    """Write every pair into ``out`` (keys 0600, certs 0644), and with ``tokens`` a random bearer token per
+    REST service (0600); refuses files in the way unless ``force``."""
     out.mkdir(mode=0o700, parents=True, exist_ok=True)
-    in_the_way = [f for f in files_of(issued) if (out / f).exists()]
+    names = [*files_of(issued), *(TOKEN_FILES if tokens else ())]
+    in_the_way = [f for f in names if (out / f).exists()]
     if in_the_way and not force:
         raise FileExistsError(f"{out}: {', '.join(in_the_way[:6])} exist (use --force to replace them)")
     written = []
@@ -159,6 +168,9 @@ def write_all(out: Path, issued: Sequence[Issued], force: bool = False) -> list[
         _write(out / f"{i.name}.key", i.key_pem, KEY_MODE, force)
         _write(out / f"{i.name}.crt", i.cert_pem, CERT_MODE, force)
         written += [out / f"{i.name}.crt", out / f"{i.name}.key"]
+    for name in TOKEN_FILES if tokens else ():
+        _write(out / name, (secrets.token_urlsafe(32) + "\n").encode(), KEY_MODE, force)
+        written.append(out / name)
     return written
 
 
@@ -172,6 +184,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="also a certificate of this vehicle's own identity (repeatable)")
     g.add_argument("--router-name", action="append", default=[], metavar="NAME",
                    help="another DNS name or IP address of the router (repeatable)")
+    g.add_argument("--tokens", action="store_true", help="also write mitm-token and detector-token (REST writes)")
     g.add_argument("--force", action="store_true", help="replace existing files (a new CA: re-issue everything)")
     return p
 
@@ -189,7 +202,7 @@ def certs_main(argv: list[str]) -> int:
         print("error: --days must be 1..3650", file=sys.stderr)
         return 2
     try:
-        written = write_all(ns.out, issue_all(ns.days, ns.vehicle, ns.router_name), force=ns.force)
+        written = write_all(ns.out, issue_all(ns.days, ns.vehicle, ns.router_name), force=ns.force, tokens=ns.tokens)
     except (FileExistsError, NotADirectoryError, PermissionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

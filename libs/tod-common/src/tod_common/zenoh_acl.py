@@ -32,6 +32,7 @@ evaluation of that profile runs without the ACL, or with ``mitm_forges_context``
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -116,3 +117,21 @@ def acl_config(vehicles: Sequence[str] = (), *, mitm_forges_context: bool = Fals
         policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"cn-{role}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def render_json5(acl: dict[str, Any], indent: str = "  ") -> str:
+    """``access_control: {...},`` for a zenohd json5 file, one rule / subject / policy per line."""
+    out = [f"{indent}access_control: {{", f"{indent}  enabled: {json.dumps(acl['enabled'])},",
+           f"{indent}  default_permission: {json.dumps(acl['default_permission'])},"]
+    for section in ("rules", "subjects", "policies"):
+        out.append(f"{indent}  {section}: [")
+        out += [f"{indent}    {json.dumps(item)}," for item in acl[section]]
+        out.append(f"{indent}  ],")
+    out.append(f"{indent}}},")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":  # python -m tod_common.zenoh_acl [VEHICLE ...]: the section of deploy/zenoh/zenohd.json5
+    import sys
+
+    print(render_json5(acl_config(sys.argv[1:])))

@@ -210,21 +210,24 @@ class WriteAuth:
     def dependency(self) -> Callable[..., Coroutine[Any, Any, None]]:
         """A FastAPI dependency for write routes: documents HTTP bearer auth in OpenAPI and enforces it
         (raises an ``HTTPException`` 401/403 that the app's handler turns into a problem)."""
-        from fastapi import HTTPException, Request  # the services' framework; tod-common does not depend on it
-        from fastapi.security import HTTPBearer
+        from fastapi import HTTPException, Request, Security  # the services' framework, not tod-common's
+        from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
         bearer = HTTPBearer(auto_error=False, scheme_name=f"{self.realm}-token",
                             description=f"{env_prefix(self.service)}_TOKEN (or _TOKEN_FILE) of the service")
 
-        async def require_token(request: Request) -> None:
-            await bearer(request)  # for the OpenAPI security scheme only; the check is ours
+        credentials = Security(bearer)
+
+        async def require_token(request: Request, _credentials: Any = credentials) -> None:
+            # _credentials puts the scheme into OpenAPI; the check is ours (all the headers, constant time)
             headers = request.headers.getlist("authorization")
             refused = self.verdict(request.method, [h.encode("latin-1") for h in headers], _where(request.scope))
             if refused is not None:
                 raise HTTPException(refused.status, refused.detail, headers=refused.headers or None)
 
-        # this module's annotations are strings and Request is imported here, not at module level: resolve them
-        require_token.__annotations__ = {"request": Request, "return": None}
+        # this module's annotations are strings and these types are imported here: give FastAPI the objects
+        require_token.__annotations__ = {"request": Request, "_credentials": HTTPAuthorizationCredentials | None,
+                                         "return": None}
         return require_token
 
 

@@ -216,6 +216,8 @@ def test_token_configuration_errors_name_the_variable_never_the_token(tmp_path: 
     with pytest.raises(TokenConfigError):
         token_config("mitm", {"TOD_MITM_INSECURE_NO_TOKEN": "maybe"})
     assert TOKEN not in repr(token_config("mitm", {"TOD_MITM_TOKEN": TOKEN}))
+    # an empty variable is unset: a launcher clears an inherited file variable by setting it empty
+    assert token_config("mitm", {"TOD_MITM_TOKEN": TOKEN, "TOD_MITM_TOKEN_FILE": ""}).token == TOKEN.encode()
     cfg = TokenConfig(TOKEN.encode())
     assert check(cfg, [f"bearer {TOKEN}".encode()]) is None  # the scheme is case-insensitive (RFC 7235)
     assert check(cfg, [f"Bearer {TOKEN[:-1]}".encode()]) == "wrong"

@@ -6,7 +6,7 @@ the service's token. Configuration, read once at start-up (``<P>`` = ``TOD_MITM`
 
 - ``<P>_TOKEN``: the token itself, or ``<P>_TOKEN_FILE``: a file holding it (a compose
   / Kubernetes secret; surrounding whitespace and the final newline are ignored).
-  Setting both is an error. A token is at least :data:`MIN_TOKEN_CHARS` characters of
+  Setting both is an error; an empty variable counts as unset. A token is at least :data:`MIN_TOKEN_CHARS` characters of
   the RFC 6750 ``b64token`` alphabet (``secrets.token_urlsafe(32)`` is a good one).
 - Neither set: **every write is refused** (403, reason ``not_configured``): a service
   started without a token fails closed, it never silently accepts anonymous writes.
@@ -98,7 +98,9 @@ def token_config(service: str, environ: Mapping[str, str] | None = None) -> Toke
     """The token configuration of ``service`` from ``environ`` (default: the process environment)."""
     env = os.environ if environ is None else environ
     p = env_prefix(service)
-    value, path, insecure_raw = env.get(f"{p}_TOKEN"), env.get(f"{p}_TOKEN_FILE"), env.get(f"{p}_INSECURE_NO_TOKEN")
+    # an empty variable counts as unset (so a launcher can clear one it inherited)
+    value, path = env.get(f"{p}_TOKEN") or None, env.get(f"{p}_TOKEN_FILE") or None
+    insecure_raw = env.get(f"{p}_INSECURE_NO_TOKEN")
     flag = (insecure_raw or "").strip().lower()
     if flag not in _TRUE | _FALSE:
         raise TokenConfigError(f"{p}_INSECURE_NO_TOKEN must be 1/true/yes or 0/false/no")

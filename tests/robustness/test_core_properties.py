@@ -12,6 +12,7 @@ check and shows the other checks' alerts are still returned.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Callable, Iterator
@@ -132,7 +133,7 @@ def mission_texts(draw: st.DrawFn, base: str | None = None) -> str:
     return json.dumps(doc, allow_nan=True)
 
 
-OPS = ("drive", "drive", "drive", "telemetry", "command", "mission", "context", "sweep", "flush")
+OPS = ("drive", "drive", "drive", "telemetry", "command", "mission", "context", "auth", "sweep", "flush")
 
 
 @st.composite
@@ -162,13 +163,13 @@ class Driver:
         self.drives = {vid: Drive(vid, refs[i % len(refs)], config=("ev1", "ev2", "ev4")[i % 3])
                        for i, vid in enumerate(VIDS)}
 
-    def _deliver(self, fn: Callable[[str, Any, float], list[NewAlert]], vid: str, msg: Message) -> None:
+    def _deliver(self, fn: Callable[..., list[NewAlert]], vid: str, msg: Message, **trust: Any) -> None:
         try:
             decoded = codec.decode(type(msg), msg.SerializeToString(), key_vehicle=vid)
         except codec.BadMessage:
             return  # not decodable: never reaches the core
         try:
-            got = fn(vid, decoded, self.now)
+            got = fn(vid, decoded, self.now, **trust)
         except TooManyVehicles:
             return
         except ValueError:
@@ -201,7 +202,11 @@ class Driver:
                 t.faults[:] = data.draw(st.lists(st.text(max_size=256), max_size=3))
                 t.config = data.draw(st.sampled_from([0, 1, 2, 4, 7]))  # type: ignore[assignment]
                 t.health = data.draw(st.sampled_from([0, 1, 2, 3, 9]))  # type: ignore[assignment]
-                self._deliver(core.on_telemetry, vid, t)
+                self._deliver(core.on_telemetry, vid, t, authenticated=data.draw(st.booleans()))
+            elif op == "auth":  # a message the shell rejected: any stream and reason text
+                with contextlib.suppress(TooManyVehicles):
+                    self.alerts += core.on_auth_failure(vid, data.draw(st.text(max_size=80)),
+                                                        data.draw(st.text(max_size=80)), self.now)
             elif op == "command":
                 c = tod_pb2.ControlCommand(header=codec.header(vid, 0, 0.0, 0))
                 _fill(data, c)
@@ -217,7 +222,8 @@ class Driver:
                                           active=data.draw(st.booleans()))
                 ev.kind = data.draw(st.sampled_from([0, 1, 2, 3, 4, 11]))  # type: ignore[assignment]
                 _fill(data, ev)
-                self._deliver(core.on_context, vid, ev)
+                self._deliver(core.on_context, vid, ev, publisher_role=data.draw(
+                    st.sampled_from([None, "operator", "infrastructure", "vehicle", ""])))
             elif op == "sweep":
                 self.now += arg
                 alerts, _ = core.sweep(self.now)

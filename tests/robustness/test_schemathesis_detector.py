@@ -26,6 +26,7 @@ import schemathesis
 from prometheus_client import CollectorRegistry, generate_latest
 from schemathesis.checks import positive_data_acceptance
 
+from tod_common.tokens import TokenConfig, WriteAuth
 from tod_detector.api import create_app
 from tod_detector.core import DetectorCore
 from tod_detector.directory import LiveVehicles
@@ -36,6 +37,8 @@ from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_proto import codec, tod_pb2
 
 INT64_MAX = 2**63 - 1
+TOKEN = "test-schemathesis-detector-token-0123"  # sent with every case: the undeclared-method checks pass the
+# write guard (it refuses any method but GET/HEAD/OPTIONS without it) and must then see 405
 MAX_EXAMPLES = 100  # per operation, fuzzing phase (examples and coverage phases add their own cases)
 
 
@@ -112,6 +115,7 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
         vehicles=LiveVehicles(core, lock, repo),
         readiness=lambda: {"zenoh": True, "database": repo.writable()},
         registry=registry,
+        auth=WriteAuth("detector", TokenConfig(TOKEN.encode()), registry),
     )
     server = ApiServer(app, "127.0.0.1", 0)
     server.start()
@@ -164,7 +168,7 @@ def _reversed_window(case: Any) -> bool:
 
 @schema.parametrize()
 def test_detector_api_conforms_and_never_fails(case: Any, detector: Detector) -> None:
-    response = case.call(base_url=detector.url)
+    response = case.call(base_url=detector.url, headers={"Authorization": f"Bearer {TOKEN}"})
     excluded = []
     if response.status_code == 422 and response.json().get("errors") == [REVERSED_WINDOW]:
         assert _reversed_window(case)  # given for exactly that, and then the parameters may each be schema-valid

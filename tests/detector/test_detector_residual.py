@@ -14,6 +14,7 @@ import pytest
 from tod_detector.residual import (
     CHANNELS,
     DEFAULT_PATH,
+    FRICTION_SIGMA,
     GAIN_BOUNDS,
     GAIN_PRIOR_SD,
     MODEL_VERSION,
@@ -330,9 +331,10 @@ def test_extreme_finite_measurements_never_raise_and_never_leave_a_non_finite_st
         assert math.isfinite(st.score) and 0.0 <= st.score <= CAL.score_cap and math.isfinite(st.cusum)
         assert det.model is not None
         assert all(math.isfinite(x) for x in (det.model.r, det.model.vy, det.model.delta, det.model.ay))
-    # the run goes on scoring after the glitch; a speed of 1e308 overflows the prediction: reset, counted
+    # the run goes on scoring after the glitch; a speed glitch reaches the model through the speed tracker
+    # (SPEED_ALPHA of it, 3.5e307 at most), which the prediction survives finite: no reset was needed
     assert det.model.last is not None and det.model.last.valid
-    assert det.model.numeric_resets == (1 if bad == 1e308 else 0)
+    assert det.model.numeric_resets == 0
 
 
 def test_a_non_finite_state_resets_the_predictor_and_is_counted() -> None:
@@ -439,3 +441,74 @@ def test_attack_residuals_do_not_inflate_the_noise_level() -> None:
         if t < 20.0:
             before = model.noise[0]
     assert model.noise[0] == before
+
+
+# -- the adverse day: noisy speed, low grip, response timing ----------------------------------------------
+
+
+def _ay_error_sd(obs: list[Observation]) -> float:
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    err = []
+    for o in obs:
+        model.score_one(o)
+        if model.last is not None and model.last.valid:
+            err.append(model.last.ay_pred - model.last.ay_meas)
+    return float(np.std(err))
+
+
+def test_the_speed_tracker_keeps_speed_noise_out_of_the_predicted_lateral_acceleration(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """At walking pace in a tight turn, 0.3 m/s of speed noise (the adverse day's) made ``ay = v r + dvy/dt``
+    jump with every sample; the alpha-beta tracker keeps most of it out, and follows the van's acceleration."""
+    obs, _ = drive("ev2", lambda t: 250.0, v0=1.2, accel=3.0, seconds=20.0, seed=3)
+    rng = np.random.default_rng(0)
+    noisy = [dataclasses.replace(o, velocity_mps=o.velocity_mps + float(rng.normal(0.0, 0.3))) for o in obs]
+    # accelerating at ~1 m/s^2 from 2 m/s: the tracked speed follows without a lag worth a model error
+    ramp, _ = drive("ev4", lambda t: 0.0, v0=2.0, accel=40.0, seconds=8.0, seed=1)
+    m = ResidualModel(CAL.models["ev4"], CAL)
+    for o in ramp:
+        m.score_one(o)
+    assert abs(m._v - ramp[-1].velocity_mps) < 0.1 and m._a > 0.5
+    clean, tracked = _ay_error_sd(obs), _ay_error_sd(noisy)
+    monkeypatch.setattr("tod_detector.residual.SPEED_ALPHA", 1.0)  # the raw measurement, as before
+    monkeypatch.setattr("tod_detector.residual.SPEED_BETA", 0.0)
+    raw = _ay_error_sd(noisy)
+    assert tracked < 0.5 * raw and tracked < clean + 0.2
+
+
+def test_grip_usage_widens_the_sigmas_from_the_honest_prediction_only() -> None:
+    """Hard traction on a low-friction road breaks the model's linear tyres: the sigmas widen with the friction
+    the SENT command and the van's acceleration would use on MU_MIN, bounded by FRICTION_SIGMA; the measured
+    (possibly attacked) yaw response moves it only through the van's learned gain, which is bounded."""
+    obs, _ = drive("ev1", weave, v0=8.0, accel=90.0, seconds=12.0, seed=2)
+    usage: dict[float, list[float]] = {}
+    for extra in (0.0, 0.3):  # the same drive, the second with a yaw rate nobody commanded
+        m = ResidualModel(CAL.models["ev1"], CAL)
+        usage[extra] = []
+        for o in obs:
+            m.score_one(dataclasses.replace(o, yaw_rate_radps=o.yaw_rate_radps + extra))
+            usage[extra].append(m.friction_usage)
+    honest, attacked = np.asarray(usage[0.0][20:]), np.asarray(usage[0.3][20:])  # after the start's resync
+    assert (attacked <= np.maximum(honest, 0.05) * GAIN_BOUNDS[1] / GAIN_BOUNDS[0]).all()
+    assert max(usage[0.0]) > 1.0  # hard acceleration through the weave: beyond an icy road's grip
+    calm, _ = drive("ev1", lambda t: 0.0, v0=8.0, accel=15.0, seconds=12.0, seed=2)
+    m = ResidualModel(CAL.models["ev1"], CAL)
+    for o in calm:
+        m.score_one(o)
+    assert m.friction_usage < 0.5 and all(f > 0 for f in FRICTION_SIGMA)
+
+
+def test_a_fast_changing_prediction_widens_the_sigma_for_response_timing() -> None:
+    """The same yaw error weighs less while the predicted yaw changes fast (a shift in time of the response
+    is then a large error) than in a steady turn."""
+    def z_after(sw_fn: Callable[[float], float]) -> float:
+        obs, _ = drive("ev4", sw_fn, v0=8.0, accel=15.0, seconds=10.0, seed=3)
+        m = ResidualModel(CAL.models["ev4"], CAL)
+        for o in obs[:-1]:
+            m.score_one(o)
+        m.score_one(dataclasses.replace(obs[-1], yaw_rate_radps=obs[-1].yaw_rate_radps + 0.05))
+        assert m.last is not None
+        return abs(m.last.z[0])
+    steady = z_after(lambda t: 60.0)
+    swinging = z_after(lambda t: 60.0 + 120.0 * math.sin(2.0 * math.pi * t / 1.5))
+    assert swinging < 0.8 * steady

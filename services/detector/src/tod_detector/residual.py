@@ -42,6 +42,14 @@ is learned from the samples where the floor dominates the sigma (standing, strai
 robust gate so an attack's residuals do not inflate it, and is taken as ``NOISE_MAX`` until
 ``NOISE_MIN_S`` of such samples are seen.
 
+The adverse day (``adverse`` plant: 3x sensor noise, mu 0.4 patches, gusts) adds three things the
+fleet model cannot know, each answered from the honest side only: the speed input is an alpha-beta
+tracker of the measured speed (``vehicle_spec.SPEED_ALPHA``), so speed noise does not drive the
+prediction; the sigmas widen with the grip the SENT command and the van's acceleration would use on
+a low-friction road (``MU_MIN``, ``FRICTION_SIGMA``: combined slip breaks the linear tyres); and with
+the rate of change of the prediction (``TIMING_S``: latency jitter and actuator backlash shift the
+response in time). None is computed from the measured (possibly attacked) response.
+
 Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
 with the size of the predicted response and with the actuator rate (model error
 scales with excitation); the calibration stores them. The score is capped so one
@@ -68,12 +76,12 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from tod_detector.vehicle_spec import PRIORS, V_DYN_MIN, SingleTrackParams
+from tod_detector.vehicle_spec import ACCEL_MAX_MPS2, PRIORS, SPEED_ALPHA, SPEED_BETA, V_DYN_MIN, SingleTrackParams
 from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exported
 from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
-MODEL_VERSION = "residual/5"
+MODEL_VERSION = "residual/6"
 #: Per-van response gain (see the module docstring).
 GAIN_TAU_S = 60.0
 GAIN_MIN_YAW_RADPS = 0.04
@@ -91,6 +99,21 @@ NOISE_TAU_S = 30.0
 NOISE_GATE = 4.0
 NOISE_MAX = 4.0
 NOISE_MIN_S = 3.0  # seconds of floor-dominated samples before the estimate is used
+#: Friction usage: where the honest command's predicted lateral acceleration and the van's own
+#: longitudinal acceleration together use much of the grip of a low-friction road (MU_MIN, the worst the
+#: detector is designed for: a wet or icy patch), the linear tyres of the model no longer hold (combined
+#: slip: traction on ice lets the rear step out). Each channel's sigma then gains
+#: ``FRICTION_SIGMA[c] * smoothstep(usage, FRICTION_USAGE_LO, 1)``, with
+#: ``usage = hypot(a_long, ay_pred) / (MU_MIN g)``. It is computed from the operator's SENT command and the
+#: measured speed's rate, never from the attacked response, and bounded.
+MU_MIN = 0.4
+G_MPS2 = 9.81
+FRICTION_USAGE_LO = 0.5
+FRICTION_SIGMA = (0.04, 0.5, 0.06)  # yaw rad/s, ay m/s^2, wheel yaw rad/s
+#: Timing: latency jitter, actuator dead-band and backlash shift a van's response in time against the
+#: model's by up to ~0.1 s; the prediction's sensitivity to such a shift is its own rate of change, so each
+#: channel's sigma gains ``TIMING_S * |d pred / dt|`` (the honest prediction's rate: an attack cannot raise it).
+TIMING_S = 0.12
 _EPS = 1e-9
 #: A gap in telemetry longer than this re-initialises the predictor from the measurement.
 MAX_GAP_S = 1.0
@@ -282,6 +305,11 @@ class ResidualModel:
     def reset(self) -> None:
         self._t: float | None = None
         self._v = 0.0
+        self._a = 0.0  # tracked longitudinal acceleration, m/s^2
+        self.friction_usage = 0.0
+        self._grip = 0.0  # the friction term's weight on the last scored sample
+        self._pred_prev: tuple[float, float, float] | None = None
+        self._t_prev_pred = math.nan
         self._u_rad: float | None = None  # last known commanded road-wheel angle
         self.delta = 0.0
         self.vy = 0.0
@@ -355,8 +383,7 @@ class ResidualModel:
 
     def _score_one(self, obs: Observation) -> float:
         s = self.spec
-        v = obs.velocity_mps if math.isfinite(obs.velocity_mps) else self._v
-        v = max(0.0, v)
+        v_meas = obs.velocity_mps if math.isfinite(obs.velocity_mps) else self._v
         known = obs.sent_sw_deg is not None and math.isfinite(obs.sent_sw_deg)
         if known:
             assert obs.sent_sw_deg is not None
@@ -365,7 +392,9 @@ class ResidualModel:
         else:
             self._resync = RESYNC_SAMPLES
         dt = obs.t_sim - self._t if self._t is not None else math.nan
-        if not (math.isfinite(dt) and 0.0 < dt <= MAX_GAP_S) or self._u_rad is None:
+        fresh = math.isfinite(dt) and 0.0 < dt <= MAX_GAP_S
+        v = self._track_speed(v_meas, dt if fresh else math.nan)
+        if not fresh or self._u_rad is None:
             # start, time jump or nothing known yet: adopt the measured state, wait a few samples
             if self._u_rad is not None:
                 self.delta = self._u_rad
@@ -386,8 +415,19 @@ class ResidualModel:
                                            (last.wheel_yaw_meas, last.yaw_pred))):
                 sg = self._sig[i]
                 self._learn_noise(i, y - yhat, sg.floor,
-                                  math.hypot(sg.sigma(yhat, rate, self.noise[i]), self.gain_sd * yhat), dt)
+                                  math.hypot(sg.sigma(yhat, rate, self.noise[i]), self.gain_sd * yhat,
+                                             self._grip * FRICTION_SIGMA[i]), dt)
         return score
+
+    def _track_speed(self, v_meas: float, dt: float) -> float:
+        """The alpha-beta tracked speed (>= 0); a start or a gap adopts the measurement."""
+        if not math.isfinite(dt):
+            self._a = 0.0
+            return max(0.0, v_meas)
+        pred = self._v + self._a * dt
+        e = v_meas - pred
+        self._a = min(ACCEL_MAX_MPS2, max(-ACCEL_MAX_MPS2, self._a + SPEED_BETA * e / dt))
+        return max(0.0, pred + SPEED_ALPHA * e)
 
     def _score(self, obs: Observation, rate: float) -> float:
         s = self.spec
@@ -400,12 +440,20 @@ class ResidualModel:
         meas = (obs.yaw_rate_radps, obs.ay_mps2, wheel_yaw)
         g, u = self.gain, self.gain_sd
         pred = (g * self.r, g * self.ay, g * self.r)
+        self.friction_usage = math.hypot(self._a, pred[1]) / (MU_MIN * G_MPS2)
+        grip = self._grip = smoothstep(self.friction_usage, FRICTION_USAGE_LO, 1.0)
+        dtp = obs.t_sim - self._t_prev_pred
+        prev = self._pred_prev if math.isfinite(dtp) and 0.0 < dtp <= MAX_GAP_S else None
+        rates = (0.0, 0.0, 0.0) if prev is None else tuple(abs(a - b) / dtp for a, b in zip(pred, prev, strict=True))
+        self._pred_prev, self._t_prev_pred = pred, obs.t_sim
         z = [0.0, 0.0, 0.0]
         total = 0.0
         for i, (y, yhat, sg) in enumerate(zip(meas, pred, self._sig, strict=True)):
             if not math.isfinite(y):
                 continue
-            z[i] = (y - yhat) / max(math.hypot(sg.sigma(yhat, rate, self.noise[i]), u * yhat), _EPS)
+            sigma = math.hypot(sg.sigma(yhat, rate, self.noise[i]), u * yhat, grip * FRICTION_SIGMA[i],
+                               TIMING_S * rates[i])
+            z[i] = (y - yhat) / max(sigma, _EPS)
             total += z[i] * z[i]
         valid = self._resync <= 0
         if not valid:

@@ -187,7 +187,7 @@ def test_forgeries_are_rejected_counted_and_alerted_and_the_insider_verifies(sta
     # its alert only after several failures, so that one-message garbage ids raise none)
     other = codec.decode(tod_pb2.Telemetry, tel_bytes, key_vehicle=V)
     other.header.vehicle_id = "van-9"
-    for i in range(12):
+    for _ in range(12):
         other.header.seq += 1
         put(keys.TELEMETRY, other.SerializeToString(), "van-9")
 

@@ -57,12 +57,13 @@ def _frozen_specs() -> dict[str, SimSpec]:
 
 #: sha256 of simulate(spec) computed BEFORE simulate and simulate_fleet shared their lane code
 #: (ticks, completed, attacked ticks, fingerprint). A deliberate change of the physics, the driver, the
-#: relay or the wire format changes these: recompute them then, and say why in the commit.
+#: relay or the wire format changes these: recompute them then, and say why in the commit. Last recomputed
+#: for the driver's hill start and firm stop at the route end (the maneuver sample now completes 13 ticks sooner).
 FROZEN = {
-    "nominal-outage": (300, False, 0, "d36d04673c2f2d93e2e4a4208bad7cbf50ca08ea8c4e226a962b2969558b2e1a"),
-    "spread-stealth-pulse": (300, False, 20, "bf2e9dc301fb7335da4166b9f6c484d9ef7530bfb833099b067067c8f647f5fa"),
-    "adverse-sine": (250, False, 40, "a851a5deab41239b9d97c59e2d592196142761157fc68879ae724ffd1ad6e100"),
-    "maneuver-ut-spread": (670, True, 0, "e009e285d20d1e998b869489e503ac2754abf02d111020eefb15d3b12eaf421f"),
+    "nominal-outage": (300, False, 0, "195a1578f0c02316714df38d700b04b78d259135dc58193b2c80250ce6e91497"),
+    "spread-stealth-pulse": (300, False, 20, "01ff21f017bbf878017be6601706cf6c641d38ca15eef69bbe1d46be5f3502ba"),
+    "adverse-sine": (250, False, 40, "ec96e9d85871c8f8dda4f38c9ce34f482c591e2383a8c20a90b49e1c527811c4"),
+    "maneuver-ut-spread": (657, True, 0, "b6eee8e1ff48824c3929f9de26d576d8b6a33e1a9bb4029bd50c0df451cd4217"),
 }
 
 

@@ -81,3 +81,18 @@ def test_metrics_are_table3_shaped() -> None:
                                     "f1": 0.5, "support": 2}
     assert m["per_class"]["rt"]["precision"] == pytest.approx(2 / 3, abs=1e-4) and m["per_class"]["rt"]["recall"] == 1
     assert m["confusion"] == [[1, 1, 0], [0, 2, 0], [1, 0, 1]]
+
+
+def test_training_on_two_datasets_uses_both_train_splits(data_dir: Path, tmp_path: Path) -> None:
+    """A fleet's classifier learns every weather it drives in: `tod train --data spread/ --data adverse/`."""
+    other = tmp_path / "adverse"
+    dataset.generate(other, seed=12, counts={"lt": 1, "rt": 1, "ut": 1}, configs=["ev4"],
+                     test_counts={"lt": 1, "rt": 1, "ut": 1}, attacks_per_set=0, plant="adverse")
+    assert train_main(["--data", str(data_dir), "--data", str(other), "--out", str(tmp_path / "m"), "--sets", "D",
+                       "--epochs", "2", "--hidden", "6", "--batch", "4", "--quiet"]) == 0
+    card = ModelCard.read(tmp_path / "m" / "turn-D.json")
+    one = train.train_all(data_dir, tmp_path / "one", ["D"], train.TrainParams(epochs=2, hidden=6, batch=4))[0].card
+    assert card.training["windows"] == one.training["windows"] * 9 // 6  # 6 + 3 train samples, same shifts
+    assert [d["plant"] for d in card.training["datasets"]] == ["nominal", "adverse"]
+    assert card.data_manifest_sha256 not in (dataset.manifest_sha256(data_dir), dataset.manifest_sha256(other))
+    assert card.metrics["n"] == 6 and set(card.metrics["accuracy_by_plant"]) == {"nominal", "adverse"}

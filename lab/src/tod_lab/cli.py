@@ -108,7 +108,9 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="tod train", description="Train the PCADS-PI LSTM turn classifiers "
                                 "(feature sets A-D) on clean data and export them to ONNX with model cards.")
-    p.add_argument("--data", default="data/", help="dataset directory from `tod dataset` (default: data/)")
+    p.add_argument("--data", action="append", default=None, metavar="DIR",
+                   help="dataset directory from `tod dataset` (default: data/); repeat it to train on several "
+                        "together, e.g. a spread and an adverse one")
     p.add_argument("--out", default="services/detector/src/tod_detector/models/",
                    help="where to write turn-<set>.onnx/.json (default: the detector's package data)")
     p.add_argument("--sets", default="", help="feature sets to train, e.g. A,D (default: every set the data has)")
@@ -134,7 +136,8 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         console = Console(width=max(console.width, 110))
     t0 = time.perf_counter()
     try:
-        results = train.train_all(a.data, a.out, sets or None, params, progress=not a.quiet, console=console)
+        results = train.train_all(a.data or ["data/"], a.out, sets or None, params, progress=not a.quiet,
+                                  console=console)
     except DatasetError as exc:
         print(f"tod train: error: {exc}", file=sys.stderr)
         return 2

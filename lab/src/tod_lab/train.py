@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -99,14 +100,23 @@ def set_determinism(seed: int, threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def windows_for(ds: Dataset, configs: tuple[str, ...], split: str, feature_set: str,
+def windows_for(ds: Dataset | Sequence[Dataset], configs: tuple[str, ...], split: str, feature_set: str,
                 shifts: tuple[int, ...] = (0,)) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    """The windows and labels of ``split`` for ``configs``, from one dataset or several (concatenated;
+    a dataset without samples of a configuration's split contributes none)."""
     xs, ys = [], []
-    for c in configs:
-        sp = ds.split(c, split)
-        for s in shifts:
-            xs.append(sp.windows(feature_set, shift=s))
-            ys.append(sp.labels.astype(np.int64))
+    for d in ([ds] if isinstance(ds, Dataset) else ds):
+        for c in configs:
+            if c not in d.configs:
+                continue
+            sp = d.split(c, split)
+            if not len(sp.labels):
+                continue
+            for s in shifts:
+                xs.append(sp.windows(feature_set, shift=s))
+                ys.append(sp.labels.astype(np.int64))
+    if not xs:
+        raise ValueError(f"no {split} samples of {'+'.join(configs)} in the dataset(s)")
     return np.concatenate(xs), np.concatenate(ys)
 
 
@@ -185,16 +195,34 @@ def export_onnx(model: TurnLSTM, path: Path, n_features: int, window: int) -> by
     return path.read_bytes()
 
 
-def train_set(ds: Dataset, data_dir: Path, out_dir: Path, feature_set: str, params: TrainParams,
-              progress: Progress | None = None, keep_model: bool = False) -> SetResult:
-    configs = tuple(c for c in SET_CONFIGS[feature_set] if c in ds.configs)
+def _accuracy(clf: TurnClassifier, x: npt.NDArray[np.float32], y: npt.NDArray[np.int64]) -> float:
+    return float(metrics(y, np.argmax(clf.log_proba(x), axis=1))["accuracy"])
+
+
+def _manifests_sha256(data_dirs: Sequence[Path]) -> str:
+    """One dataset: its manifest's SHA-256; several: the SHA-256 of their hashes, comma-joined in order."""
+    hashes = [manifest_sha256(d) for d in data_dirs]
+    return hashes[0] if len(hashes) == 1 else hashlib.sha256(",".join(hashes).encode()).hexdigest()
+
+
+def train_set(ds: Dataset | Sequence[Dataset], data_dir: Path | Sequence[Path], out_dir: Path, feature_set: str,
+              params: TrainParams, progress: Progress | None = None, keep_model: bool = False) -> SetResult:
+    """Train one feature set on the train split of one dataset or several (e.g. a ``spread`` and an
+    ``adverse`` one: a fleet's classifier learns every weather it will drive in); the test metrics are
+    over all their test splits, and per plant profile."""
+    dss = [ds] if isinstance(ds, Dataset) else list(ds)
+    dirs = [data_dir] if isinstance(data_dir, Path) else list(data_dir)
+    configs = tuple(c for c in SET_CONFIGS[feature_set] if any(c in d.configs for d in dss))
     if not configs:
         raise ValueError(f"the dataset has none of the configurations of feature set {feature_set}: "
                          f"{SET_CONFIGS[feature_set]}")
+    windows = {int(d.manifest["window"]["length"]) for d in dss}
+    if len(windows) != 1:
+        raise ValueError(f"the datasets' windows differ in length: {sorted(windows)}")
     t0 = time.perf_counter()
-    x0, _ = windows_for(ds, configs, "train", feature_set)
+    x0, _ = windows_for(dss, configs, "train", feature_set)
     mean, std = norm_stats(x0)
-    xtr, ytr = windows_for(ds, configs, "train", feature_set, params.shifts)
+    xtr, ytr = windows_for(dss, configs, "train", feature_set, params.shifts)
     xtr = ((xtr - mean) / std).astype(np.float32)
     task = None
     if progress is not None:
@@ -206,7 +234,7 @@ def train_set(ds: Dataset, data_dir: Path, out_dir: Path, feature_set: str, para
 
     model = fit(xtr, ytr, params, on_epoch)
     train_s = time.perf_counter() - t0
-    window = int(ds.split(configs[0], "train").window)
+    window = windows.pop()
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = out_dir / f"turn-{feature_set}.onnx"
     card_path = out_dir / f"turn-{feature_set}.json"
@@ -221,35 +249,40 @@ def train_set(ds: Dataset, data_dir: Path, out_dir: Path, feature_set: str, para
         norm_std=[float(v) for v in std],
         window=window,
         stride=params.stride,
-        sample_rate_hz=float(ds.manifest.get("sample_rate_hz", 10.0)),
+        sample_rate_hz=float(dss[0].manifest.get("sample_rate_hz", 10.0)),
         classes=list(CLASSES),
         architecture={"type": "lstm", "input": len(feats), "hidden": params.hidden, "layers": params.layers,
                       "head": "linear(hidden, 3) on the last time step, log_softmax", "opset": OPSET,
                       "input_layout": "(batch, time, features), normalized; batch and time dynamic"},
         training={**{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(params).items()},
                   "optimizer": "adam + cosine lr", "loss": "nll", "configs": list(configs), "split": "train",
-                  "windows": len(xtr), "seconds": round(train_s, 1), "torch": torch.__version__},
+                  "windows": len(xtr), "seconds": round(train_s, 1), "torch": torch.__version__,
+                  "datasets": [{"plant": str(d.manifest.get("plant", "nominal")), "seed": d.manifest.get("seed"),
+                                "manifest_sha256": manifest_sha256(p)} for d, p in zip(dss, dirs, strict=True)]},
         metrics={},
         seed=params.seed,
         code_version=code_version(),
-        data_manifest_sha256=manifest_sha256(data_dir),
+        data_manifest_sha256=_manifests_sha256(dirs),
         onnx_sha256=hashlib.sha256(data).hexdigest(),
         created=created_stamp(),
     )
     card.write(card_path)
     clf = TurnClassifier.load(onnx_path, card_path)
-    xte, yte = windows_for(ds, configs, "test", feature_set)
+    xte, yte = windows_for(dss, configs, "test", feature_set)
     m = metrics(yte, np.argmax(clf.log_proba(xte), axis=1))
     m["split"] = "test"
     m["configs"] = list(configs)
     per_config = {}
     for c in configs:
-        xc, yc = windows_for(ds, (c,), "test", feature_set)
+        xc, yc = windows_for(dss, (c,), "test", feature_set)
         per_config[c] = metrics(yc, np.argmax(clf.log_proba(xc), axis=1))["accuracy"]
     m["accuracy_by_config"] = per_config
+    if len(dss) > 1:
+        m["accuracy_by_plant"] = {str(d.manifest.get("plant", "nominal")): _accuracy(
+            clf, *windows_for(d, configs, "test", feature_set)) for d in dss}
     shifted = {}
     for s in (-20, -10, 10, 20):
-        xs, ys = windows_for(ds, configs, "test", feature_set, (s,))
+        xs, ys = windows_for(dss, configs, "test", feature_set, (s,))
         shifted[str(s)] = metrics(ys, np.argmax(clf.log_proba(xs), axis=1))["accuracy"]
     m["accuracy_by_shift_ticks"] = shifted
     card = card.model_copy(update={"metrics": m})
@@ -257,18 +290,20 @@ def train_set(ds: Dataset, data_dir: Path, out_dir: Path, feature_set: str, para
     return SetResult(feature_set, configs, card, onnx_path, card_path, train_s, model if keep_model else None)
 
 
-def train_all(data_dir: str | Path, out_dir: str | Path, sets: list[str] | None = None,
+def train_all(data_dir: str | Path | Sequence[str | Path], out_dir: str | Path, sets: list[str] | None = None,
               params: TrainParams = DEFAULTS, *, progress: bool = False, console: Console | None = None,
               keep_models: bool = False) -> list[SetResult]:
-    ds = load(data_dir)
-    if not sets:  # every set the dataset has a configuration for
-        sets = [s for s, cfgs in SET_CONFIGS.items() if any(c in ds.configs for c in cfgs)]
+    """Every feature set (or ``sets``) on one dataset directory or several (their train splits together)."""
+    dirs = [Path(data_dir)] if isinstance(data_dir, str | Path) else [Path(d) for d in data_dir]
+    dss = [load(d) for d in dirs]
+    if not sets:  # every set the datasets have a configuration for
+        sets = [s for s, cfgs in SET_CONFIGS.items() if any(c in d.configs for d in dss for c in cfgs)]
     results: list[SetResult] = []
     bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), console=console or Console(stderr=True), disable=not progress)
     with bar:
         for s in sets:
-            results.append(train_set(ds, Path(data_dir), Path(out_dir), s, params, bar, keep_models))
+            results.append(train_set(dss, dirs, Path(out_dir), s, params, bar, keep_models))
     return results
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -289,3 +291,11 @@ def test_tod_attack_sends_the_token_from_env_or_file(
     out = capsys.readouterr()
     assert len(mitm.controller.list()) == 2
     assert_no_token_leaked(caplog, out.out, out.err)
+
+
+@pytest.mark.parametrize(("module", "var"), [("tod_detector", "TOD_DETECTOR_TOKEN"), ("tod_mitm_proxy", "TOD_MITM_TOKEN")])
+def test_a_service_with_an_unusable_token_configuration_exits_2_naming_the_variable(module: str, var: str) -> None:
+    env = {**os.environ, var: "short", f"{var}_FILE": ""}
+    proc = subprocess.run([sys.executable, "-m", module], env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert var in proc.stderr and "Traceback" not in proc.stderr and "short" not in proc.stderr

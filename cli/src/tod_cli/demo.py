@@ -177,7 +177,9 @@ class Stack:
         self.opts.log_dir.mkdir(parents=True, exist_ok=True)
         for name, token in self.tokens.items():
             keyring.write_secret_file(self.opts.log_dir / f"{name}-token", token + "\n")
-        return {"TOD_MITM_TOKEN": self.tokens["mitm"], "TOD_DETECTOR_TOKEN": self.tokens["detector"]}
+        # the file variables cleared: one inherited from the shell would contradict the token given here
+        return {"TOD_MITM_TOKEN": self.tokens["mitm"], "TOD_DETECTOR_TOKEN": self.tokens["detector"],
+                "TOD_MITM_TOKEN_FILE": "", "TOD_DETECTOR_TOKEN_FILE": ""}
 
     def start(self) -> None:
         env = {**self.write_keys(), **self.write_tokens()}

@@ -17,6 +17,7 @@ from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.secoc import AuthConfig, add_auth_args, load_auth_or_exit
 from tod_common.settings import add_common_args
+from tod_common.tokens import TokenConfigError, token_config
 from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
@@ -82,6 +83,11 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
 def cli(argv: list[str] | None = None) -> int:
     settings = settings_or_exit(DetectorSettings, parse_args(argv), "tod-detector")
     setup_logging("detector", settings.log_level)
+    try:  # a bad token configuration is a start-up error (exit 2), not a traceback inside the app
+        token_config("detector")
+    except TokenConfigError as exc:
+        print(f"tod-detector: {exc}", file=sys.stderr)
+        return 2
     auth = load_auth_or_exit(settings, "tod-detector", log)
     stop = stop_on_signals()
     main(settings, stop, auth)

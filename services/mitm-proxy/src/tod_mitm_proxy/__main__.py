@@ -14,6 +14,7 @@ from tod_common.lifecycle import settings_or_exit, stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.secoc import add_auth_args, load_auth
 from tod_common.settings import add_common_args
+from tod_common.tokens import TokenConfigError, token_config
 from tod_common.zenoh_io import make_config
 from tod_mitm_proxy.service import MitmService, load_attacks_file
 from tod_mitm_proxy.settings import MitmSettings
@@ -55,6 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 2)
     setup_logging("mitm-proxy", settings.log_level)
+    try:  # a bad token configuration is a start-up error (exit 2), not a traceback inside the app
+        token_config("mitm")
+    except TokenConfigError as exc:
+        print(f"tod-mitm-proxy: {exc}", file=sys.stderr)
+        return 2
     if settings.attacks_file is not None:
         try:
             load_attacks_file(settings.attacks_file)

@@ -293,7 +293,8 @@ def test_tod_attack_sends_the_token_from_env_or_file(
     assert_no_token_leaked(caplog, out.out, out.err)
 
 
-@pytest.mark.parametrize(("module", "var"), [("tod_detector", "TOD_DETECTOR_TOKEN"), ("tod_mitm_proxy", "TOD_MITM_TOKEN")])
+@pytest.mark.parametrize(("module", "var"),
+                         [("tod_detector", "TOD_DETECTOR_TOKEN"), ("tod_mitm_proxy", "TOD_MITM_TOKEN")])
 def test_a_service_with_an_unusable_token_configuration_exits_2_naming_the_variable(module: str, var: str) -> None:
     env = {**os.environ, var: "short", f"{var}_FILE": ""}
     proc = subprocess.run([sys.executable, "-m", module], env=env, capture_output=True, text=True, timeout=60)

@@ -22,7 +22,13 @@ from pydantic import ValidationError
 from tod_detector.features import CONFIG_FEATURE_SET
 from tod_detector.turn_model import CLASSES
 from tod_lab.dataset import SOAK_SPLIT, Dataset
-from tod_mitm_proxy.attacks import AttackSpec
+from tod_mitm_proxy.attacks import (
+    DEFAULT_DRIFT_RATE_DEG_S,
+    DEFAULT_DRIFT_RATE_PCT_S,
+    SPOOF_PROFILES,
+    AttackSpec,
+    shape_of,
+)
 
 #: ``closed-loop``: the runs as simulated (our operator reacts); ``paper``: FDI on recorded inputs, open loop.
 Protocol = Literal["closed-loop", "paper"]
@@ -193,7 +199,31 @@ def load_specs(path: Path) -> list[AttackSpec]:
 
 
 def spec_label(spec: AttackSpec) -> str:
-    mag = "" if spec.profile in ("freeze", "custom") else f" {spec.magnitude_deg:g} deg"
+    """A short, distinct label of an attack: its profile (an adaptive one with its carrier and what it spoofs),
+    the channel when it is a pedal, magnitude (deg or %), direction, drift rate, window and trigger, stealth.
+
+    A steering attack of a plain profile keeps the label it always had (``pulse 200 deg oppose 2 s turn_start
+    stealth``)."""
+    pedal = spec.channel != "steering"
+    shape = shape_of(spec.profile, spec.carrier)
+    head: str = spec.profile
+    if spec.profile in SPOOF_PROFILES:
+        what = {"health_spoof": f"fault {spec.fault}", "config_spoof": f"config {spec.config_target}",
+                "replay": "recorded telemetry",
+                "context_forge": f"{spec.forge[0]} {spec.forge[1]:g} m"}[spec.profile]
+        head = f"{spec.profile} ({what}) carrier {shape}"
+    if pedal:
+        head += f" {spec.channel}"
+    if shape in ("freeze", "custom"):
+        mag = ""
+    elif pedal:
+        mag = f" {spec.magnitude_pct:g} %"
+    else:
+        mag = f" {spec.magnitude_deg:g} deg"
+    rate = ""
+    if shape == "drift":
+        rate = (f" <= {spec.max_rate_pct_s or DEFAULT_DRIFT_RATE_PCT_S:g} %/s" if pedal
+                else f" <= {spec.max_rate_deg_s or DEFAULT_DRIFT_RATE_DEG_S:g} deg/s")
     direction = "" if spec.direction == "absolute" else f" {spec.direction}"
-    return (f"{spec.profile}{mag}{direction} {spec.duration_s:g} s {spec.trigger.kind}"
+    return (f"{head}{mag}{rate}{direction} {spec.duration_s:g} s {spec.trigger.kind}"
             + (" stealth" if spec.stealth else ""))

@@ -35,7 +35,9 @@ SETS = tuple(f"{letter}.{point}" for letter in "ABCD" for point in (1, 2))
 STAGES: dict[str, frozenset[AlertKind]] = {
     "route": frozenset({AlertKind.ROUTE_WRONG_MANEUVER, AlertKind.ROUTE_OFF_ROUTE}),
     "time_window": frozenset({AlertKind.ROUTE_TIME_WINDOW}),
-    "integrity": frozenset({AlertKind.INTEGRITY_COMMAND_MISMATCH, AlertKind.INTEGRITY_STREAM_GAP}),
+    "integrity": frozenset({AlertKind.INTEGRITY_COMMAND_MISMATCH, AlertKind.INTEGRITY_STREAM_GAP,
+                            AlertKind.INTEGRITY_AUTH_FAILURE, AlertKind.INTEGRITY_UNKNOWN_CONFIG,
+                            AlertKind.INTEGRITY_CONFIG_CHANGE}),
     "physics": frozenset({AlertKind.PHYSICS_RESIDUAL, AlertKind.PHYSICS_TURN_SIGNATURE}),
 }
 #: The paper rule's ADR per set should land within this of the paper's under ``--protocol paper``.

@@ -34,6 +34,18 @@ B-D sets with stealth off are reported too; ``p`` is the injection point (1 =
 start of the turn, 2 = mid-turn). ``--attacks FILE`` evaluates any list of
 AttackSpec instead, on maneuvers drawn stratified across ``--maneuvers``.
 
+``--auth`` (default ``insider``) is the wire's message authentication
+(:data:`tod_lab.simulate.AUTH_MODES`, see :mod:`tod_lab.simulate`): ``insider`` is what the demo and
+compose run (keys everywhere, the MITM holds the symmetric keys and re-signs what it modifies), so
+every message verifies and the paper's attacks reach the physics and context-aware stages, exactly as
+the figures published before authentication existed; ``outsider`` is the keyless MITM (its rewrites
+fail verification: the vehicle refuses its commands, the detector its telemetry); ``off`` feeds the
+detector unauthenticated messages (the evaluation before issue 8). Stored attacked runs are
+re-simulated under ``outsider`` (they were recorded with every command executed).
+``--adaptive`` runs the adaptive attacker's benchmark (:mod:`tod_lab.eval_attacks`): the shipped
+spec set (or ``--attacks``) under ``insider`` and ``outsider``, the clean runs also under ``off``,
+and issue 8's targets.
+
 The work is split by noun: :mod:`tod_lab.eval_jobs` (what runs), :mod:`tod_lab.eval_replay`
 (the detector on each run), :mod:`tod_lab.eval_metrics` (the figures and targets),
 :mod:`tod_lab.eval_report` (tables, markdown, plots); this module is the command line.
@@ -65,6 +77,7 @@ from tod_lab.eval_jobs import (
 from tod_lab.eval_metrics import aggregate, aggregate_custom, targets
 from tod_lab.eval_replay import run
 from tod_lab.scoring import Rule
+from tod_lab.simulate import AUTH_MODES, DEFAULT_AUTH
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_vehicle_sim.plant import PLANTS
 
@@ -124,6 +137,15 @@ def parser() -> argparse.ArgumentParser:
                    help="drivetrain of test sets A (the ToD-input model)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the dataset (when --data has to be generated) and of the custom-attack maneuver draw")
+    p.add_argument("--auth", choices=AUTH_MODES, default=None,
+                   help=f"message authentication on the wire: insider (the MITM holds the keys; default), outsider "
+                        f"(it holds none), off (nothing verified). With --adaptive: default both insider and "
+                        f"outsider (default without: {DEFAULT_AUTH})")
+    p.add_argument("--adaptive", action="store_true",
+                   help="the adaptive attacker's benchmark (issue 8): the shipped adaptive profiles (or --attacks) "
+                        "under insider and outsider, clean runs also under off, the targets")
+    p.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                   help="the residual detector's calibration (default: the detector's shipped models/residual.json)")
     p.add_argument("--resimulate", action="store_true",
                    help="re-simulate every stored maneuver from its seeds instead of replaying its stored messages")
     return p
@@ -152,17 +174,30 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     rule = Rule(ns.detect_within)
     specs: list[AttackSpec] | None = None
-    if ns.attacks is not None:
+    if ns.adaptive and ns.protocol == "paper":
+        print("tod eval: error: --adaptive scores attack specs; --protocol paper does not apply", file=sys.stderr)
+        return EXIT_USAGE
+    if ns.protocol == "paper" and ns.auth == "outsider":
+        print("tod eval: error: --protocol paper replays recorded inputs whose attacks every vehicle executed; "
+              "an outsider's commands would be refused (use --auth insider or off)", file=sys.stderr)
+        return EXIT_USAGE
+    if ns.attacks is not None or ns.adaptive:
         if ns.protocol == "paper":
             print("tod eval: error: --protocol paper scores the paper's FDI sets; it does not apply to --attacks",
                   file=sys.stderr)
             return EXIT_USAGE
+        from tod_lab.eval_attacks import ADAPTIVE_FILE
+
         try:
-            specs = load_specs(ns.attacks)
+            specs = load_specs(ns.attacks if ns.attacks is not None else ADAPTIVE_FILE)
         except SpecFileError as exc:
             print(f"tod eval: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
     t0 = time.perf_counter()
+    if ns.adaptive:
+        assert specs is not None
+        return _adaptive(ns, specs, rule, t0)
+    auth = ns.auth or DEFAULT_AUTH
     try:
         ds = _dataset(ns)
         jobs = (custom_jobs(ds, specs, ns.per_attack, ns.maneuvers, ns.seed, ns.soak_hours) if specs is not None
@@ -170,14 +205,15 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:  # DatasetError, SoakShortError, a selection the dataset cannot serve
         print(f"tod eval: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    results = run(jobs, ns.jobs, data=ns.data, resimulate=ns.resimulate)
+    results = run(jobs, ns.jobs, data=ns.data, resimulate=ns.resimulate, auth=auth, calibration=ns.calibration)
     if specs is not None:
         rep = aggregate_custom(results, specs, rule)
         rep["selection"] = {"per_attack": ns.per_attack, "maneuvers": list(ns.maneuvers), "seed": ns.seed}
     else:
         rep = aggregate(results, ns.a_config, rule)
         rep["targets"] = targets(rep, ns.plant, ns.protocol)
-    rep["setup"] = {"plant": ns.plant, "protocol": ns.protocol, "soak_hours": ns.soak_hours,
+    rep["setup"] = {"plant": ns.plant, "protocol": ns.protocol, "soak_hours": ns.soak_hours, "auth": auth,
+                    "calibration": str(ns.calibration or "shipped"),
                     "dataset": {k: ds.manifest.get(k) for k in ("schema", "seed", "plant", "code_version")}}
     if specs is not None:
         eval_report.print_custom(rep)
@@ -192,6 +228,35 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             eval_report.write_custom_report(rep, ns.report, results)
         else:
             eval_report.write_report(rep, ns.report, results)
+        print(f"report: {ns.report / 'report.md'}")
+    print(f"eval took {rep['wall_s']:.0f} s")
+    return 0
+
+
+def _adaptive(ns: argparse.Namespace, specs: list[AttackSpec], rule: Rule, t0: float) -> int:
+    from tod_lab import eval_attacks
+
+    modes = eval_attacks.MODES if ns.auth is None else (ns.auth,)
+    try:
+        ds = _dataset(ns)
+        rep = eval_attacks.run_adaptive(ds, specs, per_attack=ns.per_attack, maneuvers=ns.maneuvers, seed=ns.seed,
+                                        soak_hours=ns.soak_hours, workers=ns.jobs, data=ns.data, rule=rule,
+                                        modes=modes, calibration=ns.calibration)
+    except ValueError as exc:
+        print(f"tod eval: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    rep["setup"] = {"plant": ns.plant, "soak_hours": ns.soak_hours, "attacks": str(ns.attacks or "adaptive.json"),
+                    "calibration": str(ns.calibration or "shipped"),
+                    "dataset": {k: ds.manifest.get(k) for k in ("schema", "seed", "plant", "code_version")}}
+    eval_attacks.print_report(rep)
+    rep["wall_s"] = round(time.perf_counter() - t0, 1)
+    if ns.json is not None:
+        ns.json.parent.mkdir(parents=True, exist_ok=True)
+        ns.json.write_text(json.dumps(rep, indent=2, default=str), encoding="utf-8")
+    if ns.report is not None:
+        ns.report.mkdir(parents=True, exist_ok=True)
+        (ns.report / "report.md").write_text("# Adaptive attacker\n\n" + eval_attacks.markdown(rep) + "\n",
+                                             encoding="utf-8")
         print(f"report: {ns.report / 'report.md'}")
     print(f"eval took {rep['wall_s']:.0f} s")
     return 0

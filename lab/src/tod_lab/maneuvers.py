@@ -126,7 +126,7 @@ def spec_record(spec: SimSpec) -> dict[str, Any]:
         "max_t_s": spec.max_t_s,
         "tail_s": spec.tail_s,
     }
-    # plant, driver and link: recorded when they differ from the defaults, so records of nominal
+    # plant, driver, link and authentication: recorded when they differ from the defaults, so records of nominal
     # samples stay as they were and every sample replays exactly
     defaults = SimSpec(mission=m)
     for name in _OPTIONAL_FIELDS:
@@ -136,7 +136,7 @@ def spec_record(spec: SimSpec) -> dict[str, Any]:
     return rec
 
 
-_OPTIONAL_FIELDS = ("plant", "plant_seed", "driver_profile", "command_timeout_s", "link_outages")
+_OPTIONAL_FIELDS = ("plant", "plant_seed", "driver_profile", "command_timeout_s", "link_outages", "auth")
 
 
 def spec_from_record(rec: dict[str, Any]) -> SimSpec:

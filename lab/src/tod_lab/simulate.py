@@ -28,6 +28,37 @@ with no driver reaction. The commands still go through the lane's relay (attacks
 and stealth rewriting apply exactly as live) and the vehicle's step loop; the
 trace ends when the recording ends. See :mod:`tod_lab.paper_protocol`.
 
+Message authentication (``SimSpec.auth``, issue 8). The lab does not sign every message: it
+records, per message, whether the relay changed its content, and decides from that what the
+live receivers' verification (:mod:`tod_common.secoc`) would say. That is exact because the
+SecOC tag covers the message's deterministic serialization with the authenticator cleared,
+under a binding (vehicle + stream family) and a freshness value (header ``seq``/``t_sim``) the
+relay never changes: a relayed message verifies iff its content is byte for byte what the
+publisher signed (or an insider re-signed it). ``tests/robustness/test_auth_wire.py`` and
+``tests/e2e/test_auth_e2e.py`` prove that of the live services (an outsider MITM's rewrites
+rejected as ``bad_tag``, an insider's verify, forged context events rejected as ``missing``).
+The modes:
+
+- ``insider`` (the default): the MITM holds the symmetric keys and re-signs every command and
+  telemetry sample it modifies, so everything verifies and the vehicle executes every command
+  it is delivered: the physics is that of the unauthenticated wire, and the detector receives
+  every message authenticated. This is what the demo and compose run (keys everywhere, the MITM
+  ``--insider``), and it keeps every published figure's meaning: the paper's attacks reach the
+  physics and context-aware stages, the echo check stays blind to stealth.
+- ``outsider``: the MITM has no keys. A command whose content it changed fails the vehicle's
+  verification and is not executed (vehicle-sim's ``command_rejected``: counted in
+  ``Telemetry.commands_rejected_auth``, the command-timeout failsafe applies as if it was lost);
+  telemetry whose content it changed fails the operator's verification (the operator drops it and
+  sends no command that tick, as operator-sim does) and the detector's (``bad_tag``).
+- ``off``: no keys anywhere: nothing is verified, everything is accepted unauthenticated
+  (the lab's evaluations before issue 8).
+
+In every mode the context events the relay forges (``context_forge``: :attr:`Outgoing.extra`) are
+recorded in :attr:`Trace.context`; they carry no authenticator (the MITM never holds the Ed25519
+keys), so with keys (insider, outsider) every receiver rejects them as ``missing``. The trace
+records the facts (:attr:`Trace.tlm_tampered`, :attr:`Trace.cmd_tampered`, ...);
+:func:`tod_lab.eval_replay.replay` turns them into the detector service's verdicts.
+
 ``python -m tod_lab.simulate --bench`` prints the cost per vehicle-tick by fleet size.
 """
 
@@ -66,6 +97,10 @@ M = TypeVar("M", tod_pb2.Telemetry, tod_pb2.ControlCommand)
 
 #: A recorded operator command series: (steering_wheel_deg, accelerator_pct, brake_pct) per tick.
 Playback = tuple[tuple[float, float, float], ...]
+#: Message authentication on the simulated wire (see the module docstring).
+AuthMode = Literal["off", "outsider", "insider"]
+AUTH_MODES: tuple[AuthMode, ...] = ("off", "outsider", "insider")
+DEFAULT_AUTH: AuthMode = "insider"
 
 
 @dataclass(frozen=True)
@@ -93,9 +128,13 @@ class SimSpec:
     #: open loop: the operator's commands are this recording (tick k sends entry k-1) instead of the
     #: driver's (driver_seed and driver_profile are then unused); the trace ends with the recording
     playback: Playback | None = None
+    #: message authentication on the wire: insider (default), outsider or off (see the module docstring)
+    auth: AuthMode = DEFAULT_AUTH
 
     def __post_init__(self) -> None:
         check_profile(self.plant)
+        if self.auth not in AUTH_MODES:
+            raise ValueError(f"auth must be one of {', '.join(AUTH_MODES)}, got {self.auth!r}")
         if self.driver_profile != "auto":
             check_driver_profile(self.driver_profile)
         if self.playback is not None:
@@ -129,6 +168,26 @@ class Trace:
     lost: list[bool] = field(default_factory=list)  # delivered command lost on the link (SimSpec.link_outages)
     attacks: list[AttackView] = field(default_factory=list)
     completed: bool = False
+    #: Authentication facts per tick (empty lists = all False: e.g. a trace rebuilt from a dataset, whose
+    #: runs are recorded as insider/off, where every delivered message is executed and accepted).
+    #: The delivered telemetry's content differs from what the vehicle published (the relay rewrote it).
+    tlm_tampered: list[bool] = field(default_factory=list)
+    #: ... and its health or faults differ (a spoofed health report).
+    health_spoofed: list[bool] = field(default_factory=list)
+    #: The delivered command's content differs from what the operator sent.
+    cmd_tampered: list[bool] = field(default_factory=list)
+    #: The vehicle refused the delivered command (outsider: it failed verification; not executed).
+    rejected: list[bool] = field(default_factory=list)
+    #: The operator sent no command this tick (outsider: the telemetry it got failed verification). Then
+    #: ``sent``/``delivered`` hold the previous command as a placeholder: never fed to anyone.
+    silent: list[bool] = field(default_factory=list)
+    #: Context events the relay published beside the telemetry of tick ``k`` (forged: no authenticator).
+    context: list[tuple[int, tod_pb2.ContextEvent]] = field(default_factory=list)
+
+    def flag(self, name: str, k: int) -> bool:
+        """Tick ``k`` of the flag list ``name`` (False when the trace does not record it)."""
+        lst: list[bool] = getattr(self, name)
+        return k < len(lst) and lst[k]
 
     @property
     def t(self) -> np.ndarray:
@@ -151,6 +210,15 @@ def recorded_commands(sent: npt.ArrayLike) -> Playback:
     return tuple((r[0], r[1], r[2]) for r in a.tolist())
 
 
+def _content(msg: tod_pb2.Telemetry | tod_pb2.ControlCommand) -> bytes:
+    """What a SecOC tag covers of a message besides its binding: the deterministic serialization without
+    the authenticator (tod_common.secoc.auth_input)."""
+    if msg.HasField("auth"):
+        msg = type(msg).FromString(msg.SerializeToString())
+        msg.ClearField("auth")
+    return msg.SerializeToString(deterministic=True)
+
+
 def _delivered(cls: type[M], out: Outgoing, vid: str) -> M:
     """The message the relay published: bytes it forwarded unchanged it has validated already (parse
     only, the lab's hot path), bytes it re-encoded are validated here."""
@@ -165,6 +233,8 @@ class _Lane:
 
     def __init__(self, spec: SimSpec, loop: StepLoop) -> None:
         self.spec = spec
+        self.loop = loop
+        self.op_seq = 0  # the operator's command seq: it advances only when a command is sent
         vid = spec.vehicle_id
         m = spec.mission
         self.driver: Driver | None = None
@@ -191,24 +261,50 @@ class _Lane:
 
     def step(self, k: int, t: float, wall_ns: int, raw: tod_pb2.Telemetry) -> tod_pb2.ControlCommand | None:
         """Tick ``k``: the vehicle's telemetry through the relay to the operator, the operator's command
-        through the relay; returns the command that reaches the vehicle (None: lost on the link)."""
+        through the relay; returns the command that reaches the vehicle (None: lost on the link, refused by
+        the vehicle's verification, or not sent)."""
         vid, tr = self.spec.vehicle_id, self.trace
+        outsider = self.spec.auth == "outsider"
         assert raw.header.t_sim == t, "the vehicle's clock and the lab's disagree"
         out = self.relay.on_telemetry(self.tlm_key, raw.SerializeToString())
         assert out is not None, "the relay rejected simulated telemetry"
         tlm = _delivered(tod_pb2.Telemetry, out, vid)
+        tampered = out.modified and _content(tlm) != _content(raw)
         tr.telemetry.append(tlm)
+        tr.tlm_tampered.append(tampered)
+        tr.health_spoofed.append(tampered and (tlm.health != raw.health or list(tlm.faults) != list(raw.faults)))
+        for extra in out.extra:
+            if extra.key == keys.vehicle_key(vid, keys.CONTEXT):
+                tr.context.append((len(tr.telemetry) - 1, codec.decode(tod_pb2.ContextEvent, extra.payload,
+                                                                       key_vehicle=vid)))
+        if outsider and tampered:  # the operator's verification drops it: no reaction, no command this tick
+            prev = tr.sent[-1] if tr.sent else tod_pb2.ControlCommand(header=codec.header(vid, 0, t, wall_ns))
+            tr.sent.append(prev)
+            tr.delivered.append(tr.delivered[-1] if tr.delivered else prev)
+            for name in ("attacked", "lost", "cmd_tampered", "rejected"):
+                getattr(tr, name).append(False)
+            tr.silent.append(True)
+            return None
         sw, acc, brk = self._operator(k, t, tlm)
-        sent = tod_pb2.ControlCommand(header=codec.header(vid, k - 1, t, wall_ns), steering_wheel_deg=sw,
+        sent = tod_pb2.ControlCommand(header=codec.header(vid, self.op_seq, t, wall_ns), steering_wheel_deg=sw,
                                       accelerator_pct=acc, brake_pct=brk)
+        self.op_seq += 1
         tr.sent.append(sent)
+        tr.silent.append(False)
         dout = self.relay.on_command(self.cmd_key, sent.SerializeToString())
         assert dout is not None, "the relay rejected a simulated command"
         last = _delivered(tod_pb2.ControlCommand, dout, vid)
         lost = any(a <= t < b for a, b in self.spec.link_outages)
+        cmd_tampered = dout.modified and _content(last) != _content(sent)
+        refused = outsider and cmd_tampered and not lost
         tr.lost.append(lost)
         tr.delivered.append(last)
         tr.attacked.append(dout.modified)
+        tr.cmd_tampered.append(cmd_tampered)
+        tr.rejected.append(refused)
+        if refused:  # vehicle-sim: not executed (as if lost), counted in Telemetry.commands_rejected_auth
+            self.loop.command_rejected(self.slot)
+            return None
         return None if lost else last
 
     def _operator(self, k: int, t: float, tlm: tod_pb2.Telemetry) -> tuple[float, float, float]:

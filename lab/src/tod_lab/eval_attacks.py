@@ -26,9 +26,10 @@ authentication did: forged context events and spoofed health reports delivered, 
 verification) and alerted (the failure is part of an announced ``integrity.auth_failure``
 episode), commands the relay modified that the vehicle refused or executed.
 
-:func:`targets` checks issue 8's targets; :func:`readme_block` renders the README table between
-``<!-- eval:adaptive:summary -->`` and ``<!-- /eval -->`` markers
-(``python -m tod_lab.eval_attacks --json out/adaptive.json --readme README.md``).
+:func:`targets` checks issue 8's targets; the README blocks ``<!-- eval:adaptive:summary -->``,
+``<!-- eval:adaptive:clean -->`` and ``<!-- eval:adaptive:targets -->`` (each closed by ``<!-- /eval -->``)
+are rendered from the report by ``python -m tod_lab.eval_attacks --json docs/eval/adaptive.json --readme
+README.md`` (or :func:`render_readme` from ``docs/eval/``).
 """
 
 from __future__ import annotations
@@ -64,8 +65,6 @@ DRIFT_RATE_MIN_DEG_S = 30.0
 #: Where the combined target applies: with authentication on against the MITM it is built to stop, the
 #: keyless one (an insider is held to the physics target; its combined ADR is reported).
 COMBINED_TARGET_MODES: tuple[AuthMode, ...] = ("outsider",)
-README_MARKER = "<!-- eval:adaptive:summary -->"
-README_END = "<!-- /eval -->"
 
 
 def profile_key(spec: AttackSpec) -> str:
@@ -280,26 +279,60 @@ def _md(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
             *("| " + " | ".join(c.replace("|", "/") for c in r) + " |" for r in rows)]
 
 
+def summary_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md(SUMMARY_COLUMNS, summary_rows(rep))
+
+
+def clean_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md(CLEAN_COLUMNS, clean_rows(rep))
+
+
+def targets_markdown(rep: dict[str, Any]) -> list[str]:
+    return _md(("target", "value", "bound", "result"), target_rows(rep))
+
+
+#: The README blocks ``<!-- eval:adaptive:<table> -->`` ... ``<!-- /eval -->`` and their renderers (the same
+#: marker syntax as :mod:`tod_lab.eval_report`'s), from ``docs/eval/`` + :data:`README_JSON`.
+README_JSON = "adaptive.json"
+README_TABLES = {"summary": summary_markdown, "clean": clean_markdown, "targets": targets_markdown}
+_BLOCK = re.compile(r"(<!-- eval:adaptive:(\w+) -->\n)(.*?)(<!-- /eval -->)", re.S)
+
+
 def markdown(rep: dict[str, Any]) -> str:
     """The three tables (per profile and mode, clean runs, targets) as markdown."""
-    lines = _md(SUMMARY_COLUMNS, summary_rows(rep))
-    lines += ["", *_md(CLEAN_COLUMNS, clean_rows(rep)), "", *_md(("target", "value", "bound", "result"),
-                                                                  target_rows(rep))]
-    return "\n".join(lines)
+    return "\n".join([*summary_markdown(rep), "", *clean_markdown(rep), "", *targets_markdown(rep)])
 
 
-def readme_block(rep: dict[str, Any]) -> str:
-    """The README block (markers included) rendered from a report."""
-    return f"{README_MARKER}\n{markdown(rep)}\n{README_END}"
+def readme_block(rep: dict[str, Any], table: str = "summary") -> str:
+    """One README block (markers included) rendered from a report."""
+    return f"<!-- eval:adaptive:{table} -->\n" + "\n".join(README_TABLES[table](rep)) + "\n<!-- /eval -->"
+
+
+def render_blocks(text: str, rep: dict[str, Any]) -> str:
+    """``text`` with every ``<!-- eval:adaptive:<table> -->`` block re-rendered from ``rep``."""
+
+    def block(m: re.Match[str]) -> str:
+        table = m.group(2)
+        if table not in README_TABLES:
+            raise ValueError(f"unknown README block eval:adaptive:{table}")
+        return m.group(1) + "\n".join(README_TABLES[table](rep)) + "\n" + m.group(4)
+
+    return _BLOCK.sub(block, text)
+
+
+def render_readme(text: str, eval_dir: Path) -> str:
+    """``text`` with its adaptive blocks re-rendered from ``eval_dir/adaptive.json`` (unchanged without blocks)."""
+    if not _BLOCK.search(text):
+        return text
+    return render_blocks(text, json.loads((eval_dir / README_JSON).read_text(encoding="utf-8")))
 
 
 def update_readme(readme: Path, rep: dict[str, Any]) -> bool:
-    """Replace the block between the markers in ``readme``; False when the file has no marker."""
+    """Re-render the adaptive blocks of ``readme`` from ``rep``; False when it has none."""
     text = readme.read_text(encoding="utf-8")
-    pat = re.compile(re.escape(README_MARKER) + r".*?" + re.escape(README_END), re.S)
-    if not pat.search(text):
+    if not _BLOCK.search(text):
         return False
-    readme.write_text(pat.sub(lambda _m: readme_block(rep), text, count=1), encoding="utf-8")
+    readme.write_text(render_blocks(text, rep), encoding="utf-8")
     return True
 
 
@@ -330,14 +363,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tod_lab.eval_attacks",
                                 description="Render an adaptive-attacker report (tod eval --adaptive --json).")
     p.add_argument("--json", type=Path, required=True, help="the report written by tod eval --adaptive --json")
-    p.add_argument("--readme", type=Path, help=f"replace the block between {README_MARKER} and {README_END}")
+    p.add_argument("--readme", type=Path,
+                   help="re-render its <!-- eval:adaptive:summary|clean|targets --> blocks (else print them)")
     ns = p.parse_args(argv)
     rep = json.loads(ns.json.read_text(encoding="utf-8"))
     if ns.readme is None:
-        print(readme_block(rep))
+        print("\n\n".join(readme_block(rep, t) for t in README_TABLES))
         return 0
     if not update_readme(ns.readme, rep):
-        print(f"{ns.readme}: no {README_MARKER} marker", flush=True)
+        print(f"{ns.readme}: no <!-- eval:adaptive:... --> block", flush=True)
         return 2
     return 0
 

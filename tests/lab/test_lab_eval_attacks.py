@@ -119,14 +119,30 @@ def test_adaptive_benchmark_writes_its_targets(data_dir: Path, tmp_path: Path,
     assert ins["pulse"]["physics_ca"]["adr"] == 1.0 and ins["context_forge"]["auth"]["adr"] == 1.0
     out_ = {p["profile"]: p for p in rep["modes"]["outsider"]["profiles"]}
     assert out_["pulse"]["auth"]["adr"] == 1.0 and out_["pulse"]["auth_stats"]["commands_executed"] == 0
-    block = eval_attacks.readme_block(rep)
-    assert block.startswith(eval_attacks.README_MARKER) and block.endswith(eval_attacks.README_END)
+    block = eval_attacks.readme_block(rep, "targets")
+    assert block.startswith("<!-- eval:adaptive:targets -->\n| target |") and block.endswith("<!-- /eval -->")
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{eval_attacks.README_MARKER}\nold\n{eval_attacks.README_END}\nend\n", encoding="utf-8")
+    readme.write_text("intro\n<!-- eval:adaptive:summary -->\nold\n<!-- /eval -->\nend\n", encoding="utf-8")
     assert eval_attacks.update_readme(readme, rep)
-    assert "old" not in readme.read_text(encoding="utf-8") and "Issue 8 targets" in capsys.readouterr().out
+    text = readme.read_text(encoding="utf-8")
+    assert "old" not in text and "| pulse 150 deg oppose 2 s turn_start stealth | insider |" in text
+    (tmp_path / "adaptive.json").write_text(json.dumps(rep), encoding="utf-8")
+    assert eval_attacks.render_readme(text, tmp_path) == text  # rendering is stable
+    with pytest.raises(ValueError, match="unknown README block"):
+        eval_attacks.render_blocks("<!-- eval:adaptive:nope -->\nx\n<!-- /eval -->", rep)
+    assert "Issue 8 targets" in capsys.readouterr().out
 
 
 def test_outsider_does_not_apply_to_the_papers_protocol(capsys: pytest.CaptureFixture[str]) -> None:
     assert evaluate.eval_main(["--protocol", "paper", "--auth", "outsider"]) == evaluate.EXIT_USAGE
     assert "outsider" in capsys.readouterr().err
+
+
+def test_the_default_evaluation_is_the_same_under_insider_and_off(data_dir: Path) -> None:
+    # the published figures keep their meaning: with every message verifying (insider) the paper's sets see
+    # exactly the alerts of the unauthenticated wire (off)
+    jobs = eval_jobs.default_jobs(dataset.load(data_dir), "ev4", soak_hours=0.0)
+    runs = {auth: eval_replay.run(jobs, workers=1, progress=False, data=data_dir, auth=auth)
+            for auth in ("off", "insider")}
+    assert [(r.starts, r.kind_starts) for r in runs["off"]] == [(r.starts, r.kind_starts) for r in runs["insider"]]
+    assert any(r.kind_starts for r in runs["insider"] if r.job.kind == "attack")

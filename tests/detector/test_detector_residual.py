@@ -331,10 +331,9 @@ def test_extreme_finite_measurements_never_raise_and_never_leave_a_non_finite_st
         assert math.isfinite(st.score) and 0.0 <= st.score <= CAL.score_cap and math.isfinite(st.cusum)
         assert det.model is not None
         assert all(math.isfinite(x) for x in (det.model.r, det.model.vy, det.model.delta, det.model.ay))
-    # the run goes on scoring after the glitch; a speed glitch reaches the model through the speed tracker
-    # (SPEED_ALPHA of it, 3.5e307 at most), which the prediction survives finite: no reset was needed
+    # the run goes on scoring after the glitch; a speed of 1e308 overflows the prediction: reset, counted
     assert det.model.last is not None and det.model.last.valid
-    assert det.model.numeric_resets == 0
+    assert det.model.numeric_resets == (1 if bad == 1e308 else 0)
 
 
 def test_a_non_finite_state_resets_the_predictor_and_is_counted() -> None:
@@ -401,7 +400,7 @@ def test_the_unknown_gain_widens_the_sigmas_until_the_van_has_turned() -> None:
         if model.last is not None and model.last.valid:
             sds.append(model.last.gain_sd)
     assert sds[0] == pytest.approx(GAIN_PRIOR_SD) and max(sds) <= GAIN_PRIOR_SD
-    assert sds[-1] < 0.3 * GAIN_PRIOR_SD
+    assert sds[-1] < 0.6 * GAIN_PRIOR_SD  # a minute of weaving: several intersections' worth of turning
 
 
 # -- the per-van sensor noise -------------------------------------------------------------------------------
@@ -446,34 +445,14 @@ def test_attack_residuals_do_not_inflate_the_noise_level() -> None:
 # -- the adverse day: noisy speed, low grip, response timing ----------------------------------------------
 
 
-def _ay_error_sd(obs: list[Observation]) -> float:
-    model = ResidualModel(CAL.models["ev2"], CAL)
-    err = []
-    for o in obs:
-        model.score_one(o)
-        if model.last is not None and model.last.valid:
-            err.append(model.last.ay_pred - model.last.ay_meas)
-    return float(np.std(err))
-
-
-def test_the_speed_tracker_keeps_speed_noise_out_of_the_predicted_lateral_acceleration(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """At walking pace in a tight turn, 0.3 m/s of speed noise (the adverse day's) made ``ay = v r + dvy/dt``
-    jump with every sample; the alpha-beta tracker keeps most of it out, and follows the van's acceleration."""
-    obs, _ = drive("ev2", lambda t: 250.0, v0=1.2, accel=3.0, seconds=20.0, seed=3)
-    rng = np.random.default_rng(0)
-    noisy = [dataclasses.replace(o, velocity_mps=o.velocity_mps + float(rng.normal(0.0, 0.3))) for o in obs]
-    # accelerating at ~1 m/s^2 from 2 m/s: the tracked speed follows without a lag worth a model error
+def test_the_tracked_acceleration_follows_the_van() -> None:
+    """The friction usage's longitudinal acceleration: alpha-beta tracked from the measured speed."""
     ramp, _ = drive("ev4", lambda t: 0.0, v0=2.0, accel=40.0, seconds=8.0, seed=1)
     m = ResidualModel(CAL.models["ev4"], CAL)
     for o in ramp:
         m.score_one(o)
-    assert abs(m._v - ramp[-1].velocity_mps) < 0.1 and m._a > 0.5
-    clean, tracked = _ay_error_sd(obs), _ay_error_sd(noisy)
-    monkeypatch.setattr("tod_detector.residual.SPEED_ALPHA", 1.0)  # the raw measurement, as before
-    monkeypatch.setattr("tod_detector.residual.SPEED_BETA", 0.0)
-    raw = _ay_error_sd(noisy)
-    assert tracked < 0.5 * raw and tracked < clean + 0.2
+    true_a = (ramp[-1].velocity_mps - ramp[-11].velocity_mps) / 1.0
+    assert true_a > 0.5 and abs(m._a - true_a) < 0.3 * true_a
 
 
 def test_grip_usage_widens_the_sigmas_from_the_honest_prediction_only() -> None:
@@ -512,3 +491,25 @@ def test_a_fast_changing_prediction_widens_the_sigma_for_response_timing() -> No
     steady = z_after(lambda t: 60.0)
     swinging = z_after(lambda t: 60.0 + 120.0 * math.sin(2.0 * math.pi * t / 1.5))
     assert swinging < 0.8 * steady
+
+
+def test_a_first_turn_with_a_yaw_deficit_is_never_learned_as_the_vans_gain() -> None:
+    """A slow drift against the operator's steering on a van's first turn is a 25 % yaw deficit, inside
+    GAIN_BOUNDS: one turn's worth of turning never sets the gain (GAIN_MIN_EXCITATION), so it stays an error."""
+    obs, _ = drive("ev2", lambda t: 350.0 * math.sin(math.pi * min(t, 6.0) / 6.0), v0=5.0, accel=15.0,
+                   seconds=6.0, seed=7)
+    model = ResidualModel(CAL.models["ev2"], CAL)
+    for o in obs:
+        model.score_one(dataclasses.replace(o, yaw_rate_radps=0.75 * o.yaw_rate_radps))
+    assert model.gain == 1.0 and model.gain_sd == GAIN_PRIOR_SD
+
+
+def test_learning_pauses_while_the_cusum_climbs_towards_an_alarm() -> None:
+    det = ResidualDetector(CAL)
+    det.on_command(0, 20.0, 10.0, 0.0)
+    det.on_telemetry(0.1, 0, "ev2", 5.0, 0.1, 0.5, [13.9] * 4)
+    assert det.model is not None and det.model.learning
+    det.cusum.s = 0.5 * det.cusum.h
+    det.on_command(1, 20.0, 10.0, 0.0)
+    det.on_telemetry(0.2, 1, "ev2", 5.0, 0.1, 0.5, [13.9] * 4)
+    assert not det.model.learning

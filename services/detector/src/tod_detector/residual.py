@@ -30,7 +30,8 @@ a time constant of ``GAIN_TAU_S`` turning seconds) scales the predicted yaw rate
 acceleration and wheel yaw, bounded to ``GAIN_BOUNDS`` and used once ``GAIN_MIN_EXCITATION`` of
 turning is seen. Until then the van's gain is unknown: the prediction carries the fleet's spread
 ``GAIN_PRIOR_SD`` as an extra relative uncertainty in every channel's sigma, shrinking as the
-estimate gathers excitation (``gain_sd = GAIN_PRIOR_SD / sqrt(1 + excitation / GAIN_MIN_EXCITATION)``).
+estimate gathers excitation (``gain_sd = GAIN_PRIOR_SD / sqrt(1 + excitation / GAIN_MIN_EXCITATION)`` once the
+estimate is used, ``GAIN_PRIOR_SD`` before).
 It learns only from samples whose measured/predicted yaw ratio is itself a plausible van
 (inside ``GAIN_BOUNDS``): an attacked sample (the vehicle answers another command) mostly is not,
 and a 2 s pulse moves the estimate by far less than its time constant allows. What a slow drift
@@ -43,12 +44,11 @@ robust gate so an attack's residuals do not inflate it, and is taken as ``NOISE_
 ``NOISE_MIN_S`` of such samples are seen.
 
 The adverse day (``adverse`` plant: 3x sensor noise, mu 0.4 patches, gusts) adds three things the
-fleet model cannot know, each answered from the honest side only: the speed input is an alpha-beta
-tracker of the measured speed (``vehicle_spec.SPEED_ALPHA``), so speed noise does not drive the
-prediction; the sigmas widen with the grip the SENT command and the van's acceleration would use on
-a low-friction road (``MU_MIN``, ``FRICTION_SIGMA``: combined slip breaks the linear tyres); and with
-the rate of change of the prediction (``TIMING_S``: latency jitter and actuator backlash shift the
-response in time). None is computed from the measured (possibly attacked) response.
+fleet model cannot know, answered from the honest side only: the sigmas widen with the grip the SENT
+command and the van's acceleration (alpha-beta tracked from its speed) would use on a low-friction road
+(``MU_MIN``, ``FRICTION_SIGMA``: combined slip breaks the linear tyres), and with the rate of change of
+the prediction (``TIMING_S``: latency jitter and actuator backlash shift the response in time). Neither
+is computed from the measured (possibly attacked) yaw or lateral response.
 
 Score: ``sum_c (e_c / sigma_c)^2`` over the three channels, where the sigmas grow
 with the size of the predicted response and with the actuator rate (model error
@@ -76,16 +76,24 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from tod_detector.vehicle_spec import ACCEL_MAX_MPS2, PRIORS, SPEED_ALPHA, SPEED_BETA, V_DYN_MIN, SingleTrackParams
+from tod_detector.vehicle_spec import PRIORS, V_DYN_MIN, SingleTrackParams
 from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exported
 from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
 MODEL_VERSION = "residual/6"
 #: Per-van response gain (see the module docstring).
-GAIN_TAU_S = 60.0
+#: A van's gain (payload, tyres, steering) holds for a mission: forgotten over ~10 min of driving.
+GAIN_TAU_S = 600.0
 GAIN_MIN_YAW_RADPS = 0.04
-GAIN_MIN_EXCITATION = 0.04**2 * 30  # sum r_pred^2 dt: ~3 s of turning at 0.1 rad/s
+#: sum r_pred^2 dt before the learned gain is used: ~90 s of turning at 0.1 rad/s, ~10 s at 0.3 (several
+#: intersections). A van's first turn alone never sets its gain: a slow drift attack on that turn would
+#: otherwise be learned as the van's own response (a -90 deg bias against 350 deg of steering is a 25 %
+#: yaw deficit, inside GAIN_BOUNDS).
+GAIN_MIN_EXCITATION = 0.04**2 * 30 * 30
+#: Learning (gain and noise) pauses while the CUSUM is above this share of its threshold: residuals that are
+#: on their way to an alarm are not the van's own.
+LEARN_FREEZE_FRAC = 0.3
 GAIN_BOUNDS = (0.7, 1.3)
 #: Relative spread of the steady yaw gain across the fleet (spread profile: cornering stiffness +-20 %,
 #: steering ratio +-5 %, payload 0-100 %, CoG height +-10 %), before a van's own gain is learned.
@@ -99,6 +107,11 @@ NOISE_TAU_S = 30.0
 NOISE_GATE = 4.0
 NOISE_MAX = 4.0
 NOISE_MIN_S = 3.0  # seconds of floor-dominated samples before the estimate is used
+#: The van's longitudinal acceleration (for the friction usage below) is tracked from the measured speed by
+#: an alpha-beta filter; the model itself is driven by the measured speed as it is.
+SPEED_ALPHA = 0.35
+SPEED_BETA = 0.06
+ACCEL_MAX_MPS2 = 10.0
 #: Friction usage: where the honest command's predicted lateral acceleration and the van's own
 #: longitudinal acceleration together use much of the grip of a low-friction road (MU_MIN, the worst the
 #: detector is designed for: a wet or icy patch), the linear tyres of the model no longer hold (combined
@@ -260,6 +273,8 @@ class ResidualModel:
         self.last: Residual | None = None
         #: Times the numeric guard reset the predictor (arithmetic error or non-finite state/score).
         self.numeric_resets = 0
+        #: Whether this sample may teach the van's gain and noise (the detector pauses it, LEARN_FREEZE_FRAC).
+        self.learning = True
         self.reset()
         self.reset_gain()
 
@@ -289,6 +304,8 @@ class ResidualModel:
     @property
     def gain_sd(self) -> float:
         """Relative uncertainty of the learned gain: the fleet's spread until the van has turned enough."""
+        if self._g_den < GAIN_MIN_EXCITATION:  # the estimate is not used yet: the whole fleet's spread
+            return GAIN_PRIOR_SD
         return GAIN_PRIOR_SD / math.sqrt(1.0 + self._g_den / GAIN_MIN_EXCITATION)
 
     def _learn_gain(self, r_meas: float, r_pred: float, dt: float) -> None:
@@ -305,6 +322,7 @@ class ResidualModel:
     def reset(self) -> None:
         self._t: float | None = None
         self._v = 0.0
+        self._vt = 0.0  # tracked speed, m/s (the tracker's own state)
         self._a = 0.0  # tracked longitudinal acceleration, m/s^2
         self.friction_usage = 0.0
         self._grip = 0.0  # the friction term's weight on the last scored sample
@@ -393,7 +411,8 @@ class ResidualModel:
             self._resync = RESYNC_SAMPLES
         dt = obs.t_sim - self._t if self._t is not None else math.nan
         fresh = math.isfinite(dt) and 0.0 < dt <= MAX_GAP_S
-        v = self._track_speed(v_meas, dt if fresh else math.nan)
+        self._track_speed(v_meas, dt if fresh else math.nan)
+        v = max(0.0, v_meas)
         if not fresh or self._u_rad is None:
             # start, time jump or nothing known yet: adopt the measured state, wait a few samples
             if self._u_rad is not None:
@@ -409,7 +428,7 @@ class ResidualModel:
         self._v = v
         score = self._score(obs, rate)
         last = self.last
-        if last is not None and last.valid:
+        if last is not None and last.valid and self.learning:
             self._learn_gain(obs.yaw_rate_radps, self.r, dt)
             for i, (y, yhat) in enumerate(((last.yaw_meas, last.yaw_pred), (last.ay_meas, last.ay_pred),
                                            (last.wheel_yaw_meas, last.yaw_pred))):
@@ -419,15 +438,16 @@ class ResidualModel:
                                              self._grip * FRICTION_SIGMA[i]), dt)
         return score
 
-    def _track_speed(self, v_meas: float, dt: float) -> float:
-        """The alpha-beta tracked speed (>= 0); a start or a gap adopts the measurement."""
+    def _track_speed(self, v_meas: float, dt: float) -> None:
+        """Advance the alpha-beta tracker of the speed and its rate (``_vt``, ``_a``); a start or a gap adopts
+        the measurement."""
         if not math.isfinite(dt):
-            self._a = 0.0
-            return max(0.0, v_meas)
-        pred = self._v + self._a * dt
+            self._vt, self._a = max(0.0, v_meas), 0.0
+            return
+        pred = self._vt + self._a * dt
         e = v_meas - pred
         self._a = min(ACCEL_MAX_MPS2, max(-ACCEL_MAX_MPS2, self._a + SPEED_BETA * e / dt))
-        return max(0.0, pred + SPEED_ALPHA * e)
+        self._vt = max(0.0, pred + SPEED_ALPHA * e)
 
     def _score(self, obs: Observation, rate: float) -> float:
         s = self.spec
@@ -579,6 +599,7 @@ class ResidualDetector:
             sent_accel_pct=cmd.accel_pct if cmd else None, sent_brake_pct=cmd.brake_pct if cmd else None,
             config=config)
         resets = self.model.numeric_resets
+        self.model.learning = self.cusum.s < LEARN_FREEZE_FRAC * self.cusum.h
         score = self.model.score_one(obs)
         alarm = self.cusum.update(score)
         s = self.cusum.s

@@ -86,13 +86,6 @@ SUBSTEP_S = 0.02
 V_DYN_MIN = 0.5
 #: Samples not scored (nor fitted) after the predictor starts or adopts the measured state.
 RESYNC_SAMPLES = 5
-#: Speed input: an alpha-beta tracker of the measured speed and its rate drives the model (both
-#: predictors). Raw speed samples with the adverse day's sensor noise made the predicted
-#: ``ay = vx r + dvy/dt`` jump with every sample at manoeuvring speeds; the tracker follows
-#: accelerations without the lag of a plain low-pass. A start (or a gap) adopts the measurement.
-SPEED_ALPHA = 0.35
-SPEED_BETA = 0.06
-ACCEL_MAX_MPS2 = 10.0
 
 #: The parameters ``tod calibrate`` identifies (``tv_per_mass`` for ev4 only).
 IDENTIFIED: tuple[str, ...] = ("steering_ratio", "cf_per_mass", "cr_per_mass", "iz_per_mass", "steer_tau_s",
@@ -277,18 +270,11 @@ def predict(params: Sequence[SingleTrackParams], t: FloatArray, sw_deg: FloatArr
     valid = np.zeros((b, n_t), dtype=np.bool_)
     since = np.zeros(b, dtype=np.int64)  # samples since the last re-synchronisation event
     u = np.full(b, np.nan)
-    v_prev, a_prev = np.zeros(b), np.zeros(b)
+    v_prev = np.zeros(b)
     delta, vy, r, ay = np.zeros(b), np.zeros(b), np.zeros(b), np.zeros(b)
     for k in range(n_t):
-        v_meas = np.where(np.isfinite(vx[:, k]), vx[:, k], v_prev)
-        if k == 0:
-            v, a_prev = np.maximum(v_meas, 0.0), np.zeros(b)
-        else:  # the alpha-beta speed tracker (SPEED_ALPHA, SPEED_BETA), as the live predictor
-            dtk = t[:, k] - t[:, k - 1]
-            pred_v = v_prev + a_prev * dtk
-            e = v_meas - pred_v
-            a_prev = np.clip(a_prev + SPEED_BETA * e / dtk, -ACCEL_MAX_MPS2, ACCEL_MAX_MPS2)
-            v = np.maximum(pred_v + SPEED_ALPHA * e, 0.0)
+        v = np.where(np.isfinite(vx[:, k]), vx[:, k], v_prev)
+        v = np.maximum(v, 0.0)
         kn = known[:, k]
         u = np.where(kn, np.radians(np.clip(sw_deg[:, k], -lock_sw, lock_sw)) / np.where(kn, ratio, 1.0), u)
         rate_peak = np.zeros(b)

@@ -459,13 +459,17 @@ def render_readme(text: str, eval_dir: Path) -> str:
 
     def block(m: re.Match[str]) -> str:
         name, table = m.group(2), m.group(3)
+        if name == "adaptive":  # rendered from adaptive.json by tod_lab.eval_attacks below
+            return m.group(0)
         if name not in README_JSON or table not in README_TABLES:
             raise ValueError(f"unknown README block eval:{name}:{table}")
         if name not in cache:
             cache[name] = json.loads((eval_dir / README_JSON[name]).read_text(encoding="utf-8"))
         return m.group(1) + "\n".join(README_TABLES[table](cache[name])) + "\n" + m.group(5)
 
-    return _BLOCK.sub(block, text)
+    from tod_lab import eval_attacks
+
+    return eval_attacks.render_readme(_BLOCK.sub(block, text), eval_dir)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,9 +8,9 @@ PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim servic
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
 ARGS ?=
 
-.PHONY: demo test lint typecheck unit e2e bench install clean certs
+.PHONY: demo test lint typecheck unit e2e bench install clean certs postgres
 
-$(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
+$(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | postgres
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24"
 	# torch (+ onnx for its exporter) for training and its tests only (the detector never imports
@@ -20,6 +20,17 @@ $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# PostgreSQL server binaries for the alert store's contract tests (tests/detector/conftest.py starts a
+# throw-away server with initdb + pg_ctl from /usr/lib/postgresql/<ver>/bin). Debian/Ubuntu package;
+# skipped when pg_ctl is already there (or on PATH). Needs root (or sudo) only when it installs.
+postgres:
+	@if ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || command -v pg_ctl >/dev/null 2>&1; then \
+		echo "postgres: PostgreSQL found ($$(ls /usr/lib/postgresql/*/bin/pg_ctl 2>/dev/null || command -v pg_ctl))"; \
+	else \
+		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y postgresql; \
+	fi
 
 demo: $(STAMP)
 	$(BIN)/tod demo $(ARGS)

@@ -6,7 +6,6 @@ import argparse
 import logging
 import sys
 import threading
-from pathlib import Path
 
 import zenoh
 from prometheus_client import CollectorRegistry
@@ -23,10 +22,12 @@ from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.directory import LiveVehicles
 from tod_detector.physics_stage import shipped_stage
+from tod_detector.repository import AlertRepository
 from tod_detector.residual import ResidualCalibration
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
+from tod_detector.store_postgres import PostgresAlertRepository, StoreStartError, is_postgres_url
 from tod_detector.store_sqlite import SqliteAlertRepository
 
 log = logging.getLogger("tod.detector")
@@ -36,7 +37,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="tod-detector", description="PCADS detector: alerts over REST and Zenoh")
     p.add_argument("--api-host")
     p.add_argument("--api-port", type=int, help="REST port (default 8080; 0 = a free port)")
-    p.add_argument("--db", type=Path, help="SQLite file of the alert store")
+    p.add_argument("--db", help="alert store: a SQLite file (default detector-alerts.sqlite) or a "
+                   "postgresql://user@host:5432/db URL (password via PGPASSWORD / ~/.pgpass, not the URL)")
     p.add_argument("--max-vehicles", type=int)
     p.add_argument("--idle-ttl-s", type=float)
     p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
@@ -54,14 +56,26 @@ def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
     return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
 
 
+def open_store(settings: DetectorSettings, registry: CollectorRegistry) -> AlertRepository:
+    """The alert store ``--db`` names: PostgreSQL for a ``postgresql://`` URL, else a SQLite file.
+
+    :class:`StoreStartError` when a PostgreSQL store cannot be opened (bad URL, unreachable, newer schema).
+    """
+    max_age_s, max_rows = settings.alert_max_age_days * 86_400.0, settings.alert_max_rows
+    if is_postgres_url(settings.db):
+        repo = PostgresAlertRepository(settings.db, max_age_s=max_age_s, max_rows=max_rows, registry=registry)
+        log.info("alert store: PostgreSQL %s", repo.where)
+        return repo
+    return SqliteAlertRepository(settings.db, max_age_s=max_age_s, max_rows=max_rows, registry=registry)
+
+
 def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | None = None) -> None:
     """``auth``: the keys (loaded from the settings when None)."""
     if auth is None:
         auth = load_auth_or_exit(settings, "tod-detector", log)
     registry = CollectorRegistry()
     errors = ErrorLog(registry, "tod_detector_internal_errors_total", log)
-    repo = SqliteAlertRepository(settings.db, max_age_s=settings.alert_max_age_days * 86_400.0,
-                                 max_rows=settings.alert_max_rows, registry=registry)
+    repo = open_store(settings, registry)
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
@@ -90,7 +104,11 @@ def cli(argv: list[str] | None = None) -> int:
         return 2
     auth = load_auth_or_exit(settings, "tod-detector", log)
     stop = stop_on_signals()
-    main(settings, stop, auth)
+    try:
+        main(settings, stop, auth)
+    except StoreStartError as exc:  # bad URL, unreachable server, refused login: a start-up error, no traceback
+        print(f"tod-detector: cannot open the alert store: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+import re
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from tod_common.secoc import AuthSettings
@@ -16,7 +16,8 @@ class DetectorSettings(ServiceSettings, AuthSettings):
 
     api_host: str = "127.0.0.1"
     api_port: int = Field(default=8080, ge=0, le=65535)
-    db: Path = Field(default=Path("detector-alerts.sqlite"), description="SQLite file of the alert store")
+    db: str = Field(default="detector-alerts.sqlite", min_length=1,
+                    description="the alert store: a SQLite file, or a postgresql:// URL (libpq; PG* env vars apply)")
     alert_max_age_days: float = Field(default=30.0, ge=0.0, le=36_500.0,
                                       description="alerts not updated for this many days are deleted (0 = no limit)")
     alert_max_rows: int = Field(default=1_000_000, ge=0,
@@ -27,3 +28,15 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     queue_size: int = Field(default=50_000, ge=100)
     mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,
                                        description="share of one core the mission worker may spend parsing")
+
+    @field_validator("db")
+    @classmethod
+    def _store_url(cls, v: str) -> str:
+        """A plain path is SQLite, ``postgresql://`` / ``postgres://`` PostgreSQL; any other URL scheme is refused."""
+        m = _SCHEME.match(v)
+        if m is not None and m.group(1) not in ("postgresql", "postgres"):
+            raise ValueError(f"unsupported alert store URL scheme {m.group(1)!r}: a SQLite path or postgresql://...")
+        return v
+
+
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")

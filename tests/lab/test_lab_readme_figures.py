@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from tod_lab import eval_attacks
 from tod_lab.eval_report import README_JSON, render_readme, summary_markdown, table5_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,7 +26,7 @@ def test_a_drifted_table_is_caught(tmp_path: Path) -> None:
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     rep = json.loads((EVAL / "eval.json").read_text(encoding="utf-8"))
     rep["adr"]["combined"]["B.1"] = 0.123
-    for file in README_JSON.values():
+    for file in (*README_JSON.values(), eval_attacks.README_JSON):
         (tmp_path / file).write_bytes((EVAL / file).read_bytes())
     (tmp_path / "eval.json").write_text(json.dumps(rep), encoding="utf-8")
     assert render_readme(readme, tmp_path) != readme

@@ -143,8 +143,9 @@ def test_alert_starts_are_first_firing_decisions_per_fingerprint() -> None:
         (8.0, alert("e", AlertKind.PHYSICS_RESIDUAL, vid="other")),
     ]
     got = eval_replay.alert_starts(events, "sim-1")
+    # physics_ca: the physics and context-aware stages alone (no integrity alert), issue 8's insider view
     assert got == {"residual": [4.0], "route": [5.0], "integrity": [6.0], "paper_rule": [7.0],
-                   "combined": [4.0, 5.0, 6.0, 7.0]}
+                   "combined": [4.0, 5.0, 6.0, 7.0], "physics_ca": [4.0, 5.0, 7.0]}
 
 
 # --- stratified maneuvers -----------------------------------------------------------------------------------

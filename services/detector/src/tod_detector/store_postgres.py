@@ -67,7 +67,8 @@ from tod_detector.store_sqlite import (
     _StoreMetrics,
     decode_cursor,
     encode_cursor,
-    finite,
+    fresh_data,
+    merged_data,
     to_ns,
 )
 
@@ -135,52 +136,6 @@ def describe(url: str) -> str:
     user = f"{p['user']}@" if p.get("user") else ""
     port = f":{p['port']}" if p.get("port") else ""
     return f"postgresql://{user}{p.get('host', '')}{port}/{p.get('dbname', '')}"
-
-
-def fresh_data(alert: NewAlert, alert_id: str, now: datetime) -> dict[str, Any]:
-    """The stored fields of a new alert (times clamped, sim times finite): the repository contract."""
-    data = alert.model_dump()
-    data.update(
-        id=alert_id,
-        updated_at=now,
-        occurrences=1,
-        starts_at=clamp_time(alert.starts_at),
-        starts_at_sim=finite(alert.starts_at_sim),
-        ends_at=None if alert.ends_at is None else clamp_time(alert.ends_at),
-        ends_at_sim=_end_sim(alert),
-    )
-    return data
-
-
-def merged_data(old: Alert, alert: NewAlert, now: datetime) -> dict[str, Any]:
-    """``alert`` merged into the stored ``old`` one (same fingerprint): the repository contract."""
-    if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
-        raise ValueError(
-            f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
-            f"not {alert.vehicle_id}/{alert.kind.value}"
-        )
-    data = old.model_dump()
-    data.update(
-        severity=alert.severity,
-        status=alert.status,
-        ends_at_sim=_end_sim(alert),
-        ends_at=None if alert.ends_at is None else clamp_time(alert.ends_at),
-        location=old.location if old.location is not None else alert.location,
-        intersection_id=old.intersection_id if old.intersection_id is not None else alert.intersection_id,
-        expected=old.expected if old.expected is not None else alert.expected,
-        observed=alert.observed,
-        evidence=alert.evidence,
-        summary=alert.summary,
-        suppressed_reason=alert.suppressed_reason,
-        updated_at=now,
-        occurrences=old.occurrences + 1,
-    )
-    return data
-
-
-def _end_sim(alert: NewAlert) -> float | None:
-    x = alert.ends_at_sim
-    return None if x is None or math.isnan(x) else finite(x)
 
 
 def _columns(a: Alert) -> tuple[str, str, str, str, int, int]:

@@ -202,6 +202,53 @@ class _StoreMetrics:
         self.rows.set_function(rows)
 
 
+def fresh_data(alert: NewAlert, alert_id: str, now: datetime) -> dict[str, Any]:
+    """The stored fields of a new alert (times clamped, sim times finite): the repository contract."""
+    data = alert.model_dump()
+    data.update(
+        id=alert_id,
+        updated_at=now,
+        occurrences=1,
+        starts_at=clamp_time(alert.starts_at),
+        starts_at_sim=finite(alert.starts_at_sim),
+        ends_at=None if alert.ends_at is None else clamp_time(alert.ends_at),
+        ends_at_sim=_end_sim(alert),
+    )
+    return data
+
+
+def merged_data(old: Alert, alert: NewAlert, now: datetime) -> dict[str, Any]:
+    """``alert`` merged into the stored ``old`` one (same fingerprint): the repository contract."""
+    if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
+        raise ValueError(
+            f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
+            f"not {alert.vehicle_id}/{alert.kind.value}"
+        )
+    data = old.model_dump()
+    data.update(
+        severity=alert.severity,
+        status=alert.status,
+        ends_at_sim=_end_sim(alert),
+        ends_at=None if alert.ends_at is None else clamp_time(alert.ends_at),
+        location=old.location if old.location is not None else alert.location,
+        intersection_id=old.intersection_id if old.intersection_id is not None else alert.intersection_id,
+        expected=old.expected if old.expected is not None else alert.expected,
+        observed=alert.observed,
+        evidence=alert.evidence,
+        summary=alert.summary,
+        suppressed_reason=alert.suppressed_reason,
+        updated_at=now,
+        occurrences=old.occurrences + 1,
+    )
+    return data
+
+
+def _end_sim(alert: NewAlert) -> float | None:
+    x = alert.ends_at_sim
+    return None if x is None or math.isnan(x) else finite(x)
+
+
+
 class SqliteAlertRepository:
     """:class:`~tod_detector.repository.AlertRepository` on one SQLite file (see the module doc).
 
@@ -317,21 +364,9 @@ class SqliteAlertRepository:
     def _upsert_locked(self, alert: NewAlert) -> tuple[Alert, bool]:
         conn = self._conn
         now = clamp_time(self._clock())
-        ends_at = None if alert.ends_at is None else clamp_time(alert.ends_at)
-        ends_at_sim = None if alert.ends_at_sim is None or math.isnan(alert.ends_at_sim) else finite(alert.ends_at_sim)
         row = conn.execute("SELECT seq, body FROM alerts WHERE fingerprint = ?", (alert.fingerprint,)).fetchone()
         if row is None:
-            data = alert.model_dump()
-            data.update(
-                id="alr-" + self._ids.next(now),
-                updated_at=now,
-                occurrences=1,
-                starts_at=clamp_time(alert.starts_at),
-                starts_at_sim=finite(alert.starts_at_sim),
-                ends_at=ends_at,
-                ends_at_sim=ends_at_sim,
-            )
-            stored, body = self._normalized(data)
+            stored, body = self._normalized(fresh_data(alert, "alr-" + self._ids.next(now), now))
             conn.execute(
                 "INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status,"
                 " starts_at_ns, updated_at_ns, body) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -339,28 +374,7 @@ class SqliteAlertRepository:
             )
             return stored, True
         seq, old_body = int(row[0]), str(row[1])
-        old = Alert.model_validate_json(old_body)
-        if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
-            raise ValueError(
-                f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
-                f"not {alert.vehicle_id}/{alert.kind.value}"
-            )
-        data = old.model_dump()
-        data.update(
-            severity=alert.severity,
-            status=alert.status,
-            ends_at_sim=ends_at_sim,
-            ends_at=ends_at,
-            location=old.location if old.location is not None else alert.location,
-            intersection_id=old.intersection_id if old.intersection_id is not None else alert.intersection_id,
-            expected=old.expected if old.expected is not None else alert.expected,
-            observed=alert.observed,
-            evidence=alert.evidence,
-            summary=alert.summary,
-            suppressed_reason=alert.suppressed_reason,
-            updated_at=now,
-            occurrences=old.occurrences + 1,
-        )
+        data = merged_data(Alert.model_validate_json(old_body), alert, now)
         stored, body = self._normalized(data)
         conn.execute(
             "UPDATE alerts SET vehicle_id = ?, kind = ?, severity = ?, status = ?, starts_at_ns = ?,"

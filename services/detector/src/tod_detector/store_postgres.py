@@ -61,6 +61,7 @@ from tod_common.badinput import Throttle
 from tod_detector.model import Alert, NewAlert
 from tod_detector.repository import MAX_PAGE, STORE_MIN_NS, AlertQuery, Page, bound_ns, clamp_time
 from tod_detector.store_sqlite import (
+    RetentionSchedule,
     SqliteAlertRepository,
     UlidGenerator,
     _now,
@@ -181,7 +182,7 @@ class _PgMetrics:
         self.up.set_function(up)
 
 
-class PostgresAlertRepository:
+class PostgresAlertRepository(RetentionSchedule):
     """:class:`~tod_detector.repository.AlertRepository` on a PostgreSQL database (see the module doc).
 
     Retention arguments as :class:`~tod_detector.store_sqlite.SqliteAlertRepository`.
@@ -581,18 +582,6 @@ class PostgresAlertRepository:
         """Rows deleted by this process's retention since open, by reason (``age``, ``rows``)."""
         with self._wlock:
             return dict(self._pruned)
-
-    def _limited(self) -> bool:
-        return self._max_age_ns > 0 or self._max_rows > 0
-
-    def _prune_due(self) -> bool:
-        if not self._limited():
-            return False
-        return (
-            self._backlog
-            or self._inserts_since_prune >= self._prune_every
-            or self._mono() - self._last_prune >= self._prune_interval_s
-        )
 
     def _prune_pass(self) -> None:
         """One bounded pass from ``upsert``; a failure is counted and logged, never raised."""

@@ -249,7 +249,32 @@ def _end_sim(alert: NewAlert) -> float | None:
 
 
 
-class SqliteAlertRepository:
+class RetentionSchedule:
+    """When a store's bounded retention pass is due (shared by the SQLite and the PostgreSQL store)."""
+
+    _max_age_ns: int
+    _max_rows: int
+    _backlog: bool
+    _inserts_since_prune: int
+    _prune_every: int
+    _last_prune: float
+    _prune_interval_s: float
+    _mono: Callable[[], float]
+
+    def _limited(self) -> bool:
+        return self._max_age_ns > 0 or self._max_rows > 0
+
+    def _prune_due(self) -> bool:
+        if not self._limited():
+            return False
+        return (
+            self._backlog
+            or self._inserts_since_prune >= self._prune_every
+            or self._mono() - self._last_prune >= self._prune_interval_s
+        )
+
+
+class SqliteAlertRepository(RetentionSchedule):
     """:class:`~tod_detector.repository.AlertRepository` on one SQLite file (see the module doc).
 
     Retention: ``max_age_s`` (seconds since ``updated_at``) and ``max_rows``, 0 = no limit (the
@@ -466,18 +491,6 @@ class SqliteAlertRepository:
         """Rows deleted by retention since open, by reason (``age``, ``rows``)."""
         with self._lock:
             return dict(self._pruned)
-
-    def _limited(self) -> bool:
-        return self._max_age_ns > 0 or self._max_rows > 0
-
-    def _prune_due(self) -> bool:
-        if not self._limited():
-            return False
-        return (
-            self._backlog
-            or self._inserts_since_prune >= self._prune_every
-            or self._mono() - self._last_prune >= self._prune_interval_s
-        )
 
     def _prune_pass(self) -> None:
         """One bounded pass from ``upsert``; a failure is counted and logged, never raised."""

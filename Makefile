@@ -8,9 +8,9 @@ PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim servic
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
 ARGS ?=
 
-.PHONY: demo test lint typecheck unit e2e bench install clean certs postgres
+.PHONY: demo test lint typecheck unit e2e bench install clean certs postgres browser-prometheus
 
-$(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | postgres
+$(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | postgres browser-prometheus
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24"
 	# torch (+ onnx for its exporter) for training and its tests only (the detector never imports
@@ -30,6 +30,17 @@ postgres:
 	else \
 		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y postgresql; \
+	fi
+
+# Headless Chromium (the console's browser tests drive it over CDP with playwright, which never downloads a
+# browser of its own) and Prometheus + promtool (the real-Prometheus e2e test and `promtool check/test rules`).
+# Debian packages; skipped when all three are on PATH. Needs root (or sudo) only when it installs.
+browser-prometheus:
+	@if command -v chromium >/dev/null 2>&1 && command -v prometheus >/dev/null 2>&1 && command -v promtool >/dev/null 2>&1; then \
+		echo "browser-prometheus: chromium, prometheus and promtool found"; \
+	else \
+		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends chromium prometheus; \
 	fi
 
 demo: $(STAMP)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 from collections.abc import Callable
 
@@ -17,7 +18,7 @@ commands:
   eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
   keys      generate, rotate and show the message-authentication key file; `tod keys bench`
   certs     generate the Zenoh mesh's CA, router and per-role client certificates (TLS, mTLS, ACL)
-  bench     benchmarks: `tod bench physics`, `tod bench relay`, `tod bench fuzz`, `tod bench missions`
+  bench     benchmarks: physics, relay, fuzz, missions, fleet (load test), console (browser)
 
 `tod <command> --help` shows the options of a command.
 """
@@ -77,25 +78,23 @@ def _keys(argv: list[str]) -> int:
     return keys_main(argv)
 
 
+# `tod bench <name>`: the module whose ``main(argv) -> int`` runs it (imported only when asked for)
+BENCHES: dict[str, str] = {
+    "physics": "tod_vehicle_sim.bench",
+    "relay": "tod_mitm_proxy.bench",
+    "fuzz": "tod_detector.fuzz",
+    "missions": "tod_detector.bench_missions",
+    "fleet": "tod_lab.bench_fleet",
+    "console": "tod_lab.bench_console",
+}
+
+
 def _bench(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("physics", "relay", "fuzz", "missions"):
-        print("usage: tod bench {physics,relay,fuzz,missions} [options]", file=sys.stderr)
+    if not argv or argv[0] not in BENCHES:
+        print(f"usage: tod bench {{{','.join(BENCHES)}}} [options]", file=sys.stderr)
         return 2
-    if argv[0] == "physics":
-        from tod_vehicle_sim.bench import main as physics_bench
-
-        return physics_bench(argv[1:])
-    if argv[0] == "fuzz":
-        from tod_detector.fuzz import main as fuzz_bench
-
-        return fuzz_bench(argv[1:])
-    if argv[0] == "missions":
-        from tod_detector.bench_missions import main as missions_bench
-
-        return missions_bench(argv[1:])
-    from tod_mitm_proxy.bench import main as relay_bench
-
-    return relay_bench(argv[1:])
+    run: Callable[[list[str]], int] = importlib.import_module(BENCHES[argv[0]]).main
+    return run(argv[1:])
 
 
 COMMANDS: dict[str, Callable[[list[str]], int]] = {

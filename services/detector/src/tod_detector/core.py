@@ -50,11 +50,23 @@ Trust (issue 8, DESIGN §5: nothing an attacker can write alone may silence a ch
   commands are ignored (counted in :attr:`DetectorCore.commands_ignored_unauthenticated`): they
   would otherwise overwrite the sent commands the echo and the residual are checked against.
 
+Console (issue 10):
+
+- :meth:`DetectorCore.mission` returns a vehicle's mission GeoJSON as received (the text is kept
+  bounded, :data:`MAX_MISSION_KEEP_CHARS` per vehicle and :data:`MAX_MISSIONS_KEPT_CHARS` in total,
+  parsed once on the first request; beyond the bounds, or when no text was handed in, the
+  FeatureCollection is rebuilt from the parsed reference).
+- ``physics.residual`` and ``physics.turn_signature`` alerts carry ``evidence["trace"]``: the last
+  :data:`TRACE_SAMPLES` telemetry samples (~20 s at 10 Hz) of the signals that explain them
+  (:data:`TRACE_SERIES`), from a fixed per-vehicle numpy ring (:class:`TraceRing`, only when a
+  physics stage runs) freed with the vehicle.
+
 State is keyed by vehicle id only, so vehicles can be partitioned across detector instances.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections import OrderedDict, deque
@@ -64,6 +76,7 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from tod_common.badinput import Throttle
 from tod_common.maneuver import Maneuver
@@ -93,7 +106,7 @@ from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Sever
 from tod_detector.physics_stage import CONSERVATIVE, PinnedResidual, TurnSignatureStage, TurnVerdict
 from tod_detector.physics_stage import GATE_M as TURN_GATE_M
 from tod_detector.reference import Reference, parse_reference
-from tod_detector.residual import ResidualCalibration
+from tod_detector.residual import ResidualCalibration, ResidualStep
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
 from tod_proto import codec, tod_pb2
 
@@ -128,7 +141,19 @@ SEQ_RESTART_BACK = 1000
 MAX_REFERENCE_POINTS = 100_000
 MAX_REFERENCE_EXTENT_M = 1e8
 
+#: Mission GeoJSON text kept per vehicle for :meth:`DetectorCore.mission`, and in total (characters).
+MAX_MISSION_KEEP_CHARS = 256 * 1024
+MAX_MISSIONS_KEPT_CHARS = 32 * 1024 * 1024
+
+#: The alert trace (``evidence["trace"]``): samples kept per vehicle (~20 s at 10 Hz), the signals and
+#: the decimals they are rounded to.
+TRACE_SAMPLES = 200
+TRACE_SERIES = ("residual_score", "cusum_over_h", "yaw_rate_meas_degps", "yaw_rate_pred_degps",
+                "steering_sent_deg", "steering_echo_deg", "speed_mps")
+TRACE_DECIMALS = (2, 3, 2, 2, 1, 1, 2)
+
 _EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+_DEG = 180.0 / math.pi
 
 
 class TooManyVehicles(Exception):
@@ -169,6 +194,69 @@ def check_reference(ref: Reference) -> None:
                 and 0.0 <= it.window_s <= codec.T_SIM_MAX and math.isfinite(it.approach_heading)
                 and 1 <= it.route_index < xy.shape[0]):
             raise ValueError(f"mission intersection {it.id[:64]!r} is out of range")
+
+
+class TraceRing:
+    """The last ``size`` samples of :data:`TRACE_SERIES` of one vehicle (a fixed numpy ring, no per-sample
+    allocation beyond the row written)."""
+
+    __slots__ = ("_buf", "_count", "_next")
+
+    def __init__(self, size: int = TRACE_SAMPLES) -> None:
+        self._buf: npt.NDArray[np.float64] = np.full((max(1, size), 1 + len(TRACE_SERIES)), np.nan)
+        self._next = 0
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def nbytes(self) -> int:
+        return int(self._buf.nbytes)
+
+    def add(self, row: tuple[float, ...]) -> None:
+        """One sample: (t_sim, *the values of :data:`TRACE_SERIES`); NaN for a signal not available."""
+        self._buf[self._next] = row
+        self._next = (self._next + 1) % self._buf.shape[0]
+        self._count = min(self._count + 1, self._buf.shape[0])
+
+    def snapshot(self, threshold: dict[str, float] | None = None,
+                 marks: dict[str, float] | None = None) -> dict[str, Any]:
+        """``{"t_sim": [...], "series": {name: [...]}, "threshold": {...}, "marks": {...}}``, oldest first,
+        rounded; a non-finite value is null, a series with no value at all is left out."""
+        n, size = self._count, self._buf.shape[0]
+        rows = self._buf[:n] if n < size else np.roll(self._buf, -self._next, axis=0)
+        rows = rows[np.isfinite(rows[:, 0])]
+        out: dict[str, Any] = {"t_sim": [round(x, 2) for x in rows[:, 0].tolist()], "series": {}}
+        for j, (name, digits) in enumerate(zip(TRACE_SERIES, TRACE_DECIMALS, strict=True), start=1):
+            col = rows[:, j]
+            ok = np.isfinite(col)
+            if not bool(ok.any()):
+                continue
+            out["series"][name] = [round(x, digits) if good else None
+                                   for x, good in zip(col.tolist(), ok.tolist(), strict=True)]
+        if threshold:
+            out["threshold"] = {k: round(v, 3) for k, v in threshold.items()
+                                if k in out["series"] and math.isfinite(v)}
+        if marks:
+            out["marks"] = {k: round(v, 2) for k, v in marks.items() if math.isfinite(v)}
+        return out
+
+
+def mission_from_reference(ref: Reference) -> dict[str, Any]:
+    """The mission FeatureCollection rebuilt from a parsed reference (route and intersections; the
+    properties the reference does not keep, such as the grid, are absent)."""
+    o = ref.origin
+    coords = [[round(lon, 8), round(lat, 8)] for lon, lat in (o.to_lonlat(x, y) for x, y in ref.route_xy.tolist())]
+    feats: list[dict[str, Any]] = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords},
+                                    "properties": {"kind": "route", "mission_id": ref.mission_id,
+                                                   "origin": {"lon": o.lon, "lat": o.lat}}}]
+    for it in ref.intersections:
+        feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [it.lon, it.lat]},
+                      "properties": {"kind": "intersection", "id": it.id, "maneuver": str(it.maneuver),
+                                     "eta_s": it.eta_s, "window_s": it.window_s, "route_index": it.route_index}})
+    return {"type": "FeatureCollection", "properties": {"mission_id": ref.mission_id, "rebuilt": True},
+            "features": feats}
 
 
 class LogErrors:
@@ -233,6 +321,10 @@ class VehicleTrack:
     last_echo_advance_t: float | None = None
     claim_since_t: float | None = None
     claim_speed_min: float = 0.0
+    trace: TraceRing | None = None  # the physics signals of the last ~20 s (when a physics stage runs)
+    mission_text: str | None = None  # the mission GeoJSON as received, until first requested
+    mission_chars: int = 0  # its length, counted against MAX_MISSIONS_KEPT_CHARS
+    mission_doc: dict[str, Any] | None = None  # the parsed (or rebuilt) mission, once requested
 
 
 #: Deviations remembered per vehicle (they explain later lateness).
@@ -288,6 +380,8 @@ class DetectorCore:
         self._auth_open: OrderedDict[str, VehicleTrack] = OrderedDict()
         #: (t_wall_ns, now_mono) of the latest telemetry: wall times of events that carry none.
         self._wall_anchor: tuple[int, float] | None = None
+        #: Characters of mission GeoJSON text kept across the vehicles (bounded by MAX_MISSIONS_KEPT_CHARS).
+        self.mission_chars_kept = 0
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -301,6 +395,8 @@ class DetectorCore:
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
             if self.residual_calibration is not None:
                 tr.residual = PinnedResidual(self.residual_calibration)
+            if self.residual_calibration is not None or self.turn_stage is not None:
+                tr.trace = TraceRing()
             if (open_stale := self._gone.pop(vehicle_id, None)) is not None:
                 tr.stale, tr.stale_alert = True, open_stale  # its first telemetry resolves it
         tr.last_seen_mono = now_mono
@@ -316,6 +412,8 @@ class DetectorCore:
     def _evict(self, tr: VehicleTrack) -> None:
         vid = tr.vehicle_id
         self.tracks.pop(vid, None)
+        self._drop_mission(tr)
+        tr.trace = None
         self._fresh.pop(vid, None)
         self._evicted.append(vid)
         if not tr.stale and self._established(tr):
@@ -396,21 +494,61 @@ class DetectorCore:
             raise
         except (RecursionError, TypeError, AttributeError, KeyError, IndexError, OverflowError) as exc:
             raise ValueError(f"mission is malformed ({type(exc).__name__})") from None
-        return self.on_reference(vid, ref, now_mono)
+        return self.on_reference(vid, ref, now_mono, geojson=msg.geojson)
 
-    def on_reference(self, vid: str, ref: Reference, now_mono: float) -> list[NewAlert]:
+    def on_reference(self, vid: str, ref: Reference, now_mono: float, *, geojson: str | None = None
+                     ) -> list[NewAlert]:
         """Install an already parsed reference table (``ValueError`` when :func:`check_reference` refuses it).
 
-        The same ``mission_id`` again is a no-op; another one replaces the route state."""
+        ``geojson``: the text ``ref`` was parsed from (:func:`tod_detector.reference.parse_reference`
+        accepted it), kept within bounds for :meth:`mission`. The same ``mission_id`` again is a no-op
+        (the text is taken only if none was kept); another one replaces the route state."""
         tr = self.tracks.get(vid)
         if tr is not None and tr.ref is not None and tr.ref.mission_id == ref.mission_id:
             self.track(vid, now_mono)
+            if geojson is not None and tr.mission_text is None and tr.mission_doc is None:
+                self._keep_mission(tr, geojson)
             return self._drain()
         check_reference(ref)
         tr = self.track(vid, now_mono)
         tr.ref, tr.monitor = ref, RouteMonitor(ref)
         tr.deviations.clear()
+        self._drop_mission(tr)
+        if geojson is not None:
+            self._keep_mission(tr, geojson)
         return self._drain()
+
+    # -- the mission as received (console) -----------------------------------------------------------
+    def _keep_mission(self, tr: VehicleTrack, text: str) -> None:
+        n = len(text) if isinstance(text, str) else 0
+        if 0 < n <= MAX_MISSION_KEEP_CHARS and self.mission_chars_kept + n <= MAX_MISSIONS_KEPT_CHARS:
+            tr.mission_text, tr.mission_chars = text, n
+            self.mission_chars_kept += n
+
+    def _drop_mission(self, tr: VehicleTrack) -> None:
+        self.mission_chars_kept = max(0, self.mission_chars_kept - tr.mission_chars)
+        tr.mission_text, tr.mission_chars, tr.mission_doc = None, 0, None
+
+    def mission(self, vehicle_id: str) -> dict[str, Any] | None:
+        """The vehicle's mission GeoJSON FeatureCollection as received (parsed once, then cached), or rebuilt
+        from its reference when the text was not kept; None when the vehicle or its mission is unknown.
+
+        The dict is shared: callers must not modify it."""
+        tr = self.tracks.get(vehicle_id)
+        if tr is None or tr.ref is None:
+            return None
+        if tr.mission_doc is None:
+            doc: Any = None
+            if tr.mission_text is not None:
+                try:
+                    doc = json.loads(tr.mission_text)
+                except (ValueError, RecursionError):
+                    doc = None
+                tr.mission_text = None  # the budget stays counted (mission_chars) while the doc is kept
+            if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
+                doc = mission_from_reference(tr.ref)
+            tr.mission_doc = doc
+        return tr.mission_doc
 
     def on_context(self, vid: str, ev: tod_pb2.ContextEvent, now_mono: float, *,
                    publisher_role: str | None = None) -> list[NewAlert]:
@@ -552,6 +690,8 @@ class DetectorCore:
             self._guard("check.turn_signature", self.turn_stage.on_telemetry, vid, pinned or "unknown", t)
         if tr.residual is not None:
             self._build("check.residual", alerts, self._residual, tr, t, pinned or CONSERVATIVE)
+        elif tr.trace is not None:
+            self._guard("check.turn_signature", self._record, tr, t, None)
         if tr.monitor is not None and state_ok and tr.last is not None:
             self._guard("check.route", self._route, tr, t, alerts)
         return alerts
@@ -744,7 +884,8 @@ class DetectorCore:
             location=_loc(it.lat, it.lon), intersection_id=it.id, expected=str(it.maneuver),
             observed=v.predicted,
             evidence=_noted({"log_proba": {c: round(p, 4) for c, p in v.log_proba.items()},
-                             "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2)}, notes),
+                             "rule": "log P(expected) < log P(other)", "t_decided": round(v.t_decided, 2),
+                             **_traced(self._trace(tr, turn=v.t_center, decided=v.t_decided))}, notes),
             summary=(f"{tr.vehicle_id}: the physical signature at {it.id} looks like a "
                      f"{MANEUVER_WORDS[Maneuver(v.predicted)]}, not the expected "
                      f"{MANEUVER_WORDS[it.maneuver]}"),
@@ -758,6 +899,8 @@ class DetectorCore:
             t.yaw_rate_radps, t.ay_mps2, list(t.wheel_speed_radps))
         if step.reset:
             self.numeric_resets += 1
+        if tr.trace is not None:
+            self._record(tr, t, step)
         h = tr.residual.cusum.h
         tr.residual_peak = max(tr.residual_peak, (h if step.alarm else step.cusum) / h)
         now = t.header.t_sim
@@ -774,12 +917,38 @@ class DetectorCore:
             return self._residual_alert(tr, ep, t, closed=True)
         return None
 
+    def _record(self, tr: VehicleTrack, t: tod_pb2.Telemetry, step: ResidualStep | None) -> None:
+        """One row of the vehicle's trace ring (the residual step's values when the residual runs)."""
+        assert tr.trace is not None
+        nan = math.nan
+        score = cusum = pred = sent = nan
+        echo = t.echo.steering_wheel_deg if t.HasField("echo") else nan
+        det = tr.residual
+        if det is not None and step is not None:
+            score, cusum = step.score, (det.cusum.h if step.alarm else step.cusum) / det.cusum.h
+            r = step.residual
+            if r is not None and r.t_sim == t.header.t_sim:
+                pred = r.yaw_pred * _DEG
+            if t.HasField("echo") and (cmd := det.sent.get(t.echo.seq)) is not None:
+                sent = cmd.sw_deg
+        tr.trace.add((t.header.t_sim, score, cusum, t.yaw_rate_radps * _DEG, pred, sent, echo, t.velocity_mps))
+
+    def _trace(self, tr: VehicleTrack, **marks: float) -> dict[str, Any] | None:
+        """The trace for an alert's evidence (None when the vehicle has none)."""
+        if tr.trace is None or not len(tr.trace):
+            return None
+        threshold: dict[str, float] = {}
+        if tr.residual is not None:
+            threshold = {"cusum_over_h": 1.0, "residual_score": tr.residual.cusum.k}
+        return tr.trace.snapshot(threshold, marks)
+
     def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: tod_pb2.Telemetry, closed: bool
                         ) -> NewAlert:
         # nothing excuses the residual: the decision only collects audit notes on what was reported
         x, y = (tr.last.x, tr.last.y) if tr.last is not None else (math.nan, math.nan)
         _, _, notes = self._decide(tr, AlertKind.PHYSICS_RESIDUAL, x, y, t.header.t_sim, None)
         status = AlertStatus.RESOLVED if closed else AlertStatus.FIRING
+        marks = {"start": ep.t_start, "last_alarm": ep.t_last_alarm} if closed else {"start": ep.t_start}
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.PHYSICS_RESIDUAL, ep.number, ep.t_start),
             vehicle_id=tr.vehicle_id, kind=AlertKind.PHYSICS_RESIDUAL, severity=Severity.CRITICAL, status=status,
@@ -790,7 +959,8 @@ class DetectorCore:
             evidence=_noted({"peak_score": round(ep.peak_score, 2), "alarms": ep.alarms,
                              "cusum_k": tr.residual.cusum.k if tr.residual else None,
                              "cusum_h": tr.residual.cusum.h if tr.residual else None,
-                             "model": tr.residual.describe(tr.pin.pinned or CONSERVATIVE) if tr.residual else None},
+                             "model": tr.residual.describe(tr.pin.pinned or CONSERVATIVE) if tr.residual else None,
+                             **_traced(self._trace(tr, **marks))},
                             notes),
             summary=(f"{tr.vehicle_id}: the vehicle's yaw/lateral response does not follow the operator's "
                      f"command since t={ep.t_start:.1f}s"),
@@ -895,6 +1065,10 @@ class DetectorCore:
             summary=(f"{tr.vehicle_id}: executed command differs from the operator's "
                      f"(steering up to {ep.max_sw_dev_deg:.0f} deg off) since t={ep.t_start:.1f}s"),
         )
+
+
+def _traced(trace: dict[str, Any] | None) -> dict[str, Any]:
+    return {} if trace is None else {"trace": trace}
 
 
 def _noted(evidence: dict[str, Any], notes: tuple[str, ...]) -> dict[str, Any]:

@@ -1,0 +1,75 @@
+"""``tod bench fleet`` end to end on a tiny fleet: real router, generator, detector and sink processes.
+
+No timing assertion (the machine is shared): the JSON has every documented field, the accounting
+closes (offered == accepted + lost, in the detector phase and the ceiling phase), the attacked
+vehicle's attack is found in the alerts the bench received, and --shards answers exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tod_lab import bench_fleet, fleet_gen, fleet_wire
+
+
+@pytest.mark.e2e
+def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out_file = tmp_path / "fleet.json"
+    rc = bench_fleet.main(["--vehicles", "5", "--seconds", "6", "--attacked", "1", "--json", str(out_file),
+                           "--no-progress", "--drain", "5"])
+    assert rc == 0, capsys.readouterr()
+    doc = json.loads(out_file.read_text())
+    (run,) = doc["runs"]
+    for key in ("vehicles", "seconds", "msg_rate_nominal", "auth", "through_mitm", "machine", "generator",
+                "detector", "ceiling", "naive", "ratios", "wall_s", "detector_source"):
+        assert key in run, key
+    d = run["detector"]
+    for key in ("offered", "accepted", "lost", "lost_by_cause", "throughput_msgs_s", "lag_s", "lag_hist_s",
+                "lag_fifo_s", "queue_depth_max", "cpu_pct", "rss_mb", "us_per_msg_cpu", "alerts",
+                "missions_installed"):
+        assert key in d, key
+    assert d["offered"] > 0
+    assert d["offered"] == d["accepted"] + d["lost"]
+    assert sum(d["lost_by_cause"].values()) == d["lost"]
+    assert d["missions_installed"] == 5
+    assert d["rss_mb"] > 0
+    for key in ("p50", "p99"):
+        assert key in d["lag_s"] and key in d["alerts"]["latency_s"]
+    assert d["alerts"]["attacked"] == 1
+    c = run["ceiling"]
+    assert c["offered"] == c["decoded"] + c["lost"]
+    assert c["lag_s"]["p99"] is not None
+    assert run["naive"].get("msgs_per_cpu_s"), run["naive"]
+    assert run["generator"]["published"] == d["offered"]
+    assert "detector" in capsys.readouterr().out
+    # a second run appends to the same file (docs/bench/fleet.json collects the sizes)
+    bench_fleet.write_json(out_file, {"vehicles": 1})
+    assert len(json.loads(out_file.read_text())["runs"]) == 2
+
+
+def test_bench_fleet_shards_not_implemented(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench_fleet.main(["--vehicles", "5", "--shards", "2"]) == 2
+    assert "issue 9 item 4" in capsys.readouterr().err
+
+
+def test_fleet_plan_attacks_a_few_and_spreads_phases() -> None:
+    assert fleet_gen.attacked_indices(1000, 10) == sorted(set(fleet_gen.attacked_indices(1000, 10)))
+    assert len(fleet_gen.attacked_indices(1000, 10)) == 10
+    assert fleet_gen.attacked_indices(5, 0) == []
+    assert fleet_gen.attacked_indices(3, 10) == [0, 1, 2]
+
+
+def test_fleet_wire_matches_the_signer(tmp_path: Path) -> None:
+    """The hand-built header and authenticator are byte for byte what Signer.payload makes and verify."""
+    from tod_common import keyring
+
+    recs = fleet_wire.record(1, (("pulse", 90.0, False),), seconds=35.0)
+    assert recs[1].attack_tick is not None and recs[0].attack_tick is None
+    path = tmp_path / "k.json"
+    keyring.write_key_file(path, keyring.generate())
+    fleet_wire.self_check(recs, keyring.read_key_file(path))
+    fleet_wire.self_check(recs, None)
+    assert fleet_wire.header_field(b"\x12\x01a", 0, 0.0, 0) == b"\x0a\x05\x08\x01\x12\x01a"

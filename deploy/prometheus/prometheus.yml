@@ -1,6 +1,6 @@
 # Prometheus configuration of the PCADS stack (mounted at /etc/prometheus/prometheus.yml).
 # One job per service; the job name is the compose service name, so `job` is the
-# "service" label of every series in the dashboard. The detector and the
+# "service" label of every series in the dashboard and the alerting rules. The detector and the
 # mitm-proxy serve /metrics on their REST port, the simulators on --metrics-port.
 global:
   scrape_interval: 5s
@@ -8,6 +8,11 @@ global:
   evaluation_interval: 15s
   external_labels:
     stack: pcads
+
+# Relative to this file: /etc/prometheus/rules.yml in the container (compose mounts it beside
+# this file), deploy/prometheus/rules.yml in the repository (promtool check config reads it).
+rule_files:
+  - rules.yml
 
 scrape_configs:
   - job_name: detector

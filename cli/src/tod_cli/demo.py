@@ -162,6 +162,22 @@ class Stack:
     def mitm_url(self) -> str:
         return f"http://127.0.0.1:{self.mitm_api_port}"
 
+    @property
+    def console_url(self) -> str:
+        """The operator console the detector serves at ``/`` (its REST API under /api/v1, docs at /docs)."""
+        return f"http://127.0.0.1:{self.detector_api_port}/"
+
+    def access_lines(self) -> list[str]:
+        """What an operator needs to reach the running demo: the console URL and the REST write tokens."""
+        lines = []
+        if self.has_detector:
+            lines += [f"console: {self.console_url}  (REST API {self.console_url}api/v1, docs {self.console_url}docs)",
+                      f"detector REST writes (ack, resolve, comments, silences): Authorization: Bearer "
+                      f"{self.tokens['detector']}  (token file {self.opts.log_dir / 'detector-token'})"]
+        lines.append(f"MITM API: {self.mitm_url}  (tod attack --url {self.mitm_url} --token-file "
+                     f"{self.opts.log_dir / 'mitm-token'})")
+        return lines
+
     def write_keys(self) -> dict[str, str]:
         """A fresh key file in the log directory (mode 0600); the environment that hands it to a service."""
         if not self.opts.auth:
@@ -213,6 +229,7 @@ class Stack:
             {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
              "zenoh": self.endpoint, "mitm_api": self.mitm_url,
              "detector_api": f"http://127.0.0.1:{self.detector_api_port}" if self.has_detector else None,
+             "console": self.console_url if self.has_detector else None,
              "metrics": {"mitm-proxy": f"{self.mitm_url}/metrics",
                          **{name: f"http://127.0.0.1:{port}/metrics" for name, port in self.metrics_ports.items()},
                          **({"detector": f"http://127.0.0.1:{self.detector_api_port}/metrics"}
@@ -351,11 +368,12 @@ def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Direct
             att = ", ".join(f"{a.get('profile')} {a.get('state')}" for a in mine) or "-"
             if mission_completed(view):
                 nxt = "mission completed"
-            firing = sum(a.status == tod_pb2.ALERT_STATUS_FIRING for a in view.alerts)
+            firing, total = view.alert_counts()
             t.add_row(vid, stack.configs[vid], f"{tl.header.t_sim:7.1f}",
                       f"{tl.latitude_deg:.5f}, {tl.longitude_deg:.5f}", f"{tl.velocity_mps * 3.6:5.1f}",
-                      nxt, att, f"{firing} firing / {len(view.alerts)}")
-            recent.extend((a.header.t_wall_ns, a) for a in view.alerts[-3:])
+                      nxt, att, f"{firing} firing / {total}")
+            recent.extend((a.header.t_wall_ns, a)
+                          for a in sorted(view.alerts.values(), key=lambda a: a.header.t_wall_ns)[-3:])
     if recent:
         names = {tod_pb2.ALERT_STATUS_FIRING: "FIRING", tod_pb2.ALERT_STATUS_SUPPRESSED: "suppressed",
                  tod_pb2.ALERT_STATUS_RESOLVED: "resolved"}
@@ -392,6 +410,7 @@ def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors
         "mitm": {"forwarded": status.get("forwarded", 0), "modified": status.get("modified", 0),
                  "attacks": attacks},
         "alerts": alerts,
+        "console": stack.console_url if stack.has_detector else None,
         "auth": {"enabled": stack.opts.auth, "mitm": ("insider" if stack.opts.insider else "outsider")
                  if stack.opts.auth else "no keys"},
     }
@@ -422,6 +441,8 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> dict[str, Any
     directors: dict[str, Director] = {}
     try:
         stack.start()
+        for line in stack.access_lines():
+            console.print(line, highlight=False, soft_wrap=True)
         vid0 = VEHICLES[0][0]
         directors[vid0] = Director(
             vid0, missions[vid0], plan_for(missions[vid0]),

@@ -57,7 +57,23 @@ class VehicleView:
     poses: list[Pose] = field(default_factory=list)
     last: tod_pb2.Telemetry | None = None
     last_raw: tod_pb2.Telemetry | None = None
-    alerts: list[tod_pb2.Alert] = field(default_factory=list)
+    #: The latest version of each distinct alert, by alert id, in order of first appearance. The detector
+    #: publishes an alert again on every update (a repeat, a status change), so counting the messages
+    #: counts updates, not alerts (the REST summary counts alerts).
+    alerts: dict[str, tod_pb2.Alert] = field(default_factory=dict)
+    alert_updates: int = 0
+
+    def on_alert(self, alert: tod_pb2.Alert) -> None:
+        """Keep the newest version of ``alert`` (by its header seq: an older update arriving late is ignored)."""
+        self.alert_updates += 1
+        old = self.alerts.get(alert.id)
+        if old is None or alert.header.seq >= old.header.seq:
+            self.alerts[alert.id] = alert
+
+    def alert_counts(self) -> tuple[int, int]:
+        """(firing, total) over the distinct alerts of this vehicle."""
+        firing = sum(a.status == tod_pb2.ALERT_STATUS_FIRING for a in self.alerts.values())
+        return firing, len(self.alerts)
 
 
 class Observer:
@@ -120,4 +136,4 @@ class Observer:
             elif item.stream == keys.TELEMETRY_RAW:
                 view.last_raw = msg
             elif item.stream == keys.ALERTS:
-                view.alerts.append(msg)
+                view.on_alert(msg)

@@ -192,7 +192,10 @@ tests:
       - series: 'tod_detector_queue_depth{job="detector", instance="detector-2:8080"}'
         values: '5000x2 10x10'  # 30 s over the threshold
     alert_rule_test:
-      - eval_time: 2m
+      - eval_time: 30s  # not for 1 minute yet
+        alertname: PcadsDetectorQueueBacklog
+        exp_alerts: []
+      - eval_time: 2m  # detector-2 was over the threshold for 30 s only
         alertname: PcadsDetectorQueueBacklog
         exp_alerts:
           - exp_labels: {severity: warning, job: detector, instance: "detector:8080"}
@@ -316,13 +319,13 @@ tests:
       - series: 'up{job="operator-sim", instance="operator-sim:9102"}'
         values: '1x60'
       # absent for 6 minutes, then 40 at once and no more
-      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="decode"}'
+      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="malformed"}'
         values: '_x23 40x36'
       - series: 'tod_mitm_rejected_messages_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="bad_vehicle_id"}'
         values: '_x23 40x36'
       - series: 'tod_vehicle_sim_rejected_messages_total{job="vehicle-sim", instance="vehicle-sim:9101", reason="auth"}'
         values: '_x23 40x36'
-      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="range"}'
+      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="out_of_range"}'
         values: '_x23 40x36'
       # a new reason with a few only
       - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="overflow"}'
@@ -334,10 +337,10 @@ tests:
       - eval_time: 6m30s
         alertname: PcadsInputRejected
         exp_alerts:
-          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", reason: decode}
+          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", reason: malformed}
             exp_annotations:
-              summary: "detector rejects input (decode)"
-              description: "40 messages rejected with reason decode in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+              summary: "detector rejects input (malformed)"
+              description: "40 messages rejected with reason malformed in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
           - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", reason: bad_vehicle_id}
             exp_annotations:
               summary: "mitm-proxy rejects input (bad_vehicle_id)"
@@ -346,10 +349,10 @@ tests:
             exp_annotations:
               summary: "vehicle-sim rejects input (auth)"
               description: "40 messages rejected with reason auth in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
-          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", reason: range}
+          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", reason: out_of_range}
             exp_annotations:
-              summary: "operator-sim rejects input (range)"
-              description: "40 messages rejected with reason range in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+              summary: "operator-sim rejects input (out_of_range)"
+              description: "40 messages rejected with reason out_of_range in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
       - eval_time: 13m  # nothing new for over 5 minutes
         alertname: PcadsInputRejected
         exp_alerts: []
@@ -357,53 +360,53 @@ tests:
   - name: rejections keep rising on existing series; a trickle does not alert
     interval: 1m
     input_series:
-      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="decode"}'
+      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="malformed"}'
         values: '0+20x10'
-      - series: 'tod_mitm_rejected_messages_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="decode"}'
+      - series: 'tod_mitm_rejected_messages_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="malformed"}'
         values: '0+20x10'
-      - series: 'tod_vehicle_sim_rejected_messages_total{job="vehicle-sim", instance="vehicle-sim:9101", reason="decode"}'
+      - series: 'tod_vehicle_sim_rejected_messages_total{job="vehicle-sim", instance="vehicle-sim:9101", reason="malformed"}'
         values: '0+20x10'
-      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="decode"}'
+      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="malformed"}'
         values: '0+20x10'
-      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="stale"}'
+      - series: 'tod_operator_sim_rejected_messages_total{job="operator-sim", instance="operator-sim:9102", reason="non_finite"}'
         values: '0+1x10'
     alert_rule_test:
       - eval_time: 8m
         alertname: PcadsInputRejected
         exp_alerts:
-          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", reason: decode}
+          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", reason: malformed}
             exp_annotations:
-              summary: "detector rejects input (decode)"
-              description: "100 messages rejected with reason decode in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
-          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", reason: decode}
+              summary: "detector rejects input (malformed)"
+              description: "100 messages rejected with reason malformed in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", reason: malformed}
             exp_annotations:
-              summary: "mitm-proxy rejects input (decode)"
-              description: "100 messages rejected with reason decode in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
-          - exp_labels: {severity: warning, job: vehicle-sim, instance: "vehicle-sim:9101", reason: decode}
+              summary: "mitm-proxy rejects input (malformed)"
+              description: "100 messages rejected with reason malformed in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+          - exp_labels: {severity: warning, job: vehicle-sim, instance: "vehicle-sim:9101", reason: malformed}
             exp_annotations:
-              summary: "vehicle-sim rejects input (decode)"
-              description: "100 messages rejected with reason decode in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
-          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", reason: decode}
+              summary: "vehicle-sim rejects input (malformed)"
+              description: "100 messages rejected with reason malformed in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", reason: malformed}
             exp_annotations:
-              summary: "operator-sim rejects input (decode)"
-              description: "100 messages rejected with reason decode in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
+              summary: "operator-sim rejects input (malformed)"
+              description: "100 messages rejected with reason malformed in 5 minutes: a sender is broken or hostile (the service's log names the first of each reason)."
 
   - name: a freshly started Prometheus does not count old totals as new
     interval: 15s
     input_series:
       - series: 'up{job="detector", instance="detector:8080"}'
         values: '1x30'
-      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="decode"}'
+      - series: 'tod_detector_rejected_messages_total{job="detector", instance="detector:8080", reason="malformed"}'
         values: '4000x30'
       - series: 'up{job="mitm-proxy", instance="mitm-proxy:8082"}'
         values: '1x30'
-      - series: 'tod_mitm_http_auth_failures_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="invalid"}'
+      - series: 'tod_mitm_http_auth_failures_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="wrong"}'
         values: '4000x30'
       - series: 'tod_detector_alerts_total{job="detector", instance="detector:8080", kind="physics.residual", status="firing"}'
         values: '7x30'
       - series: 'tod_detector_alerts_total{job="detector", instance="detector:8080", kind="route.off_route", status="firing"}'
         values: '7x30'
-      - series: 'tod_mitm_internal_errors_total{job="mitm-proxy", instance="mitm-proxy:8082", where="relay"}'
+      - series: 'tod_mitm_internal_errors_total{job="mitm-proxy", instance="mitm-proxy:8082", where="control"}'
         values: '7x30'
     alert_rule_test:
       - eval_time: 2m
@@ -465,7 +468,7 @@ tests:
         values: '1x60'
       - series: 'tod_detector_http_auth_failures_total{job="detector", instance="detector:8080", reason="missing"}'
         values: '_x23 20x36'
-      - series: 'tod_mitm_http_auth_failures_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="invalid"}'
+      - series: 'tod_mitm_http_auth_failures_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="wrong"}'
         values: '0+1x60'
       - series: 'tod_mitm_http_auth_failures_total{job="mitm-proxy", instance="mitm-proxy:8082", reason="malformed"}'
         values: '_x23 2x36'
@@ -480,9 +483,9 @@ tests:
             exp_annotations:
               summary: "detector: REST writes refused (missing)"
               description: "20 writes refused in 5 minutes: a client with a missing or wrong bearer token, or someone guessing it."
-          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", reason: invalid}
+          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", reason: wrong}
             exp_annotations:
-              summary: "mitm-proxy: REST writes refused (invalid)"
+              summary: "mitm-proxy: REST writes refused (wrong)"
               description: "20 writes refused in 5 minutes: a client with a missing or wrong bearer token, or someone guessing it."
 
   - name: a service runs without a REST token
@@ -610,11 +613,11 @@ tests:
         values: '1x60'
       - series: 'up{job="operator-sim", instance="operator-sim:9102"}'
         values: '1x60'
-      - series: 'tod_mitm_internal_errors_total{job="mitm-proxy", instance="mitm-proxy:8082", where="relay"}'
+      - series: 'tod_mitm_internal_errors_total{job="mitm-proxy", instance="mitm-proxy:8082", where="control"}'
         values: '_x23 1x36'  # the first error of its kind
-      - series: 'tod_vehicle_sim_internal_errors_total{job="vehicle-sim", instance="vehicle-sim:9101", where="step"}'
+      - series: 'tod_vehicle_sim_internal_errors_total{job="vehicle-sim", instance="vehicle-sim:9101", where="tick"}'
         values: '2x23 3x36'
-      - series: 'tod_operator_sim_internal_errors_total{job="operator-sim", instance="operator-sim:9102", where="driver"}'
+      - series: 'tod_operator_sim_internal_errors_total{job="operator-sim", instance="operator-sim:9102", where="telemetry"}'
         values: '_x23 1x36'
     alert_rule_test:
       - eval_time: 5m
@@ -623,17 +626,17 @@ tests:
       - eval_time: 6m30s
         alertname: PcadsServiceInternalErrors
         exp_alerts:
-          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", where: relay}
+          - exp_labels: {severity: warning, job: mitm-proxy, instance: "mitm-proxy:8082", where: control}
             exp_annotations:
-              summary: "mitm-proxy: internal errors in relay"
+              summary: "mitm-proxy: internal errors in control"
               description: "1 unexpected exceptions in 5 minutes; the service's log has the first traceback of each cause."
-          - exp_labels: {severity: warning, job: vehicle-sim, instance: "vehicle-sim:9101", where: step}
+          - exp_labels: {severity: warning, job: vehicle-sim, instance: "vehicle-sim:9101", where: tick}
             exp_annotations:
-              summary: "vehicle-sim: internal errors in step"
+              summary: "vehicle-sim: internal errors in tick"
               description: "1 unexpected exceptions in 5 minutes; the service's log has the first traceback of each cause."
-          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", where: driver}
+          - exp_labels: {severity: warning, job: operator-sim, instance: "operator-sim:9102", where: telemetry}
             exp_annotations:
-              summary: "operator-sim: internal errors in driver"
+              summary: "operator-sim: internal errors in telemetry"
               description: "1 unexpected exceptions in 5 minutes; the service's log has the first traceback of each cause."
       - eval_time: 13m
         alertname: PcadsServiceInternalErrors

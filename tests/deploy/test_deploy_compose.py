@@ -5,7 +5,7 @@ against the compose-spec schema and every cross-reference is checked against the
 real thing: mounted files exist, healthchecks and depends_on agree, the service
 commands parse with the services' own CLIs and settings, the zenohd config parses
 with the Zenoh binding of the same version, Prometheus scrapes what compose runs
-(promtool where installed), and every metric a Grafana panel queries is one that
+(promtool check config), and every metric a Grafana panel queries is one that
 the services' code really exports; the security wiring: mutual TLS between every
 service and zenohd, the router's access control equal to the code's, the certificates,
 SecOC key file and REST tokens as compose secrets, Grafana's password from the
@@ -511,17 +511,23 @@ def test_prometheus_scrapes_every_service(services: dict[str, dict[str, Any]]) -
     check_prometheus_structure(services)
 
 
-def test_prometheus_config_passes_promtool(services: dict[str, dict[str, Any]]) -> None:
-    """``promtool check config`` where promtool is installed (Debian package `prometheus`);
-    elsewhere the structure check stands in for it, so this test never passes by skipping."""
-    promtool = shutil.which("promtool")
-    if promtool is None:
-        check_prometheus_structure(services)
-        return
+def promtool_bin() -> str:
+    """promtool (Debian package `prometheus`, installed by `make browser-prometheus`); required."""
+    found = shutil.which("promtool")
+    if found is None:
+        pytest.fail("promtool is not installed: run `make browser-prometheus` (it installs the Debian package "
+                    "`prometheus`, which ships prometheus and promtool)")
+    return found
+
+
+def test_prometheus_config_passes_promtool() -> None:
+    """``promtool check config``: the configuration and the rule files it loads (rules.yml)."""
     res = subprocess.run(
-        [promtool, "check", "config", str(PROMETHEUS_FILE)], capture_output=True, text=True, timeout=60, check=False
+        [promtool_bin(), "check", "config", str(PROMETHEUS_FILE)], capture_output=True, text=True, timeout=60,
+        check=False,
     )
     assert res.returncode == 0, res.stdout + res.stderr
+    assert "rules.yml" in res.stdout + res.stderr, "promtool did not check the rule files"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -699,6 +705,9 @@ class _Stub:
     def __call__(self, *args: Any, **kwargs: Any) -> Any:  # a callable collaborator (a gauge's value function)
         return 0
 
+    def __iter__(self) -> Iterator[Any]:  # a collection of label values to pre-create (none)
+        return iter(())
+
 
 def real_registries() -> Iterator[tuple[str, CollectorRegistry]]:
     """Instantiate every ``*Metrics`` class of the service packages into its own registry."""
@@ -830,7 +839,7 @@ def parse_promql(expr: str) -> tuple[set[str], set[str], set[str]]:
         labels |= {x.strip() for x in clause.split(",") if x.strip()}
     e = re.sub(r"\b(?:by|without|on|ignoring|group_left|group_right)\s*\([^)]*\)", " ", e)
     e = re.sub(r"(?<![\w:])\d+(?:\.\d+)?(?:[eE][+-]?\d+)?", " ", e)
-    functions = set(re.findall(r"([a-zA-Z_]\w*)\s*\(", e))
+    functions = set(re.findall(r"([a-zA-Z_]\w*)\s*\(", e)) - PROMQL_KEYWORDS  # `x or (y)` is no call
     idents = set(re.findall(r"[a-zA-Z_:][\w:]*", e))
     metrics = idents - functions - PROMQL_KEYWORDS
     return metrics, functions, labels
@@ -843,6 +852,8 @@ def test_promql_parser() -> None:
     assert m == {"a_total", "b"} and lab == {"job", "reason"} and f == {"sum", "rate"}
     assert parse_promql("up")[0] == {"up"}
     assert parse_promql("1e3 * tod_detector_vehicles")[0] == {"tod_detector_vehicles"}
+    m, f, lab = parse_promql("a or (b unless b offset 5m) and on (job) (up offset 5m == 1)")
+    assert (m, f, lab) == ({"a", "b", "up"}, set(), {"job"})
 
 
 def load_dashboard() -> dict[str, Any]:

@@ -688,9 +688,37 @@ class Exported:
         return set(d.labels) | ({"le"} if sample.endswith("_bucket") and d.kind == "Histogram" else set())
 
 
+def runtime_metric_definitions() -> list[MetricDef]:
+    """Metrics whose names the shared libs build at run time from what a service passes them
+    (``<prefix>_auth_*`` of tod_common.secoc.AuthGate, ``tod_<service>_http_auth_*`` of
+    tod_common.tokens.WriteAuth): the real classes, instantiated with the names the services' code passes."""
+    from tod_common import secoc, tokens
+    from tod_common.badinput import RejectCounter
+
+    sources = "\n".join(p.read_text(encoding="utf-8") for p in sorted(ROOT.glob("services/*/src/**/*.py")))
+    prefixes = set(re.findall(r'AuthGate\([^)]*?"(tod_[a-z_]+)"', sources))
+    names = set(re.findall(r'WriteAuth(?:\.from_env)?\(\s*"([a-z_]+)"', sources))
+    assert {"tod_detector", "tod_vehicle_sim", "tod_operator_sim"} <= prefixes, prefixes
+    assert {"detector", "mitm"} <= names, names
+    log = logging.getLogger("tests.deploy.runtime_metrics")
+    out = []
+    for module, build in [
+        *[(secoc, lambda r, p=p: secoc.AuthGate(secoc.AUTH_OFF, r, p, RejectCounter(CollectorRegistry(), "x", log),
+                                                 ["telemetry"], max_streams=1)) for p in sorted(prefixes)],
+        *[(tokens, lambda r, n=n: tokens.WriteAuth(n, tokens.token_config(n, {}), r, log).failures.reject("missing"))
+          for n in sorted(names)],  # a refused write: the failure counter gets a child, so its labels show
+    ]:
+        registry = CollectorRegistry()
+        build(registry)
+        for family in registry.collect():
+            labels = sorted({lab for smp in family.samples for lab in smp.labels} - {"le"})
+            out.append(MetricDef(family.name, family.type, tuple(labels), Path(module.__file__ or "").resolve()))
+    return out
+
+
 def exported_metrics() -> Exported:
     names: dict[str, MetricDef] = {}
-    for d in scan_metric_definitions():
+    for d in [*scan_metric_definitions(), *runtime_metric_definitions()]:
         for sample in exposed_names(d.name, d.kind):
             names[sample] = d
     return Exported(names)

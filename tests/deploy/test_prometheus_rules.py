@@ -12,7 +12,6 @@ evaluates the same rules in a real Prometheus scraping a running demo.
 from __future__ import annotations
 
 import importlib.util
-import logging
 import re
 import shutil
 import subprocess
@@ -22,7 +21,6 @@ from types import ModuleType
 from typing import Any
 
 import yaml
-from prometheus_client import CollectorRegistry
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -143,39 +141,10 @@ def test_every_alert_has_a_severity_and_annotations() -> None:
         assert annotations.get("summary") and annotations.get("description"), f"{name}: summary and description"
 
 
-def runtime_metrics() -> dict[str, set[str] | None]:
-    """Metrics whose names the services build at run time (``tod_<service>_http_auth_*``, ``<prefix>_auth_*``),
-    from the real classes instantiated with the names the services pass them."""
-    from tod_common.badinput import RejectCounter
-    from tod_common.secoc import AUTH_OFF, AuthGate
-    from tod_common.tokens import WriteAuth, token_config
-
-    sources = "\n".join(p.read_text(encoding="utf-8") for p in sorted(ROOT.glob("services/*/src/**/*.py")))
-    prefixes = set(re.findall(r'AuthGate\([^)]*?"(tod_[a-z_]+)"', sources))
-    services = set(re.findall(r'WriteAuth(?:\.from_env)?\(\s*"([a-z_]+)"', sources))
-    assert {"tod_detector", "tod_vehicle_sim", "tod_operator_sim"} <= prefixes, prefixes
-    assert {"detector", "mitm"} <= services, services
-    registry = CollectorRegistry()
-    log = logging.getLogger("tests.deploy.rules")
-    for prefix in sorted(prefixes):
-        AuthGate(AUTH_OFF, registry, prefix, RejectCounter(CollectorRegistry(), "x_rejected", log), ["telemetry"],
-                 max_streams=1)
-    for service in sorted(services):
-        auth = WriteAuth(service, token_config(service, {}), registry, log)
-        auth.failures.reject("missing")  # a labelled child, so that its labels are listed below
-    out: dict[str, set[str] | None] = {}
-    for family in registry.collect():
-        labels = {lab for s in family.samples for lab in s.labels} - {"le"}
-        for name in checks.exposed_names(family.name, family.type):
-            out[name] = labels | ({"le"} if name.endswith("_bucket") else set())
-    return out
-
-
 def metric_catalog() -> dict[str, set[str] | None]:
     """Every metric the services export -> its labels (None: not known from the source)."""
     exported = checks.exported_metrics()
     catalog: dict[str, set[str] | None] = {name: exported.labels(name) for name in exported.names}
-    catalog.update(runtime_metrics())
     catalog.update({name: set() for name in checks.PROMETHEUS_SERIES})
     return catalog
 

@@ -55,12 +55,16 @@ field                              meaning
 ``detector.lag_fifo_s``            p50/p99/max (s) reconstructed from the FIFO order (see above)
 ``detector.queue_depth_max``       the largest ``tod_detector_queue_depth`` polled
 ``detector.cpu_pct``, ``rss_mb``   the detector process: CPU % of one core over the run, peak RSS (MB)
-``detector.us_per_msg_cpu``        detector CPU time / messages handled (its cost per message, transport
-                                   and API threads included)
+``detector.handled``               messages the ingest worker handled (accepted + rejected; overflowed ones
+                                   never reached it)
+``detector.us_per_msg_cpu``        detector CPU time / messages handled (its cost per message, transport,
+                                   callback and API threads included; meaningful when saturated)
+``detector.msgs_per_cpu_s``        handled / CPU seconds: the capacity of one core at this cost
 ``detector.alerts``                ``attacked`` vehicles, ``detected`` (an alert after the attack start),
                                    ``latency_s`` p50/p99/max (attack start as published -> alert received),
                                    ``per_vehicle``, ``clean_vehicles_alerting`` and their alert kinds
-``detector.missions_installed``    missions the detector accepted before the traffic started (of N)
+``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
+                                   for at most 120 s, ``missions_install_s``)
 ``ceiling``                        the sink: ``offered``, ``decoded``, ``lost``, ``lag_s`` (exact p50/p99/
                                    max), ``cpu_pct``, ``us_per_msg_cpu``
 ``naive``                          :mod:`tod_lab.fleet_naive`'s figures (``msgs_per_cpu_s``, ``us_per_msg``)
@@ -102,6 +106,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tod_cli.metrics import histogram_summary
+from tod_cli.processes import die_with_parent
 from tod_common import keyring
 from tod_common.zenoh_io import free_port, make_config
 from tod_lab import fleet_naive, fleet_wire
@@ -130,6 +135,7 @@ class Options:
     log_dir: Path | None = None
     print_json: bool = False
     label: str = ""
+    profile: Path | None = None  # run the detector under cProfile, stats written here
 
 
 def parse_args(argv: list[str]) -> Options:
@@ -150,6 +156,8 @@ def parse_args(argv: list[str]) -> Options:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-dir", type=Path, default=None, help="keep the run directory (logs, SQLite) here")
     p.add_argument("--label", default="")
+    p.add_argument("--profile-detector", type=Path, default=None, metavar="FILE",
+                   help="run the detector under cProfile (its ingest thread; ~2x slower) and write the stats here")
     ns = p.parse_args(argv)
     if not 1 <= ns.vehicles <= 20_000:
         p.error("--vehicles must be in 1..20000")
@@ -157,7 +165,7 @@ def parse_args(argv: list[str]) -> Options:
         p.error("--seconds must be in [5, 75]")
     return Options(ns.vehicles, ns.seconds, ns.shards, ns.through_mitm, not ns.no_auth, ns.json, ns.generators,
                    ns.attacked, ns.drain, not ns.no_ceiling, not ns.no_naive, not ns.no_progress, ns.log_dir,
-                   ns.print_json, ns.label)
+                   ns.print_json, ns.label, ns.profile_detector)
 
 
 # -- /proc and /metrics ------------------------------------------------------------------------------
@@ -250,7 +258,8 @@ class Proc:
         self.proc = subprocess.Popen(
             args, stdout=subprocess.PIPE if pipes else self._log, stderr=self._log,
             stdin=subprocess.PIPE if pipes else subprocess.DEVNULL,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            preexec_fn=die_with_parent if sys.platform == "linux" else None)  # never orphaned
 
     @property
     def pid(self) -> int:
@@ -465,7 +474,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
     n = opts.vehicles
     api = free_port()
     url = f"http://127.0.0.1:{api}"
-    det = Proc("detector", [sys.executable, "-m", "tod_detector", "--connect", endpoint, "--api-port", str(api),
+    prof = ["-m", "cProfile", "-o", str(opts.profile)] if opts.profile is not None else []
+    det = Proc("detector", [sys.executable, *prof, "-m", "tod_detector", "--connect", endpoint, "--api-port", str(api),
                             "--db", str(run_dir / "alerts.sqlite"), "--max-vehicles", str(max(1000, n + 100))],
                run_dir, env={**env_keys, "TOD_DETECTOR_TOKEN": secrets.token_urlsafe(24),
                              "TOD_DETECTOR_TOKEN_FILE": "", "TOD_DETECTOR_LOG_LEVEL": "WARNING"})
@@ -485,7 +495,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         gens = _generators(opts, run_dir, endpoint, recs_path, keys_path, "detector", n_attacked)
         procs.extend(p for p, _ in gens)
         prog.update(task, description="detector: missions", total=n, completed=0)
-        deadline = time.monotonic() + 120
+        t_missions = time.monotonic()
+        deadline = t_missions + 120
         installed = 0.0
         while time.monotonic() < deadline:
             s = parse_metrics(http.get(f"{url}/metrics").text)
@@ -494,6 +505,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
             if installed >= n:
                 break
             time.sleep(0.5)
+        missions_s = time.monotonic() - t_missions
         base = parse_metrics(http.get(f"{url}/metrics").text)
         alerts_before = len(tap.got)
         t0 = _go(gens)
@@ -540,6 +552,9 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
     finally:
         tap.close()
         http.close()
+        for p in [p for p in procs if p.name in ("detector", "mitm")]:  # the next phase has the router alone
+            p.stop()
+            procs.remove(p)
     offered = sum(g["published"] for g in gstats)
 
     def delta(name: str, **labels: str) -> float:
@@ -555,7 +570,9 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
     timelines = [g["timeline"] for g in gstats]
     fifo = fifo_lags(polls, timelines, t0, offered)
     span = max(1e-9, t_end - t0)
-    handled = done_count(final) - done_count(base)
+    overflow = metric(final, "tod_detector_rejected_messages_total", reason="overflow") - metric(
+        base, "tod_detector_rejected_messages_total", reason="overflow")
+    handled = done_count(final) - done_count(base) - overflow  # what the ingest worker handled
     detector = {
         "offered": offered, "accepted": int(accepted), "lost": lost, "lost_by_cause": causes,
         "throughput_msgs_s": round(accepted / span, 1),
@@ -569,7 +586,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         "cpu_pct": round(100 * cpu / span, 1), "rss_mb": round(rss, 1),
         "us_per_msg_cpu": round(cpu / handled * 1e6, 1) if handled else None,
         "msgs_per_cpu_s": round(handled / cpu, 1) if cpu > 0 else None,
-        "missions_installed": int(installed),
+        "missions_installed": int(installed), "missions_install_s": round(missions_s, 1),
+        "handled": int(handled),
         "alerts": _alert_latency(tap.got[alerts_before:], gstats, n),
         "drain_s": round(max(0.0, t_end - (t0 + opts.seconds)), 2),
     }
@@ -727,7 +745,7 @@ def render(out: dict[str, Any]) -> str:
             f"{_ms(d['lag_hist_s']['p50'])} p99 {_ms(d['lag_hist_s']['p99'])}"
             f"{' CLIPPED at 2.5 s' if d['lag_hist_s']['clipped'] else ''}; queue max {d['queue_depth_max']}",
             f"            CPU {d['cpu_pct']} %, RSS {d['rss_mb']} MB, {d['us_per_msg_cpu']} us CPU/msg; "
-            f"missions installed {d['missions_installed']}/{out['vehicles']}",
+            f"missions installed {d['missions_installed']}/{out['vehicles']} in {d['missions_install_s']} s",
             f"            attacks detected {a['detected']}/{a['attacked']}, attack -> alert p50 "
             f"{_ms(a['latency_s']['p50'])} p99 {_ms(a['latency_s']['p99'])}; clean vehicles alerting "
             f"{a['clean_vehicles_alerting']} {a['clean_alert_kinds']}"]
@@ -758,8 +776,20 @@ def write_json(path: Path, out: dict[str, Any]) -> None:
     path.write_text(json.dumps(doc, indent=1) + "\n")
 
 
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _terminate(signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")  # unwinds through the finally blocks that stop the children
+
+
 def main(argv: list[str]) -> int:
     opts = parse_args(argv)
+    if threading_main():
+        signal.signal(signal.SIGTERM, _terminate)
     if opts.shards != 1:
         print("tod bench fleet: --shards: not implemented yet: issue 9 item 4 (partitioned detectors)",
               file=sys.stderr)
@@ -772,6 +802,11 @@ def main(argv: list[str]) -> int:
     print(render(out))
     if opts.print_json:
         print(json.dumps(out, indent=1))
+    if opts.profile is not None and opts.profile.exists():
+        import pstats
+
+        print(f"detector profile (ingest thread, cProfile) in {opts.profile}; top 25 by own time:")
+        pstats.Stats(str(opts.profile)).sort_stats("tottime").print_stats(25)
     if opts.json is not None:
         write_json(opts.json, out)
     return 0

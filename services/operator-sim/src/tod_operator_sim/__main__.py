@@ -35,6 +35,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--driver-seed", dest="driver_seeds", action="append", metavar="ID=N")
     p.add_argument("--driver-profile", choices=DRIVER_PROFILES, help="driver behaviour (default: fixed)")
+    p.add_argument("--fleet", dest="fleet_size", type=int, metavar="N",
+                   help="also drive fleet-0001..fleet-N on generated missions (one process, one queryable)")
     add_common_args(p)
     add_auth_args(p)
     return p.parse_args(argv)

@@ -93,6 +93,7 @@ class Operator:
     cmd_pub: Any
     seq: int = 0
     replans_seen: int = 0
+    completed: bool = False  # counted in tod_operator_sim_missions_completed
 
 
 class OperatorSimService:
@@ -117,7 +118,8 @@ class OperatorSimService:
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.ops: dict[str, Operator] = {}
         self._decl: list[Any] = []
-        self._queryables: list[tuple[str, Any]] = []  # (vehicle id, its mission queryable)
+        self._queryable: Any = None  # one queryable on tod/*/mission answering for every vehicle
+        self._completed = 0
         for vid, m in missions.items():
             rng = np.random.default_rng(settings.driver_seed(vid))
             driver = Driver(m, style=DriverStyle.for_profile(settings.driver_profile, rng), rng=rng)
@@ -136,17 +138,32 @@ class OperatorSimService:
             self._decl.append(
                 self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream))
             )
+        self._queryable = self.session.declare_queryable(keys.wildcard(keys.MISSION))
         for vid, op in self.ops.items():
-            key = keys.vehicle_key(vid, keys.MISSION)
-            self._queryables.append((vid, self.session.declare_queryable(key)))
-            self.session.put(key, op.mission_msg)
+            self.session.put(keys.vehicle_key(vid, keys.MISSION), op.mission_msg)
 
     def answer_queries(self) -> None:
-        """Reply from each vehicle's queryable with its own key, so ``tod/<v>/mission`` and a wildcard
-        ``tod/*/mission`` (discovery) are both answered, one reply per vehicle."""
-        for vid, q in self._queryables:
-            while (query := q.try_recv()) is not None:
+        """Answer the mission queries with one reply per vehicle of ours that the query's key expression
+        matches, each under the vehicle's own key: ``tod/<v>/mission`` gets its vehicle's mission, a wildcard
+        ``tod/*/mission`` (discovery) every vehicle's. One queryable for the whole fleet, so a station with N
+        missions does not poll N queryables per message."""
+        q = self._queryable
+        if q is None:
+            return
+        while (query := q.try_recv()) is not None:
+            for vid in self._queried(str(query.key_expr)):
                 query.reply(keys.vehicle_key(vid, keys.MISSION), self.ops[vid].mission_msg)
+
+    def _queried(self, selector: str) -> list[str]:
+        """Our vehicles whose mission key the query's key expression matches."""
+        vid = keys.parse_vehicle_key(selector, keys.MISSION)
+        if vid is not None:  # the common case, a single vehicle: no scan
+            return [vid] if vid in self.ops else []
+        try:
+            ke = zenoh.KeyExpr(selector)
+        except Exception:  # not a key expression we can match: nothing of ours
+            return []
+        return [v for v in self.ops if ke.intersects(zenoh.KeyExpr(keys.vehicle_key(v, keys.MISSION)))]
 
     def handle(self, item: Received) -> None:
         vid = keys.parse_vehicle_key(item.key, item.stream)
@@ -219,7 +236,10 @@ class OperatorSimService:
             self.metrics.replans.labels(reason=ev.reason).inc()
             log.info("%s: re-planned (%s) at t=%.1f from %s", vid, ev.reason, ev.t_sim, ev.from_node)
         op.replans_seen = len(op.driver.replans)
-        self.metrics.completed.set(sum(o.driver.completed for o in self.ops.values()))
+        if op.driver.completed and not op.completed:  # counted once per mission (O(1) per message, not O(N))
+            op.completed = True
+            self._completed += 1
+            self.metrics.completed.set(self._completed)
 
     def run(self, stop: threading.Event) -> None:
         self.declare()
@@ -232,5 +252,5 @@ class OperatorSimService:
                 self.handle(item)
             except Exception as exc:  # a driver bug must not take the operator station down
                 self.metrics.errors.report(item.stream, exc, item.key[:80])
-        for d in (*self._decl, *(q for _vid, q in self._queryables)):
+        for d in (*self._decl, *((self._queryable,) if self._queryable is not None else ())):
             d.undeclare()

@@ -10,6 +10,15 @@ from tod_common.settings import ServiceSettings
 from tod_operator_sim.driver import DriverProfile
 from tod_proto.keys import valid_vehicle_id
 
+#: ``--fleet N`` adds vehicles fleet-0001 .. fleet-N (vehicle-sim's ``--fleet`` names the same vans).
+FLEET_ID_FORMAT = "fleet-{:04d}"
+#: Mission seed of fleet vehicle i (missions generated on the synthetic grid, like ``seed:<N>``).
+FLEET_MISSION_SEED0 = 1000
+
+
+def fleet_vehicle_id(i: int) -> str:
+    return FLEET_ID_FORMAT.format(i)
+
 
 def _pairs(value: list[str], what: str) -> dict[str, str]:
     out: dict[str, str] = {}
@@ -33,6 +42,8 @@ class OperatorSimSettings(ServiceSettings, AuthSettings):
     driver_seeds: list[str] = Field(default_factory=list, description="<id>=<N>: per-driver style seed")
     driver_profile: DriverProfile = Field(
         default="fixed", description="fixed (today's driver), calm, aggressive, hesitant, or drawn per mission")
+    fleet_size: int = Field(default=0, ge=0, le=20_000,
+                       description="also drive fleet-0001..fleet-N on generated missions (seed 1000 + i)")
 
     @field_validator("missions")
     @classmethod
@@ -49,7 +60,16 @@ class OperatorSimSettings(ServiceSettings, AuthSettings):
         return value
 
     def mission_sources(self) -> dict[str, str]:
-        return _pairs(self.missions, "mission")
+        out = _pairs(self.missions, "mission")
+        for i in range(1, self.fleet_size + 1):
+            out.setdefault(fleet_vehicle_id(i), f"seed:{FLEET_MISSION_SEED0 + i}")
+        return out
 
     def driver_seed(self, vehicle_id: str) -> int:
-        return int(_pairs(self.driver_seeds, "driver seed").get(vehicle_id, "0"))
+        seeds = _pairs(self.driver_seeds, "driver seed")
+        if vehicle_id in seeds:
+            return int(seeds[vehicle_id])
+        prefix = FLEET_ID_FORMAT.split("{")[0]
+        if vehicle_id.startswith(prefix) and vehicle_id[len(prefix):].isdigit():
+            return int(vehicle_id[len(prefix):])  # each fleet driver its own style
+        return 0

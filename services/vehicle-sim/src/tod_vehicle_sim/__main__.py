@@ -31,6 +31,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="plant profile: nominal (the physics core as is, default), spread (each van drawn from "
                         "the fleet distribution), adverse (spread plus low friction, gusts, grades, 3x noise)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--fleet", dest="fleet_size", type=int, metavar="N",
+                   help="also simulate fleet-0001..fleet-N (one process)")
     p.add_argument("--command-timeout-s", type=float)
     p.add_argument("--telemetry-direct", action="store_true", default=None,
                    help="publish on tod/<v>/telemetry (no MITM relay in the path)")

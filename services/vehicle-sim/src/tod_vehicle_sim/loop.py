@@ -25,7 +25,7 @@ from tod_proto import tod_pb2
 from tod_vehicle_sim.params import Config
 from tod_vehicle_sim.physics import Controls
 from tod_vehicle_sim.plant import FleetPlant, VehicleDraw, World
-from tod_vehicle_sim.telemetry import build_telemetry
+from tod_vehicle_sim.telemetry import Row, build_fleet_telemetry
 
 FAILSAFE_BRAKE_PCT = 30.0
 COMMAND_TIMEOUT_FAULT = "command_timeout"
@@ -111,19 +111,19 @@ class StepLoop:
         if not self.slots:
             return []
         sig = self.plant.step(self.controls() if controls is None else controls, self.dt)
-        out = []
-        for i, s in enumerate(self.slots):
+        rows = []
+        for s in self.slots:
             s.t_sim = round(s.t_sim + self.dt, 6)
             echo = None
             if s.last_cmd is not None:
                 c = s.last_cmd
                 echo = tod_pb2.CommandEcho(seq=c.header.seq, steering_wheel_deg=c.steering_wheel_deg,
                                            accelerator_pct=c.accelerator_pct, brake_pct=c.brake_pct)
-            msg = build_telemetry(sig, i, vehicle_id=s.vehicle_id, config=s.config, seq=s.seq, t_sim=s.t_sim,
-                                  origin=s.origin, echo=echo, commands_received=s.commands_received,
-                                  faults=s.faults, commands_rejected_auth=s.commands_rejected_auth)
-            if t_wall_ns is not None:
-                msg.header.t_wall_ns = t_wall_ns
+            rows.append(Row(s.vehicle_id, s.config, s.seq, s.t_sim, s.origin, echo, s.commands_received,
+                            s.faults, s.commands_rejected_auth))
             s.seq += 1
-            out.append(msg)
+        out = build_fleet_telemetry(sig, rows)  # the whole tick's field packing at once
+        if t_wall_ns is not None:
+            for msg in out:
+                msg.header.t_wall_ns = t_wall_ns
         return out

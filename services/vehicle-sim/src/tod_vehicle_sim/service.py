@@ -34,6 +34,7 @@ import contextlib
 import json
 import logging
 import math
+import queue
 import threading
 import time
 import zlib
@@ -157,20 +158,28 @@ class VehicleSimService:
             )
 
     def request_missions(self) -> None:
-        """Ask each wanted vehicle's mission queryable (answers land in the inbox)."""
+        """Ask the mission queryable of each wanted vehicle that has none yet, without waiting: the replies
+        land in the inbox from the query callbacks (a fleet of N vehicles costs N non-blocking queries,
+        not N round trips of the tick thread)."""
         for vid in self.wanted:
             if vid in self.index:
                 continue
             key = keys.vehicle_key(vid, keys.MISSION)
             try:
-                for reply in self.session.get(key, timeout=0.5):
-                    if reply.ok is not None:
-                        self.inbox.put(Received(keys.MISSION, str(reply.ok.key_expr),
-                                                reply.ok.payload.to_bytes(), time.time_ns()))
+                self.session.get(key, self._on_mission_reply, timeout=2.0)
             except zenoh.ZError as exc:  # router not reachable yet
                 log.debug("mission query for %s failed: %s", vid, exc)
             except Exception as exc:
                 self.metrics.errors.report("mission_query", exc)
+
+    def _on_mission_reply(self, reply: Any) -> None:  # a Zenoh callback: only enqueue
+        if reply.ok is None:
+            return
+        try:
+            self.inbox.put(Received(keys.MISSION, str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
+                                    time.time_ns()))
+        except queue.Full:
+            self.metrics.rejected.reject("overflow", keys.MISSION)
 
     def _join(self, vehicle_id: str, mission: tod_pb2.Mission) -> None:
         origin, x, y, heading = start_pose(mission.geojson)

@@ -13,6 +13,13 @@ from tod_proto.keys import valid_vehicle_id
 from tod_vehicle_sim.params import CONFIGS, Config
 from tod_vehicle_sim.plant import PLANTS, PlantProfile
 
+#: ``--fleet N`` adds vans fleet-0001 .. fleet-N (operator-sim's ``--fleet`` drives the same ids).
+FLEET_ID_FORMAT = "fleet-{:04d}"
+
+
+def fleet_vehicle_id(i: int) -> str:
+    return FLEET_ID_FORMAT.format(i)
+
 
 class VehicleSimSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_VEHICLE_SIM_")
@@ -37,6 +44,8 @@ class VehicleSimSettings(ServiceSettings, AuthSettings):
     )
     mission_wait_s: float = Field(default=60.0, gt=0.0, description="wall seconds to wait for each vehicle's mission")
     max_vehicles: int = Field(default=10_000, ge=1)
+    fleet_size: int = Field(default=0, ge=0, le=20_000,
+                       description="also simulate fleet-0001..fleet-N (ev1, ev2, ev4 in turn; the --plant profile)")
 
     @field_validator("vehicles")
     @classmethod
@@ -63,4 +72,9 @@ class VehicleSimSettings(ServiceSettings, AuthSettings):
             parts = item.split(":")
             plant = parts[2] if len(parts) == 3 else self.plant
             out.append((parts[0], cast(Config, parts[1]), cast(PlantProfile, plant)))
+        named = {vid for vid, _c, _p in out}
+        for i in range(1, self.fleet_size + 1):
+            vid = fleet_vehicle_id(i)
+            if vid not in named:
+                out.append((vid, CONFIGS[(i - 1) % len(CONFIGS)], self.plant))
         return out

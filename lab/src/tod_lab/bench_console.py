@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -109,7 +110,7 @@ def start_detector(endpoint: str, tmp: Path, *extra: str) -> Detector:
 def _dense(route: Sequence[tuple[float, float]], step_m: float = 0.5) -> list[tuple[float, float, float]]:
     """(x, y, heading) every ``step_m`` along the polyline."""
     out: list[tuple[float, float, float]] = []
-    for (x0, y0), (x1, y1) in zip(route[:-1], route[1:], strict=True):
+    for (x0, y0), (x1, y1) in itertools.pairwise(route):
         d = math.hypot(x1 - x0, y1 - y0)
         if d <= 0:
             continue
@@ -414,13 +415,11 @@ def _restart(chrome: Chromium, det: Detector, fleet: Fleet, figs: Figures, vid: 
 
 
 def run(n: int, runs: int, alerts_per_run: int, restart: bool, progress: Any = None) -> Figures:
-    from tod_common.zenoh_io import free_port as _free
-
     import zenoh
 
     figs = Figures(n, runs)
     tmp = Path(tempfile.mkdtemp(prefix="pcads-bench-console-"))
-    port = _free()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(make_config("router", listen=[endpoint]))
     vans = [(f"veh-{i:03d}", ("ev1", "ev2", "ev4")[i % 3], 100 + i) for i in range(n)]
@@ -473,7 +472,7 @@ def report(figs: Figures) -> str:
         f"  first render (navigation -> map with {figs.vehicles} vehicles): median "
         + (f"{fr['median']:.3f} s" if fr["median"] is not None else "n/a")
         + f"  (target <= {TARGET_FIRST_RENDER_S:g} s: {mark(fr['met'])})",
-        f"  SSE alert delivery (stored -> received in the page): median "
+        "  SSE alert delivery (stored -> received in the page): median "
         + (f"{sse['median']:.0f} ms over {len(sse['samples'])} alerts" if sse["median"] is not None else "n/a")
         + f"  (target <= {TARGET_SSE_MS:g} ms: {mark(sse['met'])})",
         f"  JavaScript errors: {err['count']}  (target 0: {mark(err['met'])})",

@@ -23,7 +23,7 @@ from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert
 from tod_detector.repository import AlertQuery
 from tod_detector.server import ApiServer
 from tod_detector.store_sqlite import SqliteAlertRepository
-from tod_detector.views import MissionProgress, VehicleState, VehicleSummary
+from tod_detector.views import FleetItem, MissionProgress, VehicleState, VehicleSummary
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
 TOKEN = "test-detector-token-0123456789ab"
@@ -36,12 +36,22 @@ class MemoryVehicles:
 
     def __init__(self) -> None:
         self.states: dict[str, VehicleState] = {}
+        self.missions: dict[str, dict[str, Any]] = {}
 
     def list_vehicles(self) -> list[VehicleSummary]:
         return [VehicleSummary(**s.model_dump(include=set(VehicleSummary.model_fields))) for s in self.states.values()]
 
     def vehicle(self, vehicle_id: str) -> VehicleState | None:
         return self.states.get(vehicle_id)
+
+    def mission(self, vehicle_id: str) -> dict[str, Any] | None:
+        return self.missions.get(vehicle_id)
+
+    def fleet(self) -> list[FleetItem]:
+        return [FleetItem(vehicle_id=s.vehicle_id, config=s.config, position=s.position, speed_mps=s.speed_mps,
+                          heading_deg=s.heading_deg, alerts_firing=s.alerts_firing, mission_id=s.mission_id,
+                          mission_progress=s.mission_progress, last_seen_sim=s.last_seen_sim)
+                for s in self.states.values()]
 
 
 @dataclass
@@ -395,6 +405,7 @@ def test_docs_and_openapi(api: Api) -> None:
         "until",
         "cursor",
         "limit",
+        "lifecycle",
     }
     problem = alerts["responses"]["422"]["content"]
     assert list(problem) == ["application/problem+json"]
@@ -405,7 +416,8 @@ def test_docs_and_openapi(api: Api) -> None:
 
 
 def test_server_binds_a_free_port_and_stops() -> None:
-    app = create_app(repo=_NoRepo(), vehicles=MemoryVehicles(), readiness=lambda: {}, registry=CollectorRegistry())
+    app = create_app(repo=SqliteAlertRepository(":memory:"),
+                      vehicles=MemoryVehicles(), readiness=lambda: {}, registry=CollectorRegistry())
     server = ApiServer(app, "127.0.0.1", 0)
     assert server.port == 0
     server.start(timeout=10)
@@ -427,28 +439,10 @@ def test_server_reports_a_taken_port() -> None:
         s.listen()
         taken = s.getsockname()[1]
         server = ApiServer(
-            create_app(repo=_NoRepo(), vehicles=MemoryVehicles(), readiness=dict, registry=CollectorRegistry()),
+            create_app(repo=SqliteAlertRepository(":memory:"),
+                      vehicles=MemoryVehicles(), readiness=dict, registry=CollectorRegistry()),
             "127.0.0.1",
             taken,
         )
         with pytest.raises(OSError):
             server.start()
-
-
-class _NoRepo:
-    """An empty repository for the server lifecycle tests (no alerts are read)."""
-
-    def upsert(self, alert: NewAlert) -> tuple[Alert, bool]:
-        raise NotImplementedError
-
-    def get(self, alert_id: str) -> Alert | None:
-        return None
-
-    def query(self, q: AlertQuery, *, cursor: str | None = None, limit: int = 100) -> Any:
-        raise NotImplementedError
-
-    def writable(self) -> bool:
-        return True
-
-    def close(self) -> None:
-        pass

@@ -341,7 +341,7 @@ def test_alerts_and_ids_survive_a_restart(tmp_path: Path) -> None:
 
     reopened = SqliteAlertRepository(str(path), clock=clock)
     try:
-        assert reopened.schema_version() == 2
+        assert reopened.schema_version() == 3
         after = all_alerts(reopened, limit=8)
         assert after == before  # ids, order and every field
         assert reopened.get(before[0].id) == before[0]

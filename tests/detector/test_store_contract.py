@@ -109,7 +109,7 @@ class Backend:
 
 class SqliteBackend(Backend):
     name = "sqlite"
-    schema_version = 2
+    schema_version = 3
 
     def __init__(self, path: Path) -> None:
         super().__init__()
@@ -139,7 +139,7 @@ class SqliteBackend(Backend):
 
 class PostgresBackend(Backend):
     name = "postgres"
-    schema_version = 1
+    schema_version = 2
 
     def __init__(self, server: PostgresServer) -> None:
         super().__init__()
@@ -615,10 +615,10 @@ def test_a_newer_schema_is_refused(postgres_server: PostgresServer) -> None:
     backend._raw("UPDATE schema_version SET version = 99")
     with pytest.raises(StoreStartError, match="newer"):
         backend.open()
-    backend._raw("UPDATE schema_version SET version = 1")
+    backend._raw("UPDATE schema_version SET version = 2")
     store = backend.open()
     try:
-        assert store.schema_version() == 1  # the refused open changed nothing
+        assert store.schema_version() == 2  # the refused open changed nothing
     finally:
         store.close()
 

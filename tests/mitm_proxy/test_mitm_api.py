@@ -84,7 +84,7 @@ def test_422_problem_names_the_field(
     assert r.status_code == 422
     assert r.headers["content-type"].startswith("application/problem+json")
     p = r.json()
-    assert p["status"] == 422 and field in [e["field"] for e in p["errors"]]
+    assert p["status"] == 422 and field in [e["name"] for e in p["errors"]]
     assert field in p["detail"]
     assert ctl.list() == []
 
@@ -151,9 +151,9 @@ def test_bad_proto_bodies_and_media_types(api: tuple[httpx.Client, AttackControl
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
     bad = tod_pb2.AttackSpec(vehicle_id="van-1", profile="sine").SerializeToString()
     r = client.post("/api/v1/attacks", content=bad, headers={"content-type": "application/x-protobuf"})
-    assert r.status_code == 422 and [e["field"] for e in r.json()["errors"]] == ["period_s"]
+    assert r.status_code == 422 and [e["name"] for e in r.json()["errors"]] == ["period_s"]
     r = client.post("/api/v1/attacks", json={"vehicleId": "van-1", "profile": "pulse", "durationS": -1.0})
-    assert r.status_code == 422 and [e["field"] for e in r.json()["errors"]] == ["duration_s"]
+    assert r.status_code == 422 and [e["name"] for e in r.json()["errors"]] == ["duration_s"]
     r = client.post("/api/v1/attacks", content=b"vehicle_id=v", headers={"content-type": "text/plain"})
     assert r.status_code == 415 and r.json()["status"] == 415
     assert ctl.list() == []

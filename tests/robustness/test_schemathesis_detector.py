@@ -7,8 +7,9 @@ check runs: no server error, status code / content type / headers / body conform
 to the schema, invalid input is rejected, valid input accepted. The store is
 seeded with alerts at and beyond the store's time range (built directly and by a
 real :class:`DetectorCore` from telemetry with ``t_wall_ns`` = INT64_MAX and 0),
-and the vehicle directory is the service's real :class:`LiveVehicles` over that
-core.
+and the vehicle directory is the service's real :class:`ConsoleVehicles` over that
+core. Writes (lifecycle, silences) are called with the token. The two event streams never end,
+so they are left to tests/detector/test_alert_streams.py.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from schemathesis.checks import positive_data_acceptance
 from tod_common.tokens import TokenConfig, WriteAuth
 from tod_detector.api import create_app
 from tod_detector.core import DetectorCore
-from tod_detector.directory import LiveVehicles
+from tod_detector.fleet_view import ConsoleVehicles
 from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
 from tod_detector.repository import AlertQuery, exact_ns
 from tod_detector.server import ApiServer
@@ -112,7 +113,7 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
     assert repo.rows >= len(_seed_alerts()) + 2  # the gap alerts of van-max and van-zero are stored
     app = create_app(
         repo=repo,
-        vehicles=LiveVehicles(core, lock, repo),
+        vehicles=ConsoleVehicles(core, lock, repo),
         readiness=lambda: {"zenoh": True, "database": repo.writable()},
         registry=registry,
         auth=WriteAuth("detector", TokenConfig(TOKEN.encode()), registry),
@@ -132,6 +133,9 @@ class _SchemaOnly:
     def __getattr__(self, name: str) -> Any:
         raise AssertionError(f"not used to build the schema: {name}")
 
+    def listen(self, _listener: Any) -> None:
+        pass
+
 
 def _openapi() -> dict[str, Any]:
     stub: Any = _SchemaOnly()
@@ -143,7 +147,8 @@ def _openapi() -> dict[str, Any]:
 # running server, but 4.32.5's lazy loader reads `request.node._nodeid`, which pytest 9 no longer has.
 # The served document is asserted equal to this one below.
 OPENAPI = _openapi()
-schema = schemathesis.openapi.from_dict(OPENAPI)
+STREAMS = ("/api/v1/alerts/stream", "/api/v1/vehicles/stream")
+schema = schemathesis.openapi.from_dict(OPENAPI).exclude(path=list(STREAMS))
 schema.config.generation.update(max_examples=MAX_EXAMPLES, deterministic=True, database="none")
 schema.config.seed = 11  # the same cases on every run and in any test order
 REVERSED_WINDOW = {"name": "until", "reason": "must not be before since"}
@@ -166,6 +171,22 @@ def _reversed_window(case: Any) -> bool:
         return False
 
 
+SILENCE_WINDOW = ("endsAt must be after startsAt (or after now)", "endsAt must be in the future",
+                  "a silence may last at most 366 days")
+
+
+SILENCE_REGEX = ("Value error, not a valid regular expression",
+                 "Value error, a regex may have at most 3 quantifiers and no quantified group")
+
+
+def _silence_window(problem: dict[str, Any]) -> bool:
+    """The rules of a silence OpenAPI cannot state: its window (vs now) and a regex matcher's syntax."""
+    errors = problem.get("errors") or []
+    return bool(errors) and all(
+        (e["name"] == "endsAt" and e["reason"] in SILENCE_WINDOW)
+        or (e["name"].startswith("matchers.") and e["reason"] in SILENCE_REGEX) for e in errors)
+
+
 @schema.parametrize()
 def test_detector_api_conforms_and_never_fails(case: Any, detector: Detector) -> None:
     response = case.call(base_url=detector.url, headers={"Authorization": f"Bearer {TOKEN}"})
@@ -173,6 +194,8 @@ def test_detector_api_conforms_and_never_fails(case: Any, detector: Detector) ->
     if response.status_code == 422 and response.json().get("errors") == [REVERSED_WINDOW]:
         assert _reversed_window(case)  # given for exactly that, and then the parameters may each be schema-valid
         excluded = [positive_data_acceptance]
+    elif response.status_code == 422 and case.path == "/api/v1/silences" and _silence_window(response.json()):
+        excluded = [positive_data_acceptance]  # a window ending in the past or before it starts: not in OpenAPI
     case.validate_response(response, excluded_checks=excluded)
 
 

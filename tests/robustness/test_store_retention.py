@@ -434,7 +434,7 @@ def test_a_v1_store_is_migrated_and_its_unreadable_rows_repaired(path: Path, clo
     conn.close()
     repo = open_store(path, clocks, max_rows=10)
     try:
-        assert repo.schema_version() == 2 and repo.rows == 1
+        assert repo.schema_version() == 3 and repo.rows == 1
         [a] = everything(repo)
         assert a.starts_at_sim == 0.0 and a.summary == "gap #1"
     finally:

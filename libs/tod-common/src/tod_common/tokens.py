@@ -8,6 +8,15 @@ the service's token. Configuration, read once at start-up (``<P>`` = ``TOD_MITM`
   / Kubernetes secret; surrounding whitespace and the final newline are ignored).
   Setting both is an error; an empty variable counts as unset. A token is at least :data:`MIN_TOKEN_CHARS` characters of
   the RFC 6750 ``b64token`` alphabet (``secrets.token_urlsafe(32)`` is a good one).
+- **Principals** (who wrote: the actor of the detector's audit trail). The file (or the variable) may
+  instead hold one ``name:token`` per line (``#`` comments and blank lines ignored), one token per
+  operator or tool: ``alice:Zk3...``, ``soc-bot:Qm9...``. A name is 1..64 of ``A-Z a-z 0-9 _ . @ -``;
+  names and tokens must be unique (``:`` is not in the token alphabet, so the two forms cannot be
+  confused). A single token without a name identifies the principal :data:`DEFAULT_PRINCIPAL`
+  (``operator``); with the insecure opt-out every writer is :data:`ANONYMOUS` (``anonymous``). The
+  principal a request's token identifies is put in ``request.state.principal`` (ASGI
+  ``scope["state"]["principal"]``) by :class:`WriteGuard`; an endpoint records that, never a name the
+  client sent.
 - Neither set: **every write is refused** (403, reason ``not_configured``): a service
   started without a token fails closed, it never silently accepts anonymous writes.
 - ``<P>_INSECURE_NO_TOKEN=1``: the explicit local-development opt-out; writes are open
@@ -53,6 +62,10 @@ MAX_TOKEN_CHARS = 4096
 #: RFC 6750 section 2.1 ``b64token``
 _B64TOKEN = re.compile(rb"[A-Za-z0-9\-._~+/]+=*")
 REASONS = ("missing", "malformed", "wrong", "not_configured")
+DEFAULT_PRINCIPAL = "operator"
+ANONYMOUS = "anonymous"
+PRINCIPAL_PATTERN = r"^[A-Za-z0-9_.@-]{1,64}$"
+_PRINCIPAL = re.compile(PRINCIPAL_PATTERN)
 _TRUE = frozenset({"1", "true", "yes", "on"})
 _FALSE = frozenset({"", "0", "false", "no", "off"})
 
@@ -63,17 +76,30 @@ class TokenConfigError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class TokenConfig:
-    """The configured token (``None``: none) and the insecure opt-out; ``source`` says where it came from."""
+    """The configured token (``None``: none) or named tokens, and the insecure opt-out; ``source`` says where
+    they came from. ``token`` identifies :data:`DEFAULT_PRINCIPAL`; ``principals`` are ``(name, token)`` pairs."""
 
     token: bytes | None = field(default=None, repr=False)
     insecure: bool = False
     source: str = "none"
+    principals: tuple[tuple[str, bytes], ...] = field(default=(), repr=False)
 
     def __post_init__(self) -> None:
-        if self.token is not None:
-            _validate(self.token, self.source)
-            if self.insecure:
-                raise TokenConfigError(f"{self.source}: a token and the insecure no-token opt-out contradict")
+        entries = self.entries
+        for name, token in entries:
+            _validate(token, self.source)
+            if _PRINCIPAL.fullmatch(name) is None:
+                raise TokenConfigError(f"{self.source}: a principal name must be 1..64 of A-Z a-z 0-9 _ . @ -")
+        if len({n for n, _ in entries}) != len(entries) or len({t for _, t in entries}) != len(entries):
+            raise TokenConfigError(f"{self.source}: every principal name and every token must be unique")
+        if entries and self.insecure:
+            raise TokenConfigError(f"{self.source}: a token and the insecure no-token opt-out contradict")
+
+    @property
+    def entries(self) -> tuple[tuple[str, bytes], ...]:
+        """Every ``(principal, token)`` that may write."""
+        unnamed = ((DEFAULT_PRINCIPAL, self.token),) if self.token is not None else ()
+        return (*self.principals, *unnamed)
 
     @property
     def required(self) -> bool:
@@ -87,6 +113,23 @@ def _validate(token: bytes, source: str) -> None:
             f"{source}: a token must be {MIN_TOKEN_CHARS}..{MAX_TOKEN_CHARS} characters of A-Z a-z 0-9 - . _ ~ + / "
             "(optionally ending in =); generate one with: python -c 'import secrets; print(secrets.token_urlsafe(32))'"
         )
+
+
+def parse_tokens(raw: bytes, source: str, insecure: bool = False) -> TokenConfig:
+    """A token, or ``name:token`` lines (see the module doc), as a :class:`TokenConfig`."""
+    lines = [ln.strip() for ln in raw.strip().splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith(b"#")]
+    if not any(b":" in ln for ln in lines):
+        if len(lines) > 1:
+            raise TokenConfigError(f"{source}: several tokens need a name each (one name:token per line)")
+        return TokenConfig(lines[0] if lines else raw.strip(), insecure, source)
+    pairs = []
+    for ln in lines:
+        name, sep, token = ln.partition(b":")
+        if not sep:
+            raise TokenConfigError(f"{source}: with named tokens every line must be name:token")
+        pairs.append((name.strip().decode("utf-8", "replace"), token.strip()))
+    return TokenConfig(None, insecure, source, tuple(pairs))
 
 
 def env_prefix(service: str) -> str:
@@ -112,9 +155,9 @@ def token_config(service: str, environ: Mapping[str, str] | None = None) -> Toke
             raw = Path(path).read_bytes()
         except OSError as exc:
             raise TokenConfigError(f"{p}_TOKEN_FILE: cannot read {path}: {exc.strerror or exc}") from None
-        return TokenConfig(raw.strip(), insecure, f"{p}_TOKEN_FILE ({path})")
+        return parse_tokens(raw, f"{p}_TOKEN_FILE ({path})", insecure)
     if value is not None:
-        return TokenConfig(value.strip().encode("utf-8", "replace"), insecure, f"{p}_TOKEN")
+        return parse_tokens(value.strip().encode("utf-8", "replace"), f"{p}_TOKEN", insecure)
     return TokenConfig(None, insecure, "none")
 
 
@@ -124,20 +167,32 @@ def _digest(b: bytes) -> bytes:
 
 def check(config: TokenConfig, authorization: Iterable[bytes]) -> str | None:
     """``None`` if a write with these ``Authorization`` header values is allowed, else the reason (:data:`REASONS`)."""
-    if config.token is None:
-        return None if config.insecure else "not_configured"
+    return identify(config, authorization)[1]
+
+
+def identify(config: TokenConfig, authorization: Iterable[bytes]) -> tuple[str | None, str | None]:
+    """``(principal, None)`` if a write with these ``Authorization`` values is allowed, else ``(None, reason)``.
+
+    Every configured token is compared (constant time, no early exit), so timing tells nothing either.
+    """
+    entries = config.entries
+    if not entries:
+        return (ANONYMOUS, None) if config.insecure else (None, "not_configured")
     values = list(authorization)
     if not values:
-        return "missing"
+        return None, "missing"
     if len(values) > 1:
-        return "malformed"
+        return None, "malformed"
     scheme, _, credentials = values[0].strip().partition(b" ")
     credentials = credentials.strip()
     if scheme.lower() != b"bearer" or len(credentials) > MAX_TOKEN_CHARS or _B64TOKEN.fullmatch(credentials) is None:
-        return "malformed"
-    if not hmac.compare_digest(_digest(credentials), _digest(config.token)):
-        return "wrong"
-    return None
+        return None, "malformed"
+    presented = _digest(credentials)
+    found: str | None = None
+    for name, token in entries:
+        if hmac.compare_digest(presented, _digest(token)):
+            found = name
+    return (found, None) if found is not None else (None, "wrong")
 
 
 def needs_token(method: str) -> bool:
@@ -187,7 +242,7 @@ class WriteAuth:
         if config.insecure:
             self._log.warning("REST writes are OPEN to anyone who reaches the port (%s_INSECURE_NO_TOKEN): "
                               "local development only", env_prefix(service))
-        elif config.token is None:
+        elif not config.entries:
             self._log.warning("no %s_TOKEN / %s_TOKEN_FILE configured: every REST write is refused",
                               env_prefix(service), env_prefix(service))
 
@@ -198,13 +253,17 @@ class WriteAuth:
 
     def verdict(self, method: str, authorization: Iterable[bytes], where: str) -> Refusal | None:
         """``None`` if allowed, else the refusal (counted and logged throttled; ``where`` is for the log)."""
+        return self.authorize(method, authorization, where)[1]
+
+    def authorize(self, method: str, authorization: Iterable[bytes], where: str) -> tuple[str | None, Refusal | None]:
+        """``(principal, None)`` for an allowed write (``(None, None)`` for a read), else ``(None, refusal)``."""
         if not needs_token(method):
-            return None
-        reason = check(self.config, authorization)
+            return None, None
+        principal, reason = identify(self.config, authorization)
         if reason is None:
-            return None
+            return principal, None
         self.failures.reject(reason, where)
-        return refusal(reason, self.realm)
+        return None, refusal(reason, self.realm)
 
     def failure_count(self, reason: str) -> float:
         return self.failures.count(reason)
@@ -223,9 +282,11 @@ class WriteAuth:
         async def require_token(request: Request, _credentials: Any = credentials) -> None:
             # _credentials puts the scheme into OpenAPI; the check is ours (all the headers, constant time)
             headers = request.headers.getlist("authorization")
-            refused = self.verdict(request.method, [h.encode("latin-1") for h in headers], _where(request.scope))
+            principal, refused = self.authorize(request.method, [h.encode("latin-1") for h in headers],
+                                                _where(request.scope))
             if refused is not None:
                 raise HTTPException(refused.status, refused.detail, headers=refused.headers or None)
+            request.state.principal = principal
 
         # this module's annotations are strings and these types are imported here: give FastAPI the objects
         require_token.__annotations__ = {"request": Request, "_credentials": HTTPAuthorizationCredentials | None,
@@ -248,8 +309,10 @@ class WriteGuard:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http":
             headers = [v for k, v in scope.get("headers", ()) if k == b"authorization"]
-            refused = self.auth.verdict(str(scope.get("method", "")), headers, _where(scope))
+            principal, refused = self.auth.authorize(str(scope.get("method", "")), headers, _where(scope))
             if refused is not None:
                 await send_problem(send, refused.status, refused.detail, headers=refused.headers)
                 return
+            if principal is not None:
+                scope.setdefault("state", {})["principal"] = principal
         await self.app(scope, receive, send)

@@ -20,7 +20,7 @@ from tod_common.tokens import TokenConfigError, token_config
 from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
-from tod_detector.directory import LiveVehicles
+from tod_detector.fleet_view import ConsoleVehicles
 from tod_detector.physics_stage import shipped_stage
 from tod_detector.repository import AlertRepository
 from tod_detector.residual import ResidualCalibration
@@ -43,6 +43,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--idle-ttl-s", type=float)
     p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
     p.add_argument("--alert-max-rows", type=int, help="retention: keep at most this many alerts (0 = no limit)")
+    p.add_argument("--webhook-url", dest="webhook_urls", action="append", metavar="URL",
+                   help="an Alertmanager-compatible receiver, e.g. http://alertmanager:9093 (repeatable)")
+    p.add_argument("--public-url", help="the detector's URL as receivers reach it (the webhook's generatorURL)")
     add_common_args(p)
     add_auth_args(p)
     return p.parse_args(argv)
@@ -85,10 +88,10 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
                                       mission_duty=settings.mission_parse_share, auth=auth)
-            app = create_app(repo=repo, vehicles=LiveVehicles(core, service.lock, repo),
+            app = create_app(settings, repo=repo, vehicles=ConsoleVehicles(core, service.lock, repo),
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry, errors=errors)
-            with ApiServer(app, settings.api_host, settings.api_port):
+            with ApiServer(app, settings.api_host, settings.api_port, name="detector-api"):
                 service.run(stop)
     finally:
         repo.close()

@@ -71,12 +71,49 @@ class NewAlert(BaseModel):
     suppressed_reason: str | None = None
 
 
+class LifecycleState(StrEnum):
+    """The operator's view of an alert (independent of the detector's ``status``)."""
+
+    OPEN = "open"
+    ACKNOWLEDGED = "acknowledged"
+    RESOLVED = "resolved"
+
+
+class AuditAction(StrEnum):
+    ACK = "ack"
+    RESOLVE = "resolve"
+    COMMENT = "comment"
+    SILENCED = "silenced"  # a silence began to match (actor: its creator)
+    UNSILENCED = "unsilenced"  # a silence that matched was expired (actor: who expired it)
+    REOPENED = "reopened"  # the detector raised a resolved alert again (actor: detector)
+
+
+class AuditEntry(BaseModel):
+    """Who did what to an alert, and when (stored with the alert, never rewritten)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    at: datetime
+    actor: str = Field(description="The principal of the bearer token (or `detector`)")
+    action: AuditAction
+    text: str | None = None
+
+
+class Lifecycle(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    state: LifecycleState = LifecycleState.OPEN
+    silenced_by: list[str] = Field(default_factory=list, description="Ids of the silences matching the alert")
+    audit: list[AuditEntry] = Field(default_factory=list, description="Oldest first")
+
+
 class Alert(NewAlert):
     """A stored alert."""
 
     id: str
     updated_at: datetime
     occurrences: int = 1
+    lifecycle: Lifecycle = Field(default_factory=Lifecycle)
 
 
 def fingerprint(*parts: object) -> str:

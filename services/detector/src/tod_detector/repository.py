@@ -13,11 +13,15 @@ The helpers are pure and never raise for any ``datetime``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert, Severity
+from tod_detector.model import Alert, AlertKind, AlertStatus, LifecycleState, NewAlert, Severity
+
+if TYPE_CHECKING:
+    from tod_detector.silencing import Silence, SilenceSpec
 
 MAX_PAGE = 1000
 
@@ -80,12 +84,38 @@ class AlertQuery:
     status: AlertStatus | None = None
     since: datetime | None = None  # starts_at >= since
     until: datetime | None = None  # starts_at < until
+    lifecycle: LifecycleState | None = None
 
 
 @dataclass(frozen=True)
 class Page:
     items: list[Alert]
     next_cursor: str | None
+
+
+@dataclass(frozen=True)
+class Change:
+    """One stored change of an alert: ``seq`` is the store's change sequence (persisted, increasing, never
+    reused, shared by every writer of the store), ``alert`` the alert as stored by it, ``action`` what
+    changed it (``created``, ``updated`` by the detector; ``ack``, ``resolve``, ``comment``, ``silenced``,
+    ``unsilenced`` by an operator; ``replayed`` for a change read back by :meth:`AlertRepository.changes`)."""
+
+    seq: int
+    alert: Alert
+    action: str = "replayed"
+
+
+#: Called by a store after each committed change (from the writing thread; must not block).
+ChangeListener = Callable[[Change], None]
+#: At most this many silences are kept (expired ones are deleted after :data:`SILENCE_KEEP_EXPIRED`).
+MAX_SILENCES = 10_000
+SILENCE_KEEP_EXPIRED = timedelta(days=30)
+#: A new silence is applied to at most this many unresolved stored alerts (newest first).
+SILENCE_APPLY_MAX = 10_000
+
+
+class SilenceLimit(Exception):
+    """The store holds :data:`MAX_SILENCES` silences already (answered 409)."""
 
 
 class AlertRepository(Protocol):
@@ -102,6 +132,44 @@ class AlertRepository(Protocol):
 
     def query(self, q: AlertQuery, *, cursor: str | None = None, limit: int = 100) -> Page:
         """Newest first; ``cursor`` from a previous page (stable under concurrent inserts and pruning)."""
+        ...
+
+    def update(self, alert_id: str, change: Callable[[Alert], Alert], action: str) -> Alert | None:
+        """Apply ``change`` (a pure lifecycle transition) to the stored alert atomically; ``None`` if unknown.
+
+        Exceptions of ``change`` (e.g. a lifecycle conflict) propagate and nothing is written.
+        """
+        ...
+
+    def changes(self, after: int, limit: int = 500) -> list[Change]:
+        """The alerts changed after change ``after``, in change order (each alert with its latest change)."""
+        ...
+
+    def last_change(self) -> int:
+        """The newest change sequence (0 for an empty store)."""
+        ...
+
+    def firing_by_vehicle(self) -> dict[str, tuple[int, Severity]]:
+        """Per vehicle with firing alerts: their number and the worst severity (one query)."""
+        ...
+
+    def silences(self) -> list[Silence]:
+        """Every kept silence, newest first, with its status as of now."""
+        ...
+
+    def get_silence(self, silence_id: str) -> Silence | None: ...
+
+    def add_silence(self, spec: SilenceSpec, created_by: str) -> Silence:
+        """Store a new silence and apply it to the matching unresolved alerts (``ValueError`` for a bad
+        window, :class:`SilenceLimit` when full)."""
+        ...
+
+    def expire_silence(self, silence_id: str, actor: str) -> Silence | None:
+        """End a silence now (the alerts it silenced record it); ``None`` if unknown."""
+        ...
+
+    def listen(self, listener: ChangeListener) -> None:
+        """Call ``listener`` after every committed change (exceptions are logged, never fail the write)."""
         ...
 
     def writable(self) -> bool: ...

@@ -28,6 +28,19 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     queue_size: int = Field(default=50_000, ge=100)
     mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,
                                        description="share of one core the mission worker may spend parsing")
+    public_url: str | None = Field(default=None, description="the detector's URL as receivers reach it (the "
+                                   "webhook's generatorURL); default http://<api_host>:<api_port>")
+    webhook_urls: list[str] = Field(default_factory=list, description="Alertmanager-compatible receivers (base "
+                                    "URL; /api/v2/alerts is appended); env: a JSON list")
+    webhook_queue_size: int = Field(default=1000, ge=1, le=1_000_000)
+    webhook_max_attempts: int = Field(default=6, ge=1, le=100)
+    webhook_backoff_s: float = Field(default=0.5, gt=0.0, le=60.0, description="first retry delay (doubles)")
+    webhook_backoff_max_s: float = Field(default=30.0, gt=0.0, le=3600.0)
+    webhook_timeout_s: float = Field(default=5.0, gt=0.0, le=120.0)
+    webhook_resend_s: float = Field(default=60.0, gt=0.0, le=3600.0, description="re-send firing alerts this often")
+    sse_max_clients: int = Field(default=64, ge=1, le=10_000, description="event-stream clients per stream")
+    sse_send_timeout_s: float = Field(default=10.0, gt=0.0, le=600.0,
+                                      description="a stream client that takes longer to accept one event is cut off")
 
     @field_validator("db")
     @classmethod
@@ -36,6 +49,14 @@ class DetectorSettings(ServiceSettings, AuthSettings):
         m = _SCHEME.match(v)
         if m is not None and m.group(1) not in ("postgresql", "postgres"):
             raise ValueError(f"unsupported alert store URL scheme {m.group(1)!r}: a SQLite path or postgresql://...")
+        return v
+
+    @field_validator("webhook_urls", "public_url")
+    @classmethod
+    def _http_urls(cls, v: list[str] | str | None) -> list[str] | str | None:
+        for url in [v] if isinstance(v, str) else (v or []):
+            if not re.match(r"^https?://[^/\s]+", url):
+                raise ValueError(f"{url[:80]!r} is not an http:// or https:// URL")
         return v
 
 

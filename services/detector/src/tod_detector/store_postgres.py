@@ -36,6 +36,12 @@ bounded passes, the same metrics).
   vehicle) is discarded, and alerts still spooled at ``close`` are lost with the process; each is
   counted in ``tod_detector_alerts_spool_dropped_total{reason="full"|"invalid"|"shutdown"}``
   and logged.
+- Lifecycle, silences and the change sequence as in :mod:`tod_detector.store_sqlite` (schema v2
+  migrates a v1 database in place): the one-row ``alert_changes`` counter is taken with
+  ``UPDATE ... RETURNING`` inside each write's transaction, so its row lock orders the numbers in
+  commit order across every detector writing to the database (a stream reader never sees a
+  later number commit before an earlier one). Listeners are called after each commit of this
+  process (spooled alerts included, when they are stored).
 - Errors other than a lost connection (statement timeout, read-only standby, permissions)
   propagate to the caller as with SQLite; a failed retention pass is counted and retried.
 """
@@ -58,9 +64,25 @@ from prometheus_client import CollectorRegistry, Counter, Gauge
 from psycopg import conninfo
 
 from tod_common.badinput import Throttle
-from tod_detector.model import Alert, NewAlert
-from tod_detector.repository import MAX_PAGE, STORE_MIN_NS, AlertQuery, Page, bound_ns, clamp_time
+from tod_detector import lifecycle
+from tod_detector.model import Alert, AlertStatus, LifecycleState, NewAlert, Severity
+from tod_detector.repository import (
+    MAX_PAGE,
+    MAX_SILENCES,
+    SILENCE_APPLY_MAX,
+    SILENCE_KEEP_EXPIRED,
+    STORE_MIN_NS,
+    AlertQuery,
+    Change,
+    Page,
+    SilenceLimit,
+    bound_ns,
+    clamp_time,
+)
+from tod_detector.silencing import Silence, SilenceSpec, expired, matches, new_silence, silencing, with_status
 from tod_detector.store_sqlite import (
+    _MAX_SEQ,
+    Notifier,
     RetentionSchedule,
     SqliteAlertRepository,
     UlidGenerator,
@@ -70,10 +92,12 @@ from tod_detector.store_sqlite import (
     encode_cursor,
     fresh_data,
     merged_data,
+    silence_candidates,
     to_ns,
+    worst_by_vehicle,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 URL_SCHEMES = ("postgresql://", "postgres://")
 
 _SCHEMA_V1 = (
@@ -96,8 +120,27 @@ _SCHEMA_V1 = (
     "CREATE INDEX alerts_starts_at ON alerts (starts_at_ns)",
     "CREATE INDEX alerts_updated_at ON alerts (updated_at_ns)",
 )
+_SCHEMA_V2 = (
+    "ALTER TABLE alerts ADD COLUMN lifecycle TEXT NOT NULL DEFAULT 'open'",
+    "ALTER TABLE alerts ADD COLUMN change_seq BIGINT NOT NULL DEFAULT 0",
+    "UPDATE alerts SET change_seq = seq",
+    "CREATE INDEX alerts_change_seq ON alerts (change_seq)",
+    "CREATE INDEX alerts_lifecycle_seq ON alerts (lifecycle, seq)",
+    "CREATE TABLE alert_changes (id INTEGER PRIMARY KEY CHECK (id = 1), seq BIGINT NOT NULL)",
+    "INSERT INTO alert_changes (id, seq) SELECT 1, coalesce(max(seq), 0) FROM alerts",
+    """CREATE TABLE silences (
+        seq BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
+        id TEXT NOT NULL UNIQUE,
+        ends_at_ns BIGINT NOT NULL,
+        body TEXT NOT NULL
+    )""",
+    "CREATE INDEX silences_ends_at ON silences (ends_at_ns)",
+)
 _LOCK_SETUP = 0x746F6401  # advisory lock keys ("tod" + n)
 _LOCK_PRUNE = 0x746F6402
+_LOCK_SILENCES = 0x746F6403
+#: every write transaction takes the change counter's row first, so writers queue in one order (no deadlock)
+_LOCK_CHANGES = "SELECT seq FROM alert_changes WHERE id = 1 FOR UPDATE"
 _PASSWORD = re.compile(r"(://[^:/@\s]*:)[^@\s]*@")
 _log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -113,6 +156,10 @@ class StoreUnavailable(RuntimeError):
 
 class AlertSpooled(StoreUnavailable):
     """The server is down: the alert is spooled in memory and stored when it is back (not persisted yet)."""
+
+
+class _Missing(Exception):
+    """Internal: the alert to update does not exist (its transaction is rolled back)."""
 
 
 class _Down(Exception):
@@ -139,8 +186,9 @@ def describe(url: str) -> str:
     return f"postgresql://{user}{p.get('host', '')}{port}/{p.get('dbname', '')}"
 
 
-def _columns(a: Alert) -> tuple[str, str, str, str, int, int]:
-    return (a.vehicle_id, a.kind.value, a.severity.value, a.status.value, to_ns(a.starts_at), to_ns(a.updated_at))
+def _columns(a: Alert) -> tuple[str, str, str, str, int, int, str]:
+    return (a.vehicle_id, a.kind.value, a.severity.value, a.status.value, to_ns(a.starts_at), to_ns(a.updated_at),
+            a.lifecycle.state.value)
 
 
 def _lost(exc: psycopg.Error, conn: psycopg.Connection[Any] | None) -> bool:
@@ -182,7 +230,7 @@ class _PgMetrics:
         self.up.set_function(up)
 
 
-class PostgresAlertRepository(RetentionSchedule):
+class PostgresAlertRepository(RetentionSchedule, Notifier):
     """:class:`~tod_detector.repository.AlertRepository` on a PostgreSQL database (see the module doc).
 
     Retention arguments as :class:`~tod_detector.store_sqlite.SqliteAlertRepository`.
@@ -226,6 +274,7 @@ class PostgresAlertRepository(RetentionSchedule):
         self._clock = clock
         self._mono = monotonic
         self._ids = UlidGenerator()
+        self._listeners = []
         self._wlock = threading.Lock()
         self._rlock = threading.Lock()
         self._closed = False
@@ -371,7 +420,12 @@ class PostgresAlertRepository(RetentionSchedule):
                 for stmt in _SCHEMA_V1:
                     conn.execute(stmt)
                 conn.execute("INSERT INTO schema_version (id, version) VALUES (1, 1)")
-            # future migrations: `if version < 2: ...; UPDATE schema_version SET version = 2`
+                version = 1
+            if version < 2:
+                for stmt in _SCHEMA_V2:
+                    conn.execute(stmt)
+                conn.execute("UPDATE schema_version SET version = 2 WHERE id = 1")
+            # future migrations: `if version < 3: ...; UPDATE schema_version SET version = 3`
 
     def schema_version(self) -> int:
         row = self._on_reader(lambda c: c.execute("SELECT version FROM schema_version WHERE id = 1").fetchone())
@@ -399,7 +453,7 @@ class PostgresAlertRepository(RetentionSchedule):
             if self._spool:  # an outage is being caught up: keep the order, never block on a dead server
                 self._spool_put(alert)
             try:
-                stored, created = self._on_writer(lambda c: self._upsert_txn(c, alert))
+                stored, created, change = self._on_writer(lambda c: self._upsert_txn(c, alert))
             except _Down:
                 self._spool_put(alert)
             if created:
@@ -407,35 +461,197 @@ class PostgresAlertRepository(RetentionSchedule):
                 self._inserts_since_prune += 1
             if self._prune_due():
                 self._prune_pass()
-            return stored, created
+        self._notify([Change(change, stored, "created" if created else "updated")])
+        return stored, created
 
-    def _upsert_txn(self, conn: psycopg.Connection[Any], alert: NewAlert) -> tuple[Alert, bool]:
+    @staticmethod
+    def _next_change(conn: psycopg.Connection[Any]) -> int:
+        row = conn.execute("UPDATE alert_changes SET seq = seq + 1 WHERE id = 1 RETURNING seq").fetchone()
+        assert row is not None
+        return int(row[0])
+
+    @staticmethod
+    def _active_silences(conn: psycopg.Connection[Any], now: datetime) -> list[Silence]:
+        rows = conn.execute("SELECT body FROM silences WHERE ends_at_ns > %s ORDER BY seq", (to_ns(now),)).fetchall()
+        return [Silence.model_validate_json(b) for (b,) in rows]
+
+    @staticmethod
+    def _write(conn: psycopg.Connection[Any], seq: int, stored: Alert, body: str, change: int) -> None:
+        conn.execute(
+            "UPDATE alerts SET vehicle_id = %s, kind = %s, severity = %s, status = %s, starts_at_ns = %s,"
+            " updated_at_ns = %s, lifecycle = %s, body = %s, change_seq = %s WHERE seq = %s",
+            (*_columns(stored), body, change, seq),
+        )
+
+    def _upsert_txn(self, conn: psycopg.Connection[Any], alert: NewAlert) -> tuple[Alert, bool, int]:
         now = clamp_time(self._clock())
         key = alert.fingerprint.encode()
         with conn.transaction():
+            change = self._next_change(conn)  # first: the counter's row lock orders every writer (no deadlock)
             select = "SELECT seq, body FROM alerts WHERE fingerprint = %s FOR UPDATE"
             row = conn.execute(select, (key,)).fetchone()
+            silences = self._active_silences(conn, now)
             if row is None:
-                stored, body = SqliteAlertRepository._normalized(fresh_data(alert, "alr-" + self._ids.next(now), now))
+                data = fresh_data(alert, "alr-" + self._ids.next(now), now, silences)
+                stored, body = SqliteAlertRepository._normalized(data)
                 inserted = conn.execute(
                     "INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status,"
-                    " starts_at_ns, updated_at_ns, body) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s)"
+                    " starts_at_ns, updated_at_ns, lifecycle, body, change_seq)"
+                    " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)"
                     " ON CONFLICT (fingerprint) DO NOTHING RETURNING seq",
-                    (stored.id, key, *_columns(stored), body),
+                    (stored.id, key, *_columns(stored), body, change),
                 ).fetchone()
                 if inserted is not None:
-                    return stored, True
+                    return stored, True, change
                 row = conn.execute(select, (key,)).fetchone()  # another writer inserted it meanwhile
                 assert row is not None
             seq, old_body = int(row[0]), str(row[1])
             old = Alert.model_validate_json(old_body)
-            stored, body = SqliteAlertRepository._normalized(merged_data(old, alert, now))
-            conn.execute(
-                "UPDATE alerts SET vehicle_id = %s, kind = %s, severity = %s, status = %s, starts_at_ns = %s,"
-                " updated_at_ns = %s, body = %s WHERE seq = %s",
-                (*_columns(stored), body, seq),
-            )
-            return stored, False
+            stored, body = SqliteAlertRepository._normalized(merged_data(old, alert, now, silences))
+            self._write(conn, seq, stored, body, change)
+            return stored, False, change
+
+    def update(self, alert_id: str, change: Callable[[Alert], Alert], action: str) -> Alert | None:
+        """As :meth:`SqliteAlertRepository.update` (the row is locked ``FOR UPDATE``)."""
+        if "\x00" in alert_id:
+            return None
+
+        def txn(conn: psycopg.Connection[Any]) -> tuple[Alert, int] | None:
+            with conn.transaction():
+                seq = self._next_change(conn)  # first (see _upsert_txn); rolled back when nothing is written
+                row = conn.execute("SELECT seq, body FROM alerts WHERE id = %s FOR UPDATE", (alert_id,)).fetchone()
+                if row is None:
+                    raise _Missing()
+                stored, body = SqliteAlertRepository._normalized(
+                    change(Alert.model_validate_json(row[1])).model_dump())
+                self._write(conn, int(row[0]), stored, body, seq)
+                return stored, seq
+
+        try:
+            done = self._write_op(txn)
+        except _Missing:
+            return None
+        if done is None:
+            return None
+        self._notify([Change(done[1], done[0], action)])
+        return done[0]
+
+    def _write_op(self, fn: Callable[[psycopg.Connection[Any]], T]) -> T:
+        """``fn`` on the write connection for an operator's write (StoreUnavailable when the server is down)."""
+        with self._wlock:
+            if self._closed:
+                raise StoreUnavailable("alert store closed")
+            try:
+                return self._on_writer(fn)
+            except _Down:
+                raise StoreUnavailable(f"alert store {self.where} unreachable") from None
+
+    def changes(self, after: int, limit: int = 500) -> list[Change]:
+        sql = "SELECT change_seq, body FROM alerts WHERE change_seq > %s ORDER BY change_seq LIMIT %s"
+        args = (max(min(after, _MAX_SEQ), -1), max(1, min(limit, MAX_PAGE)))
+        rows = self._on_reader(lambda c: c.execute(sql, args).fetchall())
+        return [Change(int(seq), Alert.model_validate_json(body)) for seq, body in rows]
+
+    def last_change(self) -> int:
+        row = self._on_reader(lambda c: c.execute("SELECT seq FROM alert_changes WHERE id = 1").fetchone())
+        assert row is not None
+        return int(row[0])
+
+    def firing_by_vehicle(self) -> dict[str, tuple[int, Severity]]:
+        sql = "SELECT vehicle_id, severity, count(*) FROM alerts WHERE status = %s GROUP BY vehicle_id, severity"
+        rows = self._on_reader(lambda c: c.execute(sql, (AlertStatus.FIRING.value,)).fetchall())
+        return worst_by_vehicle([(str(v), str(s), int(n)) for v, s, n in rows])
+
+    # -- silences ------------------------------------------------------------------------------
+
+    def silences(self) -> list[Silence]:
+        now = clamp_time(self._clock())
+        rows = self._on_reader(lambda c: c.execute("SELECT body FROM silences ORDER BY seq DESC LIMIT %s",
+                                                   (MAX_SILENCES,)).fetchall())
+        return [with_status(Silence.model_validate_json(b), now) for (b,) in rows]
+
+    def get_silence(self, silence_id: str) -> Silence | None:
+        if "\x00" in silence_id:
+            return None
+        now = clamp_time(self._clock())
+        row = self._on_reader(lambda c: c.execute("SELECT body FROM silences WHERE id = %s",
+                                                  (silence_id,)).fetchone())
+        return None if row is None else with_status(Silence.model_validate_json(row[0]), now)
+
+    def add_silence(self, spec: SilenceSpec, created_by: str) -> Silence:
+        now = clamp_time(self._clock())
+
+        def txn(conn: psycopg.Connection[Any]) -> tuple[Silence, list[Change]]:
+            changed: list[Change] = []
+            with conn.transaction():
+                conn.execute(_LOCK_CHANGES)
+                conn.execute("SELECT pg_advisory_xact_lock(%s)", (_LOCK_SILENCES,))
+                conn.execute("DELETE FROM silences WHERE ends_at_ns < %s", (to_ns(now - SILENCE_KEEP_EXPIRED),))
+                count = conn.execute("SELECT count(*) FROM silences").fetchone()
+                if count is not None and int(count[0]) >= MAX_SILENCES:
+                    raise SilenceLimit(f"at most {MAX_SILENCES} silences are kept; expire some first")
+                silence = new_silence(spec, "sil-" + self._ids.next(now), created_by, now)
+                conn.execute("INSERT INTO silences (id, ends_at_ns, body) VALUES (%s, %s, %s)",
+                             (silence.id, to_ns(silence.endsAt), silence.model_dump_json()))
+                active = self._active_silences(conn, now)
+                where = ["status != %s", "lifecycle != %s"]
+                args: list[Any] = [AlertStatus.RESOLVED.value, LifecycleState.RESOLVED.value]
+                for column, value in silence_candidates(silence):
+                    if "\x00" in value:
+                        return silence, changed
+                    where.append(f"{column} = %s")
+                    args.append(value)
+                sql = f"SELECT seq, body FROM alerts WHERE {' AND '.join(where)} ORDER BY seq DESC LIMIT %s"
+                rows = conn.execute(sql, (*args, SILENCE_APPLY_MAX)).fetchall()
+                for seq, body in rows:
+                    old = Alert.model_validate_json(body)
+                    if not matches(silence, old):
+                        continue
+                    lc = lifecycle.silenced(old.lifecycle, silencing(active, old, now), now)
+                    stored, text = SqliteAlertRepository._normalized(
+                        old.model_copy(update={"lifecycle": lc}).model_dump())
+                    change = self._next_change(conn)
+                    self._write(conn, int(seq), stored, text, change)
+                    changed.append(Change(change, stored, "silenced"))
+            return silence, changed
+
+        silence, changed = self._write_op(txn)
+        self._notify(changed)
+        return silence
+
+    def expire_silence(self, silence_id: str, actor: str) -> Silence | None:
+        if "\x00" in silence_id:
+            return None
+        now = clamp_time(self._clock())
+
+        def txn(conn: psycopg.Connection[Any]) -> tuple[Silence, list[Change]] | None:
+            changed: list[Change] = []
+            with conn.transaction():
+                conn.execute(_LOCK_CHANGES)
+                row = conn.execute("SELECT body FROM silences WHERE id = %s FOR UPDATE", (silence_id,)).fetchone()
+                if row is None:
+                    return None
+                silence = expired(Silence.model_validate_json(row[0]), now)
+                conn.execute("UPDATE silences SET ends_at_ns = %s, body = %s WHERE id = %s",
+                             (to_ns(silence.endsAt), silence.model_dump_json(), silence_id))
+                rows = conn.execute("SELECT seq, body FROM alerts WHERE strpos(body, %s) > 0 FOR UPDATE",
+                                    (f'"{silence_id}"',)).fetchall()
+                for seq, body in rows:
+                    old = Alert.model_validate_json(body)
+                    new = lifecycle.unsilenced(old, silence, actor, now)
+                    if new is old:
+                        continue
+                    stored, text = SqliteAlertRepository._normalized(new.model_dump())
+                    change = self._next_change(conn)
+                    self._write(conn, int(seq), stored, text, change)
+                    changed.append(Change(change, stored, "unsilenced"))
+            return silence, changed
+
+        done = self._write_op(txn)
+        if done is None:
+            return None
+        self._notify(done[1])
+        return done[0]
 
     def get(self, alert_id: str) -> Alert | None:
         if "\x00" in alert_id:  # no id holds one (PostgreSQL text cannot)
@@ -457,6 +673,7 @@ class PostgresAlertRepository(RetentionSchedule):
             ("kind", None if q.kind is None else q.kind.value),
             ("severity", None if q.severity is None else q.severity.value),
             ("status", None if q.status is None else q.status.value),
+            ("lifecycle", None if q.lifecycle is None else q.lifecycle.value),
         ):
             if value is not None:
                 if "\x00" in value:  # matches no stored value (and PostgreSQL text cannot hold it)
@@ -543,7 +760,7 @@ class PostgresAlertRepository(RetentionSchedule):
         while self._spool and stored < batch:
             alert = self._spool[0]
             try:
-                _stored, created = self._on_writer(functools.partial(self._upsert_txn, alert=alert))
+                stored_alert, created, change = self._on_writer(functools.partial(self._upsert_txn, alert=alert))
             except _Down:
                 return False
             except ValueError as exc:
@@ -559,6 +776,7 @@ class PostgresAlertRepository(RetentionSchedule):
             self._spool.popleft()
             stored += 1
             self._spool_stats["stored"] += 1
+            self._notify([Change(change, stored_alert, "created" if created else "updated")])
             if self._pg is not None:
                 self._pg.spool_stored.inc()
             if created:

@@ -35,6 +35,17 @@
   a failed pass (e.g. the file is locked) never fails the upsert that triggered
   it: it is counted in ``tod_detector_alerts_prune_failures_total``, logged once
   per interval, and retried at the next pass.
+- The alert lifecycle (:mod:`tod_detector.lifecycle`): ``update`` applies an operator's
+  transition atomically; the ``lifecycle`` column holds ``lifecycle.state`` for the filter.
+  Silences (:mod:`tod_detector.silencing`) live in their own table; an upsert records the active
+  silences matching the alert in ``lifecycle.silenced_by`` (a silenced alert is stored like any).
+- Change sequence: every write of an alert (insert, merge, lifecycle change) takes the next
+  number of the one-row ``alert_changes`` counter inside its transaction and stores it in the
+  row's ``change_seq``, so the sequence is persisted (a restarted detector continues it),
+  increasing in commit order and never reused; ``changes(after)`` reads the alerts changed since
+  (the SSE stream's ``Last-Event-ID``). Listeners (:meth:`listen`) are called after each commit.
+- Schema v3 (lifecycle, change sequence, silences) migrates a v1/v2 file in place: existing
+  alerts read back with an open lifecycle and their row id as their change sequence.
 - Nothing is bounded silently: SQLite errors (read-only file, lock timeout, disk
   full) of a write propagate to the caller; :meth:`SqliteAlertRepository.writable`
   probes writability without changing anything.
@@ -52,7 +63,7 @@ import sqlite3
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -61,19 +72,27 @@ from prometheus_client import CollectorRegistry, Counter, Gauge
 from pydantic_core import PydanticSerializationError
 
 from tod_common.badinput import Throttle
-from tod_detector.model import Alert, NewAlert
+from tod_detector import lifecycle
+from tod_detector.model import Alert, AlertStatus, LifecycleState, NewAlert, Severity
 from tod_detector.repository import (
     MAX_PAGE,
+    MAX_SILENCES,
+    SILENCE_APPLY_MAX,
+    SILENCE_KEEP_EXPIRED,
     STORE_MIN_NS,
     AlertQuery,
+    Change,
+    ChangeListener,
     Page,
+    SilenceLimit,
     bound_ns,
     clamp_ns,
     clamp_time,
     exact_ns,
 )
+from tod_detector.silencing import Silence, SilenceSpec, expired, matches, new_silence, silencing, with_status
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _SCHEMA_V1 = (
     """CREATE TABLE alerts (
@@ -100,6 +119,23 @@ _SCHEMA_V2 = (
     # v1 stored a non-finite starts_at_sim as JSON null, which no longer reads back as an Alert
     "UPDATE alerts SET body = json_set(body, '$.starts_at_sim', 0.0)"
     " WHERE json_type(body, '$.starts_at_sim') = 'null'",
+)
+
+_SCHEMA_V3 = (
+    "ALTER TABLE alerts ADD COLUMN lifecycle TEXT NOT NULL DEFAULT 'open'",
+    "ALTER TABLE alerts ADD COLUMN change_seq INTEGER NOT NULL DEFAULT 0",
+    "UPDATE alerts SET change_seq = seq",
+    "CREATE INDEX alerts_change_seq ON alerts (change_seq)",
+    "CREATE INDEX alerts_lifecycle_seq ON alerts (lifecycle, seq)",
+    "CREATE TABLE alert_changes (id INTEGER PRIMARY KEY CHECK (id = 1), seq INTEGER NOT NULL)",
+    "INSERT INTO alert_changes (id, seq) SELECT 1, coalesce(max(seq), 0) FROM alerts",
+    """CREATE TABLE silences (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT,
+        id TEXT NOT NULL UNIQUE,
+        ends_at_ns INTEGER NOT NULL,
+        body TEXT NOT NULL
+    )""",
+    "CREATE INDEX silences_ends_at ON silences (ends_at_ns)",
 )
 
 _CROCKFORD = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
@@ -202,13 +238,17 @@ class _StoreMetrics:
         self.rows.set_function(rows)
 
 
-def fresh_data(alert: NewAlert, alert_id: str, now: datetime) -> dict[str, Any]:
-    """The stored fields of a new alert (times clamped, sim times finite): the repository contract."""
+def fresh_data(alert: NewAlert, alert_id: str, now: datetime, silences: Sequence[Silence] = ()) -> dict[str, Any]:
+    """The stored fields of a new alert (times clamped, sim times finite): the repository contract.
+
+    ``silences``: the stored silences (the active ones matching the alert are recorded).
+    """
     data = alert.model_dump()
     data.update(
         id=alert_id,
         updated_at=now,
         occurrences=1,
+        lifecycle=lifecycle.fresh(silencing(silences, alert, now), now),
         starts_at=clamp_time(alert.starts_at),
         starts_at_sim=finite(alert.starts_at_sim),
         ends_at=None if alert.ends_at is None else clamp_time(alert.ends_at),
@@ -217,8 +257,11 @@ def fresh_data(alert: NewAlert, alert_id: str, now: datetime) -> dict[str, Any]:
     return data
 
 
-def merged_data(old: Alert, alert: NewAlert, now: datetime) -> dict[str, Any]:
-    """``alert`` merged into the stored ``old`` one (same fingerprint): the repository contract."""
+def merged_data(old: Alert, alert: NewAlert, now: datetime, silences: Sequence[Silence] = ()) -> dict[str, Any]:
+    """``alert`` merged into the stored ``old`` one (same fingerprint): the repository contract.
+
+    The lifecycle survives the merge (:func:`tod_detector.lifecycle.merged`).
+    """
     if (old.vehicle_id, old.kind) != (alert.vehicle_id, alert.kind):
         raise ValueError(
             f"fingerprint {alert.fingerprint} belongs to {old.vehicle_id}/{old.kind.value}, "
@@ -239,8 +282,45 @@ def merged_data(old: Alert, alert: NewAlert, now: datetime) -> dict[str, Any]:
         suppressed_reason=alert.suppressed_reason,
         updated_at=now,
         occurrences=old.occurrences + 1,
+        lifecycle=lifecycle.merged(old, alert.status, silencing(silences, alert, now), now),
     )
     return data
+
+
+_SEVERITY_RANK = {Severity.INFO: 0, Severity.WARNING: 1, Severity.CRITICAL: 2}
+
+
+def worst_by_vehicle(rows: list[tuple[str, str, int]]) -> dict[str, tuple[int, Severity]]:
+    """``(vehicle_id, severity, count)`` rows of firing alerts -> per vehicle (count, worst severity)."""
+    out: dict[str, tuple[int, Severity]] = {}
+    for vid, sev_text, n in rows:
+        sev = Severity(sev_text)
+        count, worst = out.get(vid, (0, sev))
+        out[vid] = (count + int(n), sev if _SEVERITY_RANK[sev] > _SEVERITY_RANK[worst] else worst)
+    return out
+
+
+def silence_candidates(spec: Silence) -> list[tuple[str, str]]:
+    """``(column, value)`` equality filters a silence implies (to narrow the alerts it is applied to)."""
+    return [(m.name, m.value) for m in spec.matchers
+            if m.isEqual and not m.isRegex and m.name in ("vehicle_id", "kind", "severity")]
+
+
+class Notifier:
+    """A store's change listeners (called after each commit, from the writing thread)."""
+
+    _listeners: list[ChangeListener]
+
+    def listen(self, listener: ChangeListener) -> None:
+        self._listeners.append(listener)
+
+    def _notify(self, changes: list[Change]) -> None:
+        for change in changes:
+            for listener in self._listeners:
+                try:
+                    listener(change)
+                except Exception:  # a listener's bug never fails a write
+                    _log.exception("alert change listener failed")
 
 
 def _end_sim(alert: NewAlert) -> float | None:
@@ -274,7 +354,7 @@ class RetentionSchedule:
         )
 
 
-class SqliteAlertRepository(RetentionSchedule):
+class SqliteAlertRepository(RetentionSchedule, Notifier):
     """:class:`~tod_detector.repository.AlertRepository` on one SQLite file (see the module doc).
 
     Retention: ``max_age_s`` (seconds since ``updated_at``) and ``max_rows``, 0 = no limit (the
@@ -305,6 +385,7 @@ class SqliteAlertRepository(RetentionSchedule):
         self._clock = clock
         self._mono = monotonic
         self._ids = UlidGenerator()
+        self._listeners = []
         self._lock = threading.Lock()
         self._closed = False
         self._max_age_ns = round(max_age_s * 1e9)
@@ -354,7 +435,11 @@ class SqliteAlertRepository(RetentionSchedule):
                 for stmt in _SCHEMA_V2:
                     conn.execute(stmt)
                 conn.execute("UPDATE schema_version SET version = 2 WHERE id = 1")
-            # future migrations: `if version < 3: ...; UPDATE schema_version SET version = 3`
+            if version < 3:
+                for stmt in _SCHEMA_V3:
+                    conn.execute(stmt)
+                conn.execute("UPDATE schema_version SET version = 3 WHERE id = 1")
+            # future migrations: `if version < 4: ...; UPDATE schema_version SET version = 4`
 
     def _transaction(self) -> _Txn:
         return _Txn(self._conn)
@@ -378,35 +463,152 @@ class SqliteAlertRepository(RetentionSchedule):
         """
         with self._lock:
             with self._transaction():
-                stored, created = self._upsert_locked(alert)
+                stored, created, change = self._upsert_locked(alert)
             if created:
                 self._rows += 1
                 self._inserts_since_prune += 1
             if self._prune_due():
                 self._prune_pass()
-            return stored, created
+        self._notify([Change(change, stored, "created" if created else "updated")])
+        return stored, created
 
-    def _upsert_locked(self, alert: NewAlert) -> tuple[Alert, bool]:
+    def _next_change(self) -> int:
+        row = self._conn.execute("UPDATE alert_changes SET seq = seq + 1 WHERE id = 1 RETURNING seq").fetchone()
+        return int(row[0])
+
+    def _active_silences(self, now: datetime) -> list[Silence]:
+        rows = self._conn.execute("SELECT body FROM silences WHERE ends_at_ns > ? ORDER BY seq", (to_ns(now),))
+        return [Silence.model_validate_json(b) for (b,) in rows.fetchall()]
+
+    def _upsert_locked(self, alert: NewAlert) -> tuple[Alert, bool, int]:
         conn = self._conn
         now = clamp_time(self._clock())
         row = conn.execute("SELECT seq, body FROM alerts WHERE fingerprint = ?", (alert.fingerprint,)).fetchone()
+        silences = self._active_silences(now)
+        change = self._next_change()
         if row is None:
-            stored, body = self._normalized(fresh_data(alert, "alr-" + self._ids.next(now), now))
+            stored, body = self._normalized(fresh_data(alert, "alr-" + self._ids.next(now), now, silences))
             conn.execute(
                 "INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status,"
-                " starts_at_ns, updated_at_ns, body) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (stored.id, stored.fingerprint, *self._columns(stored), body),
+                " starts_at_ns, updated_at_ns, lifecycle, body, change_seq) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (stored.id, stored.fingerprint, *self._columns(stored), body, change),
             )
-            return stored, True
+            return stored, True, change
         seq, old_body = int(row[0]), str(row[1])
-        data = merged_data(Alert.model_validate_json(old_body), alert, now)
+        data = merged_data(Alert.model_validate_json(old_body), alert, now, silences)
         stored, body = self._normalized(data)
-        conn.execute(
+        self._write_locked(seq, stored, body, change)
+        return stored, False, change
+
+    def _write_locked(self, seq: int, stored: Alert, body: str, change: int) -> None:
+        self._conn.execute(
             "UPDATE alerts SET vehicle_id = ?, kind = ?, severity = ?, status = ?, starts_at_ns = ?,"
-            " updated_at_ns = ?, body = ? WHERE seq = ?",
-            (*self._columns(stored), body, seq),
+            " updated_at_ns = ?, lifecycle = ?, body = ?, change_seq = ? WHERE seq = ?",
+            (*self._columns(stored), body, change, seq),
         )
-        return stored, False
+
+    def update(self, alert_id: str, change: Callable[[Alert], Alert], action: str) -> Alert | None:
+        """Apply ``change`` to the stored alert in one transaction (``updated_at`` is not touched: it is the
+        detector's, and retention ages by it); ``None`` if there is no such alert."""
+        with self._lock, self._transaction():
+            row = self._conn.execute("SELECT seq, body FROM alerts WHERE id = ?", (alert_id,)).fetchone()
+            if row is None:
+                return None
+            stored, body = self._normalized(change(Alert.model_validate_json(row[1])).model_dump())
+            seq = self._next_change()
+            self._write_locked(int(row[0]), stored, body, seq)
+        self._notify([Change(seq, stored, action)])
+        return stored
+
+    def changes(self, after: int, limit: int = 500) -> list[Change]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT change_seq, body FROM alerts WHERE change_seq > ? ORDER BY change_seq LIMIT ?",
+                (max(min(after, _MAX_SEQ), -1), max(1, min(limit, MAX_PAGE))),
+            ).fetchall()
+        return [Change(int(seq), Alert.model_validate_json(body)) for seq, body in rows]
+
+    def last_change(self) -> int:
+        with self._lock:
+            return int(self._conn.execute("SELECT seq FROM alert_changes WHERE id = 1").fetchone()[0])
+
+    def firing_by_vehicle(self) -> dict[str, tuple[int, Severity]]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT vehicle_id, severity, count(*) FROM alerts WHERE status = ? GROUP BY vehicle_id, severity",
+                (AlertStatus.FIRING.value,),
+            ).fetchall()
+        return worst_by_vehicle(rows)
+
+    # -- silences ------------------------------------------------------------------------------
+
+    def silences(self) -> list[Silence]:
+        now = clamp_time(self._clock())
+        with self._lock:
+            rows = self._conn.execute("SELECT body FROM silences ORDER BY seq DESC LIMIT ?", (MAX_SILENCES,))
+            return [with_status(Silence.model_validate_json(b), now) for (b,) in rows.fetchall()]
+
+    def get_silence(self, silence_id: str) -> Silence | None:
+        now = clamp_time(self._clock())
+        with self._lock:
+            row = self._conn.execute("SELECT body FROM silences WHERE id = ?", (silence_id,)).fetchone()
+        return None if row is None else with_status(Silence.model_validate_json(row[0]), now)
+
+    def add_silence(self, spec: SilenceSpec, created_by: str) -> Silence:
+        now = clamp_time(self._clock())
+        changed: list[Change] = []
+        with self._lock, self._transaction():
+            conn = self._conn
+            conn.execute("DELETE FROM silences WHERE ends_at_ns < ?", (to_ns(now - SILENCE_KEEP_EXPIRED),))
+            if int(conn.execute("SELECT count(*) FROM silences").fetchone()[0]) >= MAX_SILENCES:
+                raise SilenceLimit(f"at most {MAX_SILENCES} silences are kept; expire some first")
+            silence = new_silence(spec, "sil-" + self._ids.next(now), created_by, now)
+            conn.execute("INSERT INTO silences (id, ends_at_ns, body) VALUES (?, ?, ?)",
+                         (silence.id, to_ns(silence.endsAt), silence.model_dump_json()))
+            active = self._active_silences(now)
+            where = ["status != ?", "lifecycle != ?"]
+            args: list[Any] = [AlertStatus.RESOLVED.value, LifecycleState.RESOLVED.value]
+            for column, value in silence_candidates(silence):
+                where.append(f"{column} = ?")
+                args.append(value)
+            rows = conn.execute(f"SELECT seq, body FROM alerts WHERE {' AND '.join(where)}"
+                                " ORDER BY seq DESC LIMIT ?", (*args, SILENCE_APPLY_MAX)).fetchall()
+            for seq, body in rows:
+                old = Alert.model_validate_json(body)
+                if not matches(silence, old):
+                    continue
+                lc = lifecycle.silenced(old.lifecycle, silencing(active, old, now), now)
+                stored, text = self._normalized(old.model_copy(update={"lifecycle": lc}).model_dump())
+                change = self._next_change()
+                self._write_locked(int(seq), stored, text, change)
+                changed.append(Change(change, stored, "silenced"))
+        self._notify(changed)
+        return silence
+
+    def expire_silence(self, silence_id: str, actor: str) -> Silence | None:
+        now = clamp_time(self._clock())
+        changed: list[Change] = []
+        with self._lock, self._transaction():
+            conn = self._conn
+            row = conn.execute("SELECT body FROM silences WHERE id = ?", (silence_id,)).fetchone()
+            if row is None:
+                return None
+            silence = expired(Silence.model_validate_json(row[0]), now)
+            conn.execute("UPDATE silences SET ends_at_ns = ?, body = ? WHERE id = ?",
+                         (to_ns(silence.endsAt), silence.model_dump_json(), silence_id))
+            rows = conn.execute("SELECT seq, body FROM alerts WHERE instr(body, ?) > 0",
+                                (f'"{silence_id}"',)).fetchall()
+            for seq, body in rows:
+                old = Alert.model_validate_json(body)
+                new = lifecycle.unsilenced(old, silence, actor, now)
+                if new is old:
+                    continue
+                stored, text = self._normalized(new.model_dump())
+                change = self._next_change()
+                self._write_locked(int(seq), stored, text, change)
+                changed.append(Change(change, stored, "unsilenced"))
+        self._notify(changed)
+        return silence
 
     @staticmethod
     def _normalized(data: dict[str, Any]) -> tuple[Alert, str]:
@@ -426,7 +628,7 @@ class SqliteAlertRepository(RetentionSchedule):
         return Alert.model_validate_json(body), body
 
     @staticmethod
-    def _columns(a: Alert) -> tuple[str, str, str, str, int, int]:
+    def _columns(a: Alert) -> tuple[str, str, str, str, int, int, str]:
         return (
             a.vehicle_id,
             a.kind.value,
@@ -434,6 +636,7 @@ class SqliteAlertRepository(RetentionSchedule):
             a.status.value,
             to_ns(a.starts_at),
             to_ns(a.updated_at),
+            a.lifecycle.state.value,
         )
 
     def get(self, alert_id: str) -> Alert | None:
@@ -458,6 +661,7 @@ class SqliteAlertRepository(RetentionSchedule):
             ("kind", None if q.kind is None else q.kind.value),
             ("severity", None if q.severity is None else q.severity.value),
             ("status", None if q.status is None else q.status.value),
+            ("lifecycle", None if q.lifecycle is None else q.lifecycle.value),
         ):
             if value is not None:
                 where.append(f"{column} = ?")

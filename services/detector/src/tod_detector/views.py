@@ -7,11 +7,13 @@ state); the API only reads it.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Protocol
+from typing import Any, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tod_detector.model import Alert, Location
+from tod_common.problems import ParameterError as ParameterError  # re-exported: the one problem shape
+from tod_common.problems import Problem as Problem
+from tod_detector.model import Alert, Location, Severity
 
 VEHICLE_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_LATEST_ALERTS = 10
@@ -48,12 +50,40 @@ class VehicleState(VehicleSummary):
     )
 
 
+class FleetItem(_View):
+    """One vehicle of the map's live stream (``GET /api/v1/vehicles/stream``)."""
+
+    vehicle_id: str = Field(pattern=VEHICLE_ID_PATTERN)
+    config: str | None = None
+    position: Location | None = None
+    heading_deg: float | None = None
+    speed_mps: float | None = None
+    alerts_firing: int = Field(default=0, ge=0)
+    severity: Severity | None = Field(default=None, description="The worst severity of its firing alerts")
+    mission_id: str | None = None
+    mission_progress: MissionProgress = Field(default_factory=MissionProgress)
+    last_seen_sim: float | None = None
+    stale: bool = Field(default=False, description="Its telemetry stopped (an integrity.stream_gap is open)")
+
+
+class FleetSnapshot(_View):
+    items: list[FleetItem]
+
+
 class VehicleDirectory(Protocol):
     """The live per-vehicle state the API reads (implemented by the detection core)."""
 
     def list_vehicles(self) -> list[VehicleSummary]: ...
 
     def vehicle(self, vehicle_id: str) -> VehicleState | None: ...
+
+    def mission(self, vehicle_id: str) -> dict[str, Any] | None:
+        """The vehicle's mission GeoJSON FeatureCollection as received (route + intersections); None if unknown."""
+        ...
+
+    def fleet(self) -> list[FleetItem]:
+        """Every vehicle's live state for the map (cheap: called every 0.5 s per stream client)."""
+        ...
 
 
 class AlertPage(_View):
@@ -68,17 +98,3 @@ class VehicleList(_View):
 class Health(_View):
     status: str = "ok"
 
-
-class ParameterError(_View):
-    name: str = Field(description="The offending parameter (query or path)")
-    reason: str
-
-
-class Problem(_View):
-    """RFC 9457 problem details (``application/problem+json``)."""
-
-    type: str = "about:blank"
-    title: str
-    status: int
-    detail: str
-    errors: list[ParameterError] | None = Field(default=None, description="For 422: each bad parameter")

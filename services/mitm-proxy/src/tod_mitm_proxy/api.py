@@ -32,68 +32,42 @@ problem and is counted in ``tod_mitm_internal_errors_total{where="api"}``.
 from __future__ import annotations
 
 import logging
-import socket
-import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
-import uvicorn
 from fastapi import Depends, FastAPI, Request, Response
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
-from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from tod_common import problems
+from tod_common.apiserver import ApiServer as _Server
 from tod_common.asgi import BodyLimit, InternalErrors
 from tod_common.badinput import ErrorLog
+from tod_common.problems import PROBLEM, problem
 from tod_common.tokens import WriteAuth, WriteGuard
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController
 
-PROBLEM = "application/problem+json"
 PROTOBUF = "application/x-protobuf"
 MAX_BODY_BYTES = 256 * 1024
+__all__ = ["MAX_BODY_BYTES", "PROBLEM", "PROTOBUF", "ApiServer", "create_app", "errors_of"]
 
 
 _log = logging.getLogger("tod.mitm_proxy.api")
 
 
-def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
-    body: dict[str, Any] = {"type": "about:blank", "title": title, "status": status, "detail": detail}
-    body.update(extra)
-    return JSONResponse(body, status_code=status, media_type=PROBLEM)
+def errors_of(spec_errors: list[dict[str, str]]) -> list[dict[str, str]]:
+    """The spec's errors in the services' one 422 shape ``{"name", "reason"}``.
+
+    ``field``, ``message`` and ``type`` (the MITM's former shape) are kept beside them for one release, for
+    clients that read them; new clients read ``name`` and ``reason``.
+    """
+    return [{"name": e.get("field", "body"), "reason": e.get("message", ""), **e} for e in spec_errors]
 
 
-def _problem_schema() -> dict[str, Any]:
-    return {
-        "type": "object",
-        "required": ["type", "title", "status", "detail"],
-        "properties": {
-            "type": {"type": "string"},
-            "title": {"type": "string"},
-            "status": {"type": "integer"},
-            "detail": {"type": "string"},
-            "errors": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "field": {"type": "string"},
-                        "message": {"type": "string"},
-                        "type": {"type": "string"},
-                    },
-                },
-            },
-        },
-    }
-
-
-def _problems(*codes: int) -> dict[int | str, dict[str, Any]]:
-    content = {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
-    return {c: {"description": "problem details", "content": content} for c in codes}
+def _reason_with_aliases(errors: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{**e, "field": e["name"], "message": e["reason"]} for e in errors]
 
 
 _START_BODY = {
@@ -108,6 +82,13 @@ _START_BODY = {
         },
     }
 }
+
+
+class ApiServer(_Server):
+    """The MITM's REST server: :class:`tod_common.apiserver.ApiServer` (one server class for every service)."""
+
+    def __init__(self, app: Any, host: str, port: int) -> None:
+        super().__init__(app, host, port, name="mitm-api")
 
 
 def create_app(
@@ -140,36 +121,14 @@ def create_app(
     app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
     app.add_middleware(WriteGuard, auth=guard)  # outermost: refused before the body is read
 
-    @app.exception_handler(RequestValidationError)
-    async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [
-            {
-                "field": ".".join(str(p) for p in e.get("loc", ())[1:]) or "body",
-                "message": str(e.get("msg", "")),
-                "type": str(e.get("type", "")),
-            }
-            for e in exc.errors()
-        ]
-        detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:10])
-        return problem(422, "Invalid request", detail, errors=errors)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        resp = problem(exc.status_code, str(exc.detail), str(exc.detail))
-        resp.headers.update(exc.headers or {})
-        if exc.status_code == 405:  # Allow lists every method of the path, not just those of the first route
-            path = request.url.path
-            methods = {m for r in app.routes if isinstance(r, APIRoute) and r.path_regex.match(path)
-                       for m in (r.methods or ())}
-            resp.headers["Allow"] = ", ".join(sorted(methods))
-        return resp
+    problems.install(app, aliases=_reason_with_aliases)
 
     @app.post(
         "/api/v1/attacks",
         status_code=201,
         summary="Arm an attack",
         openapi_extra=_START_BODY,
-        responses=_problems(401, 403, 409, 413, 415, 422),
+        responses=problems.responses(401, 403, 409, 413, 415, 422),
         dependencies=writes,
     )
     async def start_attack(request: Request) -> Any:
@@ -177,37 +136,38 @@ def create_app(
         media = specwire.media_type(request.headers.get("content-type"))
         if media and media not in specwire.PROTOBUF_MEDIA_TYPES and media not in specwire.JSON_MEDIA_TYPES \
                 and not media.endswith("+json"):
-            return problem(415, "Unsupported Media Type", f"use application/json or {PROTOBUF}, not {media[:80]!r}")
+            return problem(415, f"use application/json or {PROTOBUF}, not {media[:80]!r}")
         try:
             spec = specwire.from_payload(data, media or "application/json")
         except specwire.SpecError as exc:
-            return problem(422, exc.title, exc.detail, errors=exc.errors)
+            errors = errors_of(exc.errors)
+            return problem(422, problems.bad_params(errors), errors, title=exc.title)
         try:
             view = controller.start(spec)
         except AttackConflict as exc:
-            return problem(409, "Conflict", str(exc))
+            return problem(409, str(exc))
         return JSONResponse(view.to_json(), status_code=201, headers={"Location": f"/api/v1/attacks/{view.id}"})
 
     @app.get("/api/v1/attacks", summary="List attacks (finished ones included)")
     def list_attacks() -> dict[str, Any]:
         return {"attacks": [a.to_json() for a in controller.list()]}
 
-    @app.get("/api/v1/attacks/{attack_id}", summary="One attack", responses=_problems(404))
+    @app.get("/api/v1/attacks/{attack_id}", summary="One attack", responses=problems.responses(404))
     def get_attack(attack_id: str) -> Any:
         view = controller.get(attack_id)
         if view is None:
-            return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
+            return problem(404, f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks/{attack_id}", summary="Stop one attack", responses=_problems(401, 403, 404),
-                dependencies=writes)
+    @app.delete("/api/v1/attacks/{attack_id}", summary="Stop one attack",
+                responses=problems.responses(401, 403, 404), dependencies=writes)
     def stop_attack(attack_id: str) -> Any:
         view = controller.stop(attack_id)
         if view is None:
-            return problem(404, "Not Found", f"no attack with id {attack_id[:80]!r}")
+            return problem(404, f"no attack with id {attack_id[:80]!r}")
         return view.to_json()
 
-    @app.delete("/api/v1/attacks", summary="Stop every live attack", responses=_problems(401, 403),
+    @app.delete("/api/v1/attacks", summary="Stop every live attack", responses=problems.responses(401, 403),
                 dependencies=writes)
     def stop_all() -> dict[str, Any]:
         return {"stopped": [a.to_json() for a in controller.stop_all()]}
@@ -220,10 +180,10 @@ def create_app(
     def metrics() -> Response:
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/healthz", summary="Liveness", responses=_problems(503))
+    @app.get("/healthz", summary="Liveness", responses=problems.responses(503))
     def healthz() -> Any:
         if live is not None and not live():
-            return problem(503, "Service Unavailable", "a relay worker thread has stopped")
+            return problem(503, "a relay worker thread has stopped")
         return {"status": "ok"}
 
     @app.get(
@@ -247,51 +207,11 @@ def create_app(
             checks = {"readiness": False}
         return JSONResponse(checks, status_code=200 if all(checks.values()) else 503)
 
-    base_openapi = app.openapi
+    def extend(doc: dict[str, Any]) -> None:
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        spec_schema = AttackSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(spec_schema.pop("$defs", {}))
+        schemas["AttackSpec"] = spec_schema
 
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            doc = base_openapi()
-            schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-            spec_schema = AttackSpec.model_json_schema(ref_template="#/components/schemas/{model}")
-            schemas.update(spec_schema.pop("$defs", {}))
-            schemas["AttackSpec"] = spec_schema
-            schemas["Problem"] = _problem_schema()
-            app.openapi_schema = doc
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    problems.fix_openapi(app, extend)
     return app
-
-
-class ApiServer:
-    """uvicorn in a daemon thread on a socket bound up front (port 0 = free port)."""
-
-    def __init__(self, app: Any, host: str, port: int) -> None:
-        self._sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind((host, port))
-        self.host = host
-        self.port: int = self._sock.getsockname()[1]
-        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
-        self._server = uvicorn.Server(config)
-        self._thread = threading.Thread(
-            target=self._server.run, kwargs={"sockets": [self._sock]}, name="mitm-api", daemon=True
-        )
-
-    @property
-    def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
-
-    def start(self, timeout: float = 10.0) -> None:
-        self._thread.start()
-        deadline = time.monotonic() + timeout
-        while not self._server.started:
-            if not self._thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError(f"REST API failed to start on {self.host}:{self.port}")
-            time.sleep(0.01)
-
-    def stop(self) -> None:
-        self._server.should_exit = True
-        self._thread.join(timeout=5.0)
-        self._sock.close()

@@ -20,7 +20,18 @@ from typing import Any
 import httpx
 import pytest
 
-from tod_lab.bench_console import DEMO_VANS, TOKEN, Chromium, Detector, Fleet, PageLog, gap_alert, wait_for
+from tod_lab.bench_console import (
+    DEMO_VANS,
+    GAP,
+    TOKEN,
+    Chromium,
+    Detector,
+    Fleet,
+    PageLog,
+    alert_versions,
+    gap_alert,
+    wait_for,
+)
 
 pytestmark = pytest.mark.e2e
 
@@ -85,7 +96,7 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
     wait_for(page, "window.pcads.links.alerts === 'live' && window.pcads.links.vehicles === 'live'", 15.0)
 
     # a new alert appears in the feed within 2 s of being stored
-    known = {a["id"] for a in httpx.get(f"{det.url}/api/v1/alerts", timeout=5).json()["items"]}
+    known = alert_versions(det.url, "van-2")
     fleet.gap("van-2")
     alert = None
     deadline = time.monotonic() + 10
@@ -94,7 +105,8 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
         time.sleep(0.02)
     assert alert is not None, "the detector raised no stream-gap alert"
     row = f'#feed li[data-id="{alert["id"]}"]'
-    page.wait_for_selector(row, timeout=2_000)
+    page.wait_for_function("([sel, text]) => document.querySelector(sel)?.textContent.includes(text)",
+                           arg=[row, f"{GAP} message(s) missing"], timeout=2_000)
     assert "van-2" in (page.locator(row).text_content() or "")
     # its vehicle turns the colour of its worst firing alert (the gap is a warning)
     wait_for(page, """(() => { const c = document.querySelector('#layer-vehicles g.veh[data-vid="van-2"]').classList;

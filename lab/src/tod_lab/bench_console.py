@@ -47,6 +47,7 @@ TARGET_FIRST_RENDER_S = 1.0
 TARGET_SSE_MS = 500.0
 SIM_DT = 0.1
 TOKEN = "bench-console-token"
+GAP = 23  #: seqs skipped by :meth:`Fleet.gap` (a count no load-induced loss is likely to make)
 #: The demo scenario's vans (vehicle id, drivetrain, mission seed), as ``tod demo`` runs them.
 DEMO_VANS = (("van-1", "ev4", 11), ("van-2", "ev1", 12))
 _CONFIG = {"ev1": tod_pb2.DRIVETRAIN_CONFIG_EV1, "ev2": tod_pb2.DRIVETRAIN_CONFIG_EV2,
@@ -164,7 +165,7 @@ class Fleet:
         self._thread.start()
         return self
 
-    def gap(self, vid: str, n: int = 20) -> None:
+    def gap(self, vid: str, n: int = GAP) -> None:
         with self._lock:
             self._gaps[vid] = n
 
@@ -300,11 +301,18 @@ def wait_for(page: Any, expression: str, timeout_s: float) -> Any:
         time.sleep(0.02)
 
 
-def gap_alert(url: str, vid: str, since_ids: set[str]) -> dict[str, Any] | None:
-    """The stream-gap alert of ``vid`` stored since ``since_ids`` were known, if any."""
+def alert_versions(url: str, vid: str) -> dict[str, str]:
+    """``{id: updated_at}`` of the stream-gap alerts of ``vid`` stored so far."""
+    r = httpx.get(f"{url}/api/v1/alerts", params={"vehicle_id": vid, "kind": "integrity.stream_gap"}, timeout=5)
+    return {a["id"]: a["updated_at"] for a in r.json().get("items", [])} if r.status_code == 200 else {}
+
+
+def gap_alert(url: str, vid: str, known: dict[str, str], n: int = GAP) -> dict[str, Any] | None:
+    """The stream-gap alert of ``vid`` that reports the gap of ``n`` made by :meth:`Fleet.gap`, stored (or
+    updated: the same minute's gap alert is one alert) since ``known`` (:func:`alert_versions`), if any."""
     r = httpx.get(f"{url}/api/v1/alerts", params={"vehicle_id": vid, "kind": "integrity.stream_gap"}, timeout=5)
     for a in r.json().get("items", []) if r.status_code == 200 else []:
-        if a["id"] not in since_ids and "missing on telemetry" in a["summary"]:
+        if known.get(a["id"]) != a["updated_at"] and f"{n} message(s) missing on telemetry" in a["summary"]:
             return dict(a)
     return None
 
@@ -358,8 +366,7 @@ def _one_run(chrome: Chromium, det: Detector, fleet: Fleet, n: int, alerts_per_r
         wait_for(page, "window.pcads.links.alerts === 'live'", 15.0)
         for _ in range(alerts_per_run):
             vid = next(next_vid)
-            known = {a["id"] for a in httpx.get(f"{det.url}/api/v1/alerts", params={
-                "vehicle_id": vid, "kind": "integrity.stream_gap"}, timeout=5).json()["items"]}
+            known = alert_versions(det.url, vid)
             fleet.gap(vid)
             deadline = time.monotonic() + 10
             alert = None
@@ -389,8 +396,7 @@ def _restart(chrome: Chromium, det: Detector, fleet: Fleet, figs: Figures, vid: 
         det.start()
         wait_for(page, "window.pcads.links.alerts === 'live' && window.pcads.links.vehicles === 'live'", 60.0)
         figs.restart_reconnect_s = round(time.monotonic() - t0, 2)
-        known = {a["id"] for a in httpx.get(f"{det.url}/api/v1/alerts", params={
-            "vehicle_id": vid, "kind": "integrity.stream_gap"}, timeout=5).json()["items"]}
+        known = alert_versions(det.url, vid)
         time.sleep(1.0)  # the fleet's stream is re-established with the new process
         fleet.gap(vid)
         deadline = time.monotonic() + 15

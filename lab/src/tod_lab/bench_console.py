@@ -427,7 +427,7 @@ def run(n: int, runs: int, alerts_per_run: int, restart: bool, progress: Any = N
     tmp = Path(tempfile.mkdtemp(prefix="pcads-bench-console-"))
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = zenoh.open(make_config("router", listen=[endpoint]))
+    router: Any = zenoh.open(make_config("router", listen=[endpoint]))
     vans = [(f"veh-{i:03d}", ("ev1", "ev2", "ev4")[i % 3], 100 + i) for i in range(n)]
     fleet = Fleet(endpoint, vans)
     det = Detector(endpoint, tmp / "alerts.sqlite", tmp / "detector.log",

@@ -146,9 +146,9 @@ export class FleetMap {
 
   vehicleElement(vid) {
     const g = s("g", { class: "veh ok", tabindex: 0, role: "button", "data-vid": vid });
-    g.append(s("circle", { class: "halo", r: 11, "stroke-width": 2.5, fill: "none" }),
-      s("path", { class: "body", d: "M9,0 L-6,-6 L-3,0 L-6,6 Z", "stroke-width": 1 }),
-      s("circle", { class: "body", r: 4.5, "stroke-width": 1 }),
+    g.append(s("circle", { class: "halo", r: 13, "stroke-width": 2.5, fill: "none" }),
+      s("path", { class: "body", d: "M12,0 L-6,-7 L-2,0 L-6,7 Z", "stroke-width": 1 }),
+      s("circle", { class: "body", r: 5.5, "stroke-width": 1 }),
       s("text", { class: "veh-label", x: 10, y: 14, "font-size": 12, "stroke-width": 3, text: vid }));
     const pick = () => this.onSelect(vid);
     g.addEventListener("click", pick);

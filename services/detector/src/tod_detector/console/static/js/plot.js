@@ -65,7 +65,7 @@ export function linePlot({ title, t, lines, thresholds = [], marks = [], unit = 
     });
     svg.append(s("path", { class: "s", d, stroke: l.color, "stroke-dasharray": l.dash || null }));
     svg.append(s("text", { x: lx, y: 11, fill: l.color, style: `fill:${l.color}`, text: `— ${l.label}` }));
-    lx += 14 + 6.2 * l.label.length;
+    lx += 16 + 6.2 * (l.label.length + 2);
   }
   return svg;
 }

@@ -44,7 +44,7 @@ export class AlertView {
     this.fields = h("div");
     this.audit = h("div");
     this.title = h("h2", { tabindex: -1 });
-    const ack = h("button", { type: "button", class: "primary", text: "Acknowledge", "aria-keyshortcuts": "a",
+    const ack = h("button", { type: "button", class: "primary", text: "Acknowledge",
       onclick: () => this.act("ack", {}) });
     const resolve = h("button", { type: "button", text: "Resolve", onclick: () => this.act("resolve", {}) });
     const silence = h("a", { href: `#/silences?vehicle_id=${encodeURIComponent(a.vehicle_id)}&kind=${encodeURIComponent(a.kind)}`,

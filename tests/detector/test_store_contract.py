@@ -9,6 +9,7 @@ from the CLI), reconnects after a lost connection and the spool while the server
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import subprocess
 import sys
@@ -28,8 +29,20 @@ from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
 from tod_detector.__main__ import open_store
-from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
-from tod_detector.repository import STORE_MAX, STORE_MIN, AlertQuery
+from tod_detector import lifecycle
+from tod_detector.model import (
+    Alert,
+    AlertKind,
+    AlertStatus,
+    AuditAction,
+    LifecycleState,
+    Location,
+    NewAlert,
+    Severity,
+    fingerprint,
+)
+from tod_detector.repository import STORE_MAX, STORE_MIN, AlertQuery, Change
+from tod_detector.silencing import SilenceSpec, SilenceState
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_postgres import (
     AlertSpooled,
@@ -38,6 +51,7 @@ from tod_detector.store_postgres import (
     StoreUnavailable,
     describe,
 )
+from tod_detector import store_postgres, store_sqlite
 from tod_detector.store_sqlite import SqliteAlertRepository, encode_cursor
 from tod_proto import codec, keys, tod_pb2
 
@@ -130,6 +144,22 @@ class SqliteBackend(Backend):
     def raw_count(self) -> int:
         return int(self._raw("SELECT count(*) FROM alerts")[0][0])
 
+    def write_previous_schema(self, bodies: list[tuple[str, str, str]]) -> None:
+        """A file as the detector before the lifecycle wrote it (schema v2): ``(id, fingerprint, body)`` rows."""
+        conn = sqlite3.connect(self.path)
+        try:
+            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1), version INTEGER NOT NULL)")
+            conn.execute("INSERT INTO schema_version VALUES (1, 2)")
+            for stmt in (*store_sqlite._SCHEMA_V1, store_sqlite._SCHEMA_V2[0]):
+                conn.execute(stmt)
+            for alert_id, fp, body in bodies:
+                conn.execute("INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status, starts_at_ns,"
+                             " updated_at_ns, body) VALUES (?, ?, 'van-1', 'route.wrong_maneuver', 'critical',"
+                             " 'firing', 0, 0, ?)", (alert_id, fp, body))
+            conn.commit()
+        finally:
+            conn.close()
+
     def block_deletes(self) -> None:
         self._raw("CREATE TRIGGER keep BEFORE DELETE ON alerts BEGIN SELECT RAISE(ABORT, 'archive only'); END")
 
@@ -158,6 +188,18 @@ class PostgresBackend(Backend):
 
     def raw_count(self) -> int:
         return int(self._raw("SELECT count(*) FROM alerts")[0][0])
+
+    def write_previous_schema(self, bodies: list[tuple[str, str, str]]) -> None:
+        """A schema as the detector before the lifecycle wrote it (v1): ``(id, fingerprint, body)`` rows."""
+        with psycopg.connect(self.url, autocommit=True) as conn:
+            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1), version INTEGER NOT NULL)")
+            conn.execute("INSERT INTO schema_version VALUES (1, 1)")
+            for stmt in store_postgres._SCHEMA_V1:
+                conn.execute(stmt)  # type: ignore[call-overload]  # the module's own SQL
+            for alert_id, fp, body in bodies:
+                conn.execute("INSERT INTO alerts (id, fingerprint, vehicle_id, kind, severity, status, starts_at_ns,"
+                             " updated_at_ns, body) VALUES (%s, %s, 'van-1', 'route.wrong_maneuver', 'critical',"
+                             " 'firing', 0, 0, %s)", (alert_id, fp.encode(), body))
 
     def block_deletes(self) -> None:
         self._raw("CREATE FUNCTION keep() RETURNS trigger LANGUAGE plpgsql AS"
@@ -429,6 +471,169 @@ def test_alerts_and_ids_survive_a_restart(backend: Backend, clocks: Clocks) -> N
     newest, created = reopened.upsert(new_alert(100))
     assert created and newest.id not in {a.id for a in before}
     assert reopened.query(AlertQuery(), limit=1).items[0].id == newest.id
+
+
+# -- the alert lifecycle, silences and the change sequence --------------------------------------------
+
+
+def _spec(*matchers: dict[str, Any], hours: float = 1.0, starts: datetime | None = None,
+          comment: str = "maintenance") -> SilenceSpec:
+    return SilenceSpec.model_validate({"matchers": list(matchers), "startsAt": starts,
+                                       "endsAt": (starts or T0) + timedelta(hours=hours), "comment": comment})
+
+
+def test_ack_resolve_and_comments_are_audited_and_survive_merges(store: Store, clocks: Clocks) -> None:
+    a, _ = store.upsert(new_alert(1))
+    assert a.lifecycle.state is LifecycleState.OPEN and a.lifecycle.audit == []
+    acked = store.update(a.id, lambda x: lifecycle.acknowledge(x, "alice", clocks.now, "on it"), "ack")
+    assert acked is not None and acked.lifecycle.state is LifecycleState.ACKNOWLEDGED
+    assert [(e.actor, e.action, e.text) for e in acked.lifecycle.audit] == [("alice", AuditAction.ACK, "on it")]
+    assert acked.updated_at == a.updated_at  # the detector's clock, which retention ages by, is not touched
+    merged, created = store.upsert(new_alert(1, summary="seen again"))
+    assert not created and merged.lifecycle == acked.lifecycle and merged.occurrences == 2  # the ack survives
+    commented = store.update(a.id, lambda x: lifecycle.comment(x, "bob", clocks.now, "looks like GPS"), "comment")
+    assert commented is not None and commented.lifecycle.state is LifecycleState.ACKNOWLEDGED
+    resolved = store.update(a.id, lambda x: lifecycle.resolve(x, "alice", clocks.now), "resolve")
+    assert resolved is not None and [e.action for e in resolved.lifecycle.audit] == [
+        AuditAction.ACK, AuditAction.COMMENT, AuditAction.RESOLVE]
+    assert store.get(a.id) == resolved
+    with pytest.raises(lifecycle.LifecycleConflict):
+        store.update(a.id, lambda x: lifecycle.acknowledge(x, "bob", clocks.now), "ack")
+    assert store.get(a.id) == resolved  # a refused change writes nothing
+    assert store.update("alr-00000000000000000000000000", lambda x: x, "ack") is None
+    assert store.update("alr-\x00", lambda x: x, "ack") is None
+    # still firing: a merge keeps it resolved; once it stopped and fires again it is reopened
+    still, _ = store.upsert(new_alert(1))
+    assert still.lifecycle.state is LifecycleState.RESOLVED
+    store.upsert(new_alert(1, status=AlertStatus.RESOLVED))
+    again, _ = store.upsert(new_alert(1))
+    assert again.lifecycle.state is LifecycleState.OPEN
+    assert (again.lifecycle.audit[-1].actor, again.lifecycle.audit[-1].action) == ("detector", AuditAction.REOPENED)
+
+
+def test_the_lifecycle_filter(store: Store, clocks: Clocks) -> None:
+    ids = [store.upsert(new_alert(n))[0].id for n in range(4)]
+    store.update(ids[1], lambda x: lifecycle.acknowledge(x, "alice", clocks.now), "ack")
+    store.update(ids[2], lambda x: lifecycle.resolve(x, "alice", clocks.now), "resolve")
+    by = {s: [a.id for a in everything(store, AlertQuery(lifecycle=s))] for s in LifecycleState}
+    assert by == {LifecycleState.OPEN: [ids[3], ids[0]], LifecycleState.ACKNOWLEDGED: [ids[1]],
+                  LifecycleState.RESOLVED: [ids[2]]}
+    assert [a.id for a in everything(store, AlertQuery(lifecycle=LifecycleState.OPEN, vehicle_id="van-2"))] == []
+
+
+def test_the_change_sequence_orders_every_change_and_survives_a_restart(backend: Backend, clocks: Clocks) -> None:
+    store = backend.open(clocks)
+    seen: list[Change] = []
+    store.listen(seen.append)
+    assert store.last_change() == 0 and store.changes(0) == []
+    a, _ = store.upsert(new_alert(1))
+    b, _ = store.upsert(new_alert(2))
+    store.upsert(new_alert(1, summary="again"))
+    store.update(b.id, lambda x: lifecycle.acknowledge(x, "alice", clocks.now), "ack")
+    assert [(c.seq, c.alert.id, c.action) for c in seen] == [
+        (1, a.id, "created"), (2, b.id, "created"), (3, a.id, "updated"), (4, b.id, "ack")]
+    assert store.last_change() == 4
+    # each alert once, with its latest change, in change order
+    assert [(c.seq, c.alert) for c in store.changes(0)] == [(3, seen[2].alert), (4, seen[3].alert)]
+    assert [c.seq for c in store.changes(3)] == [4] and store.changes(4) == [] and store.changes(10**30) == []
+    assert [c.seq for c in store.changes(-5, limit=1)] == [3]
+    store.close()
+    reopened = backend.open(clocks)
+    assert reopened.last_change() == 4 and [c.seq for c in reopened.changes(2)] == [3, 4]
+    c, _ = reopened.upsert(new_alert(3))
+    assert [(x.seq, x.alert.id) for x in reopened.changes(4)] == [(5, c.id)]  # continued, never reused
+
+
+def test_a_failing_listener_never_fails_the_write(store: Store) -> None:
+    def broken(_change: Change) -> None:
+        raise RuntimeError("listener bug")
+
+    store.listen(broken)
+    a, created = store.upsert(new_alert(1))
+    assert created and store.get(a.id) == a
+
+
+def test_silences_mark_matching_alerts_and_are_audited(store: Store, clocks: Clocks) -> None:
+    clocks.step = timedelta(0)
+    gap = store.upsert(new_alert(1, kind=AlertKind.INTEGRITY_STREAM_GAP, severity=Severity.INFO,
+                                 fingerprint="gap-1"))[0]
+    turn = store.upsert(new_alert(2))[0]
+    other = store.upsert(new_alert(3, vehicle_id="van-2", fingerprint="other"))[0]
+    done = store.upsert(new_alert(4, status=AlertStatus.RESOLVED))[0]
+    seen: list[Change] = []
+    store.listen(seen.append)
+    s = store.add_silence(_spec({"name": "vehicle_id", "value": "van-1"},
+                                {"name": "kind", "value": "integrity\\..*", "isRegex": True, "isEqual": False}),
+                          "alice")
+    assert s.id.startswith("sil-") and s.createdBy == "alice" and s.status.state is SilenceState.ACTIVE
+    assert s.startsAt == clocks.now and store.get_silence(s.id) == s
+    silenced = store.get(turn.id)
+    assert silenced is not None and silenced.lifecycle.silenced_by == [s.id]
+    assert [(e.actor, e.action) for e in silenced.lifecycle.audit] == [("alice", AuditAction.SILENCED)]
+    assert [c.alert.id for c in seen] == [turn.id] and seen[0].action == "silenced"
+    for unaffected in (gap, other, done):  # another kind, another vehicle, resolved
+        assert store.get(unaffected.id) == unaffected
+    # a new alert it matches is stored (never dropped) and marked
+    fresh, _ = store.upsert(new_alert(5))
+    assert fresh.lifecycle.silenced_by == [s.id] and store.get(fresh.id) == fresh
+    later = store.add_silence(_spec({"name": "severity", "value": "critical"}), "bob")
+    assert store.get(fresh.id).lifecycle.silenced_by == [s.id, later.id]  # type: ignore[union-attr]
+    assert [x.id for x in store.silences()] == [later.id, s.id]
+    ended = store.expire_silence(s.id, "carol")
+    assert ended is not None and ended.status.state is SilenceState.EXPIRED and ended.endsAt == clocks.now
+    after = store.get(turn.id)
+    assert after is not None and after.lifecycle.silenced_by == [later.id]
+    assert (after.lifecycle.audit[-1].actor, after.lifecycle.audit[-1].action) == ("carol", AuditAction.UNSILENCED)
+    assert store.upsert(new_alert(6))[0].lifecycle.silenced_by == [later.id]  # the expired one no longer applies
+    assert store.expire_silence("sil-00000000000000000000000000", "carol") is None
+    assert store.get_silence("sil-00000000000000000000000000") is None and store.get_silence("sil-\x00") is None
+
+
+def test_silence_windows_and_states(store: Store, clocks: Clocks) -> None:
+    clocks.step = timedelta(0)
+    pending = store.add_silence(_spec({"name": "kind", "value": "route.wrong_maneuver"},
+                                      starts=T0 + timedelta(hours=2)), "alice")
+    assert pending.status.state is SilenceState.PENDING
+    assert store.upsert(new_alert(1))[0].lifecycle.silenced_by == []  # not started yet
+    clocks.advance(2.5 * 3600)
+    assert store.get_silence(pending.id).status.state is SilenceState.ACTIVE  # type: ignore[union-attr]
+    assert store.upsert(new_alert(2))[0].lifecycle.silenced_by == [pending.id]
+    clocks.advance(3600)
+    assert [s.status.state for s in store.silences()] == [SilenceState.EXPIRED]
+    for bad in (_spec({"name": "kind", "value": "x"}, hours=-1), _spec({"name": "kind", "value": "x"}, hours=400 * 24),
+                _spec({"name": "kind", "value": "x"}, starts=T0 - timedelta(days=2))):
+        with pytest.raises(ValueError):
+            store.add_silence(bad, "alice")
+
+
+def test_a_store_written_before_the_lifecycle_is_migrated_in_place(backend: Backend, clocks: Clocks) -> None:
+    """Rows of the previous schema (no lifecycle in the body, no change sequence) read back open, in order."""
+    old = [Alert(**new_alert(n).model_dump(), id=f"alr-01J0000000000000000000000{n}", updated_at=T0) for n in range(3)]
+    bodies = []
+    for a in old:
+        body = a.model_dump(mode="json")
+        del body["lifecycle"]  # what the previous code wrote
+        bodies.append((a.id, a.fingerprint, json.dumps(body)))
+    backend.write_previous_schema(bodies)
+    store = backend.open(clocks)
+    assert store.schema_version() == backend.schema_version
+    assert everything(store) == old[::-1] and all(a.lifecycle.state is LifecycleState.OPEN for a in old)
+    assert store.last_change() == 3 and [c.alert.id for c in store.changes(0)] == [a.id for a in old]
+    acked = store.update(old[0].id, lambda x: lifecycle.acknowledge(x, "alice", clocks.now), "ack")
+    assert acked is not None and [c.seq for c in store.changes(3)] == [4]
+    merged, created = store.upsert(new_alert(1))
+    assert not created and merged.id == old[1].id and merged.occurrences == 2
+    assert [a.id for a in everything(store, AlertQuery(lifecycle=LifecycleState.ACKNOWLEDGED))] == [old[0].id]
+    s = store.add_silence(_spec({"name": "vehicle_id", "value": "van-1"}), "alice")
+    assert store.get(old[2].id).lifecycle.silenced_by == [s.id]  # type: ignore[union-attr]
+
+
+def test_firing_counts_and_worst_severity_per_vehicle(store: Store) -> None:
+    store.upsert(new_alert(1, severity=Severity.WARNING))
+    store.upsert(new_alert(2, severity=Severity.CRITICAL))
+    store.upsert(new_alert(3, status=AlertStatus.SUPPRESSED))
+    store.upsert(new_alert(4, vehicle_id="van-2", fingerprint="v2", severity=Severity.INFO))
+    assert store.firing_by_vehicle() == {"van-1": (2, Severity.CRITICAL), "van-2": (1, Severity.INFO)}
 
 
 # -- retention --------------------------------------------------------------------------------------

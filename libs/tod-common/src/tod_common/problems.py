@@ -101,6 +101,9 @@ def validation_errors(errors: Iterable[Mapping[str, Any]],
     """
     out = []
     for e in errors:
+        if e.get("type") == "json_invalid":  # loc is ("body", <character offset>): the body as a whole
+            out.append({"name": "body", "reason": "not valid JSON"})
+            continue
         name = param_name(e.get("loc", ()))
         out.append({"name": name, "reason": reason(name, e) if reason else str(e.get("msg", ""))})
     return out

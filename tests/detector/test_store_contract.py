@@ -28,8 +28,8 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
+from tod_detector import lifecycle, store_postgres, store_sqlite
 from tod_detector.__main__ import open_store
-from tod_detector import lifecycle
 from tod_detector.model import (
     Alert,
     AlertKind,
@@ -42,8 +42,8 @@ from tod_detector.model import (
     fingerprint,
 )
 from tod_detector.repository import STORE_MAX, STORE_MIN, AlertQuery, Change
-from tod_detector.silencing import SilenceSpec, SilenceState
 from tod_detector.settings import DetectorSettings
+from tod_detector.silencing import SilenceSpec, SilenceState
 from tod_detector.store_postgres import (
     AlertSpooled,
     PostgresAlertRepository,
@@ -51,7 +51,6 @@ from tod_detector.store_postgres import (
     StoreUnavailable,
     describe,
 )
-from tod_detector import store_postgres, store_sqlite
 from tod_detector.store_sqlite import SqliteAlertRepository, encode_cursor
 from tod_proto import codec, keys, tod_pb2
 
@@ -148,7 +147,8 @@ class SqliteBackend(Backend):
         """A file as the detector before the lifecycle wrote it (schema v2): ``(id, fingerprint, body)`` rows."""
         conn = sqlite3.connect(self.path)
         try:
-            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1), version INTEGER NOT NULL)")
+            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1),"
+                         " version INTEGER NOT NULL)")
             conn.execute("INSERT INTO schema_version VALUES (1, 2)")
             for stmt in (*store_sqlite._SCHEMA_V1, store_sqlite._SCHEMA_V2[0]):
                 conn.execute(stmt)
@@ -192,7 +192,8 @@ class PostgresBackend(Backend):
     def write_previous_schema(self, bodies: list[tuple[str, str, str]]) -> None:
         """A schema as the detector before the lifecycle wrote it (v1): ``(id, fingerprint, body)`` rows."""
         with psycopg.connect(self.url, autocommit=True) as conn:
-            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1), version INTEGER NOT NULL)")
+            conn.execute("CREATE TABLE schema_version (id INTEGER PRIMARY KEY CHECK (id = 1),"
+                         " version INTEGER NOT NULL)")
             conn.execute("INSERT INTO schema_version VALUES (1, 1)")
             for stmt in store_postgres._SCHEMA_V1:
                 conn.execute(stmt)  # type: ignore[call-overload]  # the module's own SQL

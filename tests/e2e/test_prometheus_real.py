@@ -218,6 +218,18 @@ def refused_writes(demo: Demo, n: int) -> None:
             assert httpx.post(url, json={}, timeout=5).status_code == 401, url
 
 
+def provoke(demo: Demo) -> None:
+    """What the demo does not do by itself, in two bursts: the first makes the labelled series exist, the second
+    (once they have been scraped) is what the rules' increase() sees."""
+    inject_bad_input(demo.info["zenoh"], 5)
+    refused_writes(demo, 3)
+    attack_van_2(demo)
+    assert httpx.get(f"{demo.info['detector_api']}/api/v1/alerts", timeout=5).status_code == 200
+    time.sleep(3 * SCRAPE_S)
+    inject_bad_input(demo.info["zenoh"], 20)
+    refused_writes(demo, 10)
+
+
 def attack_van_2(demo: Demo) -> None:
     """A non-stealth steering bias on van-2 (the scenario drives it clean), armed with the run's token."""
     token = (demo.log_dir / "mitm-token").read_text().strip()
@@ -293,45 +305,41 @@ def no_data(prom: Prometheus, expr: str) -> str | None:
 # ---------------------------------------------------------------------------------------------
 
 
+JOBS = {"detector", "mitm-proxy", "vehicle-sim", "operator-sim", "prometheus"}
+
+
+def targets_down(prom: Prometheus) -> str | None:
+    targets = prom.api("targets", state="active")["activeTargets"]
+    health = {t["labels"]["job"]: t["health"] for t in targets}
+    bad = {j: health.get(j, "missing") for j in JOBS if health.get(j) != "up"}
+    return None if not bad else str(bad)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Demo, Prometheus]]:
+    """The demo, Prometheus scraping it (every target up), and what the test provokes (see :func:`provoke`)."""
     tmp = tmp_path_factory.mktemp("prometheus-real")
     demo = start_demo(tmp)
-    prom: Prometheus | None = None
     try:
         prom = start_prometheus(tmp, demo)
-        yield demo, prom
-    finally:
-        if prom is not None:
+        try:
+            wait_for("every target up", lambda: targets_down(prom), 30, demo)
+            provoke(demo)
+            yield demo, prom
+        finally:
             stop(prom.proc)
+    finally:
         stop(demo.proc, signal.SIGINT)
 
 
 def test_every_target_of_the_shipped_config_is_up(stack: tuple[Demo, Prometheus]) -> None:
     demo, prom = stack
-    jobs = {sc["job_name"] for sc in prom.config["scrape_configs"]}
-    assert jobs == {"detector", "mitm-proxy", "vehicle-sim", "operator-sim", "prometheus"}
-
-    def down() -> str | None:
-        targets = prom.api("targets", state="active")["activeTargets"]
-        health = {t["labels"]["job"]: t["health"] for t in targets}
-        bad = {j: health.get(j, "missing") for j in jobs if health.get(j) != "up"}
-        return None if not bad else str(bad)
-
-    wait_for("every target up", down, 30, demo)
+    assert {sc["job_name"] for sc in prom.config["scrape_configs"]} == JOBS
+    wait_for("every target up", lambda: targets_down(prom), 10, demo)
 
 
 def test_every_dashboard_panel_query_returns_data(stack: tuple[Demo, Prometheus]) -> None:
     demo, prom = stack
-    inject_bad_input(demo.info["zenoh"], 5)
-    refused_writes(demo, 3)
-    attack_van_2(demo)
-    assert httpx.get(f"{demo.info['detector_api']}/api/v1/alerts", timeout=5).status_code == 200
-    time.sleep(3 * SCRAPE_S)
-    # a second burst on the series that now exist: the rules' increase() sees it
-    inject_bad_input(demo.info["zenoh"], 20)
-    refused_writes(demo, 10)
-
     queries = panel_queries(lambda dash: grafana_variables(dash, SCRAPE_S))
     assert len(queries) >= 30, queries  # every panel of pcads.json
 

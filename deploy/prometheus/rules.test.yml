@@ -80,6 +80,8 @@ tests:
   - name: the vehicles publish telemetry, the detector accepts none
     interval: 15s
     input_series:
+      - series: 'up{job="detector", instance="detector:8080"}'
+        values: '1x40'
       - series: 'tod_vehicle_sim_telemetry_published_total{job="vehicle-sim", instance="vehicle-sim:9101"}'
         values: '0+300x40'  # 20 samples/s
       - series: 'tod_detector_messages_total{job="detector", instance="detector:8080", stream="telemetry", result="accepted"}'
@@ -98,9 +100,30 @@ tests:
               summary: "The detector accepts no telemetry while the vehicles publish it"
               description: "The vehicles publish 20 samples/s; the detector accepted none for 2 minutes. Check the mitm-proxy, zenohd and the detector's rejections."
 
+  - name: the detector is down (PcadsDetectorDown's), so its telemetry stops
+    interval: 15s
+    input_series:
+      - series: 'up{job="detector", instance="detector:8080"}'
+        values: '0x40'
+      - series: 'tod_vehicle_sim_telemetry_published_total{job="vehicle-sim", instance="vehicle-sim:9101"}'
+        values: '0+300x40'
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: PcadsDetectorTelemetryStalled
+        exp_alerts: []
+      - eval_time: 3m
+        alertname: PcadsDetectorDown
+        exp_alerts:
+          - exp_labels: {severity: critical, job: detector, instance: "detector:8080"}
+            exp_annotations:
+              summary: "The PCADS detector is down"
+              description: "Prometheus cannot scrape the detector for 1 minute: nothing is detected, no alert is stored or published."
+
   - name: telemetry flows to the detector, or the fleet is parked
     interval: 15s
     input_series:
+      - series: 'up{job="detector", instance="detector:8080"}'
+        values: '1x40'
       - series: 'tod_vehicle_sim_telemetry_published_total{job="vehicle-sim", instance="vehicle-sim:9101"}'
         values: '0+300x20 6000x20'  # publishing for 5 minutes, then parked
       - series: 'tod_detector_messages_total{job="detector", instance="detector:8080", stream="telemetry", result="accepted"}'

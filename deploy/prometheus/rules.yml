@@ -42,10 +42,14 @@ groups:
       - alert: PcadsDetectorTelemetryStalled
         # The vehicles publish telemetry and the detector accepts none: the path between them
         # (relay, router, access control, keys) is broken, or the detector's ingest is stuck.
+        # A detector that is down is PcadsDetectorDown's.
         expr: >-
-          sum(rate(tod_vehicle_sim_telemetry_published_total[2m])) > 0
-          unless on ()
-          sum(rate(tod_detector_messages_total{stream="telemetry", result="accepted"}[2m])) > 0
+          (
+              sum(rate(tod_vehicle_sim_telemetry_published_total[2m])) > 0
+            unless on ()
+              sum(rate(tod_detector_messages_total{stream="telemetry", result="accepted"}[2m])) > 0
+          )
+          and on () (max(up{job="detector"}) == 1)
         for: 2m
         labels:
           severity: critical

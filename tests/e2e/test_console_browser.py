@@ -135,7 +135,7 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
     assert page.evaluate("sessionStorage.getItem('pcads.console.token')") == TOKEN
     page.reload()
     page.wait_for_selector("#panel dl.kv", timeout=10_000)
-    assert "acknowledged" in (page.locator("#panel dl.kv").text_content() or "")  # what the API says, reloaded
+    assert "acknowledged" in (page.locator("#panel dl.kv").first.text_content() or "")  # what the API says, reloaded
     page.keyboard.press("Escape")
     page.wait_for_selector(row, timeout=5_000)
     assert "acknowledged" in (page.locator(row).text_content() or "")

@@ -139,3 +139,53 @@ def test_duration_exits_cleanly(demo_cmd: Callable[..., list[str]], tmp_path: Pa
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["duration_s"] >= 4.0
     assert set(s["vehicles"]) == {"van-1", "van-2"}
+
+
+def test_demo_fleet_runs_the_whole_world_with_n_vans(demo_cmd: Callable[..., list[str]], tmp_path: Path) -> None:
+    """``tod demo --fleet 12``: the scenario's two vans plus fleet-0001..0010 driven by the same operator-sim and
+    vehicle-sim processes, relayed by the MITM, tracked by the detector; a test subscriber on the launcher's
+    router sees every van's telemetry and commands."""
+    import threading
+
+    import zenoh
+
+    from tod_common.zenoh_io import free_port, make_config
+
+    n = 12
+    port = free_port()
+    summary = tmp_path / "s.json"
+    proc = subprocess.Popen(demo_cmd("--fleet", str(n), "--duration", "25", "--summary", str(summary),
+                                     "--log-dir", str(tmp_path / "logs"), "--port", str(port)),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    seen: dict[str, set[str]] = {s: set() for s in (keys.TELEMETRY, keys.CMD_VEHICLE)}
+    lock = threading.Lock()
+    deadline = time.monotonic() + 30
+    while not (tmp_path / "logs" / "pids.json").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    session = zenoh.open(make_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+
+    def watch(stream: str) -> Any:
+        def cb(sample: Any) -> None:
+            vid = keys.parse_vehicle_key(str(sample.key_expr), stream)
+            with lock:
+                seen[stream].add(str(vid))
+        return cb
+
+    subs = [session.declare_subscriber(keys.wildcard(s), watch(s)) for s in seen]
+    try:
+        out, _ = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for s in subs:
+            s.undeclare()
+        session.close()
+    text = out.decode(errors="replace")
+    assert proc.returncode == 0, text[-4000:]
+    assert "console: http://127.0.0.1:" in text
+    vans = {"van-1", "van-2"} | {f"fleet-{i:04d}" for i in range(1, n - 1)}
+    assert seen[keys.TELEMETRY] == vans and seen[keys.CMD_VEHICLE] == vans
+    s = json.loads(summary.read_text())
+    assert s["fleet"] == {**s["fleet"], "vans": n, "fleet_vans": n - 2}
+    assert s["detector"]["vehicles_tracked"] == n
+    assert set(s["vehicles"]) == {"van-1", "van-2"}  # the table follows the scenario's vans

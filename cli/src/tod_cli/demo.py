@@ -72,13 +72,20 @@ class DemoOptions:
     plant: str = "spread"  # vehicle-sim plant profile (tod_vehicle_sim.plant)
     auth: bool = True  # message authentication (a key file in log_dir for every service)
     insider: bool = True  # with auth: the MITM holds the symmetric keys and re-signs what it modifies
+    fleet: int = 0  # vans in all (0: the scenario's two); the others are fleet-0001.. driven by the same processes
+
+    @property
+    def fleet_vans(self) -> int:
+        """Vans beyond the scenario's (operator-sim and vehicle-sim ``--fleet``)."""
+        return max(0, self.fleet - len(VEHICLES))
 
 
 def parse_args(argv: list[str]) -> DemoOptions:
     p = argparse.ArgumentParser(prog="tod demo", description=__doc__)
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop cleanly after S wall seconds (default: when every mission is completed)")
-    p.add_argument("--time-scale", type=float, default=5.0, metavar="K", help="run K times faster than real time")
+    p.add_argument("--time-scale", type=float, default=None, metavar="K",
+                   help="run K times faster than real time (default 5; 1 with --fleet)")
     p.add_argument("--summary", type=Path, default=None, metavar="FILE", help="write the JSON summary here")
     p.add_argument("--log-dir", type=Path, default=Path("out/demo"), help="child process logs and missions")
     p.add_argument("--no-live", action="store_true", help="no live console table (periodic lines instead)")
@@ -92,7 +99,15 @@ def parse_args(argv: list[str]) -> DemoOptions:
                    help="no message authentication (default: a key file in the log directory for every service)")
     p.add_argument("--outsider", action="store_true",
                    help="the MITM holds no keys: whatever it rewrites fails verification (default: insider)")
+    p.add_argument("--fleet", type=int, default=0, metavar="N",
+                   help=f"N vans in all: the scenario's {len(VEHICLES)} plus fleet-0001.. on generated missions, "
+                        "driven by the same operator-sim and vehicle-sim processes (the live table follows the "
+                        "scenario's vans and counts the fleet's alerts)")
     ns = p.parse_args(argv)
+    if ns.time_scale is None:
+        ns.time_scale = 1.0 if ns.fleet else 5.0
+    if ns.fleet and not len(VEHICLES) <= ns.fleet <= 5000:
+        p.error(f"--fleet must be in [{len(VEHICLES)}, 5000]")
     if ns.no_auth and ns.outsider:
         p.error("--outsider needs authentication (drop --no-auth)")
     if not (0 < ns.time_scale <= 100):
@@ -100,7 +115,7 @@ def parse_args(argv: list[str]) -> DemoOptions:
     if ns.duration is not None and ns.duration <= 0:
         p.error("--duration must be positive")
     return DemoOptions(ns.duration, ns.time_scale, ns.summary, ns.log_dir, not ns.no_live, port=ns.port,
-                       plant=ns.plant, auth=not ns.no_auth, insider=not ns.outsider)
+                       plant=ns.plant, auth=not ns.no_auth, insider=not ns.outsider, fleet=ns.fleet)
 
 
 def mission_completed(view: VehicleView) -> bool:
@@ -204,11 +219,15 @@ class Stack:
         self.observer.start()
         common = ["--connect", self.endpoint, "--time-scale", str(self.opts.time_scale)]
         insider = ["--insider"] if self.opts.auth and self.opts.insider else []
-        self.procs.start("mitm-proxy", "tod_mitm_proxy", [*common, "--api-port", str(self.mitm_api_port), *insider],
-                         env=env)
+        vans = len(self.missions) + self.opts.fleet_vans
+        room = ["--max-vehicles", str(vans + 100)] if vans + 100 > 1000 else []  # the services' defaults: ~1,000
+        fleet = ["--fleet", str(self.opts.fleet_vans)] if self.opts.fleet_vans else []
+        self.procs.start("mitm-proxy", "tod_mitm_proxy",
+                         [*common, "--api-port", str(self.mitm_api_port), *insider, *room], env=env)
         if self.has_detector:
             self.procs.start("detector", "tod_detector", [*common, "--api-port", str(self.detector_api_port),
-                                                           "--db", str(self.opts.log_dir / "alerts.sqlite")], env=env)
+                                                           "--db", str(self.opts.log_dir / "alerts.sqlite"), *room],
+                             env=env)
         mission_args: list[str] = []
         for vid, m in self.missions.items():
             path = self.opts.log_dir / f"mission-{vid}.geojson"
@@ -219,11 +238,11 @@ class Stack:
             mission_args += ["--driver-seed", f"{vid}={driver_seeds.get(vid, 0)}"]
         driver = "fixed" if self.opts.plant == "nominal" else "drawn"  # as tod eval's datasets drive
         self.procs.start("operator-sim", "tod_operator_sim",
-                         [*common, *mission_args, "--driver-profile", driver,
+                         [*common, *mission_args, "--driver-profile", driver, *fleet,
                           "--metrics-port", str(self.metrics_ports["operator-sim"])], env=env)
         vehicle_args = [a for vid, c in self.configs.items() for a in ("--vehicle", f"{vid}:{c}")]
         self.procs.start("vehicle-sim", "tod_vehicle_sim",
-                         [*common, *vehicle_args, "--plant", self.opts.plant,
+                         [*common, *vehicle_args, "--plant", self.opts.plant, *fleet,
                           "--metrics-port", str(self.metrics_ports["vehicle-sim"])], env=env)
         (self.opts.log_dir / "pids.json").write_text(json.dumps(
             {"launcher": os.getpid(), "children": {c.name: c.proc.pid for c in self.procs.children},
@@ -299,6 +318,9 @@ class Stack:
         except httpx.HTTPError:
             return {}
         out: dict[str, Any] = {}
+        vehicles = gauge_value(text, "tod_detector_vehicles")
+        if vehicles is not None:
+            out["vehicles_tracked"] = int(vehicles)
         for key, name in (("ingest_lag_s", "tod_detector_ingest_lag_seconds"),
                           ("processing_s", "tod_detector_processing_seconds"),
                           ("auth_verify_s", "tod_detector_auth_verify_seconds")):
@@ -329,6 +351,17 @@ class Stack:
         if self.session is not None:
             self.session.close()
         self.http.close()
+
+
+def gauge_value(text: str, name: str) -> float | None:
+    """The value of an unlabelled gauge in a /metrics text (None when absent)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for fam in text_string_to_metric_families(text):
+        for sample in fam.samples:
+            if sample.name == name:
+                return float(sample.value)
+    return None
 
 
 def auth_failures_from_metrics(text: str, name: str) -> dict[str, float]:
@@ -374,6 +407,10 @@ def live_table(stack: Stack, status: dict[str, Any], directors: dict[str, Direct
                       nxt, att, f"{firing} firing / {total}")
             recent.extend((a.header.t_wall_ns, a)
                           for a in sorted(view.alerts.values(), key=lambda a: a.header.t_wall_ns)[-3:])
+    if stack.opts.fleet_vans:
+        n = stack.opts.fleet_vans
+        firing, total = stack.observer.fleet_alert_counts()
+        t.add_row(f"fleet-0001..{n:04d}", f"{n} vans", "-", "-", "-", "-", "-", f"{firing} firing / {total}")
     if recent:
         names = {tod_pb2.ALERT_STATUS_FIRING: "FIRING", tod_pb2.ALERT_STATUS_SUPPRESSED: "suppressed",
                  tod_pb2.ALERT_STATUS_RESOLVED: "resolved"}
@@ -411,6 +448,9 @@ def build_summary(stack: Stack, wall_s: float, status: dict[str, Any], directors
                  "attacks": attacks},
         "alerts": alerts,
         "console": stack.console_url if stack.has_detector else None,
+        "fleet": {"vans": len(stack.missions) + stack.opts.fleet_vans, "fleet_vans": stack.opts.fleet_vans,
+                  "alerts_firing": stack.observer.fleet_alert_counts()[0],
+                  "alerts": stack.observer.fleet_alert_counts()[1]},
         "auth": {"enabled": stack.opts.auth, "mitm": ("insider" if stack.opts.insider else "outsider")
                  if stack.opts.auth else "no keys"},
     }
@@ -528,7 +568,7 @@ def demo_main(argv: list[str]) -> int:
         why = f"  ({a['suppressed_reason']})" if a.get("suppressed_reason") else ""
         console.print(f"alert {a['status']:<10} {a['kind']:<28} {a['summary']}{why}")
     for key, fig in summary.get("detector", {}).items():
-        if not fig.get("count"):
+        if not isinstance(fig, dict) or not fig.get("count"):  # e.g. vehicles_tracked: a count, no histogram
             continue
         console.print(f"detector {key}: n={fig['count']} mean={fig['mean'] * 1e3:.3f} ms "
                       f"p50={fig['p50'] * 1e3:.3f} ms p99={fig['p99'] * 1e3:.3f} ms")

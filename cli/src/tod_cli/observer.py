@@ -18,6 +18,8 @@ from tod_common.zenoh_io import Inbox, Received
 from tod_operator_sim.mission import Mission
 from tod_proto import codec, keys, tod_pb2
 
+#: Distinct alerts of the fleet vans kept for the live table's count.
+MAX_FLEET_ALERTS = 100_000
 STREAMS = (keys.TELEMETRY, keys.TELEMETRY_RAW, keys.CMD_OPERATOR, keys.CMD_VEHICLE, keys.ALERTS)
 
 
@@ -83,6 +85,8 @@ class Observer:
         self.vehicles = {vid: VehicleView(vid, m) for vid, m in missions.items()}
         self.rejected = 0
         self.overflow = 0
+        #: The alerts of the vehicles not followed (``tod demo --fleet``: the fleet vans), newest version by id.
+        self.fleet_alerts: dict[str, tod_pb2.Alert] = {}
         self.lock = threading.Lock()
         self._subs: list[Any] = []
         self._stop = threading.Event()
@@ -92,9 +96,22 @@ class Observer:
         self.overflow += 1
 
     def start(self) -> None:
+        """Subscribe to the streams of the followed vehicles only (a fleet's traffic never reaches the launcher)
+        and to every vehicle's alerts."""
         for stream in STREAMS:
-            self._subs.append(self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream)))
+            if stream == keys.ALERTS:
+                self._subs.append(self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream)))
+                continue
+            for vid in self.vehicles:
+                self._subs.append(self.session.declare_subscriber(keys.vehicle_key(vid, stream),
+                                                                  self.inbox.callback(stream)))
         self._worker.start()
+
+    def fleet_alert_counts(self) -> tuple[int, int]:
+        """(firing, total) over the distinct alerts of the vehicles not followed."""
+        with self.lock:
+            firing = sum(a.status == tod_pb2.ALERT_STATUS_FIRING for a in self.fleet_alerts.values())
+            return firing, len(self.fleet_alerts)
 
     def stop(self) -> None:
         self._stop.set()
@@ -112,7 +129,10 @@ class Observer:
         vid = keys.parse_vehicle_key(item.key, item.stream)
         view = self.vehicles.get(vid) if vid else None
         if view is None:
-            self.rejected += 1
+            if vid is not None and item.stream == keys.ALERTS:
+                self._fleet_alert(vid, item.payload)
+            else:
+                self.rejected += 1
             return
         cls: type[Any] = {
             keys.TELEMETRY: tod_pb2.Telemetry,
@@ -137,3 +157,16 @@ class Observer:
                 view.last_raw = msg
             elif item.stream == keys.ALERTS:
                 view.on_alert(msg)
+
+    def _fleet_alert(self, vid: str, payload: bytes) -> None:
+        try:
+            alert = codec.decode(tod_pb2.Alert, payload, key_vehicle=vid)
+        except codec.BadMessage:
+            self.rejected += 1
+            return
+        with self.lock:
+            old = self.fleet_alerts.get(alert.id)
+            if old is None or alert.header.seq >= old.header.seq:
+                self.fleet_alerts[alert.id] = alert
+            while len(self.fleet_alerts) > MAX_FLEET_ALERTS:  # bounded: the oldest first
+                self.fleet_alerts.pop(next(iter(self.fleet_alerts)))

@@ -329,6 +329,63 @@ tests:
         alertname: PcadsAlertStorePruneFailing
         exp_alerts: []
 
+  # ---------------------------------------------------------------- the webhook sender
+  - name: a receiver that is down, then back
+    interval: 15s
+    input_series:
+      - series: 'tod_detector_webhook_requests_total{job="detector", instance="detector:8080", receiver="alertmanager:9093", result="failed"}'
+        values: '0+2x20 40x20'  # failing for 5 minutes
+      - series: 'tod_detector_webhook_requests_total{job="detector", instance="detector:8080", receiver="alertmanager:9093", result="ok"}'
+        values: '10x20 10+1x20'  # then delivering again
+      - series: 'tod_detector_webhook_alerts_dropped_total{job="detector", instance="detector:8080", receiver="alertmanager:9093", reason="retries_exhausted"}'
+        values: '0x4 0+6x4 24x31'  # 24 dropped between 1m15s and 2m15s (18 by 2m)
+      - series: 'tod_detector_webhook_alerts_dropped_total{job="detector", instance="detector:8080", receiver="alertmanager:9093", reason="shutdown"}'
+        values: '0x20 0+5x20'  # the detector restarting
+    alert_rule_test:
+      - eval_time: 45s  # failing, not for 1 minute yet
+        alertname: PcadsWebhookReceiverFailing
+        exp_alerts: []
+      - eval_time: 2m
+        alertname: PcadsWebhookReceiverFailing
+        exp_alerts:
+          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", receiver: "alertmanager:9093"}
+            exp_annotations:
+              summary: "Webhook receiver alertmanager:9093 accepts nothing"
+              description: "16 POSTs failed in 5 minutes and none succeeded: alerts are retried with backoff, then dropped."
+      - eval_time: 2m
+        alertname: PcadsWebhookAlertsDropped
+        exp_alerts:
+          - exp_labels: {severity: critical, job: detector, instance: "detector:8080", receiver: "alertmanager:9093", reason: retries_exhausted}
+            exp_annotations:
+              summary: "PCADS alerts not delivered to alertmanager:9093 (retries_exhausted)"
+              description: "18 alerts dropped in 5 minutes: nobody is notified of them (they are still in the detector's REST API and console)."
+      - eval_time: 8m  # delivering again; only shutdown drops since
+        alertname: PcadsWebhookReceiverFailing
+        exp_alerts: []
+      - eval_time: 8m
+        alertname: PcadsWebhookAlertsDropped
+        exp_alerts: []
+
+  - name: the webhook queue fills and stays full, then drains
+    interval: 15s
+    input_series:
+      - series: 'tod_detector_webhook_queue_depth{job="detector", instance="detector:8080", receiver="alertmanager:9093"}'
+        values: '0+100x10 1000x20 0x10'  # over 500 from 1m30s to 7m30s
+    alert_rule_test:
+      - eval_time: 4m  # not for 5 minutes yet
+        alertname: PcadsWebhookQueueBacklog
+        exp_alerts: []
+      - eval_time: 7m
+        alertname: PcadsWebhookQueueBacklog
+        exp_alerts:
+          - exp_labels: {severity: warning, job: detector, instance: "detector:8080", receiver: "alertmanager:9093"}
+            exp_annotations:
+              summary: "1000 alerts wait to be sent to alertmanager:9093"
+              description: "The receiver is slow or down; when the queue is full, new alerts are dropped (PcadsWebhookAlertsDropped)."
+      - eval_time: 9m
+        alertname: PcadsWebhookQueueBacklog
+        exp_alerts: []
+
   # ---------------------------------------------------------------- bad input
   - name: a new rejection reason appears in each service (its first burst counts)
     interval: 15s

@@ -144,6 +144,40 @@ groups:
           summary: "Alert retention pruning fails"
           description: "{{ $value | humanize }} prune passes failed in 30 minutes: the store grows past its retention."
 
+  - name: pcads-webhook
+    # The detector's Alertmanager webhook sender (--webhook-url): PCADS alerts to the on-call's receivers.
+    rules:
+      - alert: PcadsWebhookAlertsDropped
+        # shutdown drops happen when the detector stops (a restart): not counted here.
+        expr: increase(tod_detector_webhook_alerts_dropped_total{reason!="shutdown"}[5m]) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "PCADS alerts not delivered to {{ $labels.receiver }} ({{ $labels.reason }})"
+          description: "{{ $value | humanize }} alerts dropped in 5 minutes: nobody is notified of them (they are still in the detector's REST API and console)."
+
+      - alert: PcadsWebhookReceiverFailing
+        expr: >-
+          sum by (job, instance, receiver) (increase(tod_detector_webhook_requests_total{result="failed"}[5m])) > 0
+          unless on (job, instance, receiver)
+          sum by (job, instance, receiver) (increase(tod_detector_webhook_requests_total{result="ok"}[5m])) > 0
+        for: 1m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Webhook receiver {{ $labels.receiver }} accepts nothing"
+          description: "{{ $value | humanize }} POSTs failed in 5 minutes and none succeeded: alerts are retried with backoff, then dropped."
+
+      - alert: PcadsWebhookQueueBacklog
+        # Half the default --webhook-queue-size (1000): once full, new alerts are dropped.
+        expr: tod_detector_webhook_queue_depth > 500
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value }} alerts wait to be sent to {{ $labels.receiver }}"
+          description: "The receiver is slow or down; when the queue is full, new alerts are dropped (PcadsWebhookAlertsDropped)."
+
   - name: pcads-input
     rules:
       - alert: PcadsInputRejected

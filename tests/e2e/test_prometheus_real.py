@@ -10,7 +10,8 @@ intervals are shortened (scrape and evaluation every second). The test then
 - waits until every target of the file is up;
 - drives what the demo does not do by itself (the demo plays its attack scenario on van-1):
   malformed messages to every service, REST writes without a token, an attack on van-2 armed
-  once Prometheus is scraping, REST reads of the alerts;
+  once Prometheus is scraping, REST reads of the alerts, and a webhook receiver that is down
+  (the detector's ``TOD_DETECTOR_WEBHOOK_URLS`` pointing at a closed loopback port);
 - checks that every panel query of the provisioned Grafana dashboard returns data through the
   HTTP API (``/api/v1/query``; Grafana's built-in variables expanded as Grafana would for the
   dashboard's default range), that every metric the dashboard and the rules name is one the
@@ -23,6 +24,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import re
 import shutil
 import signal
@@ -54,7 +56,9 @@ TIME_SCALE = 10.0
 NOT_IN_A_SQLITE_DEMO = re.compile(r"tod_detector_alerts_(store_up|store_reconnects|spool_\w+)")
 #: Alerts the test provokes: they must fire.
 PROVOKED = {"PcadsInputRejected", "PcadsRestAuthFailures", "PcadsMitmAttackActive", "PcadsMitmTrafficModified",
-            "PcadsCriticalAlert"}
+            "PcadsCriticalAlert", "PcadsWebhookAlertsDropped"}
+#: Provoked alerts with a `for` longer than the test: they must be pending (or firing).
+PROVOKED_PENDING = {"PcadsWebhookReceiverFailing"}
 #: Alerts (without a `for`) of a broken stack: they must stay silent while the demo runs.
 HEALTHY_STACK_SILENT = {"PcadsDetectorInternalErrors", "PcadsAlertStoreWriteFailing", "PcadsServiceInternalErrors",
                         "PcadsRestWritesUnauthenticated", "PcadsAlertsLost", "PcadsAlertStorePruneFailing",
@@ -92,11 +96,14 @@ class Demo:
 
 def start_demo(tmp: Path) -> Demo:
     log_dir = tmp / "demo"
+    # the detector's webhook sender posts to a receiver that is down (nothing listens on the port), retrying fast
+    env = {**os.environ, "TOD_DETECTOR_WEBHOOK_URLS": json.dumps([f"http://127.0.0.1:{free_port()}"]),
+           "TOD_DETECTOR_WEBHOOK_BACKOFF_S": "0.1", "TOD_DETECTOR_WEBHOOK_MAX_ATTEMPTS": "3"}
     with (tmp / "demo.out").open("wb") as out:  # the child keeps its own descriptor
         proc = subprocess.Popen(
             [sys.executable, "-m", "tod_cli.main", "demo", "--no-live", "--time-scale", str(TIME_SCALE),
              "--duration", "150", "--log-dir", str(log_dir)],
-            stdout=out, stderr=subprocess.STDOUT)
+            stdout=out, stderr=subprocess.STDOUT, env=env)
     pids = log_dir / "pids.json"
     deadline = time.monotonic() + 60
     while not pids.exists():
@@ -395,7 +402,7 @@ def test_prometheus_evaluates_every_rule_and_fires_what_the_test_provoked(stack:
     defined = {rule["alert"] for path in prom.config["rule_files"]
                for group in yaml.safe_load(Path(path).read_text(encoding="utf-8"))["groups"]
                for rule in group["rules"] if "alert" in rule}
-    assert defined >= PROVOKED | HEALTHY_STACK_SILENT
+    assert defined >= PROVOKED | PROVOKED_PENDING | HEALTHY_STACK_SILENT
 
     def not_yet() -> str | None:
         rules = [r for g in prom.api("rules")["groups"] for r in g["rules"] if r["type"] == "alerting"]
@@ -403,8 +410,10 @@ def test_prometheus_evaluates_every_rule_and_fires_what_the_test_provoked(stack:
         problems = [f"rules loaded: {sorted(loaded)} != {sorted(defined)}"] if loaded != defined else []
         problems += [f"{r['name']}: health {r['health']} {r.get('lastError', '')}"
                      for r in rules if r["health"] != "ok"]
-        firing = {a["labels"]["alertname"] for a in prom.api("alerts")["alerts"] if a["state"] == "firing"}
+        states = {(a["labels"]["alertname"], a["state"]) for a in prom.api("alerts")["alerts"]}
+        firing = {name for name, state in states if state == "firing"}
         problems += [f"{name} is not firing" for name in sorted(PROVOKED - firing)]
+        problems += [f"{name} is not pending" for name in sorted(PROVOKED_PENDING - {name for name, _ in states})]
         return "; ".join(problems) or None
 
     wait_for("the provoked alerts firing", not_yet, 60, demo)

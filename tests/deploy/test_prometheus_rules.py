@@ -218,3 +218,12 @@ def test_rule_files_reach_the_container() -> None:
     assert checks.mount_source_for(psvc, in_container) == RULES_FILE.resolve()
     # the unit tests stay in the repository
     assert all(m.source != "./prometheus/rules.test.yml" for m in checks.mounts(psvc))
+
+
+def test_deploy_readme_lists_every_alert_with_its_severity() -> None:
+    readme = (ROOT / "deploy" / "README.md").read_text(encoding="utf-8")
+    rows = dict(re.findall(r"^\| `(Pcads\w+)` \| (\w+) \|", readme, re.M))
+    defined = {name: rule["labels"]["severity"] for name, rule in alert_rules().items()}
+    assert rows == defined, (f"deploy/README.md's table of alerts: missing {sorted(set(defined) - set(rows))}, "
+                             f"unknown {sorted(set(rows) - set(defined))}, "
+                             f"severity differs {sorted(n for n in rows if n in defined and rows[n] != defined[n])}")

@@ -15,8 +15,9 @@
 # target's scrape 5 minutes ago while the target was being scraped, and the increase of the
 # others:
 #   max by (...) (((x unless x offset 5m) and on (job, instance) (up offset 5m == 1)) or increase(x[5m]))
-# (the new-series part first: `or` keeps the left side where both have a series; the `up`
-# guard keeps a freshly started Prometheus from counting old totals as new).
+# The new-series part comes first: `or` matches series on their labels without the metric
+# name and keeps the left one, so a new series counts with its whole value, not its increase.
+# The `up` guard keeps a freshly started Prometheus from counting old totals as new.
 groups:
   - name: pcads-availability
     rules:

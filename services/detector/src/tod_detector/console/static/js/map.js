@@ -69,6 +69,9 @@ export class FleetMap {
       grown = this.extend(ox, oy) || grown;
       grown = this.extend(ox + (g.nx - 1) * g.block_m, oy + (g.ny - 1) * g.block_m) || grown;
     }
+    else if (props.origin && Number.isFinite(props.origin.lon) && Number.isFinite(props.origin.lat)) {
+      m.grid = this.inferGrid(props.origin, pts);  // a mission without its grid: the streets its route shows
+    }
     this.missions.set(vid, m);
     this.drawMission(vid, m);
     if (grown && !this.userView) this.fit();
@@ -97,11 +100,42 @@ export class FleetMap {
     this.rescale();
   }
 
+  // The street lattice a route lies on (its vertices are grid nodes at multiples of one block length from the
+  // mission's origin), merged with the other routes on the same lattice; null when the route is not on one.
+  inferGrid(origin, pts) {
+    const [ox, oy] = this.project(origin.lon, origin.lat);
+    const lens = [];
+    for (let k = 1; k < pts.length; k++) {
+      const d = Math.hypot(pts[k][0] - pts[k - 1][0], pts[k][1] - pts[k - 1][1]);
+      if (d > 5) lens.push(d);
+    }
+    if (!lens.length) return null;
+    lens.sort((a, b) => a - b);
+    const b = lens[0];
+    if (!(b >= 10 && b <= 2000)) return null;
+    let [i0, i1, j0, j1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const [x, y] of pts) {
+      const i = Math.round((x - ox) / b);
+      const j = Math.round((y - oy) / b);
+      if (Math.hypot(x - ox - i * b, y - oy - j * b) > 0.05 * b) return null;
+      [i0, i1, j0, j1] = [Math.min(i0, i), Math.max(i1, i), Math.min(j0, j), Math.max(j1, j)];
+    }
+    const key = `${ox.toFixed(0)},${oy.toFixed(0)},${b.toFixed(1)}`;
+    this.lattices = this.lattices || new Map();
+    const l = this.lattices.get(key) || { i0, i1, j0, j1 };
+    [l.i0, l.i1, l.j0, l.j1] = [Math.min(l.i0, i0), Math.max(l.i1, i1), Math.min(l.j0, j0), Math.max(l.j1, j1)];
+    this.lattices.set(key, l);
+    if (l.i1 - l.i0 > 200 || l.j1 - l.j0 > 200) return null;
+    const old = this.layers.grid.querySelector(`[data-lattice="${key}"]`);
+    if (old) old.remove();
+    return { ox: ox + l.i0 * b, oy: oy + l.j0 * b, nx: l.i1 - l.i0 + 1, ny: l.j1 - l.j0 + 1, b, lattice: key };
+  }
+
   drawGrid(grid) {
     const key = `${grid.ox.toFixed(0)},${grid.oy.toFixed(0)},${grid.nx},${grid.ny},${grid.b}`;
     if (this.layers.grid.querySelector(`[data-key="${key}"]`)) return;
-    if (this.layers.grid.childElementCount > 8) return;  // many identical cities: one is enough
-    const g = s("g", { "data-key": key });
+    if (!grid.lattice && this.layers.grid.childElementCount > 8) return;  // many identical cities: one is enough
+    const g = s("g", { "data-key": key, "data-lattice": grid.lattice || null });
     const { ox, oy, nx, ny, b } = grid;
     for (let i = 0; i < nx; i++) {
       g.append(s("line", { class: "street", x1: ox + i * b, x2: ox + i * b, y1: -oy, y2: -(oy + (ny - 1) * b),

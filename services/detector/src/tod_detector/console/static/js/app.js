@@ -41,7 +41,7 @@ function upsert(a) {
   if (old && Date.parse(old.updated_at) > Date.parse(a.updated_at)
       && lifecycleOf(old).audit?.length >= lifecycleOf(a).audit?.length) return;  // a stale copy
   alerts.set(a.id, a);
-  if (alerts.size > MAX_ALERTS) {
+  if (alerts.size > MAX_ALERTS + 200) {  // pruned in batches: the oldest updates go first
     const oldest = [...alerts.values()].sort((x, y) => Date.parse(x.updated_at) - Date.parse(y.updated_at));
     for (const x of oldest.slice(0, alerts.size - MAX_ALERTS)) alerts.delete(x.id);
   }
@@ -181,7 +181,7 @@ function showTokenState() {
 
 function askToken() {
   tokenInput.value = "";
-  dialog.showModal();
+  if (!dialog.open) dialog.showModal();
   tokenInput.focus();
   return new Promise((resolve) => { tokenWaiter = resolve; });
 }

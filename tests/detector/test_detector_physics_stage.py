@@ -167,3 +167,29 @@ def test_a_window_built_before_a_config_change_is_judged_by_its_own_model() -> N
     (v,) = st.flush(on_error=lambda where, exc: errors.append((where, exc)))
     assert errors == [] and v.predicted == "lt"
     assert d.calls == [(1, 40, len(feature_names("D")))] and c.calls == []
+
+
+class UturnClassifier(RecordingClassifier):
+    """Calls every window a U-turn with near certainty (as the shipped LSTMs call a van crawling into a
+    junction on ice, on the adverse day)."""
+
+    def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        w = np.asarray(windows)
+        self.calls.append(w.shape)
+        lp = np.tile(np.array([-8.0, -8.5, -0.0003], dtype=np.float32), (w.shape[0], 1))
+        lp[:, 0] = -5.0  # lt is more probable than rt, less than ut
+        return lp
+
+
+@pytest.mark.parametrize(("yaw", "anomalous"), [(0.05, False), (-0.05, False), (0.8, True)])
+def test_a_uturn_verdict_needs_a_uturns_heading_change_in_the_window(yaw: float, anomalous: bool) -> None:
+    """40 samples at 0.05 rad/s turn the van by 11 deg: that window shows no U-turn, so the expected left turn
+    is compared with the right turn only (more probable: no alarm); at 0.8 rad/s (183 deg) the U-turn verdict
+    stands and the paper's rule raises it."""
+    st = TurnSignatureStage({"D": UturnClassifier()})
+    _drive(st, "v1", range(30), yaw)
+    st.approach("v1", _it(Maneuver.LEFT), t_sim=3.0)
+    _drive(st, "v1", range(30, 34), yaw, sw=5.0)
+    _drive(st, "v1", range(34, 60), yaw, sw=90.0)
+    (v,) = st.flush()
+    assert v.predicted == "ut" and v.anomalous is anomalous

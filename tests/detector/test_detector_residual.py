@@ -399,8 +399,9 @@ def test_the_unknown_gain_widens_the_sigmas_until_the_van_has_turned() -> None:
         model.score_one(o)
         if model.last is not None and model.last.valid:
             sds.append(model.last.gain_sd)
-    assert sds[0] == pytest.approx(GAIN_PRIOR_SD) and max(sds) <= GAIN_PRIOR_SD
-    assert sds[-1] < 0.6 * GAIN_PRIOR_SD  # a minute of weaving: several intersections' worth of turning
+    prior = CAL.gain_prior_sd
+    assert sds[0] == pytest.approx(prior) and max(sds) <= prior
+    assert sds[-1] < 0.6 * prior  # a minute of weaving: several intersections' worth of turning
 
 
 # -- the per-van sensor noise -------------------------------------------------------------------------------
@@ -501,7 +502,7 @@ def test_a_first_turn_with_a_yaw_deficit_is_never_learned_as_the_vans_gain() -> 
     model = ResidualModel(CAL.models["ev2"], CAL)
     for o in obs:
         model.score_one(dataclasses.replace(o, yaw_rate_radps=0.75 * o.yaw_rate_radps))
-    assert model.gain == 1.0 and model.gain_sd == GAIN_PRIOR_SD
+    assert model.gain == 1.0 and model.gain_sd == CAL.gain_prior_sd
 
 
 def test_learning_pauses_while_the_cusum_climbs_towards_an_alarm() -> None:
@@ -513,3 +514,52 @@ def test_learning_pauses_while_the_cusum_climbs_towards_an_alarm() -> None:
     det.on_command(1, 20.0, 10.0, 0.0)
     det.on_telemetry(0.2, 1, "ev2", 5.0, 0.1, 0.5, [13.9] * 4)
     assert not det.model.learning
+
+
+# -- the fleet's gain prior, identified by the calibration ------------------------------------------------------
+
+
+def _drift(t: float, start: float = 1.0, peak: float = 90.0, rate: float = 30.0, duration: float = 6.0) -> float:
+    """The adaptive attacker's slow steering drift (tod_mitm_proxy.attacks.drift_offset): up at ``rate`` deg/s
+    and back, never above ``peak``."""
+    tau = t - start
+    return 0.0 if not 0.0 <= tau <= duration else min(peak, rate * tau, rate * (duration - tau))
+
+
+def _first_turn_alarms(calibration: ResidualCalibration, offset: Callable[[float], float]) -> int:
+    """Alarms of a fresh ev1 van's first right turn (250 deg of steering, the driver's closed-loop correction
+    included: the operator steers the bias away, so the van follows the turn and the SENT command carries it)."""
+    turn = lambda t: -250.0 * math.sin(math.pi * min(t, 7.0) / 7.0)  # noqa: E731
+    obs, _ = drive("ev1", lambda t: turn(t) - offset(t), v0=4.0, accel=10.0, seconds=12.0,
+                   offset_fn=offset, seed=11)
+    det = ResidualDetector(calibration)
+    alarms = 0
+    for k, o in enumerate(obs):
+        det.on_command(k, o.sent_sw_deg or 0.0, 10.0, 0.0)
+        alarms += det.on_telemetry(o.t_sim, k, "ev1", o.velocity_mps, o.yaw_rate_radps, o.ay_mps2,
+                                   o.wheel_speed_radps).alarm
+    return alarms
+
+
+def test_the_identified_gain_prior_catches_the_slow_drift_the_design_guess_hid() -> None:
+    """A 90 deg drift at 30 deg/s against a van's first turn costs it ~15-20 % of its yaw: inside the design
+    guess GAIN_PRIOR_SD (0.10, "a less responsive van"), outside the spread the calibration measures on its
+    clean fleet (a van's whole-mission gain sits within ~3 % of the model; the prior is twice that)."""
+    assert CAL.gain_prior_sd < 0.7 * GAIN_PRIOR_SD
+    assert CAL.calibrated_on["gain_prior"]["vans"] >= 30
+    guess = dataclasses.replace(CAL, gain_prior_sd=GAIN_PRIOR_SD)
+    oppose = lambda t: _drift(t)  # noqa: E731 - the bias opposes a right (negative) turn
+    assert _first_turn_alarms(guess, oppose) == 0
+    assert _first_turn_alarms(CAL, oppose) >= 1
+    assert _first_turn_alarms(CAL, lambda t: 0.0) == 0  # the same turn, clean
+
+
+def test_the_gain_prior_is_validated_and_defaults_to_the_design_value() -> None:
+    d = CAL.to_json()
+    assert ResidualCalibration.from_json({k: v for k, v in d.items() if k != "gain_prior_sd"}).gain_prior_sd \
+        == GAIN_PRIOR_SD
+    for bad in (0.0, -0.1, math.nan, math.inf, 0.9):
+        with pytest.raises(ValueError, match="gain_prior_sd"):
+            ResidualCalibration.from_json({**d, "gain_prior_sd": bad})
+    model = ResidualModel(CAL.models["ev2"], dataclasses.replace(CAL, gain_prior_sd=0.04))
+    assert model.gain_sd == 0.04

@@ -53,6 +53,8 @@ from scipy.optimize import least_squares
 from tod_detector.residual import (
     CHANNELS,
     DEFAULT_PATH,
+    GAIN_MIN_YAW_RADPS,
+    GAIN_PRIOR_SD,
     MODEL_VERSION,
     ChannelSigma,
     Cusum,
@@ -91,6 +93,13 @@ SIGMA_MARGIN: dict[str, ChannelSigma] = {
     "ay": ChannelSigma(floor=0.05, gain=0.06, rate_gain=0.3),
     "wheel": ChannelSigma(floor=0.01, gain=0.03, rate_gain=0.03),
 }
+
+#: The fleet's gain prior (``ResidualCalibration.gain_prior_sd``): this many times the RMS deviation from 1 of
+#: the calibration vans' whole-mission yaw gains against the identified model (one figure per van, over its
+#: turning samples), never below GAIN_PRIOR_FLOOR. Measured on the spread fleet: RMS ~0.025 (the design guess
+#: it replaces was 0.10).
+GAIN_PRIOR_MARGIN = 2.0
+GAIN_PRIOR_FLOOR = 0.03
 
 # -- calibration's own vehicles and seeds (disjoint from evaluation) -------------------------------------------
 #: Mission seeds of the calibration (``generate_mission``); evaluation uses the soak's 101-9,999,
@@ -197,6 +206,8 @@ class RunData:
     gain_sd: np.ndarray | None = None
     #: (n, 3): the van's learned noise level per channel and sample (x the floor; tod_detector.residual.NOISE_MAX)
     noise: np.ndarray | None = None
+    #: (n,): the van's learned response gain the prediction was scaled by (``pred / gain`` is the model's own)
+    gain: np.ndarray | None = None
 
 
 def sim_spec(mission_seed: int, config: Config, driver_seed: int, vehicle_id: str,
@@ -221,11 +232,12 @@ def _simulate_job(args: tuple[int, Config, int, str, str]) -> RunData:
     return simulate_log(*args)
 
 
-def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
-    """The run replayed through the detector's live predictor with ``params`` (valid samples)."""
+def residuals_of(run: RunData, params: SingleTrackParams, calibration: ResidualCalibration | None = None) -> RunData:
+    """The run replayed through the detector's live predictor with ``params`` (valid samples); ``calibration``
+    supplies the gain prior (default: ``GAIN_PRIOR_SD``)."""
     lg = run.log
     assert lg is not None
-    model = ResidualModel(params)
+    model = ResidualModel(params, calibration)
     rows: list[tuple[float, ...]] = []
     for i in range(lg.t.shape[0]):
         sw = float(lg.sw[i])
@@ -237,10 +249,46 @@ def residuals_of(run: RunData, params: SingleTrackParams) -> RunData:
         r = model.last
         if r is not None and r.valid:
             rows.append((r.t_sim, r.yaw_meas, r.ay_meas, r.wheel_yaw_meas, r.yaw_pred, r.ay_pred, r.yaw_pred,
-                         r.delta_rate_radps, r.gain_sd, *r.noise))
-    a = np.asarray(rows, dtype=np.float64).reshape(-1, 12)
+                         r.delta_rate_radps, r.gain_sd, *r.noise, model.gain))
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 13)
     return dataclasses.replace(run, t=a[:, 0], meas=a[:, 1:4], pred=a[:, 4:7], rate=a[:, 7], gain_sd=a[:, 8],
-                               noise=a[:, 9:12])
+                               noise=a[:, 9:12], gain=a[:, 12])
+
+
+def run_gain(run: RunData) -> float | None:
+    """The van's whole-mission yaw gain against the model: ``sum(r_meas r_model) / sum(r_model^2)`` over its
+    turning samples (``|r_model| >= GAIN_MIN_YAW_RADPS``; ``r_model`` is the prediction before the learned gain);
+    None without enough turning (under 1 s at 0.1 rad/s)."""
+    g = run.gain if run.gain is not None else np.ones(run.t.shape[0])
+    raw = run.pred[:, 0] / g
+    meas = run.meas[:, 0]
+    m = np.isfinite(raw) & np.isfinite(meas) & (np.abs(raw) >= GAIN_MIN_YAW_RADPS)
+    den = float(np.sum(raw[m] ** 2))
+    if den < 0.1**2 * 10:
+        return None
+    return float(np.sum(meas[m] * raw[m])) / den
+
+
+def fleet_gain_prior(runs: Sequence[RunData]) -> tuple[float, dict[str, Any]]:
+    """The gain prior (relative sd) and how it was measured: GAIN_PRIOR_MARGIN x the RMS deviation from 1 of the
+    vans' whole-mission gains (:func:`run_gain`), at least GAIN_PRIOR_FLOOR."""
+    by: dict[str, list[float]] = {}
+    for r in runs:
+        g = run_gain(r)
+        if g is not None:
+            by.setdefault(r.config, []).append(g)
+    allg = np.asarray([g for v in by.values() for g in v], dtype=np.float64)
+    if allg.size < 3:
+        return GAIN_PRIOR_SD, {"vans": int(allg.size), "note": "too few turning vans: the design value"}
+    rms = float(np.sqrt(np.mean((allg - 1.0) ** 2)))
+    prior = max(GAIN_PRIOR_FLOOR, GAIN_PRIOR_MARGIN * rms)
+    info = {"vans": int(allg.size), "rms_dev": round(rms, 5), "margin": GAIN_PRIOR_MARGIN, "floor": GAIN_PRIOR_FLOOR,
+            "min": round(float(allg.min()), 4), "max": round(float(allg.max()), 4),
+            "by_config": {c: {"vans": len(v), "mean": round(float(np.mean(v)), 4), "sd": round(float(np.std(v)), 4)}
+                          for c, v in sorted(by.items())},
+            "method": "gain_prior_sd = max(floor, margin x RMS(g - 1)), g = one van's whole-mission yaw gain "
+                      "against the identified model over its turning samples"}
+    return prior, info
 
 
 # -- identification ------------------------------------------------------------------------------------------
@@ -505,7 +553,8 @@ def code_version() -> str:
 def calibrate(runs: list[RunData], target_per_hour: float = TARGET_FA_PER_HOUR, cap: float = SCORE_CAP,
               seed: int | None = None, margin: dict[str, ChannelSigma] | None = None,
               models: dict[str, SingleTrackParams] | None = None,
-              identification: dict[str, Any] | None = None) -> ResidualCalibration:
+              identification: dict[str, Any] | None = None, gain_prior_sd: float = GAIN_PRIOR_SD,
+              gain_prior: dict[str, Any] | None = None) -> ResidualCalibration:
     """Sigmas and CUSUM from runs whose residuals were computed with ``models`` (:func:`residuals_of`)."""
     margin = SIGMA_MARGIN if margin is None else margin
     meas = np.concatenate([r.meas for r in runs])
@@ -545,10 +594,12 @@ def calibrate(runs: list[RunData], target_per_hour: float = TARGET_FA_PER_HOUR, 
         "score_mean": round(float(all_scores.mean()), 4),
         "false_alarms_on_calibration_data": alarms, "maneuver_windows": man,
         "maneuvers_with_alarm_on_calibration_data": man_hit,
+        "gain_prior": {"gain_prior_sd": round(gain_prior_sd, 5), **(gain_prior or {})},
     }
     return ResidualCalibration(models=dict(PRIORS if models is None else models),
                                identification=identification or {}, sigmas=sigmas, score_cap=cap, cusum_k=k,
-                               cusum_h=h, target_false_alarms_per_hour=target_per_hour, calibrated_on=on,
+                               cusum_h=h, target_false_alarms_per_hour=target_per_hour,
+                               gain_prior_sd=gain_prior_sd, calibrated_on=on,
                                model_version=MODEL_VERSION, code_version=code_version())
 
 
@@ -619,8 +670,12 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
     runs = simulate_runs(a.runs, a.seed, a.workers, a.plant)
     models, info = identify_fleet(runs, a.fit_runs, a.fit_max_evals, progress=print)
     info["plant"] = a.plant
-    runs = [residuals_of(r, models[r.config]) for r in runs]
-    cal = calibrate(runs, a.target_fa_per_hour, seed=a.seed, models=models, identification=info)
+    # two passes: the fleet's gain prior is measured on the first (whole-mission gains do not depend on it),
+    # the sigmas and the CUSUM are fitted on residuals computed with it
+    prior, prior_info = fleet_gain_prior([residuals_of(r, models[r.config]) for r in runs])
+    runs = [residuals_of(r, models[r.config], ResidualCalibration(gain_prior_sd=prior)) for r in runs]
+    cal = calibrate(runs, a.target_fa_per_hour, seed=a.seed, models=models, identification=info,
+                    gain_prior_sd=prior, gain_prior=prior_info)
     cal.calibrated_on["plant"] = a.plant
     cal.save(a.out)
     on = cal.calibrated_on
@@ -635,6 +690,9 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
         print(f"  model[{cfg}]: {ps}; K={ku['value']:.4g}+-{ku['stderr_run_clustered']:.2g}; residual RMS {rms} "
               f"({st['samples']} samples, {st['runs']} runs, "
               f"{st['seconds']} s)")
+    gp = on["gain_prior"]
+    print(f"  gain prior sd {cal.gain_prior_sd:.4g} ({gp.get('margin')} x RMS {gp.get('rms_dev')} of {gp.get('vans')} "
+          f"vans' whole-mission yaw gains, min {gp.get('min')}, max {gp.get('max')})")
     for ch, s in cal.sigmas.items():
         print(f"  sigma[{ch}] = sqrt({s.floor:.4g}^2 + ({s.gain:.4g} pred)^2 + ({s.rate_gain:.4g} rate)^2)")
     return 0

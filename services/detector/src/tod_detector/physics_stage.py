@@ -9,7 +9,12 @@ stage watches the operator's *sent* steering for the turn start (injection point
 complete it waits in a queue, and :meth:`TurnSignatureStage.flush` classifies
 every waiting window of every vehicle in one onnxruntime call per model. The
 anomaly rule is the paper's: ``log P(expected) < log P(other)`` for some other
-turn class.
+turn class, with one physical guard: a U-turn turns the van by 180 deg, so a window whose
+measured yaw rate integrates to less than ``UTURN_MIN_HEADING_DEG`` cannot show one, and ``ut``
+is then not an "other" class the expected one is compared with (on the adverse day a hesitant
+driver crawling into a junction on ice turns by 5-25 deg in the whole window; the classifiers,
+which never saw such a window, call that a U-turn with near certainty: 6 of the 15 clean-run alarms
+there). The guard needs the yaw rate among the set's features (B, C, D; not A).
 
 The residual under a drivetrain the detector cannot trust (:class:`PinnedResidual`): the core
 pins each vehicle's config and passes it; for a vehicle that never reported a known one it
@@ -50,6 +55,8 @@ TURNS = (Maneuver.LEFT, Maneuver.RIGHT, Maneuver.UTURN)
 GATE_M = 40.0
 #: The window starts this long before the turn start (as the training windows).
 ANCHOR_LEAD_S = 2.0
+#: A window whose measured heading changes by less than this cannot be a U-turn (see the module docstring).
+UTURN_MIN_HEADING_DEG = 90.0
 
 
 class Classifier(Protocol):
@@ -247,13 +254,24 @@ class TurnSignatureStage:
     def _classify(self, fs: str, items: list[tuple[str, _Pending, npt.NDArray[np.float32]]]) -> list[TurnVerdict]:
         clf = self.classifiers[fs]
         lp = clf.log_proba(np.stack([w for _, _, w in items]))
+        names = feature_names(fs)
+        yaw = names.index("yaw_rate_radps") if "yaw_rate_radps" in names else None
         out = []
-        for (vid, p, _), row in zip(items, lp, strict=True):
+        for (vid, p, w), row in zip(items, lp, strict=True):
             probs = {c: float(x) for c, x in zip(clf.classes, row, strict=True)}
-            expected = probs[str(p.intersection.maneuver)]
-            anomalous = any(expected < probs[c] for c in clf.classes if c != str(p.intersection.maneuver))
+            exp = str(p.intersection.maneuver)
+            others = [c for c in clf.classes if c != exp]
+            if yaw is not None and not could_be_uturn(w[:, yaw]):
+                others = [c for c in others if c != str(Maneuver.UTURN)]
+            anomalous = any(probs[exp] < probs[c] for c in others)
             out.append(TurnVerdict(vid, p.intersection, p.t_center, p.t_due, probs, anomalous))
         return out
+
+
+def could_be_uturn(yaw_rate_radps: npt.NDArray[np.float32]) -> bool:
+    """Whether a window's measured yaw rate turns the van by at least ``UTURN_MIN_HEADING_DEG``."""
+    heading = float(np.sum(yaw_rate_radps, dtype=np.float64)) * SIM_DT
+    return abs(math.degrees(heading)) >= UTURN_MIN_HEADING_DEG
 
 
 def shipped_stage(on_missing: Callable[[str], None] | None = None) -> TurnSignatureStage | None:

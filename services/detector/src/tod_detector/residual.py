@@ -29,9 +29,16 @@ over the van's own turning samples (``|r_pred| >= GAIN_MIN_YAW_RADPS``, exponent
 a time constant of ``GAIN_TAU_S`` turning seconds) scales the predicted yaw rate, lateral
 acceleration and wheel yaw, bounded to ``GAIN_BOUNDS`` and used once ``GAIN_MIN_EXCITATION`` of
 turning is seen. Until then the van's gain is unknown: the prediction carries the fleet's spread
-``GAIN_PRIOR_SD`` as an extra relative uncertainty in every channel's sigma, shrinking as the
-estimate gathers excitation (``gain_sd = GAIN_PRIOR_SD / sqrt(1 + excitation / GAIN_MIN_EXCITATION)`` once the
-estimate is used, ``GAIN_PRIOR_SD`` before).
+``prior`` (:attr:`ResidualCalibration.gain_prior_sd`) as an extra relative uncertainty in every channel's sigma,
+shrinking as the estimate gathers excitation (``gain_sd = prior / sqrt(1 + excitation / GAIN_MIN_EXCITATION)``
+once the estimate is used, ``prior`` before). The prior is IDENTIFIED by ``tod calibrate``: the spread across the
+calibration's clean vans of each van's whole-mission yaw gain against the identified model, times a margin
+(``tod_lab.calibrate.GAIN_PRIOR_MARGIN``). Measured, it is far narrower than the plant's parameter spread
+suggests (cornering stiffness +-20 % moves the yaw response only through the understeer term, small at urban
+speeds): on the spread fleet one van's gain sits within ~2.5 % of the model (sd over vans), and 0.10, the
+design guess it replaces, let a slow steering drift that costs a van 15-20 % of its yaw on its first turn hide
+as a "less responsive van". ``GAIN_PRIOR_SD`` stays the value of a calibration that does not state one and of
+the conservative default model (an unknown drivetrain).
 It learns only from samples whose measured/predicted yaw ratio is itself a plausible van
 (inside ``GAIN_BOUNDS``): an attacked sample (the vehicle answers another command) mostly is not,
 and a 2 s pulse moves the estimate by far less than its time constant allows. What a slow drift
@@ -81,7 +88,7 @@ from tod_detector.vehicle_spec import RESYNC_SAMPLES as RESYNC_SAMPLES  # re-exp
 from tod_detector.vehicle_spec import SUBSTEP_S as SUBSTEP_S
 
 #: Bumped whenever the model or the score changes in a way that invalidates a calibration.
-MODEL_VERSION = "residual/6"
+MODEL_VERSION = "residual/7"
 #: Per-van response gain (see the module docstring).
 #: A van's gain (payload, tyres, steering) holds for a mission: forgotten over ~10 min of driving.
 GAIN_TAU_S = 600.0
@@ -95,9 +102,12 @@ GAIN_MIN_EXCITATION = 0.04**2 * 30 * 30
 #: on their way to an alarm are not the van's own.
 LEARN_FREEZE_FRAC = 0.3
 GAIN_BOUNDS = (0.7, 1.3)
-#: Relative spread of the steady yaw gain across the fleet (spread profile: cornering stiffness +-20 %,
-#: steering ratio +-5 %, payload 0-100 %, CoG height +-10 %), before a van's own gain is learned.
+#: Relative spread of the steady yaw gain across the fleet before a van's own gain is learned, when the
+#: calibration does not identify it (:attr:`ResidualCalibration.gain_prior_sd`), and for the conservative
+#: default model of an unknown drivetrain: the design guess from the plant's parameter spread (cornering
+#: stiffness +-20 %, steering ratio +-5 %, payload 0-100 %, CoG height +-10 %), ~4x what is measured.
 GAIN_PRIOR_SD = 0.10
+GAIN_PRIOR_SD_MAX = 0.5
 #: Per-van sensor noise: each channel's floor is scaled by the van's own noise level, learned from the
 #: samples where the floor dominates its sigma (at standstill, on straights), robustly (only residuals
 #: within NOISE_GATE of the current level), over NOISE_TAU_S of such samples; never below the calibrated
@@ -198,6 +208,9 @@ class ResidualCalibration:
     cusum_h: float = 60.0
     #: the design false-alarm rate the threshold was chosen for
     target_false_alarms_per_hour: float = 0.1
+    #: the fleet's spread of a van's yaw response gain against the model (relative sd, identified by
+    #: ``tod calibrate`` with its margin): the gain uncertainty until the van's own gain is learned
+    gain_prior_sd: float = GAIN_PRIOR_SD
     #: what the numbers were estimated on (configs, seeds, hours, per-maneuver FPR …)
     calibrated_on: dict[str, Any] = field(default_factory=dict)
     model_version: str = MODEL_VERSION
@@ -234,6 +247,9 @@ class ResidualCalibration:
             v = getattr(cal, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
                 raise ValueError(f"calibration {name} must be a positive finite number, got {v!r}")
+        g = cal.gain_prior_sd
+        if not (isinstance(g, int | float) and math.isfinite(g) and 0.0 < g <= GAIN_PRIOR_SD_MAX):
+            raise ValueError(f"calibration gain_prior_sd must be in (0, {GAIN_PRIOR_SD_MAX:g}], got {g!r}")
         return cal
 
     def save(self, path: str | Path) -> None:
@@ -259,7 +275,7 @@ class Residual:
     delta_pred_rad: float
     delta_rate_radps: float  # peak predicted road-wheel rate during the sample period
     valid: bool  # False while re-synchronising (unknown seq, gap, start)
-    gain_sd: float = 0.0  # relative uncertainty of the van's response gain in the sigmas (see GAIN_PRIOR_SD)
+    gain_sd: float = 0.0  # relative uncertainty of the van's response gain in the sigmas (gain_prior_sd)
     noise: tuple[float, float, float] = (1.0, 1.0, 1.0)  # the van's noise level per channel (x the floor)
 
 
@@ -304,9 +320,10 @@ class ResidualModel:
     @property
     def gain_sd(self) -> float:
         """Relative uncertainty of the learned gain: the fleet's spread until the van has turned enough."""
+        prior = self.cal.gain_prior_sd
         if self._g_den < GAIN_MIN_EXCITATION:  # the estimate is not used yet: the whole fleet's spread
-            return GAIN_PRIOR_SD
-        return GAIN_PRIOR_SD / math.sqrt(1.0 + self._g_den / GAIN_MIN_EXCITATION)
+            return prior
+        return prior / math.sqrt(1.0 + self._g_den / GAIN_MIN_EXCITATION)
 
     def _learn_gain(self, r_meas: float, r_pred: float, dt: float) -> None:
         lo, hi = GAIN_BOUNDS

@@ -9,19 +9,24 @@ import numpy as np
 import pytest
 
 from tod_detector.integrity import CommandIntegrity
-from tod_detector.residual import ResidualCalibration
+from tod_detector.residual import GAIN_PRIOR_SD, ResidualCalibration
 from tod_detector.vehicle_spec import PRIORS
 from tod_lab.calibrate import (
     CAL_DRIVER_SEEDS,
     CAL_MISSION_SEEDS,
     CAL_VEHICLE_IDS,
+    GAIN_PRIOR_FLOOR,
+    GAIN_PRIOR_MARGIN,
     LogArrays,
+    RunData,
     calibrate_main,
     calibration_jobs,
     calibration_sets,
     evaluation_sets,
     evaluation_vehicle_ids,
+    fleet_gain_prior,
     identify,
+    run_gain,
 )
 from tod_lab.residual_eval import AttackCase, attack_cases, attack_start, clean_run, run_trace, simulate_attack
 from tod_lab.residual_eval import main as residual_eval_main
@@ -164,3 +169,33 @@ def test_an_unknown_plant_profile_is_a_clear_usage_error(main: Callable[[list[st
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--plant" in err and "'moon'" in err and "spread" in err
+
+
+def _gain_run(config: str, gain: float, learned: float = 1.0, turning: bool = True) -> RunData:
+    """A van whose measured yaw is ``gain`` x the model's, predicted with a learned gain ``learned``."""
+    t = np.arange(0.0, 60.0, 0.1)
+    r_model = 0.3 * np.sin(2.0 * np.pi * t / 12.0) if turning else np.full_like(t, 0.01)
+    meas = np.stack([gain * r_model, np.zeros_like(t), gain * r_model], axis=1)
+    pred = np.stack([learned * r_model, np.zeros_like(t), learned * r_model], axis=1)
+    return RunData(0, config, 0, t, meas, pred, np.zeros_like(t), [], 60.0 / 3600, gain=np.full_like(t, learned))
+
+
+def test_the_gain_prior_is_measured_on_the_vans_whole_mission_gains() -> None:
+    # the van's own gain against the MODEL, whatever gain the predictor had learned on the way
+    assert run_gain(_gain_run("ev1", 0.9, learned=0.95)) == pytest.approx(0.9)
+    assert run_gain(_gain_run("ev1", 0.9, turning=False)) is None  # no turning: nothing to measure
+    gains = [0.96, 1.04, 0.98, 1.02, 1.0, 0.97]
+    prior, info = fleet_gain_prior([_gain_run(("ev1", "ev2", "ev4")[i % 3], g) for i, g in enumerate(gains)])
+    rms = math.sqrt(np.mean((np.asarray(gains) - 1.0) ** 2))
+    assert prior == pytest.approx(GAIN_PRIOR_MARGIN * rms) and info["vans"] == 6
+    assert info["by_config"]["ev1"]["vans"] == 2
+    tight, _ = fleet_gain_prior([_gain_run("ev2", 1.0 + 0.001 * i) for i in range(5)])
+    assert tight == GAIN_PRIOR_FLOOR  # never narrower than the floor
+    few, why = fleet_gain_prior([_gain_run("ev2", 0.9), _gain_run("ev2", 1.0, turning=False)])
+    assert few == GAIN_PRIOR_SD and why["vans"] == 1  # too few turning vans: the design value
+
+
+def test_the_shipped_gain_prior_is_the_calibrations_own_measurement() -> None:
+    gp = CAL.calibrated_on["gain_prior"]
+    assert CAL.gain_prior_sd == pytest.approx(max(GAIN_PRIOR_FLOOR, GAIN_PRIOR_MARGIN * gp["rms_dev"]), rel=1e-3)
+    assert gp["vans"] == CAL.calibrated_on["runs"]

@@ -6,13 +6,13 @@ from collections.abc import AsyncIterator, Callable
 from datetime import UTC, datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path, Query
+from fastapi import APIRouter, Depends, Header, Path, Query
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, ConfigDict, Field
 
 from tod_common.problems import ProblemError, responses, unprocessable
 from tod_detector import lifecycle
-from tod_detector.api.deps import Repo, StreamsDep, Writer
+from tod_detector.api.deps import Repo, StreamsDep, Writer, admitted
 from tod_detector.api.params import ALERT_ID_PATTERN, BAD_CURSOR, IsoDateTime
 from tod_detector.model import Alert, AlertKind, AlertStatus, LifecycleState, Severity
 from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, exact_ns
@@ -87,14 +87,13 @@ def list_alerts(
     "A `: ping` comment every 15 s of quiet. A client that stops reading is cut off (resume with its last id).",
     response_class=EventSourceResponse,
     responses=responses(422, 503),
+    dependencies=[Depends(admitted("alerts"))],
 )
 async def alert_stream(
     streams: StreamsDep,
     last_event_id: Annotated[int | None, Query(ge=0, le=2**62, description="Resume after this change")] = None,
     last_event_id_header: Annotated[str | None, Header(alias="Last-Event-ID", include_in_schema=False)] = None,
 ) -> AsyncIterator[ServerSentEvent]:
-    if not streams.admit("alerts"):
-        raise ProblemError(503, "too many event-stream clients; retry later", headers={"Retry-After": "5"})
     async for event in streams.alerts(parse_last_event_id(last_event_id_header, last_event_id)):
         yield event
 

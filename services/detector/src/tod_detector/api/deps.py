@@ -60,6 +60,16 @@ async def _writer(request: Request,
     return principal
 
 
+def admitted(stream: str) -> Callable[[Request], None]:
+    """A dependency refusing a new ``stream`` client over the limit (503): it runs before the response starts."""
+
+    def admit(request: Request) -> None:
+        if not _streams(request).admit(stream):
+            raise ProblemError(503, "too many event-stream clients; retry later", headers={"Retry-After": "5"})
+
+    return admit
+
+
 Repo = Annotated[AlertRepository, Depends(_repo)]
 Vehicles = Annotated[VehicleDirectory, Depends(_vehicles)]
 StreamsDep = Annotated[Streams, Depends(_streams)]

@@ -6,11 +6,11 @@ import json
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Response
+from fastapi import APIRouter, Depends, Path, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from tod_common.problems import ProblemError, responses
-from tod_detector.api.deps import StreamsDep, Vehicles
+from tod_detector.api.deps import StreamsDep, Vehicles, admitted
 from tod_detector.views import VEHICLE_ID_PATTERN, VehicleList, VehicleState
 
 router = APIRouter(prefix="/api/v1/vehicles", tags=["vehicles"])
@@ -36,10 +36,9 @@ def list_vehicles(vehicles: Vehicles) -> VehicleList:
     "speed, firing alerts and their worst severity, mission progress and staleness (for the map).",
     response_class=EventSourceResponse,
     responses=responses(503),
+    dependencies=[Depends(admitted("vehicles"))],
 )
 async def fleet_stream(streams: StreamsDep) -> AsyncIterator[ServerSentEvent]:
-    if not streams.admit("vehicles"):
-        raise ProblemError(503, "too many event-stream clients; retry later", headers={"Retry-After": "5"})
     async for event in streams.fleet():
         yield event
 

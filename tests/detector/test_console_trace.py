@@ -111,8 +111,9 @@ def test_stealth_attack_shows_only_in_the_yaw_rate_not_in_the_steering() -> None
     assert gap > 10.0  # deg/s: physics reveals it
 
 
-class AlwaysUturn:
-    """A stand-in turn classifier (the stage's Classifier protocol): every window looks like a U-turn."""
+class AlwaysLeft:
+    """A stand-in turn classifier (the stage's Classifier protocol): every window looks like a left turn
+    (anomalous at the mission's right turns)."""
 
     def __init__(self) -> None:
         self.classes = ["lt", "rt", "ut"]
@@ -120,11 +121,11 @@ class AlwaysUturn:
 
     def log_proba(self, windows: npt.ArrayLike) -> npt.NDArray[np.float32]:
         n = np.asarray(windows).shape[0]
-        return np.tile(np.array([[-5.0, -5.0, -0.01]], dtype=np.float32), (n, 1))
+        return np.tile(np.array([[-0.01, -5.0, -5.0]], dtype=np.float32), (n, 1))
 
 
 def test_turn_signature_alerts_carry_the_trace_with_the_turn_marked() -> None:
-    core = _core(turn_stage=TurnSignatureStage({"D": AlwaysUturn()}))
+    core = _core(turn_stage=TurnSignatureStage({"D": AlwaysLeft()}))
     out: list[NewAlert] = []
     for batch in _attacked(core, steps=500, fdi=(0, 0)):
         out += batch

@@ -10,6 +10,7 @@ shows no error. A screenshot is written under the test's tmp dir (and ``$TOD_TES
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
@@ -20,6 +21,12 @@ from typing import Any
 import httpx
 import pytest
 
+from tod_detector.core import CoreConfig, DetectorCore
+from tod_detector.fuzz import Drive
+from tod_detector.model import AlertKind, NewAlert
+from tod_detector.reference import parse_reference
+from tod_detector.residual import ResidualCalibration
+from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_lab.bench_console import (
     DEMO_VANS,
     GAP,
@@ -36,11 +43,30 @@ from tod_lab.bench_console import (
 pytestmark = pytest.mark.e2e
 
 
+def _residual_alert(mission_text: str) -> NewAlert:
+    """The first physics.residual alert of the real core on van-1's mission driven with a 200 deg FDI."""
+    core = DetectorCore(CoreConfig(idle_ttl_s=math.inf, stale_after_s=math.inf), residual=ResidualCalibration.load())
+    ref = parse_reference(mission_text)
+    core.on_reference("van-1", ref, 0.0, geojson=mission_text)
+    d = Drive("van-1", ref, config="ev4", speed_mps=8.0)
+    for k in range(300):
+        d.fdi_deg = 200.0 if 30 <= k < 160 else 0.0
+        cmd, tlm = d.step()
+        core.on_command("van-1", cmd, 0.0, authenticated=True)
+        for a in core.on_telemetry("van-1", tlm, 0.0, authenticated=True):
+            if a.kind is AlertKind.PHYSICS_RESIDUAL:
+                return a
+    raise AssertionError("no residual alert")
+
+
 @pytest.fixture
 def stack(zenoh_endpoint: str, tmp_path: Path) -> Iterator[tuple[Detector, Fleet, Chromium]]:
     det = Detector(zenoh_endpoint, tmp_path / "alerts.sqlite", tmp_path / "detector.log")
     fleet = Fleet(zenoh_endpoint, DEMO_VANS)
     chrome = Chromium()
+    repo = SqliteAlertRepository(det.db)  # a physics alert with its trace, stored before the detector starts
+    repo.upsert(_residual_alert(fleet.vans[0].mission_text))
+    repo.close()
     try:
         det.start()
         fleet.start()
@@ -140,6 +166,22 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
     page.wait_for_selector(row, timeout=5_000)
     assert "acknowledged" in (page.locator(row).text_content() or "")
 
+    # the vehicle page: speed, next intersection, mission progress, recent alerts
+    page.evaluate("location.hash = '#/vehicles/van-1'")
+    page.wait_for_selector("#panel [role=progressbar]", timeout=5_000)
+    text = page.locator("#panel dl.kv").first.text_content() or ""
+    assert "m/s" in text and "Next intersection" in text and "intersections passed" in text
+    assert page.locator("#panel table.list tbody tr").count() >= 8  # the mission's intersections
+    # a physics alert's page plots its trace (SVG): one plot per signal group, each with a drawn line
+    residual = httpx.get(f"{det.url}/api/v1/alerts", params={"kind": "physics.residual"}, timeout=5).json()["items"][0]
+    page.evaluate(f"location.hash = '#/alerts/{residual['id']}'")
+    page.wait_for_selector("#panel svg.plot path.s", timeout=5_000)
+    plots = page.locator("#panel svg.plot")
+    assert plots.count() == 5
+    labels = [plots.nth(i).get_attribute("aria-label") or "" for i in range(5)]
+    assert labels[0].startswith("CUSUM / threshold") and any(lab.startswith("Yaw rate") for lab in labels)
+    assert all(len(p.get_attribute("d") or "") > 100 for p in page.locator("#panel svg.plot path.s").all())
+    assert page.locator("#panel svg.plot line.thr").count() >= 2  # the alarm threshold and k
     _screenshot(page, tmp_path)
     assert page.evaluate("window.pcads.errors") == []
     assert log.errors == [], log.errors  # no uncaught exception, no console error (network ones included)

@@ -50,7 +50,8 @@ export function linePlot({ title, t, lines, thresholds = [], marks = [], unit = 
   for (const m of marks) {
     if (!finite(m.t) || m.t < t0 || m.t > t1) continue;
     svg.append(s("line", { class: "mark", x1: X(m.t), x2: X(m.t), y1: M.t, y2: H - M.b }));
-    svg.append(s("text", { x: X(m.t) + 3, y: M.t + 9, text: m.label }));
+    const right = X(m.t) > W - M.r - 60;  // near the right edge: the label goes to the left of its line
+    svg.append(s("text", { x: X(m.t) + (right ? -3 : 3), y: M.t + 9, "text-anchor": right ? "end" : "start", text: m.label }));
   }
   let lx = M.l;
   svg.append(s("text", { x: M.l, y: 11, text: unit ? `${title} (${unit})` : title }));

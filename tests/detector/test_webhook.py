@@ -171,7 +171,8 @@ def test_alerts_reach_the_receiver_in_alertmanager_shape(serve: Callable[..., De
     [sent] = rx.alerts()
     PostableAlert.model_validate(sent)
     assert sent["labels"] == {"alertname": "route.wrong_maneuver", "vehicle_id": "van-1",
-                              "kind": "route.wrong_maneuver", "severity": "critical", "intersection_id": "i1", "source": "pcads-detector"}
+                              "kind": "route.wrong_maneuver", "severity": "critical", "intersection_id": "i1",
+                              "source": "pcads-detector"}
     assert sent["annotations"] == {"summary": "van-1 turned right at i1", "alert_id": stored.id, "lifecycle": "open",
                                    "expected": "lt", "observed": "rt"}
     assert sent["generatorURL"] == f"http://soc:8080/api/v1/alerts/{stored.id}"

@@ -166,6 +166,28 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
     page.wait_for_selector(row, timeout=5_000)
     assert "acknowledged" in (page.locator(row).text_content() or "")
 
+    # a comment, then a silence of the alert's vehicle and kind made from its page, then expired
+    page.click(f"{row} a")
+    page.fill("#comment-text", "looked at the link quality")
+    page.get_by_role("button", name="Add comment").click()
+    wait_for(page, "document.querySelector('#panel .audit') && "
+                   "document.querySelector('#panel .audit').textContent.includes('looked at the link quality')", 10.0)
+    audit = httpx.get(f"{det.url}/api/v1/alerts/{alert['id']}", timeout=5).json()["lifecycle"]["audit"]
+    assert [(e["action"], e["text"]) for e in audit][-1] == ("comment", "looked at the link quality")
+    page.get_by_role("link", name="Silence similar…").click()
+    page.wait_for_selector("#silence-comment", timeout=5_000)
+    page.fill("#silence-comment", "known link issue")
+    page.get_by_role("button", name="Create silence").click()
+    page.wait_for_selector("#panel table.list button.danger", timeout=10_000)
+    (silence,) = httpx.get(f"{det.url}/api/v1/silences", timeout=5).json()["items"]
+    assert {(m["name"], m["value"]) for m in silence["matchers"]} == {("vehicle_id", "van-2"),
+                                                                       ("kind", "integrity.stream_gap")}
+    assert silence["comment"] == "known link issue" and silence["status"]["state"] == "active"
+    page.locator("#panel table.list button.danger").click()
+    wait_for(page, "!document.querySelector('#panel table.list button.danger')", 10.0)
+    expired = httpx.get(f"{det.url}/api/v1/silences", timeout=5).json()["items"]
+    assert [x["status"]["state"] for x in expired] == ["expired"]
+
     # the vehicle page: speed, next intersection, mission progress, recent alerts
     page.evaluate("location.hash = '#/vehicles/van-1'")
     page.wait_for_selector("#panel [role=progressbar]", timeout=5_000)

@@ -79,6 +79,7 @@ async function loadAlerts() {
     const page = await api(`/api/v1/alerts${query(params)}`);
     if (seq !== loadSeq) return;
     for (const a of page.items || []) upsert(a);
+    if (!feed.paged) feed.setCursor(page.next_cursor);
     if (view instanceof Feed) view.setNotice("");
   } catch (err) {
     if (seq !== loadSeq) return;
@@ -238,7 +239,19 @@ const ctx = {
   missionDoc: (vid) => (missions.get(vid) || {}).doc || null,
   filterVehicle: (vid) => { for (const k of Object.keys(filters)) filters[k] = ""; filters.vehicle_id = vid; },
 };
-const feed = new Feed({ filters, vehicles, onFilter: () => { loadAlerts(); refreshFeed(); } });
+const feed = new Feed({
+  filters, vehicles,
+  onFilter: () => { feed.paged = false; feed.limit = 200; loadAlerts(); refreshFeed(); },
+  onOlder: async (cursor) => {  // the next (older) page of the current filters
+    try {
+      const page = await api(`/api/v1/alerts${query({ ...filters, cursor, limit: 100 })}`);
+      for (const a of page.items || []) upsert(a);
+      feed.paged = true;
+      feed.setCursor(page.next_cursor);
+    } catch (err) { failed(err); }
+    refreshFeed();
+  },
+});
 
 let lastFeedFocus = null;
 function route() {

@@ -48,10 +48,13 @@ export function fillRow(li, a) {
 }
 
 export class Feed {
-  constructor({ filters, vehicles, onFilter }) {
+  constructor({ filters, vehicles, onFilter, onOlder }) {
     this.filters = filters;
     this.vehicles = vehicles;
     this.onFilter = onFilter;
+    this.onOlder = onOlder;
+    this.limit = MAX_FEED;
+    this.cursor = null;
     this.rows = new Map();
     this.root = null;
     this.list = null;
@@ -69,6 +72,10 @@ export class Feed {
     this.list = h("ul", { class: "feed", id: "feed", "aria-label": "Alerts, newest first" });
     this.count = h("span", { class: "muted", "aria-live": "polite" });
     this.notice = h("div", { class: "notice", hidden: true, role: "status" });
+    this.older = h("button", { type: "button", text: "Load older alerts", hidden: !this.cursor, onclick: () => {
+      this.limit += 100;
+      this.onOlder(this.cursor);
+    } });
     this.rows = new Map();
     this.root = h("div", {},
       h("div", { class: "feed-head" }, h("h2", { tabindex: -1, text: "Alerts" }), this.count),
@@ -82,9 +89,14 @@ export class Feed {
           for (const k of Object.keys(this.filters)) this.filters[k] = "";
           this.onFilter(true);
         } }))),
-      this.notice, this.list);
+      this.notice, this.list, h("div", { class: "actions" }, this.older));
     clear(panel).append(this.root);
     this.update(alerts, new Set());
+  }
+
+  setCursor(cursor) {
+    this.cursor = cursor || null;
+    if (this.older) this.older.hidden = !this.cursor;
   }
 
   setNotice(text) {
@@ -95,7 +107,7 @@ export class Feed {
 
   update(alerts, fresh) {
     if (!this.list || !this.list.isConnected) return;
-    const shown = [...alerts.values()].filter((a) => matches(a, this.filters)).sort(newestFirst).slice(0, MAX_FEED);
+    const shown = [...alerts.values()].filter((a) => matches(a, this.filters)).sort(newestFirst).slice(0, this.limit);
     const keep = new Set(shown.map((a) => a.id));
     for (const [id, li] of this.rows) if (!keep.has(id)) { li.remove(); this.rows.delete(id); }
     shown.forEach((a, i) => {

@@ -38,6 +38,7 @@ field                              meaning
 =================================  =======================================================================
 ``vehicles``, ``seconds``          N and S; ``msg_rate_nominal`` = 20 N messages/s
 ``auth``, ``through_mitm``         whether messages were signed (and required), whether the MITM relayed
+``express``                        whether the generators published express (as the services do) or batched
 ``detector_source``                the measured detector package's path, git HEAD, uncommitted changes
 ``machine``                        ``cpus``, ``loadavg`` (1/5/15 min) before and after the run
 ``generator``                      ``processes``, ``cpu_pct`` (of one core), ``late_s`` (p50/p99/max behind
@@ -75,7 +76,8 @@ field                              meaning
 =================================  =======================================================================
 
 ``--json`` with an existing file holding ``{"runs": [...]}`` appends this run (docs/bench/fleet.json
-collects the sizes). ``--shards K`` (K > 1) is issue 9 item 4: not implemented yet (exit 2).
+collects the sizes); ``tod bench fleet --plot F`` draws its lag p99 and loss against N beside it (``F`` with
+``.png``). ``--shards K`` (K > 1) is issue 9 item 4: not implemented yet (exit 2).
 Bounded in time: each phase has a deadline; a process that does not answer in time fails the run.
 """
 
@@ -136,6 +138,7 @@ class Options:
     print_json: bool = False
     label: str = ""
     profile: Path | None = None  # run the detector under cProfile, stats written here
+    express: bool = True  # the generators publish as the services do (express); False: Zenoh batches
 
 
 def parse_args(argv: list[str]) -> Options:
@@ -158,6 +161,9 @@ def parse_args(argv: list[str]) -> Options:
     p.add_argument("--label", default="")
     p.add_argument("--profile-detector", type=Path, default=None, metavar="FILE",
                    help="run the detector under cProfile (its ingest thread; ~2x slower) and write the stats here")
+    p.add_argument("--no-express", action="store_true",
+                   help="the generators' publishers without express, so Zenoh batches per link (the services "
+                        "publish express: one frame per message)")
     ns = p.parse_args(argv)
     if not 1 <= ns.vehicles <= 20_000:
         p.error("--vehicles must be in 1..20000")
@@ -165,7 +171,7 @@ def parse_args(argv: list[str]) -> Options:
         p.error("--seconds must be in [5, 75]")
     return Options(ns.vehicles, ns.seconds, ns.shards, ns.through_mitm, not ns.no_auth, ns.json, ns.generators,
                    ns.attacked, ns.drain, not ns.no_ceiling, not ns.no_naive, not ns.no_progress, ns.log_dir,
-                   ns.print_json, ns.label, ns.profile_detector)
+                   ns.print_json, ns.label, ns.profile_detector, not ns.no_express)
 
 
 # -- /proc and /metrics ------------------------------------------------------------------------------
@@ -377,6 +383,8 @@ def _generators(opts: Options, run_dir: Path, endpoint: str, recs_path: Path, ke
             args.append("--through-mitm")
         if phase != "detector":
             args.append("--no-mission-put")
+        if not opts.express:
+            args.append("--no-express")
         out.append((Proc(f"gen-{phase}-{j}", args, run_dir, pipes=True), stats))
     for p, _ in out:
         p.expect("ready", 120)
@@ -429,6 +437,7 @@ def run(opts: Options) -> dict[str, Any]:
     env_keys = {"TOD_KEYS_FILE": str(keys_path) if keys_path else "", "TOD_KEYS": ""}
     out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds,
                            "msg_rate_nominal": 20 * n, "auth": opts.auth, "through_mitm": opts.through_mitm,
+                           "express": opts.express,
                            "detector_source": detector_source(),
                            "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
     procs: list[Proc] = []
@@ -731,7 +740,8 @@ def render(out: dict[str, Any]) -> str:
     """The human summary of one run."""
     d, c, nv, g = out.get("detector", {}), out.get("ceiling", {}), out.get("naive", {}), out.get("generator", {})
     lines = [f"fleet {out['vehicles']} vehicles x {out['seconds']:g} s ({out['msg_rate_nominal']} msg/s nominal), "
-             f"auth {'on' if out['auth'] else 'off'}{', through the MITM' if out['through_mitm'] else ''}; "
+             f"auth {'on' if out['auth'] else 'off'}{', through the MITM' if out['through_mitm'] else ''}"
+             f"{'' if out.get('express', True) else ', publishers batched (no express)'}; "
              f"load average {out['machine']['loadavg_before']} -> {out['machine'].get('loadavg_after')}"]
     if g:
         lines.append(f"  generator: {g['processes']} process(es), {g['published']}/{g['nominal']} published, "
@@ -786,7 +796,56 @@ def _terminate(signum: int, _frame: Any) -> None:
     raise KeyboardInterrupt(f"signal {signum}")  # unwinds through the finally blocks that stop the children
 
 
+def plot(json_path: Path, png_path: Path | None = None) -> Path:
+    """Ingest lag p99 and loss against N, detector beside the ceiling, for every run in ``json_path``
+    (``{"runs": [...]}``); written beside it as ``<name>.png`` unless ``png_path``."""
+    import matplotlib
+    import matplotlib.ticker
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = sorted(json.loads(json_path.read_text())["runs"], key=lambda r: r["vehicles"])
+    ns = [r["vehicles"] for r in runs]
+
+    def series(part: str, field: str) -> list[float]:
+        out = []
+        for r in runs:
+            v = r.get(part, {}).get(field, {})
+            out.append(float("nan") if not isinstance(v, dict) or v.get("p99") is None else float(v["p99"]))
+        return out
+
+    def loss(part: str, key: str) -> list[float]:
+        return [100.0 * r[part]["lost"] / r[part][key] if r.get(part) and r[part][key] else float("nan")
+                for r in runs]
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    a1.plot(ns, series("detector", "lag_s"), "o-", label="detector")
+    a1.plot(ns, series("ceiling", "lag_s"), "s--", label="ceiling (subscribe + decode)")
+    a1.axhline(0.1, color="grey", lw=0.8, ls=":", label="target 100 ms")
+    a1.set(xscale="log", yscale="log", xlabel="vehicles (10 Hz telemetry + commands)", ylabel="ingest lag p99 (s)")
+    a2.plot(ns, loss("detector", "offered"), "o-", label="detector")
+    a2.plot(ns, loss("ceiling", "offered"), "s--", label="ceiling")
+    a2.set(xscale="log", xlabel="vehicles", ylabel="lost (% of offered)", ylim=(-2, 100))
+    for a in (a1, a2):
+        a.set_xticks(ns, [str(n) for n in ns])
+        a.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    loads = ", ".join(f"{r['vehicles']}: {r['machine']['loadavg_before'][0]:g}" for r in runs)
+    fig.suptitle(f"tod bench fleet on {runs[0]['machine']['cpus']} CPUs (1-min load average at start: {loads})",
+                 fontsize=9)
+    fig.tight_layout()
+    out = png_path or json_path.with_suffix(".png")
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["--plot"] and len(argv) == 2:
+        print(f"wrote {plot(Path(argv[1]))}")
+        return 0
     opts = parse_args(argv)
     if threading_main():
         signal.signal(signal.SIGTERM, _terminate)

@@ -79,7 +79,7 @@ def plan(i: int, n: int, recs: list[fleet_wire.Recording], seconds: float, n_att
 
 class Vehicle:
     def __init__(self, i: int, p: Plan, rec: fleet_wire.Recording, session: Any, keyring: Keyring | None,
-                 telemetry_key: str, epoch: int) -> None:
+                 telemetry_key: str, epoch: int, express: bool = True) -> None:
         self.i = i
         self.vid = vehicle_id(i)
         self.plan = p
@@ -87,8 +87,8 @@ class Vehicle:
         self.tel = fleet_wire.StreamEncoder(self.vid, keys.TELEMETRY, "tod.v1.Telemetry", keyring, "vehicle", epoch)
         self.cmd = fleet_wire.StreamEncoder(self.vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", keyring,
                                             "operator", epoch)
-        self.tel_pub = declare_publisher(session, keys.vehicle_key(self.vid, telemetry_key))
-        self.cmd_pub = declare_publisher(session, keys.vehicle_key(self.vid, keys.CMD_OPERATOR))
+        self.tel_pub = publisher(session, keys.vehicle_key(self.vid, telemetry_key), express)
+        self.cmd_pub = publisher(session, keys.vehicle_key(self.vid, keys.CMD_OPERATOR), express)
 
     def publish(self, k: int) -> int:
         """Tick ``k`` of the run: the telemetry, then the operator's command (2 messages; 0 past the recording)."""
@@ -100,6 +100,14 @@ class Vehicle:
         self.tel_pub.put(self.tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], t_sim, time.time_ns()))
         self.cmd_pub.put(self.cmd.encode(rec.commands[rk], rec.command_seq[rk], t_sim, time.time_ns()))
         return 2
+
+
+def publisher(session: Any, key: str, express: bool) -> Any:
+    """The services' publisher (:func:`declare_publisher`: blocking, express), or the same without ``express``
+    (Zenoh batches what is queued for one link: ``--no-express``)."""
+    if express:
+        return declare_publisher(session, key)
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
 
 
 def _cpu_s() -> float:
@@ -121,7 +129,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
     telemetry_key = keys.TELEMETRY_RAW if ns.through_mitm else keys.TELEMETRY
     session: Any = zenoh.open(make_config("client", connect=[ns.connect]))
     try:
-        fleet = [Vehicle(i, p, recs[p.rec], session, keyring, telemetry_key, epoch)
+        fleet = [Vehicle(i, p, recs[p.rec], session, keyring, telemetry_key, epoch, not ns.no_express)
                  for i in range(ns.first, ns.last)
                  for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked),)]
         missions = _missions(fleet, keyring)
@@ -206,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keys-file", type=Path, default=None)
     p.add_argument("--through-mitm", action="store_true", help="telemetry on telemetry/raw (the MITM relays it)")
     p.add_argument("--no-mission-put", action="store_true")
+    p.add_argument("--no-express", action="store_true", help="publishers without express (Zenoh batches)")
     p.add_argument("--stats", type=Path, required=True)
     ns = p.parse_args(argv)
     out = run(ns)

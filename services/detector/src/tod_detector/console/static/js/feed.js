@@ -129,9 +129,11 @@ export class Feed {
       if (at !== li) this.list.insertBefore(li, at || null);
     });
     this.count.textContent = shown.length ? `${shown.length} shown` : "";
+    const none = Object.values(this.filters).some(Boolean) ? "No alert matches the filters." : "No alert stored yet.";
+    const empty = ["No alert matches the filters.", "No alert stored yet."];
     if (!shown.length && !this.list.childElementCount) {
-      this.setNotice(this.notice.textContent || "No alert matches the filters.");
-    } else if (this.notice.textContent === "No alert matches the filters.") {
+      this.setNotice(this.notice.textContent && !empty.includes(this.notice.textContent) ? this.notice.textContent : none);
+    } else if (empty.includes(this.notice.textContent)) {
       this.setNotice("");
     }
     if (this.datalist) {

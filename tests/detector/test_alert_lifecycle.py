@@ -22,24 +22,11 @@ from tod_detector.api import create_app
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity, fingerprint
 from tod_detector.server import ApiServer
 from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_detector.views import NoVehicles
 
 ALICE = "alice-token-0123456789abcdefghij"
 BOB = "bob-token-0123456789abcdefghijkl"
 T0 = datetime(2026, 5, 1, 12, 0, tzinfo=UTC)
-
-
-class NoVehicles:
-    def list_vehicles(self) -> list[Any]:
-        return []
-
-    def vehicle(self, vehicle_id: str) -> None:
-        return None
-
-    def mission(self, vehicle_id: str) -> None:
-        return None
-
-    def fleet(self) -> list[Any]:
-        return []
 
 
 @dataclass

@@ -28,26 +28,17 @@ from tod_detector.model import AlertKind, AlertStatus, Location, NewAlert, Sever
 from tod_detector.server import ApiServer
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
-from tod_detector.views import FleetItem, MissionProgress
+from tod_detector.views import FleetItem, MissionProgress, NoVehicles
 
 TOKEN = "stream-test-token-0123456789abcd"
 T0 = datetime(2026, 5, 1, 12, 0, tzinfo=UTC)
 
 
-class Fleet:
+class Fleet(NoVehicles):
     """A VehicleDirectory whose fleet the test moves (the seam the detection core implements)."""
 
     def __init__(self) -> None:
         self.items: list[FleetItem] = []
-
-    def list_vehicles(self) -> list[Any]:
-        return []
-
-    def vehicle(self, vehicle_id: str) -> None:
-        return None
-
-    def mission(self, vehicle_id: str) -> None:
-        return None
 
     def fleet(self) -> list[FleetItem]:
         return list(self.items)
@@ -231,3 +222,15 @@ def test_a_client_that_stops_reading_is_cut_off_and_never_blocks_the_store(serve
     with httpx.Client(base_url=url, timeout=10.0) as client, \
             client.stream("GET", "/api/v1/alerts/stream", params={"last_event_id": 59}) as r:
         assert Sse(r).next("alert")["id"] == "60"
+
+
+def test_a_failing_store_ends_the_stream_counted(served: Served) -> None:
+    url = served.start()
+    assert served.repo is not None
+    with httpx.Client(base_url=url, timeout=10.0) as client, client.stream("GET", "/api/v1/alerts/stream") as r:
+        stream = Sse(r)
+        assert "comment" in stream.next()
+        served.repo.close()  # the next read of the stream (its poll) fails
+        with pytest.raises(AssertionError, match="ended"):
+            stream.next("alert")
+    assert served.metric("tod_detector_sse_disconnects_total", stream="alerts", reason="store") == 1.0

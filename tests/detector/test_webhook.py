@@ -29,6 +29,7 @@ from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity, finge
 from tod_detector.server import ApiServer
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_detector.views import NoVehicles
 from tod_detector.webhook import WebhookSender
 
 TOKEN = "webhook-test-token-0123456789abc"
@@ -113,7 +114,7 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Detector]]:
         repo = SqliteAlertRepository(tmp_path / f"alerts-{len(stack)}.db")
         cfg = DetectorSettings(webhook_urls=list(receivers), webhook_backoff_s=0.05, public_url="http://soc:8080",
                                **settings)
-        app = create_app(cfg, repo=repo, vehicles=_NoVehicles(), readiness=dict, registry=registry,
+        app = create_app(cfg, repo=repo, vehicles=NoVehicles(), readiness=dict, registry=registry,
                          auth=WriteAuth("detector", TokenConfig(TOKEN.encode()), registry))
         server = ApiServer(app)
         server.start()
@@ -146,20 +147,6 @@ def receivers() -> Iterator[Callable[..., tuple[Receiver, str]]]:
     finally:
         for s in servers:
             s.stop()
-
-
-class _NoVehicles:
-    def list_vehicles(self) -> list[Any]:
-        return []
-
-    def vehicle(self, vehicle_id: str) -> None:
-        return None
-
-    def mission(self, vehicle_id: str) -> None:
-        return None
-
-    def fleet(self) -> list[Any]:
-        return []
 
 
 def test_alerts_reach_the_receiver_in_alertmanager_shape(serve: Callable[..., Detector],

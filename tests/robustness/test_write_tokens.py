@@ -26,6 +26,7 @@ from tod_common.tokens import TokenConfig, TokenConfigError, WriteAuth, check, t
 from tod_detector.api import create_app as detector_app
 from tod_detector.server import ApiServer as DetectorServer
 from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_detector.views import NoVehicles
 from tod_mitm_proxy.api import MAX_BODY_BYTES, ApiServer, create_app
 from tod_mitm_proxy.cli import attack_main
 from tod_mitm_proxy.relay import AttackController, RelayMetrics
@@ -228,18 +229,10 @@ def test_token_configuration_errors_name_the_variable_never_the_token(tmp_path: 
 # -- the detector ---------------------------------------------------------------------------------------
 
 
-class NoVehicles:
-    def list_vehicles(self) -> list[object]:
-        return []
-
-    def vehicle(self, vehicle_id: str) -> None:
-        return None
-
-
 def test_detector_writes_need_the_right_token(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     reg = CollectorRegistry()
     repo = SqliteAlertRepository(tmp_path / "alerts.sqlite")
-    app = detector_app(repo=repo, vehicles=NoVehicles(), readiness=dict, registry=reg,  # type: ignore[arg-type]
+    app = detector_app(repo=repo, vehicles=NoVehicles(), readiness=dict, registry=reg,
                        auth=WriteAuth("detector", TokenConfig(TOKEN.encode()), reg))
     seen = []
     try:
@@ -252,7 +245,7 @@ def test_detector_writes_need_the_right_token(tmp_path: Path, caplog: pytest.Log
                 r = c.request(method, "/api/v1/alerts", headers=bearer(WRONG))
                 seen.append(r.text)
                 assert r.status_code == 403 and r.json()["status"] == 403, method
-                # the right token passes the guard: this API has no write endpoint, so routing says 405
+                # the right token passes the guard: /api/v1/alerts itself takes no write, so routing says 405
                 r = c.request(method, "/api/v1/alerts", headers=bearer(TOKEN))
                 assert r.status_code == 405 and r.headers["allow"] == "GET", method
             assert c.get("/api/v1/alerts").status_code == 200  # reads stay open

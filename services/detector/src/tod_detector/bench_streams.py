@@ -16,7 +16,6 @@ import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import httpx
 from prometheus_client import CollectorRegistry
@@ -27,28 +26,14 @@ from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity, finge
 from tod_detector.server import ApiServer
 from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
-from tod_detector.views import FleetItem
-
-
-class _NoVehicles:
-    def list_vehicles(self) -> list[Any]:
-        return []
-
-    def vehicle(self, vehicle_id: str) -> None:
-        return None
-
-    def mission(self, vehicle_id: str) -> None:
-        return None
-
-    def fleet(self) -> list[FleetItem]:
-        return []
+from tod_detector.views import NoVehicles
 
 
 def run(alerts: int, interval_s: float) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         registry = CollectorRegistry()
         repo = SqliteAlertRepository(Path(tmp) / "alerts.db")
-        app = create_app(DetectorSettings(), repo=repo, vehicles=_NoVehicles(), readiness=dict, registry=registry,
+        app = create_app(DetectorSettings(), repo=repo, vehicles=NoVehicles(), readiness=dict, registry=registry,
                          auth=WriteAuth("detector", TokenConfig(b"bench-token-0123456789abcdef"), registry))
         stored_at: dict[str, float] = {}
         latencies: list[float] = []

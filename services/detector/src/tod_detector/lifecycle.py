@@ -26,7 +26,7 @@ from __future__ import annotations
 from datetime import datetime
 
 from tod_detector.model import Alert, AlertStatus, AuditAction, AuditEntry, Lifecycle, LifecycleState
-from tod_detector.silencing import Silence
+from tod_detector.silencing import Silence, matches, silencing
 
 MAX_TEXT_CHARS = 2000
 MAX_AUDIT = 500
@@ -87,6 +87,15 @@ def silenced(lc: Lifecycle, active: list[Silence], now: datetime) -> Lifecycle:
     new = [_entry(now, s.createdBy, AuditAction.SILENCED, f"{s.id}: {s.comment[:200]}")
            for s in active if s.id not in lc.silenced_by]
     return _system(lc, new, silenced_by=ids)
+
+
+def silence_applied(alert: Alert, silence: Silence, active: list[Silence], now: datetime) -> Alert:
+    """``alert`` once the new ``silence`` exists (``active``: every active silence); the same object if it does
+    not match."""
+    if not matches(silence, alert):
+        return alert
+    lc = silenced(alert.lifecycle, silencing(active, alert, now), now)
+    return alert if lc is alert.lifecycle else _with(alert, lc)
 
 
 def unsilenced(alert: Alert, silence: Silence, actor: str, now: datetime) -> Alert:

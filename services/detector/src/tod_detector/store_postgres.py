@@ -79,7 +79,7 @@ from tod_detector.repository import (
     bound_ns,
     clamp_time,
 )
-from tod_detector.silencing import Silence, SilenceSpec, expired, matches, new_silence, silencing, with_status
+from tod_detector.silencing import Silence, SilenceSpec, expired, new_silence, with_status
 from tod_detector.store_sqlite import (
     _MAX_SEQ,
     Notifier,
@@ -92,6 +92,7 @@ from tod_detector.store_sqlite import (
     encode_cursor,
     fresh_data,
     merged_data,
+    rewrites,
     silence_candidates,
     to_ns,
     worst_by_vehicle,
@@ -603,15 +604,9 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
                     args.append(value)
                 sql = f"SELECT seq, body FROM alerts WHERE {' AND '.join(where)} ORDER BY seq DESC LIMIT %s"
                 rows = conn.execute(sql, (*args, SILENCE_APPLY_MAX)).fetchall()
-                for seq, body in rows:
-                    old = Alert.model_validate_json(body)
-                    if not matches(silence, old):
-                        continue
-                    lc = lifecycle.silenced(old.lifecycle, silencing(active, old, now), now)
-                    stored, text = SqliteAlertRepository._normalized(
-                        old.model_copy(update={"lifecycle": lc}).model_dump())
+                for seq, stored, text in rewrites(rows, lambda a: lifecycle.silence_applied(a, silence, active, now)):
                     change = self._next_change(conn)
-                    self._write(conn, int(seq), stored, text, change)
+                    self._write(conn, seq, stored, text, change)
                     changed.append(Change(change, stored, "silenced"))
             return silence, changed
 
@@ -636,14 +631,9 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
                              (to_ns(silence.endsAt), silence.model_dump_json(), silence_id))
                 rows = conn.execute("SELECT seq, body FROM alerts WHERE strpos(body, %s) > 0 FOR UPDATE",
                                     (f'"{silence_id}"',)).fetchall()
-                for seq, body in rows:
-                    old = Alert.model_validate_json(body)
-                    new = lifecycle.unsilenced(old, silence, actor, now)
-                    if new is old:
-                        continue
-                    stored, text = SqliteAlertRepository._normalized(new.model_dump())
+                for seq, stored, text in rewrites(rows, lambda a: lifecycle.unsilenced(a, silence, actor, now)):
                     change = self._next_change(conn)
-                    self._write(conn, int(seq), stored, text, change)
+                    self._write(conn, seq, stored, text, change)
                     changed.append(Change(change, stored, "unsilenced"))
             return silence, changed
 

@@ -63,7 +63,7 @@ import sqlite3
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -90,7 +90,7 @@ from tod_detector.repository import (
     clamp_time,
     exact_ns,
 )
-from tod_detector.silencing import Silence, SilenceSpec, expired, matches, new_silence, silencing, with_status
+from tod_detector.silencing import Silence, SilenceSpec, expired, new_silence, silencing, with_status
 
 SCHEMA_VERSION = 3
 
@@ -304,6 +304,17 @@ def silence_candidates(spec: Silence) -> list[tuple[str, str]]:
     """``(column, value)`` equality filters a silence implies (to narrow the alerts it is applied to)."""
     return [(m.name, m.value) for m in spec.matchers
             if m.isEqual and not m.isRegex and m.name in ("vehicle_id", "kind", "severity")]
+
+
+def rewrites(rows: list[tuple[int, str]], change: Callable[[Alert], Alert]) -> Iterator[tuple[int, Alert, str]]:
+    """``(seq, alert, body)`` as stored, of the ``(seq, body)`` rows that ``change`` alters (it returns the same
+    object for the others)."""
+    for seq, body in rows:
+        old = Alert.model_validate_json(body)
+        new = change(old)
+        if new is not old:
+            stored, text = SqliteAlertRepository._normalized(new.model_dump())
+            yield int(seq), stored, text
 
 
 class Notifier:
@@ -573,14 +584,9 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
                 args.append(value)
             rows = conn.execute(f"SELECT seq, body FROM alerts WHERE {' AND '.join(where)}"
                                 " ORDER BY seq DESC LIMIT ?", (*args, SILENCE_APPLY_MAX)).fetchall()
-            for seq, body in rows:
-                old = Alert.model_validate_json(body)
-                if not matches(silence, old):
-                    continue
-                lc = lifecycle.silenced(old.lifecycle, silencing(active, old, now), now)
-                stored, text = self._normalized(old.model_copy(update={"lifecycle": lc}).model_dump())
+            for seq, stored, text in rewrites(rows, lambda a: lifecycle.silence_applied(a, silence, active, now)):
                 change = self._next_change()
-                self._write_locked(int(seq), stored, text, change)
+                self._write_locked(seq, stored, text, change)
                 changed.append(Change(change, stored, "silenced"))
         self._notify(changed)
         return silence
@@ -598,14 +604,9 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
                          (to_ns(silence.endsAt), silence.model_dump_json(), silence_id))
             rows = conn.execute("SELECT seq, body FROM alerts WHERE instr(body, ?) > 0",
                                 (f'"{silence_id}"',)).fetchall()
-            for seq, body in rows:
-                old = Alert.model_validate_json(body)
-                new = lifecycle.unsilenced(old, silence, actor, now)
-                if new is old:
-                    continue
-                stored, text = self._normalized(new.model_dump())
+            for seq, stored, text in rewrites(rows, lambda a: lifecycle.unsilenced(a, silence, actor, now)):
                 change = self._next_change()
-                self._write_locked(int(seq), stored, text, change)
+                self._write_locked(seq, stored, text, change)
                 changed.append(Change(change, stored, "unsilenced"))
         self._notify(changed)
         return silence

@@ -17,7 +17,8 @@
   for a client). A client that takes longer than ``send_timeout_s`` to accept one event is cut
   off (``tod_detector_sse_disconnects_total{stream,reason="slow"}``) and resumes with its
   ``Last-Event-ID``; at most ``max_clients`` streams per kind are served (else a 503 problem,
-  ``reason="too_many"``). Heartbeats: FastAPI's SSE sends a ``: ping`` comment every 15 s of quiet.
+  ``reason="too_many"``). A store that fails under a stream ends it (``reason="store"``, logged
+  throttled); the client reconnects with its ``Last-Event-ID``. Heartbeats: FastAPI's SSE sends a ``: ping`` comment every 15 s of quiet.
 """
 
 from __future__ import annotations
@@ -29,11 +30,13 @@ import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import ServerSentEvent
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
+from tod_common.badinput import Throttle
 from tod_detector.repository import AlertRepository, Change
 from tod_detector.views import FleetSnapshot, VehicleDirectory
 
@@ -41,8 +44,13 @@ BATCH = 200
 POLL_S = 1.0
 FLEET_PERIOD_S = 0.5
 STREAMS = ("alerts", "vehicles")
-REASONS = ("slow", "too_many", "closed")
+REASONS = ("slow", "too_many", "store")
 _log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class _StoreFailed(Exception):
+    """Internal: the store failed under a stream (the stream ends)."""
 
 
 class StreamMetrics:
@@ -53,12 +61,13 @@ class StreamMetrics:
                               registry=registry)
         self.disconnects = Counter("tod_detector_sse_disconnects",
                                    "Event-stream clients cut off or refused by the server, by stream and reason "
-                                   "(slow: did not take an event in time; too_many: over the client limit)",
+                                   "(slow: did not take an event in time; too_many: over the client limit; "
+                                   "store: the store failed)",
                                    ["stream", "reason"], registry=registry)
         for stream in STREAMS:
             self.clients.labels(stream)
             self.events.labels(stream)
-            for reason in ("slow", "too_many"):
+            for reason in ("slow", "too_many", "store"):
                 self.disconnects.labels(stream, reason)
 
 
@@ -109,6 +118,7 @@ class Streams:
         self.limits = limits or StreamLimits()
         self._mono = monotonic
         self._open = dict.fromkeys(STREAMS, 0)
+        self._throttle = Throttle(60.0)
         repo.listen(self.hub.on_change)
 
     def admit(self, stream: str) -> bool:
@@ -134,12 +144,12 @@ class Streams:
         waiter = self.hub.register()
         event = waiter[1]
         try:
-            head = await run_in_threadpool(self.repo.last_change)
+            head = await self._read(self.repo.last_change)
             last = head if last_event_id is None or last_event_id > head else last_event_id
             yield ServerSentEvent(comment="pcads alerts", retry=1000)
             while True:
                 event.clear()  # before reading: a change committed after this wakes the wait below
-                changes = await run_in_threadpool(self.repo.changes, last, BATCH)
+                changes = await self._read(self.repo.changes, last, BATCH)
                 for change in changes:
                     started = self._mono()
                     yield ServerSentEvent(event="alert", id=str(change.seq), raw_data=change.alert.model_dump_json())
@@ -150,9 +160,24 @@ class Streams:
                 if len(changes) < BATCH:
                     with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(event.wait(), POLL_S)
+        except _StoreFailed:
+            return
         finally:
             self.hub.unregister(waiter)
             self._opened("alerts", -1)
+
+    async def _read(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` on a worker thread; a store that fails ends the stream (counted, logged throttled):
+        the client reconnects with its Last-Event-ID once it is back."""
+        try:
+            return await run_in_threadpool(fn, *args)
+        except Exception as exc:
+            self.metrics.disconnects.labels("alerts", "store").inc()
+            now, held = self._throttle.admit(type(exc).__qualname__)
+            if now:
+                _log.warning("alert stream ended: the store failed: %r%s", exc,
+                             f" (+{held} more since last report)" if held else "")
+            raise _StoreFailed() from exc
 
     def fleet_json(self) -> str:
         return FleetSnapshot(items=self.vehicles.fleet()).model_dump_json()

@@ -86,6 +86,22 @@ class VehicleDirectory(Protocol):
         ...
 
 
+class NoVehicles:
+    """A :class:`VehicleDirectory` without vehicles (an API over a store alone: benchmarks, tests, tools)."""
+
+    def list_vehicles(self) -> list[VehicleSummary]:
+        return []
+
+    def vehicle(self, vehicle_id: str) -> VehicleState | None:
+        return None
+
+    def mission(self, vehicle_id: str) -> dict[str, Any] | None:
+        return None
+
+    def fleet(self) -> list[FleetItem]:
+        return []
+
+
 class AlertPage(_View):
     items: list[Alert]
     next_cursor: str | None = Field(description="Pass as `cursor` to get the next (older) page; null on the last page")

@@ -52,7 +52,8 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from importlib.metadata import PackageNotFoundError, version
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
 from tod_common import problems
@@ -67,6 +68,7 @@ from tod_detector.api.http_metrics import HttpMetrics
 from tod_detector.api.params import ALERT_ID_PATTERN, reason
 from tod_detector.repository import AlertRepository
 from tod_detector.settings import DetectorSettings
+from tod_detector.store_postgres import StoreUnavailable
 from tod_detector.streams import StreamLimits, Streams
 from tod_detector.views import VehicleDirectory
 from tod_detector.webhook import WebhookSender
@@ -148,6 +150,11 @@ def create_app(
     if sender.receivers:
         repo.listen(sender.on_change)
     problems.install(app, reason=reason)
+
+    @app.exception_handler(StoreUnavailable)
+    async def on_store_down(_request: Request, _exc: StoreUnavailable) -> JSONResponse:
+        return problem(503, "the alert store is unreachable; retry later", headers={"Retry-After": "5"})
+
     for router in (alerts.router, vehicle_routes.router, silences.router, health.router):
         app.include_router(router)
     console.mount(app)

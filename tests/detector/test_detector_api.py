@@ -6,7 +6,9 @@ The only fake is at the named seam :class:`tod_detector.views.VehicleDirectory`
 
 from __future__ import annotations
 
+import json
 import socket
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
@@ -17,13 +19,17 @@ import httpx
 import pytest
 from prometheus_client import CollectorRegistry
 
+from tod_common.geo import DEFAULT_ORIGIN
 from tod_common.tokens import TokenConfig, WriteAuth
 from tod_detector.api import create_app
+from tod_detector.core import DetectorCore
+from tod_detector.fleet_view import ConsoleVehicles
 from tod_detector.model import Alert, AlertKind, AlertStatus, Location, NewAlert, Severity, fingerprint
 from tod_detector.repository import AlertQuery
 from tod_detector.server import ApiServer
 from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_detector.views import FleetItem, MissionProgress, VehicleState, VehicleSummary
+from tod_proto import codec, tod_pb2
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
 TOKEN = "test-detector-token-0123456789ab"
@@ -446,3 +452,37 @@ def test_server_reports_a_taken_port() -> None:
         )
         with pytest.raises(OSError):
             server.start()
+
+
+def _mission_geojson() -> str:
+    route = [(0.0, 0.0), (120.0, 0.0), (120.0, 120.0)]
+    feats: list[dict[str, Any]] = [{"type": "Feature", "geometry": {
+        "type": "LineString", "coordinates": [list(DEFAULT_ORIGIN.to_lonlat(x, y)) for x, y in route]},
+        "properties": {"mission_id": "m-api", "origin": {"lon": DEFAULT_ORIGIN.lon, "lat": DEFAULT_ORIGIN.lat}}}]
+    point = {"type": "Point", "coordinates": list(DEFAULT_ORIGIN.to_lonlat(120, 0))}
+    feats.append({"type": "Feature", "geometry": point,
+                  "properties": {"id": "I01", "maneuver": "lt", "eta_s": 12.0, "window_s": 6.0, "route_index": 1}})
+    return json.dumps({"type": "FeatureCollection", "features": feats})
+
+
+def test_the_mission_a_real_core_received_is_served_as_geojson(tmp_path: Path) -> None:
+    core, lock = DetectorCore(), threading.Lock()
+    text = _mission_geojson()
+    core.on_mission("van-7", tod_pb2.Mission(header=codec.header("van-7", 0, 0.0), geojson=text), 0.0)
+    repo = SqliteAlertRepository(tmp_path / "alerts.db")
+    registry = CollectorRegistry()
+    app = create_app(repo=repo, vehicles=ConsoleVehicles(core, lock, repo), readiness=dict, registry=registry)
+    try:
+        with ApiServer(app) as server, httpx.Client(base_url=server.url, timeout=5.0) as client:
+            r = client.get("/api/v1/vehicles/van-7/mission")
+            assert r.status_code == 200 and r.headers["content-type"] == "application/geo+json"
+            assert r.json() == json.loads(text)  # as the detector received it
+            for missing in ("van-8", "nobody"):
+                r = client.get(f"/api/v1/vehicles/{missing}/mission")
+                assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+            assert client.get(f"/api/v1/vehicles/{HOSTILE_SEGMENT}/mission").status_code == 422
+        [item] = ConsoleVehicles(core, lock, repo).fleet()  # the map's view of it: a mission, no telemetry yet
+        assert (item.vehicle_id, item.mission_id, item.position, item.alerts_firing) == ("van-7", "m-api", None, 0)
+        assert item.mission_progress.intersections_total == 1 and not item.stale
+    finally:
+        repo.close()

@@ -1,18 +1,17 @@
 """The detector's :class:`~tod_detector.views.VehicleDirectory`: the live vehicle state plus missions and the map.
 
 :class:`ConsoleVehicles` extends :class:`~tod_detector.directory.LiveVehicles` (list and one vehicle)
-with the vehicle's mission GeoJSON (``DetectorCore.mission`` when the core offers it, else the
-FeatureCollection rebuilt from the parsed reference) and :meth:`fleet`, the map's snapshot: every
+with the vehicle's mission GeoJSON (``DetectorCore.mission``: as received, else rebuilt from the
+parsed reference) and :meth:`fleet`, the map's snapshot: every
 track read under the service lock, and one grouped query for the firing alerts of all vehicles.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
-from tod_detector.core import VehicleTrack, mission_from_reference
+from tod_detector.core import VehicleTrack
 from tod_detector.directory import LiveVehicles
 from tod_detector.model import Location
 from tod_detector.views import FleetItem, MissionProgress
@@ -20,12 +19,8 @@ from tod_detector.views import FleetItem, MissionProgress
 
 class ConsoleVehicles(LiveVehicles):
     def mission(self, vehicle_id: str) -> dict[str, Any] | None:
-        own = cast(Callable[[str], dict[str, Any] | None] | None, getattr(self.core, "mission", None))
         with self.lock:
-            if own is not None:
-                return own(vehicle_id)
-            tr = self.core.tracks.get(vehicle_id)
-            return None if tr is None or tr.ref is None else mission_from_reference(tr.ref)
+            return self.core.mission(vehicle_id)
 
     @staticmethod
     def _item(tr: VehicleTrack) -> dict[str, Any]:

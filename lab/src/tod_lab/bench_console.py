@@ -376,8 +376,11 @@ def _one_run(chrome: Chromium, det: Detector, fleet: Fleet, n: int, alerts_per_r
             if alert is None:
                 figs.notes.append(f"no stream-gap alert for {vid}")
                 continue
-            got = wait_for(page, f"window.pcads.received.find(r => r.id === {json.dumps(alert['id'])})", 10.0)
-            figs.sse_latency_ms.append(float(got["at_ms"]) - _iso_ms(alert["updated_at"]))
+            # this version of the alert (an earlier one of the same minute may have been received before)
+            want = _iso_ms(alert["updated_at"])
+            got = wait_for(page, f"window.pcads.received.find(r => r.id === {json.dumps(alert['id'])} "
+                                 f"&& Math.abs(Date.parse(r.updated_at) - {want}) < 1)", 10.0)
+            figs.sse_latency_ms.append(float(got["at_ms"]) - want)
             time.sleep(0.3)
         figs.js_errors += log.js_errors()
     finally:

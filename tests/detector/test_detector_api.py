@@ -21,6 +21,8 @@ from prometheus_client import CollectorRegistry
 
 from tod_common.geo import DEFAULT_ORIGIN
 from tod_common.tokens import TokenConfig, WriteAuth
+from tod_detector.__main__ import cli as detector_cli
+from tod_detector.__main__ import parse_settings
 from tod_detector.api import create_app
 from tod_detector.core import DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
@@ -486,3 +488,21 @@ def test_the_mission_a_real_core_received_is_served_as_geojson(tmp_path: Path) -
         assert item.mission_progress.intersections_total == 1 and not item.stale
     finally:
         repo.close()
+
+
+def test_every_setting_is_a_flag_parsed_by_pydantic_settings(monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("TOD_DETECTOR_API_PORT", "9000")
+    monkeypatch.setenv("TOD_DETECTOR_SSE_MAX_CLIENTS", "5")
+    s = parse_settings(["--connect", "tcp/a:1", "--zenoh-connect", "tcp/b:2", "--webhook-url", "http://am:9093",
+                        "--webhook-urls", "http://am2:9093", "--no-require-auth", "--db", "x.sqlite",
+                        "--webhook-backoff-s", "0.25"])
+    assert (s.api_port, s.sse_max_clients) == (9000, 5)  # the environment where no flag says otherwise
+    assert s.zenoh_connect == ["tcp/a:1", "tcp/b:2"] and s.webhook_urls == ["http://am:9093", "http://am2:9093"]
+    assert (s.require_auth, s.db, s.webhook_backoff_s) == (False, "x.sqlite", 0.25)
+    assert parse_settings(["--api-port", "0"]).api_port == 0  # a flag beats the environment
+    assert detector_cli(["--api-port", "70000"]) == 2  # exits 2 naming the field, nothing started
+    assert "api_port" in capsys.readouterr().err
+    assert detector_cli(["--webhook-url", "ftp://am"]) == 2
+    assert detector_cli(["--no-such-flag"]) == 2
+    assert detector_cli(["--help"]) == 0 and "--sse-send-timeout-s" in capsys.readouterr().out

@@ -9,8 +9,7 @@ import pytest
 from google.protobuf import json_format
 from pydantic import ValidationError
 
-from tod_common.settings import settings_from_args
-from tod_mitm_proxy.__main__ import main, parse_args
+from tod_mitm_proxy.__main__ import main, parse_settings
 from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackController
 from tod_mitm_proxy.service import ControlHandler, load_attacks_file
@@ -22,12 +21,17 @@ from tod_proto import tod_pb2
 def test_env_then_flags(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TOD_MITM_API_PORT", "9100")
     monkeypatch.setenv("TOD_MITM_MAX_VEHICLES", "7")
-    s = settings_from_args(MitmSettings, parse_args(["--connect", "tcp/127.0.0.1:7000"]))
+    s = parse_settings(["--connect", "tcp/127.0.0.1:7000"])
     assert (s.api_port, s.max_vehicles, s.zenoh_connect) == (9100, 7, ["tcp/127.0.0.1:7000"])
-    s = settings_from_args(MitmSettings, parse_args(["--api-port", "0"]))
-    assert s.api_port == 0
+    s = parse_settings(["--api-port", "0", "--zenoh-connect", "tcp/a:1", "--connect", "tcp/b:2", "--insider",
+                        "--no-require-auth", "--inbox-size", "64"])  # every field is a flag, lists repeat
+    assert (s.api_port, s.zenoh_connect, s.insider, s.require_auth, s.inbox_size) == (
+        0, ["tcp/a:1", "tcp/b:2"], True, False, 64)
     with pytest.raises(ValidationError):
-        settings_from_args(MitmSettings, parse_args(["--api-port", "70000"]))
+        parse_settings(["--api-port", "70000"])
+    with pytest.raises(SystemExit) as refused:
+        parse_settings(["--no-such-flag"])
+    assert refused.value.code == 2
 
 
 def test_attacks_file(tmp_path: Path) -> None:

@@ -1,8 +1,11 @@
-"""``python -m tod_detector``: the detector service (composition root; flags only at the edge)."""
+"""``python -m tod_detector``: the detector service (composition root; flags only at the edge).
+
+Every setting of :class:`~tod_detector.settings.DetectorSettings` is a flag (``--help`` lists them with
+their types and defaults), parsed by pydantic-settings (:mod:`tod_common.cli_settings`).
+"""
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import threading
@@ -11,11 +14,11 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from tod_common.badinput import ErrorLog
+from tod_common.cli_settings import settings_from_cli
 from tod_common.clock import SIM_DT
-from tod_common.lifecycle import settings_or_exit, stop_on_signals
+from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
-from tod_common.secoc import AuthConfig, add_auth_args, load_auth_or_exit
-from tod_common.settings import add_common_args
+from tod_common.secoc import AuthConfig, load_auth_or_exit
 from tod_common.tokens import TokenConfigError, token_config
 from tod_common.zenoh_io import make_config
 from tod_detector.api import create_app
@@ -33,22 +36,13 @@ from tod_detector.store_sqlite import SqliteAlertRepository
 log = logging.getLogger("tod.detector")
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="tod-detector", description="PCADS detector: alerts over REST and Zenoh")
-    p.add_argument("--api-host")
-    p.add_argument("--api-port", type=int, help="REST port (default 8080; 0 = a free port)")
-    p.add_argument("--db", help="alert store: a SQLite file (default detector-alerts.sqlite) or a "
-                   "postgresql://user@host:5432/db URL (password via PGPASSWORD / ~/.pgpass, not the URL)")
-    p.add_argument("--max-vehicles", type=int)
-    p.add_argument("--idle-ttl-s", type=float)
-    p.add_argument("--alert-max-age-days", type=float, help="retention: delete alerts not updated for this long")
-    p.add_argument("--alert-max-rows", type=int, help="retention: keep at most this many alerts (0 = no limit)")
-    p.add_argument("--webhook-url", dest="webhook_urls", action="append", metavar="URL",
-                   help="an Alertmanager-compatible receiver, e.g. http://alertmanager:9093 (repeatable)")
-    p.add_argument("--public-url", help="the detector's URL as receivers reach it (the webhook's generatorURL)")
-    add_common_args(p)
-    add_auth_args(p)
-    return p.parse_args(argv)
+#: the historical flag names kept beside the fields' own (--webhook-urls)
+SHORTCUTS = {"webhook-urls": "webhook-url"}
+
+
+def parse_settings(argv: list[str] | None) -> DetectorSettings:
+    """Flags (pydantic-settings' CLI: one per field, see ``--help``), then ``TOD_DETECTOR_*``, then defaults."""
+    return settings_from_cli(DetectorSettings, argv, "tod-detector", SHORTCUTS)
 
 
 def _no_turn_model(feature_set: str) -> None:
@@ -98,7 +92,10 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
 
 
 def cli(argv: list[str] | None = None) -> int:
-    settings = settings_or_exit(DetectorSettings, parse_args(argv), "tod-detector")
+    try:
+        settings = parse_settings(argv)
+    except SystemExit as exc:  # --help, or a flag or value refused (the parser said which)
+        return int(exc.code or 0) if isinstance(exc.code, int) else 2
     setup_logging("detector", settings.log_level)
     try:  # a bad token configuration is a start-up error (exit 2), not a traceback inside the app
         token_config("detector")

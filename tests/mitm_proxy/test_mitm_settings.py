@@ -13,7 +13,6 @@ from tod_mitm_proxy.__main__ import main, parse_settings
 from tod_mitm_proxy.attacks import AttackSpec, Trigger
 from tod_mitm_proxy.relay import AttackController
 from tod_mitm_proxy.service import ControlHandler, load_attacks_file
-from tod_mitm_proxy.settings import MitmSettings
 from tod_mitm_proxy.specwire import SpecError, to_proto
 from tod_proto import tod_pb2
 

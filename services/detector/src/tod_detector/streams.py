@@ -18,7 +18,8 @@
   off (``tod_detector_sse_disconnects_total{stream,reason="slow"}``) and resumes with its
   ``Last-Event-ID``; at most ``max_clients`` streams per kind are served (else a 503 problem,
   ``reason="too_many"``). A store that fails under a stream ends it (``reason="store"``, logged
-  throttled); the client reconnects with its ``Last-Event-ID``. Heartbeats: FastAPI's SSE sends a ``: ping`` comment every 15 s of quiet.
+  throttled); the client reconnects with its ``Last-Event-ID``. Heartbeats: FastAPI's SSE sends a
+  ``: ping`` comment every 15 s of quiet.
 """
 
 from __future__ import annotations

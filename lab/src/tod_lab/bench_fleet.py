@@ -64,6 +64,7 @@ field                              meaning
 ``detector.alerts``                ``attacked`` vehicles, ``detected`` (an alert after the attack start),
                                    ``latency_s`` p50/p99/max (attack start as published -> alert received),
                                    ``per_vehicle``, ``clean_vehicles_alerting`` and their alert kinds
+``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
 ``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
                                    for at most 120 s, ``missions_install_s``)
 ``ceiling``                        the sink: ``offered``, ``decoded``, ``lost``, ``lag_s`` (exact p50/p99/
@@ -491,6 +492,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
     procs.append(det)
     http = httpx.Client(timeout=5.0)
     _wait(lambda: _status(http, f"{url}/readyz") == 200, 60, "detector ready", det)
+    mitm: Proc | None = None
     if opts.through_mitm:
         mport = free_port()
         mitm = Proc("mitm", [sys.executable, "-m", "tod_mitm_proxy", "--connect", endpoint, "--api-port", str(mport),
@@ -518,7 +520,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         base = parse_metrics(http.get(f"{url}/metrics").text)
         alerts_before = len(tap.got)
         t0 = _go(gens)
-        cpu0 = None
+        cpu0: float | None = None
+        mitm_cpu0 = 0.0
         prog.update(task, description=f"detector: {n} vehicles", total=opts.seconds, completed=0)
         polls: list[tuple[float, float]] = []
         qmax = rss = 0.0
@@ -530,6 +533,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
             now = time.time()
             if cpu0 is None and now >= t0:
                 cpu0 = proc_cpu_s(det.pid)
+                mitm_cpu0 = proc_cpu_s(mitm.pid) if mitm is not None else 0.0
             if not det.alive():
                 raise RuntimeError(f"the detector died; see {det.log_path}")
             t_req = time.time()
@@ -552,6 +556,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
             time.sleep(max(0.0, POLL_S - (time.time() - t_poll)))
         t_end = time.time()
         cpu = proc_cpu_s(det.pid) - (cpu0 if cpu0 is not None else 0.0)
+        mitm_cpu = proc_cpu_s(mitm.pid) - mitm_cpu0 if mitm is not None and cpu0 is not None else None
         gstats = _gen_stats(gens, timeout=opts.seconds + 30)
         for p, _ in gens:
             procs.remove(p)
@@ -599,6 +604,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         "handled": int(handled),
         "alerts": _alert_latency(tap.got[alerts_before:], gstats, n),
         "drain_s": round(max(0.0, t_end - (t0 + opts.seconds)), 2),
+        "mitm_cpu_pct": None if mitm_cpu is None else round(100 * mitm_cpu / span, 1),
     }
     return detector, _gen_summary(gstats, opts.seconds)
 
@@ -755,7 +761,8 @@ def render(out: dict[str, Any]) -> str:
             f"{_ms(d['lag_hist_s']['p50'])} p99 {_ms(d['lag_hist_s']['p99'])}"
             f"{' CLIPPED at 2.5 s' if d['lag_hist_s']['clipped'] else ''}; queue max {d['queue_depth_max']}",
             f"            CPU {d['cpu_pct']} %, RSS {d['rss_mb']} MB, {d['us_per_msg_cpu']} us CPU/msg; "
-            f"missions installed {d['missions_installed']}/{out['vehicles']} in {d['missions_install_s']} s",
+            f"missions installed {d['missions_installed']}/{out['vehicles']} in {d['missions_install_s']} s"
+            + (f"; MITM CPU {d['mitm_cpu_pct']} %" if d.get("mitm_cpu_pct") is not None else ""),
             f"            attacks detected {a['detected']}/{a['attacked']}, attack -> alert p50 "
             f"{_ms(a['latency_s']['p50'])} p99 {_ms(a['latency_s']['p99'])}; clean vehicles alerting "
             f"{a['clean_vehicles_alerting']} {a['clean_alert_kinds']}"]

@@ -8,6 +8,10 @@ show the drops, each counted.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -18,12 +22,13 @@ from typing import Any
 
 import httpx
 import pytest
+import zenoh
 from fastapi import FastAPI, Request, Response
 from prometheus_client import CollectorRegistry
 from pydantic import AnyUrl, AwareDatetime, BaseModel, ConfigDict
 
 from tod_common.tokens import TokenConfig, WriteAuth
-from tod_common.zenoh_io import free_port
+from tod_common.zenoh_io import free_port, make_config
 from tod_detector.api import create_app
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity, fingerprint
 from tod_detector.server import ApiServer
@@ -31,6 +36,7 @@ from tod_detector.settings import DetectorSettings
 from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_detector.views import NoVehicles
 from tod_detector.webhook import WebhookSender
+from tod_proto import codec, keys, tod_pb2
 
 TOKEN = "webhook-test-token-0123456789abc"
 T0 = datetime(2026, 5, 1, 12, 0, tzinfo=UTC)
@@ -247,3 +253,60 @@ def test_receiver_urls_are_validated() -> None:
         DetectorSettings(webhook_urls=["ftp://alertmanager:9093"])
     assert WebhookSender(["http://am:9093/", "http://am2:9093/api/v2/alerts"], CollectorRegistry(),
                          base_url="x").receivers == ["http://am:9093/api/v2/alerts", "http://am2:9093/api/v2/alerts"]
+
+
+def _telemetry(vid: str, seq: int) -> bytes:
+    return tod_pb2.Telemetry(header=codec.header(vid, seq, 0.1 * seq), health=tod_pb2.HEALTH_STATUS_OK,
+                             latitude_deg=48.137, longitude_deg=11.575, velocity_mps=5.0).SerializeToString()
+
+
+@pytest.mark.e2e
+def test_the_detector_process_streams_and_sends_what_ingest_stores(
+        zenoh_endpoint: str, tmp_path: Path, receivers: Callable[..., tuple[Receiver, str]]) -> None:
+    """python -m tod_detector --webhook-url ...: a stream gap seen over Zenoh reaches an SSE client and the
+    receiver; an operator's ack over REST (principal from the token file) reaches the SSE client."""
+    rx, rx_url = receivers()
+    port = free_port()
+    tokens = tmp_path / "tokens"
+    tokens.write_text(f"carol:{TOKEN}\n")
+    env = {**os.environ, "TOD_DETECTOR_TOKEN_FILE": str(tokens), "TOD_DETECTOR_TOKEN": ""}
+    with (tmp_path / "detector.log").open("wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "tod_detector", "--connect", zenoh_endpoint, "--api-port",
+                                 str(port), "--db", str(tmp_path / "alerts.db"), "--webhook-url", rx_url,
+                                 "--public-url", "http://soc.example:8080"],
+                                stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env)
+    url = f"http://127.0.0.1:{port}"
+
+    def ready() -> bool:
+        assert proc.poll() is None, (tmp_path / "detector.log").read_text()
+        try:
+            return httpx.get(f"{url}/readyz", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    try:
+        assert wait_until(ready, 30.0), "detector did not become ready"
+        with httpx.Client(base_url=url, timeout=20.0) as client, \
+                client.stream("GET", "/api/v1/alerts/stream") as stream, \
+                zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
+            lines = stream.iter_lines()
+            assert next(lines).startswith(":")  # the stream is open: what follows is live
+            for seq in (1, 2, 3, 4, 9):  # a gap before seq 9
+                session.put(keys.vehicle_key("van-e2e", keys.TELEMETRY), _telemetry("van-e2e", seq))
+            data = next(line for line in lines if line.startswith("data: "))
+            alert = json.loads(data.removeprefix("data: "))
+            assert (alert["vehicle_id"], alert["kind"]) == ("van-e2e", "integrity.stream_gap")
+            assert wait_until(lambda: any(a["annotations"]["alert_id"] == alert["id"] for a in rx.alerts()))
+            sent = next(a for a in rx.alerts() if a["annotations"]["alert_id"] == alert["id"])
+            assert sent["generatorURL"] == f"http://soc.example:8080/api/v1/alerts/{alert['id']}"
+            r = client.post(f"/api/v1/alerts/{alert['id']}/ack", headers={"Authorization": f"Bearer {TOKEN}"})
+            assert r.status_code == 200, r.text
+            data = next(line for line in lines if line.startswith("data: "))
+            acked = json.loads(data.removeprefix("data: "))
+            assert acked["id"] == alert["id"] and acked["lifecycle"]["audit"][-1]["actor"] == "carol"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()

@@ -29,13 +29,14 @@ def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     d = run["detector"]
     for key in ("offered", "accepted", "lost", "lost_by_cause", "throughput_msgs_s", "lag_s", "lag_hist_s",
                 "lag_fifo_s", "queue_depth_max", "cpu_pct", "rss_mb", "us_per_msg_cpu", "alerts",
-                "missions_installed"):
+                "missions_installed", "rest_alerts_s"):
         assert key in d, key
     assert d["offered"] > 0
     assert d["offered"] == d["accepted"] + d["lost"]
     assert sum(d["lost_by_cause"].values()) == d["lost"]
     assert d["missions_installed"] == 5
     assert d["rss_mb"] > 0
+    assert d["rest_alerts_s"]["requests"] > 0 and d["rest_alerts_s"]["p99"] is not None
     for key in ("p50", "p99"):
         assert key in d["lag_s"] and key in d["alerts"]["latency_s"]
     assert d["alerts"]["attacked"] == 1

@@ -64,6 +64,8 @@ field                              meaning
 ``detector.alerts``                ``attacked`` vehicles, ``detected`` (an alert after the attack start),
                                    ``latency_s`` p50/p99/max (attack start as published -> alert received),
                                    ``per_vehicle``, ``clean_vehicles_alerting`` and their alert kinds
+``detector.rest_alerts_s``         ``GET /api/v1/alerts?limit=100`` latency p50/p99/max (s), one request per
+                                   poll during the traffic (an operator reading alerts), ``errors``
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
 ``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
                                    for at most 120 s, ``missions_install_s``)
@@ -524,6 +526,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         mitm_cpu0 = 0.0
         prog.update(task, description=f"detector: {n} vehicles", total=opts.seconds, completed=0)
         polls: list[tuple[float, float]] = []
+        rest_lat: list[float] = []
+        rest_err: list[int] = []
         qmax = rss = 0.0
         end = t0 + opts.seconds
         drain_end = end + opts.drain_s
@@ -539,6 +543,12 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
             t_req = time.time()
             s = parse_metrics(http.get(f"{url}/metrics").text)
             t_poll = (t_req + time.time()) / 2  # the counters were read between the request and the reply
+            if t0 <= t_poll <= end:  # an operator reading alerts while the fleet streams in
+                r0 = time.perf_counter()
+                if _status(http, f"{url}/api/v1/alerts?limit=100") == 200:
+                    rest_lat.append(time.perf_counter() - r0)
+                else:
+                    rest_err.append(1)
             d = done_count(s) - done_count(base)
             polls.append((t_poll, d))
             qmax = max(qmax, metric(s, "tod_detector_queue_depth"))
@@ -605,6 +615,9 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         "alerts": _alert_latency(tap.got[alerts_before:], gstats, n),
         "drain_s": round(max(0.0, t_end - (t0 + opts.seconds)), 2),
         "mitm_cpu_pct": None if mitm_cpu is None else round(100 * mitm_cpu / span, 1),
+        "rest_alerts_s": {"p50": _r(pct(rest_lat, 50)), "p99": _r(pct(rest_lat, 99)),
+                          "max": _r(max(rest_lat, default=None)),
+                          "requests": len(rest_lat), "errors": len(rest_err)},
     }
     return detector, _gen_summary(gstats, opts.seconds)
 
@@ -763,6 +776,8 @@ def render(out: dict[str, Any]) -> str:
             f"            CPU {d['cpu_pct']} %, RSS {d['rss_mb']} MB, {d['us_per_msg_cpu']} us CPU/msg; "
             f"missions installed {d['missions_installed']}/{out['vehicles']} in {d['missions_install_s']} s"
             + (f"; MITM CPU {d['mitm_cpu_pct']} %" if d.get("mitm_cpu_pct") is not None else ""),
+            f"            REST /api/v1/alerts p50 {_ms(d['rest_alerts_s']['p50'])} p99 {_ms(d['rest_alerts_s']['p99'])}"
+            f" ({d['rest_alerts_s']['requests']} requests, {d['rest_alerts_s']['errors']} errors)",
             f"            attacks detected {a['detected']}/{a['attacked']}, attack -> alert p50 "
             f"{_ms(a['latency_s']['p50'])} p99 {_ms(a['latency_s']['p99'])}; clean vehicles alerting "
             f"{a['clean_vehicles_alerting']} {a['clean_alert_kinds']}"]

@@ -18,7 +18,7 @@ import pytest
 from prometheus_client import CollectorRegistry
 
 from tod_common.tokens import DEFAULT_PRINCIPAL, TokenConfig, TokenConfigError, WriteAuth, parse_tokens, token_config
-from tod_detector.api import create_app
+from tod_detector.api import MAX_BODY_BYTES, create_app
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity, fingerprint
 from tod_detector.server import ApiServer
 from tod_detector.store_sqlite import SqliteAlertRepository
@@ -173,3 +173,11 @@ def test_the_token_file_names_principals() -> None:
         assert ALICE not in str(err.value) and BOB not in str(err.value)
     with pytest.raises(TokenConfigError):
         TokenConfig(None, True, "x", (("alice", ALICE.encode()),))  # tokens and the insecure opt-out
+
+
+def test_a_body_over_the_limit_is_a_413_after_the_token(api: Api) -> None:
+    huge = {"text": "x" * (MAX_BODY_BYTES + 1)}
+    r = api.client.post(f"/api/v1/alerts/{api.ids[0]}/comments", json=huge, headers=as_(ALICE))
+    assert r.status_code == 413 and r.headers["content-type"] == "application/problem+json"
+    assert api.client.post(f"/api/v1/alerts/{api.ids[0]}/comments", json=huge).status_code == 401  # token first
+    assert api.repo.get(api.ids[0]).lifecycle.audit == []  # type: ignore[union-attr]

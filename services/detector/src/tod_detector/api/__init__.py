@@ -35,6 +35,7 @@ Failures count in ``tod_detector_http_auth_failures_total{reason}``.
 
 Errors are RFC 9457 problem details (:mod:`tod_common.problems`, the MITM's too):
 404 for an unknown id or route, 405 for another method, 409 for a lifecycle conflict,
+413 for a request body over :data:`MAX_BODY_BYTES` (checked on the bytes received, after the token),
 422 naming each bad parameter or body field in ``detail`` and in ``errors: [{"name",
 "reason"}]`` (one shape for every 422: a parameter that does not parse or match its
 schema, a cursor this API did not issue, ``until`` before ``since``). Input values are
@@ -57,7 +58,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
 from tod_common import problems
-from tod_common.asgi import InternalErrors
+from tod_common.asgi import BodyLimit, InternalErrors
 from tod_common.badinput import ErrorLog
 from tod_common.problems import PROBLEM, ProblemError, problem
 from tod_common.tokens import WriteAuth, WriteGuard
@@ -73,7 +74,10 @@ from tod_detector.streams import StreamLimits, Streams
 from tod_detector.views import VehicleDirectory
 from tod_detector.webhook import WebhookSender
 
-__all__ = ["ALERT_ID_PATTERN", "PROBLEM", "HttpMetrics", "ProblemError", "create_app", "problem", "webhook_sender"]
+#: every request body (a comment, a silence) is at most this long, on the bytes received (413 problem)
+MAX_BODY_BYTES = 64 * 1024
+__all__ = ["ALERT_ID_PATTERN", "MAX_BODY_BYTES", "PROBLEM", "HttpMetrics", "ProblemError", "create_app", "problem",
+           "webhook_sender"]
 _log = logging.getLogger(__name__)
 
 
@@ -169,6 +173,7 @@ def create_app(
         "tod_detector_http_request_seconds", "REST request latency, by route template", ["route"], registry=registry
     )
     app.add_middleware(InternalErrors, errors=errors or ErrorLog(registry, "tod_detector_internal_errors_total", _log))
-    app.add_middleware(WriteGuard, auth=guard)  # inside HttpMetrics: refused writes are counted as requests too
+    app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
+    app.add_middleware(WriteGuard, auth=guard)  # before the body is read; inside HttpMetrics: refusals are counted
     app.add_middleware(HttpMetrics, requests=requests, latency=latency)
     return app

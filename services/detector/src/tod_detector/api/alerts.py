@@ -21,7 +21,7 @@ from tod_detector.views import VEHICLE_ID_PATTERN, AlertPage
 
 router = APIRouter(prefix="/api/v1/alerts", tags=["alerts"])
 AlertId = Annotated[str, Path(pattern=ALERT_ID_PATTERN)]
-_WRITE = responses(401, 403, 404, 409, 422)
+_WRITE = responses(401, 403, 404, 409, 413, 422)
 
 
 class _Body(BaseModel):

@@ -28,7 +28,7 @@ def list_silences(repo: Repo) -> SilenceList:
     "negates. Matching alerts are still stored and shown, list the silence in `lifecycle.silenced_by`, and "
     "are not sent to webhook receivers. `createdBy` is the principal of the bearer token.",
     status_code=201,
-    responses=responses(401, 403, 409, 422),
+    responses=responses(401, 403, 409, 413, 422),
 )
 def create_silence(body: SilenceSpec, repo: Repo, actor: Writer) -> Silence:
     try:

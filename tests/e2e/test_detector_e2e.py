@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import random
@@ -209,3 +210,28 @@ def test_alert_seq_counts_per_vehicle(zenoh_endpoint: str, tmp_path: Path,
         sub.undeclare()
     assert seqs == {"seq-a": [0, 1, 2], "seq-b": [0, 1]}
     assert httpx.get(f"{url}/readyz").json() == {"zenoh": True, "workers": True, "database": True}
+
+
+def test_the_mission_endpoint_serves_the_mission_as_published(
+    zenoh_endpoint: str, tmp_path: Path, stop_after: list[subprocess.Popen[bytes]]
+) -> None:
+    """The console draws the streets from the mission's own ``grid`` property: the detector process keeps the text
+    it received (not a reference rebuilt from the parsed route)."""
+    from tod_operator_sim.mission import generate_mission, to_geojson
+
+    doc = to_geojson(generate_mission(3, vehicle_id="map-1"))
+    proc, url = _start_detector(tmp_path, zenoh_endpoint, tmp_path / "mission.sqlite")
+    stop_after.append(proc)
+    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as s:
+        time.sleep(0.5)
+        s.put(keys.vehicle_key("map-1", keys.MISSION),
+              tod_pb2.Mission(header=codec.header("map-1", 0, 0.0), mission_id="m-3",
+                              geojson=json.dumps(doc)).SerializeToString())
+        deadline = time.monotonic() + 20
+        r = httpx.get(f"{url}/api/v1/vehicles/map-1/mission")
+        while r.status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            r = httpx.get(f"{url}/api/v1/vehicles/map-1/mission")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("application/geo+json")
+    assert r.json() == doc

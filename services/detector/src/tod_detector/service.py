@@ -228,7 +228,8 @@ class DetectorService:
             t0 = time.perf_counter()
             try:
                 with self.lock:
-                    new = self.core.on_reference(p.vehicle_id, p.reference, time.monotonic())
+                    new = self.core.on_reference(p.vehicle_id, p.reference, time.monotonic(),
+                                                  geojson=p.mission.geojson)
                     self.metrics.vehicles.set(len(self.core.tracks))
             except TooManyVehicles:
                 self.metrics.rejected.reject("too_many_vehicles", p.vehicle_id)

@@ -3,6 +3,12 @@
 1. Incorrect maneuver at intersections: each passage through an intersection
    zone entered along the route's approach street is classified from the net
    heading change (wrap-around safe) and compared with the reference table E.
+   A zone left again without the vehicle ever coming within ``GRAZE_M`` of its
+   centre was only grazed, not passed: a slow van's GPS fix jittering across the
+   zone's edge on the approach (the adverse day's 3x noise is more than the
+   hysteresis) entered and "left" it with no heading change, which read as a
+   straight passage where the route turns. Such a graze is no passage: the
+   intersection is judged when the vehicle really goes through it.
 2. Temporal window: the right maneuver at the right place but outside
    [eta - window, eta + window] of mission time.
 3. Off-route: map-matched distance to the route beyond the corridor for longer
@@ -27,6 +33,9 @@ CORRIDOR_M = 15.0
 OFF_ROUTE_DEBOUNCE_S = 1.0
 BACK_ON_ROUTE_S = 2.0
 MAX_ZONE_SAMPLES = 3000
+#: A zone left without coming closer than this to its centre was grazed, not passed (see the module docstring).
+#: Any passage, turns included, comes far closer: a turn cutting the corner on a 15 m arc passes ~6 m from it.
+GRAZE_M = 15.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,7 +147,7 @@ class RouteMonitor:
                 z.best_d, z.t_center = d, t
             if centre != z.centre:  # left the zone
                 self._zone = None
-                obs = self._classify(z, x, y) if z.entered else None
+                obs = self._classify(z, x, y) if z.entered and z.best_d <= GRAZE_M else None
                 if obs is not None:
                     maneuvers.append(obs)
         off.extend(self._corridor(t, x, y))

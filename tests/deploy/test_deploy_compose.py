@@ -413,9 +413,7 @@ def settings_class(package: str) -> type[Any]:
 def test_service_command_parses_with_the_real_cli(
     name: str, services: dict[str, dict[str, Any]], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The flags in compose are accepted by the service's own argparse and settings validation."""
-    from tod_common.settings import settings_from_args
-
+    """The flags in compose are accepted by the service's own CLI (pydantic-settings) and settings validation."""
     for var in [v for v in os.environ if v.startswith("TOD_")]:
         monkeypatch.delenv(var)
     cmd = command_of(services[name])
@@ -425,10 +423,10 @@ def test_service_command_parses_with_the_real_cli(
     )
     main = importlib.import_module(f"{package}.__main__")
     try:
-        ns = main.parse_args(cmd[3:])
-    except SystemExit as exc:  # argparse rejected a flag
+        settings = main.parse_settings(cmd[3:])
+    except SystemExit as exc:  # the parser rejected a flag
         pytest.fail(f"{name}: `{' '.join(cmd)}` is rejected by its CLI (exit {exc.code})")
-    settings = settings_from_args(settings_class(package), ns)
+    assert isinstance(settings, settings_class(package))
     assert settings.zenoh_mode == "client"
     assert settings.zenoh_connect == [ZENOHD_ENDPOINT]
     if "metrics_port" in type(settings).model_fields and flag_values(cmd, "--metrics-port"):

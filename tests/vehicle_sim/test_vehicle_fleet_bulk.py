@@ -21,7 +21,7 @@ from tod_common.geo import GeoOrigin
 from tod_common.zenoh_io import make_config
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
-from tod_vehicle_sim.__main__ import parse_args
+from tod_vehicle_sim.__main__ import parse_settings
 from tod_vehicle_sim.loop import StepLoop
 from tod_vehicle_sim.plant import World, draw_vehicle
 from tod_vehicle_sim.service import VehicleSimService
@@ -65,7 +65,7 @@ def test_fleet_flag_names_the_vans_operator_sim_drives() -> None:
     s = VehicleSimSettings(vehicles=["van-1:ev4"], fleet_size=4)
     assert [v for v, _c, _p in s.fleet()] == ["van-1", "fleet-0001", "fleet-0002", "fleet-0003", "fleet-0004"]
     assert [c for _v, c, _p in s.fleet()][1:] == ["ev1", "ev2", "ev4", "ev1"]
-    assert parse_args(["--fleet", "7"]).fleet_size == 7
+    assert parse_settings(["--fleet", "7"]).fleet_size == 7
 
 
 def test_a_fleet_joins_through_its_queryable_and_publishes(zenoh_endpoint: str, zenoh_client: Any) -> None:

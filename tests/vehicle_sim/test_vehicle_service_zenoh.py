@@ -19,7 +19,8 @@ from tod_common.badinput import Throttle
 from tod_common.zenoh_io import make_config
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
-from tod_vehicle_sim.__main__ import parse_args
+from tod_vehicle_sim.__main__ import cli as vehicle_cli
+from tod_vehicle_sim.__main__ import parse_settings
 from tod_vehicle_sim.plant import draw_vehicle
 from tod_vehicle_sim.service import VehicleSimService, plant_seed, start_pose
 from tod_vehicle_sim.settings import VehicleSimSettings
@@ -198,10 +199,10 @@ def test_plant_flag_env_and_bad_values(monkeypatch: pytest.MonkeyPatch, capsys: 
     assert VehicleSimSettings().plant == "nominal"  # the default stays the physics core as is
     monkeypatch.setenv("TOD_VEHICLE_SIM_PLANT", "spread")
     assert VehicleSimSettings().plant == "spread"
-    assert parse_args(["--plant", "adverse"]).plant == "adverse"
-    with pytest.raises(SystemExit) as exc:
-        parse_args(["--plant", "icy"])
-    assert exc.value.code == 2 and "icy" in capsys.readouterr().err
+    assert parse_settings(["--plant", "adverse"]).plant == "adverse"
+    assert vehicle_cli(["--plant", "icy"]) == 2  # exits 2 naming the field and the value, nothing started
+    err = capsys.readouterr().err
+    assert "plant" in err and "icy" in err
     with pytest.raises(ValueError, match="unknown plant"):
         VehicleSimSettings(vehicles=["van-1:ev2:icy"])
     with pytest.raises(ValueError):

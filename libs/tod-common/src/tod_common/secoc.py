@@ -369,13 +369,6 @@ class AuthSettings(BaseSettings):
         default=None, description="reject messages without an authenticator (default: true iff keys are configured)")
 
 
-def add_auth_args(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("message authentication")
-    g.add_argument("--keys-file", type=Path, help="key file (tod keys generate); default $TOD_KEYS_FILE / $TOD_KEYS")
-    g.add_argument("--require-auth", action=argparse.BooleanOptionalAction, default=None,
-                   help="reject messages without an authenticator (default: on iff keys are configured)")
-
-
 @dataclass(frozen=True, slots=True)
 class AuthConfig:
     """What a process holds: its keyring (None = authentication off) and whether receivers require it."""

@@ -1,8 +1,11 @@
-"""``python -m tod_operator_sim``: run the simulated operator station."""
+"""``python -m tod_operator_sim``: run the simulated operator station.
+
+Every setting of :class:`~tod_operator_sim.settings.OperatorSimSettings` is a flag (``--help`` lists them with
+their types and defaults), parsed by pydantic-settings (:mod:`tod_common.cli_settings`).
+"""
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import threading
@@ -10,53 +13,38 @@ import threading
 import zenoh
 from prometheus_client import CollectorRegistry
 
-from tod_common.lifecycle import settings_or_exit, stop_on_signals
+from tod_common.cli_settings import parse_cli, settings_from_cli
+from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
-from tod_common.secoc import AuthConfig, add_auth_args, load_auth_or_exit
-from tod_common.settings import add_common_args
+from tod_common.secoc import AuthConfig, load_auth_or_exit
 from tod_common.zenoh_io import make_config
-from tod_operator_sim.driver import DRIVER_PROFILES
 from tod_operator_sim.mission import Mission
 from tod_operator_sim.service import OperatorSimService, load_missions
 from tod_operator_sim.settings import OperatorSimSettings
 
 log = logging.getLogger("tod.operator_sim")
 
+PROG = "tod-operator-sim"
+#: the historical flag names kept beside the fields' own (--missions, --driver-seeds, --fleet-size)
+SHORTCUTS = {"missions": "mission", "driver-seeds": "driver-seed", "fleet-size": "fleet"}
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="tod-operator-sim", description="Simulated remote operator station")
-    p.add_argument(
-        "--mission",
-        dest="missions",
-        action="append",
-        metavar="ID=FILE|ID=seed:N",
-        help="a vehicle's mission (repeatable)",
-    )
-    p.add_argument("--driver-seed", dest="driver_seeds", action="append", metavar="ID=N")
-    p.add_argument("--driver-profile", choices=DRIVER_PROFILES, help="driver behaviour (default: fixed)")
-    p.add_argument("--fleet", dest="fleet_size", type=int, metavar="N",
-                   help="also drive fleet-0001..fleet-N on generated missions (one process, one queryable)")
-    add_common_args(p)
-    add_auth_args(p)
-    return p.parse_args(argv)
+
+def parse_settings(argv: list[str] | None) -> OperatorSimSettings:
+    """Flags (pydantic-settings' CLI: one per field, see ``--help``), then ``TOD_OPERATOR_SIM_*``, then defaults;
+    ``ValidationError`` for a bad value, ``SystemExit(2)`` for a flag the parser refuses."""
+    return parse_cli(OperatorSimSettings, argv, PROG, SHORTCUTS)
 
 
 def main(settings: OperatorSimSettings, missions: dict[str, Mission], stop: threading.Event,
          auth: AuthConfig | None = None) -> None:
     """``auth``: the keys (loaded from the settings when None)."""
     if auth is None:
-        auth = load_auth_or_exit(settings, "tod-operator-sim", log)
+        auth = load_auth_or_exit(settings, PROG, log)
     registry = CollectorRegistry()
-    server = (
-        serve_metrics(registry, settings.metrics_port, settings.metrics_addr)
-        if settings.metrics_port
-        else None
-    )
+    server = serve_metrics(registry, settings.metrics_port, settings.metrics_addr) if settings.metrics_port else None
     try:
-        with zenoh.open(
-            make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
-        ) as session:
+        with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
             OperatorSimService(settings, session, registry, missions, auth=auth).run(stop)
     finally:
         if server is not None:
@@ -64,10 +52,13 @@ def main(settings: OperatorSimSettings, missions: dict[str, Mission], stop: thre
 
 
 def cli(argv: list[str] | None = None) -> int:
-    settings = settings_or_exit(OperatorSimSettings, parse_args(argv), "tod-operator-sim")
+    try:
+        settings = settings_from_cli(OperatorSimSettings, argv, PROG, SHORTCUTS)
+    except SystemExit as exc:  # --help, or a flag or value refused (the parser said which)
+        return int(exc.code or 0) if isinstance(exc.code, int) else 2
     setup_logging("operator-sim", settings.log_level)
     missions = load_missions(settings)
-    auth = load_auth_or_exit(settings, "tod-operator-sim", log)
+    auth = load_auth_or_exit(settings, PROG, log)
     stop = stop_on_signals()
     main(settings, missions, stop, auth)
     return 0

@@ -36,10 +36,11 @@ class OperatorSimSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_OPERATOR_SIM_")
 
     missions: list[str] = Field(
-        default_factory=lambda: ["van-1=seed:1"],
-        description="one per vehicle: <id>=<mission.geojson> or <id>=seed:<N> (generated)",
+        default=["van-1=seed:1"],
+        description="a vehicle's mission: <id>=<mission.geojson> or <id>=seed:<N> (generated); repeatable, one "
+                    "per vehicle",
     )
-    driver_seeds: list[str] = Field(default_factory=list, description="<id>=<N>: per-driver style seed")
+    driver_seeds: list[str] = Field(default=[], description="<id>=<N>: a driver's style seed (repeatable)")
     driver_profile: DriverProfile = Field(
         default="fixed", description="fixed (today's driver), calm, aggressive, hesitant, or drawn per mission")
     fleet_size: int = Field(default=0, ge=0, le=20_000,

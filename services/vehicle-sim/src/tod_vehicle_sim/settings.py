@@ -25,8 +25,9 @@ class VehicleSimSettings(ServiceSettings, AuthSettings):
     model_config = SettingsConfigDict(env_prefix="TOD_VEHICLE_SIM_")
 
     vehicles: list[str] = Field(
-        default_factory=lambda: ["van-1:ev4"],
-        description="vehicles to simulate, as <id>:<ev1|ev2|ev4>[:<plant>] (the plant overrides --plant)",
+        default=["van-1:ev4"],
+        description="vehicle to simulate, as <id>:<ev1|ev2|ev4>[:<plant>] (the plant overrides --plant; "
+                    "repeatable: --vehicle van-1:ev4 --vehicle van-2:ev2:spread)",
     )
     plant: PlantProfile = Field(
         default="nominal",
@@ -43,7 +44,8 @@ class VehicleSimSettings(ServiceSettings, AuthSettings):
         description="publish on tod/<v>/telemetry directly instead of telemetry/raw (no relay in the path)",
     )
     mission_wait_s: float = Field(default=60.0, gt=0.0, description="wall seconds to wait for each vehicle's mission")
-    max_vehicles: int = Field(default=10_000, ge=1)
+    max_vehicles: int = Field(default=10_000, ge=1,
+                              description="vehicles whose message-authentication state is kept (4 streams each)")
     fleet_size: int = Field(default=0, ge=0, le=20_000,
                        description="also simulate fleet-0001..fleet-N (ev1, ev2, ev4 in turn; the --plant profile)")
 

@@ -78,6 +78,10 @@ class Reference:
     _seg_len2: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
     _cum: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
     _cells: dict[tuple[int, int], tuple[RefIntersection, ...]] = field(init=False, repr=False, compare=False)
+    #: per segment j, ``_seg[6 j : 6 j + 6]`` = ax, ay, dx, dy, len2, cum (Python floats on indexing; 48 bytes)
+    _seg: memoryview = field(init=False, repr=False, compare=False)
+    #: the largest coordinate magnitude of the route (the rounding margin of :class:`NearMatcher` scales with it)
+    _scale: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         a = np.ascontiguousarray(self.route_xy[:-1])
@@ -91,20 +95,33 @@ class Reference:
         object.__setattr__(self, "_seg_len2", len2)
         object.__setattr__(self, "_cum", np.concatenate([[0.0], np.cumsum(np.sqrt(len2))]))
         object.__setattr__(self, "_cells", {k: tuple(v) for k, v in cells.items()})
+        packed = np.column_stack([a, d, len2, self._cum[:-1]]).astype(np.float64).ravel()
+        object.__setattr__(self, "_seg", packed.data)
+        object.__setattr__(self, "_scale", float(np.abs(self.route_xy).max()) if self.route_xy.size else 0.0)
 
     @property
     def end_xy(self) -> tuple[float, float]:
         return float(self.route_xy[-1, 0]), float(self.route_xy[-1, 1])
 
     def match(self, x: float, y: float) -> tuple[float, float]:
-        """Map-match a point to the route: (distance to the route, arc length of the match)."""
+        """Map-match a point to the route: (distance to the route, arc length of the match).
+
+        The full search (an argmin over every segment); :class:`NearMatcher` gives the same answers from
+        the segments near the previous match."""
+        dist, t = self._distances(x, y)
+        i = int(np.argmin(dist))
+        return self._answer(dist, t, i)
+
+    def _distances(self, x: float, y: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Distance from (x, y) to every segment and the segments' projection parameters."""
         a, d, len2 = self._seg_a, self._seg_d, self._seg_len2
         p = np.array([x, y])
         t = np.clip(((p - a) * d).sum(axis=1) / len2, 0.0, 1.0)
         proj = a + d * t[:, None]
-        dist = np.hypot(*(proj - p).T)
-        i = int(np.argmin(dist))
-        return float(dist[i]), float(self._cum[i] + t[i] * math.sqrt(len2[i]))
+        return np.hypot(*(proj - p).T), t
+
+    def _answer(self, dist: npt.NDArray[np.float64], t: npt.NDArray[np.float64], i: int) -> tuple[float, float]:
+        return float(dist[i]), float(self._cum[i] + t[i] * math.sqrt(self._seg_len2[i]))
 
     def near(self, x: float, y: float, radius_m: float) -> list[RefIntersection]:
         """The intersections within ``radius_m`` of (x, y), in route order (a spatial-index lookup)."""
@@ -118,6 +135,93 @@ class Reference:
         out = [it for it in cand if math.hypot(x - it.x, y - it.y) <= radius_m]
         out.sort(key=lambda it: it.route_index)
         return out
+
+
+#: :class:`NearMatcher`: segments kept as candidates after a full search, and how far (m) the vehicle may
+#: move from that search's point before the next full search.
+NEAR_CANDIDATES = 12
+NEAR_RADIUS_M = 25.0
+#: Coordinates beyond this (m, the local frame) always take the full search (the rounding margin holds below).
+NEAR_MAX_COORD_M = 1e7
+
+
+class NearMatcher:
+    """Map matching near the previous match, with exactly the answers of :meth:`Reference.match`.
+
+    A full search at a point p0 (the *anchor*) gives every segment's distance D0_j; the ``NEAR_CANDIDATES``
+    nearest are kept, sorted, with the next distance as the bound of the rest. A segment's distance is
+    1-Lipschitz in the point, so at p with r = |p - p0| every segment j has D_j(p) >= D0_j - r: the
+    candidates are scanned in order of D0 until D0 - r exceeds the best distance found, and the answer is
+    the full search's as long as the rest's bound minus r exceeds it too (with a rounding margin);
+    otherwise, when p is farther than ``NEAR_RADIUS_M`` from the anchor or not finite, a full search
+    re-anchors. Each candidate is computed with the full search's own float operations (the distance by
+    ``np.hypot``, the same libm call as the full search, whenever it can decide the answer), ties go to
+    the lowest segment index as ``argmin`` does. Per vehicle state: ~13 (distance, index) pairs."""
+
+    __slots__ = ("_cands", "_eps", "_rest", "_x0", "_y0", "full_searches", "near_searches", "ref")
+
+    def __init__(self, ref: Reference) -> None:
+        self.ref = ref
+        self._x0 = math.nan
+        self._y0 = math.nan
+        self._cands: list[tuple[float, int]] = []
+        self._rest = math.inf
+        self._eps = 1e-6
+        self.full_searches = 0
+        self.near_searches = 0
+
+    def match(self, x: float, y: float) -> tuple[float, float]:
+        """(distance to the route, arc length of the match): :meth:`Reference.match`'s answer."""
+        if not (abs(x) <= NEAR_MAX_COORD_M and abs(y) <= NEAR_MAX_COORD_M):  # NaN too
+            return self.ref.match(x, y)
+        r = math.hypot(x - self._x0, y - self._y0)
+        if r <= NEAR_RADIUS_M:  # False for NaN: no anchor yet
+            near = self._near(x, y, r)
+            if near is not None:
+                self.near_searches += 1
+                return near
+        return self._anchor(x, y)
+
+    def _anchor(self, x: float, y: float) -> tuple[float, float]:
+        ref = self.ref
+        dist, t = ref._distances(x, y)
+        i = int(np.argmin(dist))
+        self.full_searches += 1
+        n = len(dist)
+        if n > NEAR_CANDIDATES:
+            part = np.argpartition(dist, NEAR_CANDIDATES)
+            keep = part[:NEAR_CANDIDATES]
+            self._rest = float(dist[part[NEAR_CANDIDATES:]].min())
+        else:
+            keep = np.arange(n)
+            self._rest = math.inf
+        self._cands = sorted(zip(dist[keep].tolist(), keep.tolist(), strict=True))
+        self._x0, self._y0 = x, y
+        self._eps = 1e-6 + 1e-12 * (ref._scale + abs(x) + abs(y))
+        return ref._answer(dist, t, i)
+
+    def _near(self, x: float, y: float, r: float) -> tuple[float, float] | None:
+        """The answer from the candidates, or None when they cannot prove it (the caller re-anchors)."""
+        seg, eps = self.ref._seg, self._eps
+        best = math.inf
+        found: list[tuple[float, int, float, float, float]] = []  # approx distance, j, t, ex, ey
+        for d0, j in self._cands:
+            if d0 - r - eps > best:
+                break
+            b = 6 * j
+            ax, ay, dx, dy, len2 = seg[b], seg[b + 1], seg[b + 2], seg[b + 3], seg[b + 4]
+            t = ((x - ax) * dx + (y - ay) * dy) / len2  # the full search's operations, in its order
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            ex, ey = (ax + dx * t) - x, (ay + dy * t) - y
+            h = math.hypot(ex, ey)  # within an ulp of np.hypot: to rank; the answer's value is np.hypot's
+            found.append((h, j, t, ex, ey))
+            best = min(best, h)
+        if not found or not self._rest - r - eps > best:
+            return None
+        # every candidate within rounding of the best, decided by the full search's own hypot and index order
+        close = [(float(np.hypot(ex, ey)), j, t) for h, j, t, ex, ey in found if h <= best + eps]
+        d, j, t = min(close)
+        return d, seg[6 * j + 5] + t * math.sqrt(seg[6 * j + 4])
 
 
 def _num(v: Any, where: str) -> float:

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass, field
 
 from tod_common.maneuver import ZONE_HYSTERESIS_M, Maneuver, classify_heading_change, net_heading_change_deg
-from tod_detector.reference import Reference, RefIntersection
+from tod_detector.reference import NearMatcher, Reference, RefIntersection
 
 ZONE_RADIUS_M = 25.0
 APPROACH_TOLERANCE_DEG = 60.0
@@ -88,9 +88,11 @@ class RouteMonitor:
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
     _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
     _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
+    _matcher: NearMatcher = field(init=False, repr=False)  # map matching near the previous match
 
     def __post_init__(self) -> None:
         self._by_index = sorted(self.ref.intersections, key=lambda it: it.route_index)
+        self._matcher = NearMatcher(self.ref)
 
     def _near(self, x: float, y: float, radius: float) -> list[RefIntersection]:
         """The intersections within ``radius`` of (x, y), in route order (the reference's spatial index)."""
@@ -147,7 +149,7 @@ class RouteMonitor:
                 z.best_d, z.t_center = d, t
             if centre != z.centre:  # left the zone
                 self._zone = None
-                obs = self._classify(z, x, y) if z.entered and z.best_d <= GRAZE_M else None
+                obs = self._classify(z, x, y) if z.entered else None
                 if obs is not None:
                     maneuvers.append(obs)
         off.extend(self._corridor(t, x, y))
@@ -176,7 +178,7 @@ class RouteMonitor:
         return ManeuverObservation(it, executed, dpsi, z.t_enter, z.t_center, it.x, it.y)
 
     def _corridor(self, t: float, x: float, y: float) -> list[OffRouteObservation]:
-        dist, s = self.ref.match(x, y)
+        dist, s = self._matcher.match(x, y)
         if dist <= CORRIDOR_M:
             self.progress_m = max(self.progress_m, s)
             self.off_since = None

@@ -149,7 +149,7 @@ class RouteMonitor:
                 z.best_d, z.t_center = d, t
             if centre != z.centre:  # left the zone
                 self._zone = None
-                obs = self._classify(z, x, y) if z.entered else None
+                obs = self._classify(z, x, y) if z.entered and z.best_d <= GRAZE_M else None
                 if obs is not None:
                     maneuvers.append(obs)
         off.extend(self._corridor(t, x, y))

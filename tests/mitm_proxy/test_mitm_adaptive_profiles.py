@@ -772,7 +772,7 @@ def test_adaptive_attacks_armed_over_rest_act_over_zenoh(
         assert r.status_code == 201, r.text
         r = c.post("/api/v1/attacks", json={"vehicle_id": V, "profile": "pulse", "channel": "brake",
                                             "magnitude_deg": 5.0})
-        assert r.status_code == 422 and [e["field"] for e in r.json()["errors"]] == ["magnitude_deg"]
+        assert r.status_code == 422 and [e["name"] for e in r.json()["errors"]] == ["magnitude_deg"]
         got["cmd"].items.clear()
         n = 40
         for k in range(1, n + 1):

@@ -85,6 +85,8 @@ def test_422_problem_names_the_field(
     assert r.headers["content-type"].startswith("application/problem+json")
     p = r.json()
     assert p["status"] == 422 and field in [e["name"] for e in p["errors"]]
+    # the one 422 shape of every service: name and reason (the former field/message aliases are gone)
+    assert all({"name", "reason"} <= set(e) and not {"field", "message"} & set(e) for e in p["errors"]), p
     assert field in p["detail"]
     assert ctl.list() == []
 

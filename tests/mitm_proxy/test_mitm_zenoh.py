@@ -158,7 +158,10 @@ def test_attack_over_zenoh_control_modifies_only_window_and_stealth_echo(stack: 
     assert ok, atk
     assert atk["state"] == "armed"
     ok, err = stack.query("tod/mitm/attacks/start", b'{"vehicle_id": "a/b", "profile": "pulse"}')
-    assert not ok and err["status"] == 422 and "vehicle_id" in [e["field"] for e in err["errors"]]
+    assert not ok and err["status"] == 422 and "vehicle_id" in [e["name"] for e in err["errors"]]
+    assert all("field" not in e and e["reason"] for e in err["errors"]), err  # the REST 422 shape
+    ok, err = stack.query("tod/mitm/attacks/start", b"")
+    assert not ok and err["status"] == 422 and [e["name"] for e in err["errors"]] == ["body"]
 
     cmd_pub = stack.op.declare_publisher(f"tod/{V}/cmd/operator", congestion_control=BLOCK)
     tel_pub = stack.veh.declare_publisher(f"tod/{V}/telemetry/raw", congestion_control=BLOCK)

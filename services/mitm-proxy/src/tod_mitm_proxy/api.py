@@ -23,7 +23,8 @@ path ``tod/mitm/**`` is not covered by the token: the router's access control
 ``attack-control`` certificate query it.
 
 Errors are RFC 9457 problem details (``application/problem+json``); a 422 lists
-the offending fields as dotted paths (e.g. ``trigger.t_sim``) in ``errors``. Every
+the offending fields in ``errors`` as ``{"name", "reason"}`` (the shape of every service's 422), ``name``
+the dotted AttackSpec path (e.g. ``trigger.t_sim``). Every
 request body is limited to :data:`MAX_BODY_BYTES` on the bytes actually received
 (``Content-Length`` or chunked alike): 413. An unexpected exception answers a 500
 problem and is counted in ``tod_mitm_internal_errors_total{where="api"}``.
@@ -58,16 +59,15 @@ _log = logging.getLogger("tod.mitm_proxy.api")
 
 
 def errors_of(spec_errors: list[dict[str, str]]) -> list[dict[str, str]]:
-    """The spec's errors in the services' one 422 shape ``{"name", "reason"}``.
+    """The spec's errors (``{"field", "message", "type"}``) in the services' one 422 shape ``{"name", "reason"}``:
+    the dotted AttackSpec field and the message, as every 422 of the detector and the MITM has.
 
-    ``field``, ``message`` and ``type`` (the MITM's former shape) are kept beside them for one release, for
-    clients that read them; new clients read ``name`` and ``reason``.
+    ``type`` (pydantic's error type, ``value_error`` for the cross-field rules) is still passed beside them only
+    because tests/robustness/test_schemathesis_mitm.py reads it to recognise the 422s an OpenAPI schema cannot
+    state; it goes once that test reads ``reason`` instead.
     """
-    return [{"name": e.get("field", "body"), "reason": e.get("message", ""), **e} for e in spec_errors]
-
-
-def _reason_with_aliases(errors: list[dict[str, str]]) -> list[dict[str, str]]:
-    return [{**e, "field": e["name"], "message": e["reason"]} for e in errors]
+    return [{"name": e.get("field") or "body", "reason": e.get("message", ""),
+             **({"type": e["type"]} if "type" in e else {})} for e in spec_errors]
 
 
 _START_BODY = {
@@ -121,7 +121,7 @@ def create_app(
     app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
     app.add_middleware(WriteGuard, auth=guard)  # outermost: refused before the body is read
 
-    problems.install(app, aliases=_reason_with_aliases)
+    problems.install(app)
 
     @app.post(
         "/api/v1/attacks",

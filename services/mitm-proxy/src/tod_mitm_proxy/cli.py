@@ -168,7 +168,7 @@ def _print_problem(resp: httpx.Response) -> None:
         return
     print(f"error: HTTP {resp.status_code} {p.get('title', '')}: {p.get('detail', '')}", file=sys.stderr)
     for e in p.get("errors", [])[:20]:
-        print(f"  {e.get('field')}: {e.get('message')}", file=sys.stderr)
+        print(f"  {e.get('name')}: {e.get('reason')}", file=sys.stderr)
     if resp.status_code in (401, 403):
         print("  hint: the proxy's token goes in TOD_MITM_TOKEN, TOD_MITM_TOKEN_FILE or --token-file",
               file=sys.stderr)

@@ -51,7 +51,7 @@ from prometheus_client import CollectorRegistry, Counter
 from tod_common.keyring import Keyring, symmetric_only
 from tod_common.zenoh_io import Inbox, connected, declare_publisher
 from tod_mitm_proxy import specwire
-from tod_mitm_proxy.api import ApiServer, create_app
+from tod_mitm_proxy.api import ApiServer, create_app, errors_of
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController, IdleLru, Relay, RelayMetrics
 from tod_mitm_proxy.settings import MitmSettings
@@ -101,12 +101,13 @@ class ControlHandler:
         if op == "attacks/start":
             if not payload:
                 return False, _problem(
-                    422, "Invalid attack specification", "body: an AttackSpec JSON object is required"
+                    422, "Invalid attack specification", "body: an AttackSpec JSON object is required",
+                    errors=[{"name": "body", "reason": "an AttackSpec JSON object is required"}],
                 )
             try:
                 spec = specwire.from_payload(payload, encoding)
             except specwire.SpecError as exc:
-                return False, _problem(422, exc.title, exc.detail, errors=exc.errors)
+                return False, _problem(422, exc.title, exc.detail, errors=errors_of(exc.errors))
             try:
                 return True, self.controller.start(spec).to_json()
             except AttackConflict as exc:

@@ -6,7 +6,7 @@ import logging
 import math
 
 import pytest
-from prometheus_client import CollectorRegistry
+from prometheus_client import CollectorRegistry, generate_latest
 
 from tod_common.badinput import ErrorLog, RejectCounter, Throttle
 from tod_common.clock import Pacer
@@ -123,6 +123,36 @@ def test_reject_counter_counts_every_message_but_logs_once(caplog: pytest.LogCap
     assert rc.count("malformed") == 100
     assert reg.get_sample_value("tod_test_rejected_messages_total", {"reason": "non_finite"}) == 1.0
     assert len(caplog.records) == 2
+
+
+def test_known_reasons_and_places_exist_at_zero_before_the_first_event() -> None:
+    reg = CollectorRegistry()
+    rc = RejectCounter(reg, "tod_test_rejected_messages_total", logging.getLogger("t"), reasons=("malformed", "auth"))
+    errors = ErrorLog(reg, "tod_test_internal_errors_total", logging.getLogger("t"), wheres=("tick", "cmd/vehicle"))
+    text = generate_latest(reg).decode()
+    for line in ('tod_test_rejected_messages_total{reason="malformed"} 0.0',
+                 'tod_test_rejected_messages_total{reason="auth"} 0.0',
+                 'tod_test_internal_errors_total{where="tick"} 0.0',
+                 'tod_test_internal_errors_total{where="cmd/vehicle"} 0.0'):
+        assert line in text.splitlines(), line
+    rc.reject("auth")
+    errors.report("tick", ValueError("x"))
+    rc.declare(["auth", "overflow"])  # declaring again keeps the count
+    errors.declare(["tick"])
+    assert (rc.count("auth"), rc.count("overflow"), errors.count("tick")) == (1.0, 0.0, 1.0)
+    bare = CollectorRegistry()  # without reasons nothing is made up
+    RejectCounter(bare, "tod_bare_rejected_messages_total", logging.getLogger("t"))
+    assert "reason=" not in generate_latest(bare).decode()
+
+
+def test_write_auth_refusal_reasons_exist_at_zero() -> None:
+    from tod_common.tokens import REASONS, TokenConfig, WriteAuth
+
+    reg = CollectorRegistry()
+    WriteAuth("test", TokenConfig(token=b"a-token-of-enough-length-0123456789", source="test"), reg)
+    lines = generate_latest(reg).decode().splitlines()
+    for reason in REASONS:
+        assert f'tod_test_http_auth_failures_total{{reason="{reason}"}} 0.0' in lines, reason
 
 
 def test_error_log_logs_once_per_cause_per_interval_with_the_count(caplog: pytest.LogCaptureFixture) -> None:

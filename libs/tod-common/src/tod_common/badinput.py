@@ -6,6 +6,10 @@
   the code did not expect; the first of each cause (where + exception type) in
   an interval is logged with its traceback, the rest are counted and reported
   as ``(+N more since last report)`` on the next line of that cause.
+
+Both take the bounded label values they know of (``reasons`` / ``wheres``) and create
+those series at 0 from the start, so that ``rate()``/``increase()`` and alerting rules
+see the first event as a step from 0 rather than a new series (:meth:`declare` adds more).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from prometheus_client import CollectorRegistry, Counter
 
@@ -52,7 +56,10 @@ def _more(held: int) -> str:
 
 
 class RejectCounter:
-    """``<prefix>_rejected_messages_total{reason}`` plus a rate-limited warning log."""
+    """``<prefix>_rejected_messages_total{reason}`` plus a rate-limited warning log.
+
+    ``reasons``: the bounded reasons the service can reject with; each series exists at 0 from the start.
+    """
 
     def __init__(
         self,
@@ -60,10 +67,17 @@ class RejectCounter:
         name: str,
         logger: logging.Logger,
         interval_s: float = 10.0,
+        reasons: Iterable[str] = (),
     ) -> None:
         self._counter = Counter(name, "Messages rejected on input, by reason", ["reason"], registry=registry)
         self._log = logger
         self._throttle = Throttle(interval_s)
+        self.declare(reasons)
+
+    def declare(self, reasons: Iterable[str]) -> None:
+        """Create the series of ``reasons`` at 0 (those already counted keep their value)."""
+        for reason in reasons:
+            self._counter.labels(reason=reason)
 
     def reject(self, reason: str, detail: str = "") -> None:
         self._counter.labels(reason=reason).inc()
@@ -81,6 +95,7 @@ class ErrorLog:
     ``where`` names the place (``"telemetry"``, ``"check.residual"``, ``"sweep"``); the
     cause adds the exception type, so a new kind of failure at the same place is
     logged at once. The first of a cause carries the traceback; repeats do not.
+    ``wheres``: the places the code reports from; each series exists at 0 from the start.
     """
 
     def __init__(
@@ -89,11 +104,18 @@ class ErrorLog:
         name: str,
         logger: logging.Logger,
         interval_s: float = 10.0,
+        wheres: Iterable[str] = (),
     ) -> None:
         self._counter = Counter(name, "Internal errors (a bug or an unexpected state), by place", ["where"],
                                 registry=registry)
         self._log = logger
         self._throttle = Throttle(interval_s)
+        self.declare(wheres)
+
+    def declare(self, wheres: Iterable[str]) -> None:
+        """Create the series of ``wheres`` at 0 (those already counted keep their value)."""
+        for where in wheres:
+            self._counter.labels(where=where)
 
     def report(self, where: str, exc: BaseException, detail: str = "") -> None:
         self._counter.labels(where=where).inc()

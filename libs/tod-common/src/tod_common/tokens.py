@@ -235,7 +235,8 @@ class WriteAuth:
         self.config = config
         self.realm = f"tod-{service}"
         self._log = logger or logging.getLogger(f"tod.{service}.auth")
-        self.failures = RejectCounter(registry, f"tod_{service}_http_auth_failures_total", self._log)
+        self.failures = RejectCounter(registry, f"tod_{service}_http_auth_failures_total", self._log,
+                                      reasons=REASONS)  # every refusal reason at 0 from the start
         required = Gauge(f"tod_{service}_http_auth_required",
                          "1 if REST writes need the bearer token (0: insecure no-token opt-out)", registry=registry)
         required.set(1 if config.required else 0)

@@ -55,7 +55,7 @@ from tod_mitm_proxy.api import ApiServer, create_app, errors_of
 from tod_mitm_proxy.attacks import AttackSpec
 from tod_mitm_proxy.relay import AttackConflict, AttackController, IdleLru, Relay, RelayMetrics
 from tod_mitm_proxy.settings import MitmSettings
-from tod_proto import keys
+from tod_proto import codec, keys
 
 log = logging.getLogger("tod.mitm_proxy")
 
@@ -65,6 +65,12 @@ CONTROL_KEYS = tuple(f"{keys.MITM_PREFIX}/{op}" for op in ("attacks", "attacks/s
 MAX_QUERY_BYTES = 256 * 1024
 #: Labels of ``tod_mitm_control_queries_total{result}``.
 QUERY_RESULTS = ("ok", "error", "ignored", "overflow")
+#: Every reason of ``tod_mitm_rejected_messages_total`` (each series exists at 0 from the start): the codec's,
+#: and a full inbox.
+REJECT_REASONS = (*codec.REASONS, "overflow")
+#: Every ``where`` of ``tod_mitm_internal_errors_total``: each relay direction and its publisher clean-up, the
+#: control queryable, the REST API and its readiness checks.
+ERROR_WHERES = ("command", "telemetry", "command.undeclare", "telemetry.undeclare", "control", "api", "readiness")
 _POLL_S = 0.2
 _SWEEP_S = 1.0
 
@@ -164,6 +170,8 @@ class MitmService:
         self.registry = registry if registry is not None else CollectorRegistry()
         self.controller = controller or AttackController(settings.max_live_attacks, settings.max_attack_history)
         self.metrics = RelayMetrics(self.registry, self.controller, log)
+        self.metrics.rejected.declare(REJECT_REASONS)  # every series at 0 from the start, for rate() and alerts
+        self.metrics.errors.declare(ERROR_WHERES)
         self.relay = Relay(
             self.controller, self.metrics, log, max_vehicles=settings.max_vehicles, idle_s=settings.vehicle_idle_s,
             insider=None if insider is None else symmetric_only(insider),

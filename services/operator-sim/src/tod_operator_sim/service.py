@@ -27,7 +27,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
-from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate
+from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_operator_sim.cli import load_mission
 from tod_operator_sim.driver import Driver, DriverStyle, Observation
@@ -36,6 +36,13 @@ from tod_operator_sim.settings import OperatorSimSettings
 from tod_proto import codec, keys, tod_pb2
 
 log = logging.getLogger("tod.operator_sim")
+
+#: Every reason of ``tod_operator_sim_rejected_messages_total`` (each series exists at 0 from the start).
+REJECT_REASONS = (*codec.REASONS, "overflow", REJECT_REASON)
+#: Every ``where`` of ``tod_operator_sim_internal_errors_total``: the input streams the worker handles.
+ERROR_WHERES = (keys.TELEMETRY, keys.CONTEXT)
+#: Every reason of ``tod_operator_sim_replans_total`` (the driver's :class:`~tod_operator_sim.driver.ReplanEvent`).
+REPLAN_REASONS = ("closure", "deviation")
 
 
 def parse_node(text: str) -> tuple[int, int]:
@@ -72,6 +79,8 @@ class Metrics:
         self.replans = Counter(
             "tod_operator_sim_replans_total", "Driver re-plans, by reason", ["reason"], registry=registry
         )
+        for reason in REPLAN_REASONS:  # at 0 from the start
+            self.replans.labels(reason=reason)
         self.completed = Gauge("tod_operator_sim_missions_completed", "Missions completed", registry=registry)
         self.reaction = Histogram(
             "tod_operator_sim_reaction_seconds",
@@ -79,8 +88,9 @@ class Metrics:
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5),
             registry=registry,
         )
-        self.rejected = RejectCounter(registry, "tod_operator_sim_rejected_messages_total", log)
-        self.errors = ErrorLog(registry, "tod_operator_sim_internal_errors", log)
+        self.rejected = RejectCounter(registry, "tod_operator_sim_rejected_messages_total", log,
+                                      reasons=REJECT_REASONS)
+        self.errors = ErrorLog(registry, "tod_operator_sim_internal_errors", log, wheres=ERROR_WHERES)
 
 
 @dataclass

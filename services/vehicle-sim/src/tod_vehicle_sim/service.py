@@ -48,7 +48,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
-from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate
+from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate
 from tod_common.zenoh_io import Inbox, Received, declare_publisher
 from tod_proto import codec, keys, tod_pb2
 from tod_vehicle_sim.loop import FAILSAFE_BRAKE_PCT, StepLoop, VehicleSlot
@@ -58,9 +58,15 @@ from tod_vehicle_sim.settings import VehicleSimSettings
 
 log = logging.getLogger("tod.vehicle_sim")
 
-__all__ = ["FAILSAFE_BRAKE_PCT", "LANE_OFFSET_M", "Metrics", "VehicleSimService", "plant_seed", "start_pose"]
+__all__ = ["ERROR_WHERES", "FAILSAFE_BRAKE_PCT", "LANE_OFFSET_M", "REJECT_REASONS", "Metrics", "VehicleSimService",
+           "plant_seed", "start_pose"]
 
 LANE_OFFSET_M = 2.0  # spawn on the right-hand lane
+
+#: Every reason of ``tod_vehicle_sim_rejected_messages_total`` (each series exists at 0 from the start).
+REJECT_REASONS = (*codec.REASONS, "overflow", REJECT_REASON)
+#: Every ``where`` of ``tod_vehicle_sim_internal_errors_total``: the mission query, each input stream, the tick.
+ERROR_WHERES = ("mission_query", keys.CMD_VEHICLE, keys.MISSION, "tick")
 
 
 class Metrics:
@@ -78,8 +84,8 @@ class Metrics:
         self.step_seconds = Histogram("tod_vehicle_sim_step_seconds", "Wall time of one fleet tick",
                                       buckets=(0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.1),
                                       registry=registry)
-        self.rejected = RejectCounter(registry, "tod_vehicle_sim_rejected_messages_total", log)
-        self.errors = ErrorLog(registry, "tod_vehicle_sim_internal_errors", log)
+        self.rejected = RejectCounter(registry, "tod_vehicle_sim_rejected_messages_total", log, reasons=REJECT_REASONS)
+        self.errors = ErrorLog(registry, "tod_vehicle_sim_internal_errors", log, wheres=ERROR_WHERES)
 
 
 @dataclass

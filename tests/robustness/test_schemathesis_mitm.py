@@ -81,7 +81,7 @@ def _unstateable_422(case: Any, response: Any) -> bool:
     if (case.media_type or "").startswith("application/x-protobuf"):
         return True
     errors = response.json().get("errors") or []
-    return bool(errors) and all(e.get("type") == "value_error" for e in errors)
+    return bool(errors) and all(e.get("reason", "").startswith("Value error") for e in errors)
 
 
 @schema.parametrize()

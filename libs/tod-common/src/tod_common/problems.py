@@ -110,12 +110,10 @@ def validation_errors(errors: Iterable[Mapping[str, Any]],
 
 
 def install(app: FastAPI, *, reason: Callable[[str, Mapping[str, Any]], str] | None = None,
-            not_found: str = "no such resource",
-            aliases: Callable[[list[dict[str, str]]], list[dict[str, str]]] | None = None) -> None:
+            not_found: str = "no such resource") -> None:
     """Register the problem handlers on ``app`` (see the module doc).
 
-    ``reason`` may replace a 422's message per parameter; ``aliases`` may add fields to each 422 error
-    (beside ``name`` and ``reason``, which every 422 has).
+    ``reason`` may replace a 422's message per parameter.
     """
 
     @app.exception_handler(ProblemError)
@@ -125,13 +123,13 @@ def install(app: FastAPI, *, reason: Callable[[str, Mapping[str, Any]], str] | N
     @app.exception_handler(RequestValidationError)
     async def on_validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = validation_errors(exc.errors(), reason)
-        return problem(422, bad_params(errors), aliases(errors) if aliases else errors)
+        return problem(422, bad_params(errors), errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         if exc.status_code == 400 and exc.detail == _UNPARSED:  # FastAPI's body that is not JSON: a bad body
             errors = [{"name": "body", "reason": "not valid JSON"}]
-            return problem(422, bad_params(errors), aliases(errors) if aliases else errors)
+            return problem(422, bad_params(errors), errors)
         detail = not_found if exc.status_code == 404 else str(exc.detail)
         headers = dict(exc.headers) if exc.headers else {}
         if exc.status_code == 405:  # Allow lists every method of the path, not just those of the first route

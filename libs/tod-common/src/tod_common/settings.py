@@ -8,13 +8,10 @@ field's description), and flags take precedence over the environment, then the d
 
 from __future__ import annotations
 
-import argparse
-from typing import Any, Literal, TypeVar
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings
-
-S = TypeVar("S", bound="ServiceSettings")
 
 
 class ServiceSettings(BaseSettings):
@@ -28,13 +25,3 @@ class ServiceSettings(BaseSettings):
     metrics_port: int = Field(default=0, ge=0, le=65535, description="0 disables the /metrics server")
     time_scale: float = Field(default=1.0, gt=0.0, le=200.0, description="run K times faster than real time")
     log_level: str = Field(default="INFO", description="logging level: DEBUG, INFO, WARNING, ERROR")
-
-
-def settings_from_args(cls: type[S], ns: argparse.Namespace) -> S:
-    """Build settings from an argparse namespace (flags left unset fall back to env, then defaults).
-
-    Deprecated: the services parse their flags with :mod:`tod_common.cli_settings`; this stays only for
-    :func:`tod_common.lifecycle.settings_or_exit`, which nothing calls any more.
-    """
-    given: dict[str, Any] = {k: v for k, v in vars(ns).items() if v is not None and k in cls.model_fields}
-    return cls(**given)

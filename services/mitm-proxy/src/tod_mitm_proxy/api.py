@@ -60,14 +60,8 @@ _log = logging.getLogger("tod.mitm_proxy.api")
 
 def errors_of(spec_errors: list[dict[str, str]]) -> list[dict[str, str]]:
     """The spec's errors (``{"field", "message", "type"}``) in the services' one 422 shape ``{"name", "reason"}``:
-    the dotted AttackSpec field and the message, as every 422 of the detector and the MITM has.
-
-    ``type`` (pydantic's error type, ``value_error`` for the cross-field rules) is still passed beside them only
-    because tests/robustness/test_schemathesis_mitm.py reads it to recognise the 422s an OpenAPI schema cannot
-    state; it goes once that test reads ``reason`` instead.
-    """
-    return [{"name": e.get("field") or "body", "reason": e.get("message", ""),
-             **({"type": e["type"]} if "type" in e else {})} for e in spec_errors]
+    the dotted AttackSpec field and the message, as every 422 of the detector and the MITM has."""
+    return [{"name": e.get("field") or "body", "reason": e.get("message", "")} for e in spec_errors]
 
 
 _START_BODY = {

@@ -5,15 +5,26 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from prometheus_client import CollectorRegistry
 
 from tod_common.geo import GeoOrigin
+from tod_common.zenoh_io import Inbox, declare_publisher, make_config
+from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.reference import NearMatcher, Reference, parse_reference
 from tod_detector.route_monitor import RouteMonitor
+from tod_detector.service import DetectorService
+from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_operator_sim.mission import generate_mission, to_geojson
+from tod_proto import codec, keys, tod_pb2
 
 
 def _same(a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -103,3 +114,127 @@ def test_route_monitor_with_near_matching_is_the_monitor_with_the_full_search() 
                 (full.progress_m, full.off_route, full.excursions, full.max_off_m)
             t += 0.1
     assert mon.excursions > 0 and mon.progress_m > 0.5 * float(ref._cum[-1])
+
+
+# -- loss the detector causes itself (overload) -------------------------------------------------------------
+
+def _cmd(vid: str, k: int) -> tod_pb2.ControlCommand:
+    return tod_pb2.ControlCommand(header=codec.header(vid, k, 0.1 * k), steering_wheel_deg=10.0 + k,
+                                  accelerator_pct=20.0)
+
+
+def _tel(vid: str, k: int, echo: int) -> tod_pb2.Telemetry:
+    t = tod_pb2.Telemetry(header=codec.header(vid, k, 0.1 * k), config=tod_pb2.DRIVETRAIN_CONFIG_EV2,
+                          velocity_mps=5.0, latitude_deg=48.1 + 1e-5 * k, longitude_deg=11.5,
+                          health=tod_pb2.HEALTH_STATUS_OK, battery_soc=0.9)
+    t.echo.CopyFrom(tod_pb2.CommandEcho(seq=echo, steering_wheel_deg=10.0 + echo, accelerator_pct=20.0))
+    return t
+
+
+def _wait(cond: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + 15.0
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
+
+
+def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still_do(
+        zenoh_endpoint: str, zenoh_client: Any, tmp_path: Path) -> None:
+    """Over real Zenoh: a burst that overflows the ingest queue drops telemetry and commands; the gaps they
+    leave raise no integrity.stream_gap and the echoes of the shed commands no integrity.command_mismatch
+    (both counted in metrics instead). The same gaps made on the wire (never published) still raise both."""
+    reg = CollectorRegistry()
+    repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
+    core = DetectorCore(CoreConfig(max_vehicles=8, stale_after_s=300.0))
+    svc = DetectorService(zenoh_client, core, repo, reg, queue_size=40)
+    svc.declare()
+    pub_session = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    pubs: dict[str, Any] = {}
+
+    def put(vid: str, stream: str, msg: Any) -> None:
+        key = keys.vehicle_key(vid, stream)
+        if key not in pubs:
+            pubs[key] = declare_publisher(pub_session, key)
+        pubs[key].put(msg.SerializeToString())
+
+    def metric(name: str, **labels: str) -> float:
+        return reg.get_sample_value(name, labels) or 0.0
+
+    def overflowed() -> float:
+        return metric("tod_detector_rejected_messages_total", reason="overflow")
+
+    alerts: list[Any] = []
+
+    def drain() -> None:
+        while (item := svc.inbox.get(timeout=0.2)) is not None:
+            alerts.extend(svc.handle(item))
+
+    try:
+        # shed: 40 queued (commands and telemetry 1..20), then 21..30 of both dropped by the full queue
+        shed, wire = "van-shed", "van-wire"
+        for k in range(1, 31):
+            put(shed, keys.CMD_OPERATOR, _cmd(shed, k))
+            put(shed, keys.TELEMETRY, _tel(shed, k, k))
+        _wait(lambda: overflowed() >= 20, "the burst overflows the queue")
+        assert svc.inbox.qsize() == 40 and overflowed() == 20
+        drain()
+
+        def settle(n: int) -> None:  # wait until the n messages just published are queued, then handle them
+            _wait(lambda: svc.inbox.qsize() == n, f"{n} messages queued")
+            drain()
+
+        for k in range(31, 39):  # telemetry resumes first, echoing the shed commands 21..28
+            put(shed, keys.TELEMETRY, _tel(shed, k, k - 10))
+        put(shed, keys.CMD_OPERATOR, _cmd(shed, 31))
+        settle(9)
+        # the same gaps made on the wire (no queue overflow): commands 21..30 and telemetry 21..30 never sent
+        for k in range(1, 21):
+            put(wire, keys.CMD_OPERATOR, _cmd(wire, k))
+            put(wire, keys.TELEMETRY, _tel(wire, k, k))
+        settle(40)
+        for k in range(31, 39):
+            put(wire, keys.TELEMETRY, _tel(wire, k, k - 10))
+        put(wire, keys.CMD_OPERATOR, _cmd(wire, 31))
+        settle(9)
+        svc.sweep()
+        assert overflowed() == 20
+        kinds = {(a.vehicle_id, str(a.kind)) for a in alerts}
+        assert (shed, "integrity.stream_gap") not in kinds and (shed, "integrity.command_mismatch") not in kinds
+        assert (wire, "integrity.stream_gap") in kinds and (wire, "integrity.command_mismatch") in kinds
+        gaps = sorted((a.evidence["stream"], a.evidence["missing"]) for a in alerts
+                      if a.vehicle_id == wire and str(a.kind) == "integrity.stream_gap")
+        assert gaps == [("cmd/operator", 10), ("telemetry", 10)]
+        # the 20 dropped (10 of each, give or take how Zenoh interleaved the two keys' callbacks)
+        assert metric("tod_detector_shed_gap_messages_total", stream=keys.TELEMETRY) + \
+            metric("tod_detector_shed_gap_messages_total", stream=keys.CMD_OPERATOR) == 20
+        assert metric("tod_detector_shed_echoes_excused_total") >= 8
+    finally:
+        for p in pubs.values():
+            p.undeclare()
+        pub_session.close()
+        for d in svc._decl:
+            d.undeclare()
+        repo.close()
+
+
+def test_inbox_hands_its_drops_to_the_next_sample_of_the_key_and_bounds_the_keys() -> None:
+    class Sample:
+        def __init__(self, key: str) -> None:
+            self.key_expr, self.payload = key, self
+
+        def to_bytes(self) -> bytes:
+            return b"x"
+
+    overflow: list[str] = []
+    inbox = Inbox(maxsize=2, on_overflow=overflow.append, max_drop_keys=2)
+    cb = inbox.callback("s")
+    for key in ("a", "a", "a", "b", "a", "c", "d", "c"):
+        cb(Sample(key))
+    assert overflow == ["s"] * 6 and inbox.drops_unattributed == 3  # c, d, c: beyond the 2 keys remembered
+    assert inbox.pending_drops("a") == 2 and inbox.pending_drops("b") == 1 and inbox.pending_drops("c") == 0
+    assert [(i.key, i.dropped_before) for i in (inbox.get(0.1), inbox.get(0.1))] == [("a", 0), ("a", 0)]
+    cb(Sample("a"))
+    cb(Sample("b"))
+    got = [(i.key, i.dropped_before) for i in (inbox.get(0.1), inbox.get(0.1))]
+    assert got == [("a", 2), ("b", 1)] and inbox.pending_drops("a") == 0 and inbox.get(0.01) is None
+

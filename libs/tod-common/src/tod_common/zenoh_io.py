@@ -111,31 +111,63 @@ class Received:
     key: str
     payload: bytes
     recv_ns: int
+    #: Samples of the same key the inbox itself dropped (overflow) since the previous one it queued: a gap in
+    #: the stream that the receiver made, not the wire (a sequence check should not alert on it).
+    dropped_before: int = 0
+
+
+#: Keys whose inbox drops are remembered until their next sample is queued (a bound: hostile keys cannot grow it).
+MAX_DROP_KEYS = 65_536
 
 
 class Inbox:
     """A bounded queue between Zenoh callbacks and worker threads.
 
     ``on_overflow`` is called (from the callback thread, must not block) when the
-    queue is full, so overload is counted instead of silently lost.
+    queue is full, so overload is counted instead of silently lost. The drops are
+    also remembered per key and handed over with the key's next queued sample
+    (:attr:`Received.dropped_before`), so the worker knows which gaps are its own;
+    beyond ``max_drop_keys`` keys with pending drops, further keys' drops are only
+    counted (:attr:`drops_unattributed`).
     """
 
-    def __init__(self, maxsize: int = 10_000, on_overflow: Callable[[str], None] | None = None) -> None:
+    def __init__(self, maxsize: int = 10_000, on_overflow: Callable[[str], None] | None = None, *,
+                 max_drop_keys: int = MAX_DROP_KEYS) -> None:
         self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
         self._on_overflow = on_overflow
+        self._dropped: dict[str, int] = {}  # key -> samples dropped since its last queued one
+        self._max_drop_keys = max_drop_keys
+        self.drops_unattributed = 0
 
     def callback(self, stream: str) -> Callable[[Any], None]:
         """A Zenoh subscriber callback for ``stream``: copies the bytes and enqueues."""
+        dropped = self._dropped
 
         def on_sample(sample: Any) -> None:
-            item = Received(stream, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            key = str(sample.key_expr)
+            n = dropped.get(key, 0) if dropped else 0
+            item = Received(stream, key, sample.payload.to_bytes(), time.time_ns(), n)
             try:
                 self._q.put_nowait(item)
             except queue.Full:
+                self._drop(key, n)
                 if self._on_overflow is not None:
                     self._on_overflow(stream)
+                return
+            if n:
+                dropped.pop(key, None)
 
         return on_sample
+
+    def _drop(self, key: str, pending: int) -> None:
+        if pending or len(self._dropped) < self._max_drop_keys:
+            self._dropped[key] = pending + 1
+        else:
+            self.drops_unattributed += 1
+
+    def pending_drops(self, key: str) -> int:
+        """Samples of ``key`` dropped since its last queued one (not handed over yet)."""
+        return self._dropped.get(key, 0)
 
     def put(self, item: Received) -> None:
         self._q.put_nowait(item)

@@ -135,6 +135,9 @@ MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Man
 RESIDUAL_QUIET_S = 3.0
 #: A seq this far behind the last one seen restarts the stream's accounting (a publisher restart).
 SEQ_RESTART_BACK = 1000
+#: After the detector's own ingest dropped operator commands of a vehicle (overload), echoes of a seq it never saw
+#: are not counted as unknown for this long (monotonic s): the command was shed here, not forged on the way.
+SHED_GRACE_S = 2.0
 
 
 #: Largest number of features/intersections/route points of a usable reference, and its extent (m).
@@ -315,6 +318,8 @@ class VehicleTrack:
     pin: ConfigPin = field(default_factory=ConfigPin)
     config_alerts: dict[str, NewAlert] = field(default_factory=dict)  # announced open config episodes
     ops_authenticated: bool = False  # an authenticated operator command was seen
+    #: monotonic time the detector's own ingest last dropped one of the vehicle's operator commands (-inf: never)
+    commands_shed_mono: float = -math.inf
     # what bears on a command-timeout claim (sim times), see tod_detector.factors.health_excuse
     last_operator_cmd_t: float | None = None
     last_echo_seq: int | None = None
@@ -382,6 +387,11 @@ class DetectorCore:
         self._wall_anchor: tuple[int, float] | None = None
         #: Characters of mission GeoJSON text kept across the vehicles (bounded by MAX_MISSIONS_KEPT_CHARS).
         self.mission_chars_kept = 0
+        #: Messages missing from a stream's sequence that the detector's own ingest dropped (overload), by stream:
+        #: counted, never an integrity.stream_gap alert.
+        self.shed_gap_messages: dict[str, int] = {}
+        #: Echoes of a command seq never seen, not counted as unknown because the detector shed commands then.
+        self.shed_echoes_excused = 0
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -460,7 +470,9 @@ class DetectorCore:
         if a is not None:
             alerts.append(a)
 
-    def _seq(self, tr: VehicleTrack, stream: str, header: Any, alerts: list[NewAlert]) -> None:
+    def _seq(self, tr: VehicleTrack, stream: str, header: Any, alerts: list[NewAlert], shed: int = 0) -> None:
+        """``shed``: messages of this stream the detector's own ingest dropped just before this one (overload):
+        that much of a gap is the detector's, counted in :attr:`shed_gap_messages` and not alerted."""
         st = tr.seqs.get(stream)
         if st is None or (st.last is not None and header.seq + SEQ_RESTART_BACK < st.last):
             # first message, or the publisher restarted (or one hostile seq far ahead): count from here on
@@ -470,6 +482,12 @@ class DetectorCore:
         lost = st.observe(header.seq)
         if lost <= 0:
             return
+        own = min(lost, shed)
+        if own > 0:
+            self.shed_gap_messages[stream] = self.shed_gap_messages.get(stream, 0) + own
+            lost -= own
+            if lost <= 0:
+                return
         t = header.t_sim
         pos = self._where(tr)
         alerts.append(NewAlert(
@@ -645,10 +663,13 @@ class DetectorCore:
             self._auth(tr, "cmd/vehicle", "rejected_by_vehicle", now_mono, t.header.t_wall_ns, n - prev, alerts)
 
     def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float, *,
-                   authenticated: bool = False) -> list[NewAlert]:
-        """An operator command as sent (cmd/operator); ``authenticated``: it verified."""
+                   authenticated: bool = False, shed: int = 0) -> list[NewAlert]:
+        """An operator command as sent (cmd/operator); ``authenticated``: it verified; ``shed``: commands of the
+        vehicle the detector's own ingest dropped just before this one (overload)."""
         tr = self.track(vid, now_mono)
         alerts = self._drain()
+        if shed > 0:
+            tr.commands_shed_mono = now_mono
         if authenticated:
             tr.ops_authenticated = True
         elif tr.ops_authenticated:
@@ -662,26 +683,32 @@ class DetectorCore:
             self._guard("check.residual", tr.residual.on_command, seq, sw, acc, brk)
         if self.turn_stage is not None:
             self._guard("check.turn_signature", self.turn_stage.on_command, vid, cmd.header.t_sim, sw)
-        self._guard("seq", self._seq, tr, "cmd/operator", cmd.header, alerts)
+        self._guard("seq", self._seq, tr, "cmd/operator", cmd.header, alerts, shed)
         return alerts
 
     def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float, *,
-                     authenticated: bool = False) -> list[NewAlert]:
-        """A telemetry sample; ``authenticated``: it verified (its health report and config may be trusted)."""
+                     authenticated: bool = False, shed: int = 0, commands_shed: bool = False) -> list[NewAlert]:
+        """A telemetry sample; ``authenticated``: it verified (its health report and config may be trusted).
+
+        ``shed``: telemetry samples of the vehicle the detector's own ingest dropped just before this one;
+        ``commands_shed``: its ingest holds dropped operator commands of the vehicle not handed over yet (overload:
+        an echo of a command never seen is then not counted as unknown)."""
         tr = self.track(vid, now_mono)
+        if commands_shed:
+            tr.commands_shed_mono = now_mono
         alerts = self._drain()
         tr.telemetry_samples += 1
         tr.last_telemetry_mono = now_mono
         self._fresh[vid] = tr
         self._fresh.move_to_end(vid)
-        self._guard("seq", self._seq, tr, "telemetry", t.header, alerts)
+        self._guard("seq", self._seq, tr, "telemetry", t.header, alerts, shed)
         state_ok = self._guard("state", self._state, tr, t, alerts)
         if state_ok and tr.last is not None:
             tr.last.authenticated = bool(authenticated)
             self._wall_anchor = (t.header.t_wall_ns, now_mono)
         self._guard("check.integrity", self._observe_commands, tr, t)
         if t.HasField("echo"):
-            self._build("check.integrity", alerts, self._integrity, tr, t)
+            self._build("check.integrity", alerts, self._integrity, tr, t, now_mono)
         self._guard("check.integrity", self._config, tr, t, bool(authenticated), alerts)
         if HAS_REJECTED_AUTH:
             self._guard("check.integrity", self._rejected_auth, tr, t, now_mono, alerts)
@@ -780,9 +807,12 @@ class DetectorCore:
                      f"{evidence['residual']}" + (f", back to {expected} since" if closed else "")),
         )
 
-    def _integrity(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> NewAlert | None:
-        ep = tr.commands.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg,
-                                 t.echo.accelerator_pct, t.echo.brake_pct)
+    def _integrity(self, tr: VehicleTrack, t: tod_pb2.Telemetry, now_mono: float) -> NewAlert | None:
+        cmds = tr.commands
+        excused = cmds.excused_unknown
+        ep = cmds.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg, t.echo.accelerator_pct,
+                          t.echo.brake_pct, shed=now_mono - tr.commands_shed_mono <= SHED_GRACE_S)
+        self.shed_echoes_excused += cmds.excused_unknown - excused
         return None if ep is None else self._mismatch_alert(tr, ep, t)
 
     def _route(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:

@@ -39,17 +39,26 @@ class CommandIntegrity:
         self._open: MismatchEpisode | None = None
         self._last_bad_t = 0.0
         self._unknown = 0
+        #: echoes of an unknown seq not counted because the detector had shed commands (``on_echo(shed=True)``)
+        self.excused_unknown = 0
 
     def on_sent(self, seq: int, sw: float, acc: float, brk: float) -> None:
         self._sent.add(seq, sw, acc, brk)
 
-    def on_echo(self, t: float, seq: int, sw: float, acc: float, brk: float) -> MismatchEpisode | None:
-        """Returns the episode when it opens, grows a new maximum, or closes; else None."""
+    def on_echo(self, t: float, seq: int, sw: float, acc: float, brk: float, *, shed: bool = False
+                ) -> MismatchEpisode | None:
+        """Returns the episode when it opens, grows a new maximum, or closes; else None.
+
+        ``shed``: the detector itself dropped operator commands of this vehicle lately (overload): an echo of a
+        seq never seen is then not evidence (counted in :attr:`excused_unknown`); a known seq is checked as ever."""
         sent = self._sent.get(seq)
         unknown = False
         if sent is None:
             if not self._sent:
                 return None  # not seen the operator stream yet
+            if shed:
+                self.excused_unknown += 1
+                return None
             self._unknown += 1
             if self._unknown < UNKNOWN_SEQ_LIMIT:
                 return None

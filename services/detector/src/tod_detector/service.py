@@ -95,6 +95,13 @@ class Metrics:
         self.liveliness = Counter("tod_detector_liveliness_events_total",
                                   "Vehicle liveliness tokens (tod/<v>/alive) that appeared or went away",
                                   ["event"], registry=registry)
+        self.shed_gaps = Counter("tod_detector_shed_gap_messages_total",
+                                 "Messages missing from a stream's sequence because this detector's own ingest queue "
+                                 "dropped them (overflow): counted here, never an integrity.stream_gap alert",
+                                 ["stream"], registry=registry)
+        self.shed_echoes = Counter("tod_detector_shed_echoes_excused_total",
+                                   "Command echoes of a seq never seen, not counted against the vehicle because this "
+                                   "detector had just dropped its commands (overflow)", registry=registry)
         self.numeric_resets = Counter("tod_detector_residual_numeric_resets_total",
                                       "Residual predictors reset because a state or score was not finite",
                                       registry=registry)
@@ -118,6 +125,8 @@ class DetectorService:
         self.repo = repo
         self.metrics = Metrics(registry, errors)
         self._resets_seen = 0  # core.numeric_resets already exported
+        self._shed_seen: dict[str, int] = {}  # core.shed_gap_messages already exported
+        self._shed_echoes_seen = 0
         self.errors = self.metrics.errors
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.lock = threading.Lock()  # guards the core (ingest worker writes, API reads)
@@ -302,9 +311,12 @@ class DetectorService:
             with self.lock:
                 known = vid in self.core.tracks
                 if stream == keys.TELEMETRY:
-                    new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated)
+                    commands_shed = self.inbox.pending_drops(keys.vehicle_key(vid, keys.CMD_OPERATOR)) > 0
+                    new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated,
+                                                 shed=item.dropped_before, commands_shed=commands_shed)
                 elif stream == keys.CMD_OPERATOR:
-                    new = self.core.on_command(vid, msg, now, authenticated=verdict.authenticated)
+                    new = self.core.on_command(vid, msg, now, authenticated=verdict.authenticated,
+                                               shed=item.dropped_before)
                 else:
                     new = self.core.on_context(vid, msg, now, publisher_role=verdict.role)
                 tr = self.core.tracks.get(vid)
@@ -373,8 +385,17 @@ class DetectorService:
             new, evicted = self.core.sweep(time.monotonic())
             self.metrics.vehicles.set(len(self.core.tracks))
             resets, self._resets_seen = self.core.numeric_resets - self._resets_seen, self.core.numeric_resets
+            shed = {s: n - self._shed_seen.get(s, 0) for s, n in self.core.shed_gap_messages.items()}
+            self._shed_seen = dict(self.core.shed_gap_messages)
+            echoes = self.core.shed_echoes_excused - self._shed_echoes_seen
+            self._shed_echoes_seen = self.core.shed_echoes_excused
         if resets > 0:
             self.metrics.numeric_resets.inc(resets)
+        for s, n in shed.items():
+            if n > 0:
+                self.metrics.shed_gaps.labels(stream=s).inc(n)
+        if echoes > 0:
+            self.metrics.shed_echoes.inc(echoes)
         for vid in evicted:
             self._asked.pop(vid, None)
             pub = self._pubs.pop(vid, None)

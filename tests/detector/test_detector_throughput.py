@@ -11,17 +11,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from prometheus_client import CollectorRegistry
+from prometheus_client import CollectorRegistry, Histogram
 
 from tod_common.geo import GeoOrigin
-from tod_common.zenoh_io import Inbox, declare_publisher, make_config
+from tod_common.zenoh_io import Inbox, Received, declare_publisher, make_config
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.reference import NearMatcher, Reference, parse_reference
 from tod_detector.route_monitor import RouteMonitor
-from tod_detector.service import DetectorService
+from tod_detector.service import LAG_BUCKETS, DetectorService, observe_many
 from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_operator_sim.mission import generate_mission, to_geojson
 from tod_proto import codec, keys, tod_pb2
@@ -238,3 +239,58 @@ def test_inbox_hands_its_drops_to_the_next_sample_of_the_key_and_bounds_the_keys
     got = [(i.key, i.dropped_before) for i in (inbox.get(0.1), inbox.get(0.1))]
     assert got == [("a", 2), ("b", 1)] and inbox.pending_drops("a") == 0 and inbox.get(0.01) is None
 
+
+
+# -- metrics per batch ------------------------------------------------------------------------------------
+
+def _samples(reg: CollectorRegistry) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    return {(s.name, tuple(sorted(s.labels.items()))): s.value for m in reg.collect() for s in m.samples
+            if not s.name.endswith("_created")}
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.one_of(st.sampled_from(LAG_BUCKETS), st.floats(-1.0, 5.0), st.just(0.0)), max_size=60))
+def test_observe_many_is_one_observe_per_value(values: list[float]) -> None:
+    """Buckets and count exactly those of one observe per value (the bounds themselves, below and above them);
+    the sum the same up to rounding."""
+    one, many = CollectorRegistry(), CollectorRegistry()
+    h1 = Histogram("tod_test_lag_seconds", "x", buckets=LAG_BUCKETS, registry=one)
+    h2 = Histogram("tod_test_lag_seconds", "x", buckets=LAG_BUCKETS, registry=many)
+    for v in values:
+        h1.observe(v)
+    observe_many(h2, values)
+    a, b = _samples(one), _samples(many)
+    assert a.keys() == b.keys()
+    for k, v in a.items():
+        assert (b[k] == pytest.approx(v, abs=1e-9)) if k[0].endswith("_sum") else b[k] == v, k
+
+
+def test_a_batch_counts_what_one_message_at_a_time_counts(zenoh_client: Any, tmp_path: Path) -> None:
+    """The same messages (accepted, malformed, a bad vehicle key, a wire gap) handled in one batch and one by
+    one: the same alerts and the same message counts and histogram counts."""
+    vid = "van-b"
+    items = [Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY), _tel(vid, k, k).SerializeToString(),
+                      time.time_ns()) for k in (1, 2, 3, 6, 7)]
+    items += [Received(keys.CMD_OPERATOR, keys.vehicle_key(vid, keys.CMD_OPERATOR),
+                       _cmd(vid, k).SerializeToString(), time.time_ns()) for k in (1, 2, 4)]
+    items += [Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY), b"\xff garbage", time.time_ns()),
+              Received(keys.TELEMETRY, "tod/../telemetry", b"", time.time_ns())]
+    got = []
+    for batched in (False, True):
+        reg = CollectorRegistry()
+        repo = SqliteAlertRepository(str(tmp_path / f"{batched}.sqlite"))
+        svc = DetectorService(zenoh_client, DetectorCore(CoreConfig(max_vehicles=8, stale_after_s=300.0)), repo,
+                              reg)
+        alerts = svc.handle_batch(items) if batched else [a for i in items for a in svc.handle(i)]
+        s = _samples(reg)
+        got.append((sorted((str(a.kind), a.evidence.get("stream"), a.evidence.get("missing")) for a in alerts),
+                    {k: v for k, v in s.items() if k[0].startswith("tod_detector_messages_total")},
+                    s[("tod_detector_ingest_lag_seconds_count", ())], s[("tod_detector_processing_seconds_count", ())],
+                    s[("tod_detector_vehicles", ())]))
+        repo.close()
+    assert got[0] == got[1]
+    alerts, counts, lags, processed, vehicles = got[1]
+    assert alerts == [("integrity.stream_gap", "cmd/operator", 1), ("integrity.stream_gap", "telemetry", 2)]
+    assert counts[("tod_detector_messages_total", (("result", "accepted"), ("stream", "telemetry")))] == 5
+    assert counts[("tod_detector_messages_total", (("result", "rejected"), ("stream", "telemetry")))] == 2
+    assert lags == 8 and processed == 8 and vehicles == 1

@@ -178,6 +178,21 @@ class Inbox:
         except queue.Empty:
             return None
 
+    def get_batch(self, max_items: int, timeout: float) -> list[Received]:
+        """Up to ``max_items`` samples in arrival order: waits up to ``timeout`` for the first, then takes what is
+        queued without waiting (empty when nothing came)."""
+        try:
+            out = [self._q.get(timeout=timeout)]
+        except queue.Empty:
+            return []
+        get = self._q.get_nowait
+        try:
+            while len(out) < max_items:
+                out.append(get())
+        except queue.Empty:
+            pass
+        return out
+
     def qsize(self) -> int:
         return self._q.qsize()
 

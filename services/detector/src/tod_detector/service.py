@@ -26,11 +26,14 @@ cannot be stored or published never drops the others.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import queue
 import threading
 import time
 from collections import OrderedDict, deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -62,7 +65,7 @@ PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0
 PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 #: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
 WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
-         "publish", "undeclare")
+         "publish", "undeclare", "batch")
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
 MISSION_ASK_INTERVAL_S = 10.0
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
@@ -71,6 +74,50 @@ INGEST_STALL_S = 10.0
 AUTH_STREAMS = (*STREAMS, keys.MISSION)
 #: Mission authentication failures waiting for the ingest worker's alert (the mission worker finds them).
 MAX_PENDING_AUTH_FAILURES = 1024
+#: Most samples the ingest worker takes from the inbox at once (~40 ms of work at saturation: the physics
+#: flush and the sweep run between batches).
+INGEST_BATCH = 256
+
+
+def observe_many(hist: Histogram, values: Iterable[float]) -> None:
+    """``hist.observe(v)`` for every value, each bucket incremented once by its count (the counts and buckets
+    are those of one ``observe`` per value; the sum is added once). Falls back to ``observe`` per value if the
+    client library's histogram has not the layout this relies on (pinned by a test)."""
+    bounds = getattr(hist, "_upper_bounds", None)
+    buckets = getattr(hist, "_buckets", None)
+    total = getattr(hist, "_sum", None)
+    if bounds is None or buckets is None or total is None or len(bounds) != len(buckets):
+        for v in values:
+            hist.observe(v)
+        return
+    counts: dict[int, int] = {}
+    s = 0.0
+    n = 0
+    for v in values:
+        n += 1
+        s += v
+        i = bisect.bisect_left(bounds, v)  # the first bound >= v, as observe's "v <= bound" (NaN: none)
+        if v == v and i < len(bounds):
+            counts[i] = counts.get(i, 0) + 1
+    if n == 0:
+        return
+    total.inc(s)
+    for i, c in counts.items():
+        buckets[i].inc(c)
+
+
+@dataclass
+class _Batch:
+    """What one batch of the ingest worker observed, exported once at its end (plain ints and lists)."""
+
+    counts: dict[tuple[str, str], int] = field(default_factory=dict)  # (stream, result) -> messages
+    lags: list[float] = field(default_factory=list)
+    processing: list[float] = field(default_factory=list)
+    vehicles: int | None = None
+
+    def count(self, stream: str, result: str) -> None:
+        k = (stream, result)
+        self.counts[k] = self.counts.get(k, 0) + 1
 
 
 class Metrics:
@@ -283,6 +330,37 @@ class DetectorService:
 
     # -- the ingest worker ---------------------------------------------------------------------------
     def handle(self, item: Received) -> list[Alert]:
+        """One sample (a batch of one, :meth:`handle_batch`)."""
+        return self.handle_batch((item,))
+
+    def handle_batch(self, items: Sequence[Received]) -> list[Alert]:
+        """Handle samples in order; the metrics of the batch are exported once at its end (counters by their
+        total, histograms bucket by bucket, :func:`observe_many`). A sample whose handling raises is counted
+        in the internal errors and never drops the others."""
+        b = _Batch()
+        stored: list[Alert] = []
+        try:
+            for item in items:
+                try:
+                    stored += self._handle(item, b)
+                except Exception as exc:  # never let one message take the batch (or the detector) down
+                    self.errors.report(item.stream, exc)
+        finally:
+            self._export(b)
+        return stored
+
+    def _export(self, b: _Batch) -> None:
+        m = self.metrics
+        for (stream, result), n in b.counts.items():
+            m.messages.labels(stream=stream, result=result).inc(n)
+        if b.lags:
+            observe_many(m.ingest_lag, b.lags)
+        if b.processing:
+            observe_many(m.processing, b.processing)
+        if b.vehicles is not None:
+            m.vehicles.set(b.vehicles)
+
+    def _handle(self, item: Received, b: _Batch) -> list[Alert]:
         stream = item.stream
         if stream in (ALIVE, ALIVE_GONE):
             self._liveliness(item)
@@ -291,21 +369,21 @@ class DetectorService:
         vid = keys.parse_vehicle_key(item.key, stream)
         if vid is None:
             self.metrics.rejected.reject("bad_vehicle_id", item.key[:80])
-            self.metrics.messages.labels(stream=stream, result="rejected").inc()
+            b.count(stream, "rejected")
             return []
         try:
             msg = codec.decode(STREAMS[stream], item.payload, key_vehicle=vid)
         except codec.BadMessage as exc:
             self.metrics.rejected.reject(exc.reason, exc.detail)
-            self.metrics.messages.labels(stream=stream, result="rejected").inc()
+            b.count(stream, "rejected")
             return []
         verdict = self._verify(msg, stream)
         if isinstance(verdict, str):
-            self.metrics.messages.labels(stream=stream, result="rejected").inc()
+            b.count(stream, "rejected")
             stored = self.auth_failure(vid, stream, verdict, item.recv_ns)
-            self.metrics.processing.observe(time.perf_counter() - t0)
+            b.processing.append(time.perf_counter() - t0)
             return stored
-        self.metrics.ingest_lag.observe(max(0.0, (time.time_ns() - msg.header.t_wall_ns) / 1e9))
+        b.lags.append(max(0.0, (time.time_ns() - msg.header.t_wall_ns) / 1e9))
         now = time.monotonic()
         try:
             with self.lock:
@@ -321,16 +399,16 @@ class DetectorService:
                     new = self.core.on_context(vid, msg, now, publisher_role=verdict.role)
                 tr = self.core.tracks.get(vid)
                 needs_mission = tr is not None and tr.ref is None
-                self.metrics.vehicles.set(len(self.core.tracks))
+                b.vehicles = len(self.core.tracks)
         except TooManyVehicles:
             self.metrics.rejected.reject("too_many_vehicles", vid)
-            self.metrics.messages.labels(stream=stream, result="rejected").inc()
+            b.count(stream, "rejected")
             return []
         if needs_mission and (not known or stream == keys.TELEMETRY):
             self._ask_mission(vid, now)
-        self.metrics.messages.labels(stream=stream, result="accepted").inc()
-        stored = self.raise_alerts(new)
-        self.metrics.processing.observe(time.perf_counter() - t0)
+        b.count(stream, "accepted")
+        stored = self.raise_alerts(new) if new else []
+        b.processing.append(time.perf_counter() - t0)
         return stored
 
     def _liveliness(self, item: Received) -> None:
@@ -426,9 +504,9 @@ class DetectorService:
         try:
             while not stop.is_set():
                 self._heartbeat = time.monotonic()
-                item = self.inbox.get(timeout=min(0.1, self.tick_s))
-                if item is not None:
-                    self._guarded(item.stream, self.handle, item)
+                items = self.inbox.get_batch(INGEST_BATCH, timeout=min(0.1, self.tick_s))
+                if items:
+                    self._guarded("batch", self.handle_batch, items)
                 self._guarded(keys.MISSION, self.install_missions)
                 if time.monotonic() >= next_flush:
                     next_flush = time.monotonic() + self.tick_s

@@ -238,6 +238,11 @@ def test_inbox_hands_its_drops_to_the_next_sample_of_the_key_and_bounds_the_keys
     cb(Sample("b"))
     got = [(i.key, i.dropped_before) for i in (inbox.get(0.1), inbox.get(0.1))]
     assert got == [("a", 2), ("b", 1)] and inbox.pending_drops("a") == 0 and inbox.get(0.01) is None
+    # when the drops were: still known once handed over (an echo may name a shed command queued later)
+    now = time.time_ns()
+    assert inbox.dropped_since("c", now - 10**9) and not inbox.dropped_since("c", now + 10**9)
+    assert inbox.dropped_since("d", now - 10**9) and not inbox.dropped_since("never", 0)
+    assert not inbox.dropped_since("a", 0)  # bounded like the pending counts: only the 2 keys that dropped last
 
 
 

@@ -136,6 +136,7 @@ class Inbox:
         self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
         self._on_overflow = on_overflow
         self._dropped: dict[str, int] = {}  # key -> samples dropped since its last queued one
+        self._last_drop_ns: dict[str, int] = {}  # key -> when its latest drop happened (oldest key first)
         self._max_drop_keys = max_drop_keys
         self.drops_unattributed = 0
 
@@ -150,7 +151,7 @@ class Inbox:
             try:
                 self._q.put_nowait(item)
             except queue.Full:
-                self._drop(key, n)
+                self._drop(key, n, item.recv_ns)
                 if self._on_overflow is not None:
                     self._on_overflow(stream)
                 return
@@ -159,15 +160,25 @@ class Inbox:
 
         return on_sample
 
-    def _drop(self, key: str, pending: int) -> None:
+    def _drop(self, key: str, pending: int, now_ns: int) -> None:
         if pending or len(self._dropped) < self._max_drop_keys:
             self._dropped[key] = pending + 1
         else:
             self.drops_unattributed += 1
+        last = self._last_drop_ns
+        last.pop(key, None)
+        last[key] = now_ns
+        if len(last) > self._max_drop_keys:
+            last.pop(next(iter(last)), None)
 
     def pending_drops(self, key: str) -> int:
         """Samples of ``key`` dropped since its last queued one (not handed over yet)."""
         return self._dropped.get(key, 0)
+
+    def dropped_since(self, key: str, since_ns: int) -> bool:
+        """Whether the inbox dropped a sample of ``key`` at or after ``since_ns`` (``time.time_ns()``; the
+        latest drop of the ``max_drop_keys`` keys that dropped last is remembered)."""
+        return self._last_drop_ns.get(key, -1) >= since_ns
 
     def put(self, item: Received) -> None:
         self._q.put_nowait(item)

@@ -74,6 +74,9 @@ INGEST_STALL_S = 10.0
 AUTH_STREAMS = (*STREAMS, keys.MISSION)
 #: Mission authentication failures waiting for the ingest worker's alert (the mission worker finds them).
 MAX_PENDING_AUTH_FAILURES = 1024
+#: A telemetry sample received within this long after (or any time before) the inbox dropped one of its vehicle's
+#: operator commands may echo that command: an unknown echo seq is then not counted (see DetectorCore.on_telemetry).
+SHED_WINDOW_NS = 2_000_000_000
 #: Most samples the ingest worker takes from the inbox at once (~40 ms of work at saturation: the physics
 #: flush and the sweep run between batches).
 INGEST_BATCH = 256
@@ -389,7 +392,8 @@ class DetectorService:
             with self.lock:
                 known = vid in self.core.tracks
                 if stream == keys.TELEMETRY:
-                    commands_shed = self.inbox.pending_drops(keys.vehicle_key(vid, keys.CMD_OPERATOR)) > 0
+                    commands_shed = self.inbox.dropped_since(keys.vehicle_key(vid, keys.CMD_OPERATOR),
+                                                             item.recv_ns - SHED_WINDOW_NS)
                     new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated,
                                                  shed=item.dropped_before, commands_shed=commands_shed)
                 elif stream == keys.CMD_OPERATOR:

@@ -65,6 +65,7 @@ typecheck: $(STAMP)
 		lab/src/tod_lab/simulate.py lab/src/tod_lab/paper_protocol.py lab/src/tod_lab/scoring.py \
 		lab/src/tod_lab/eval_jobs.py lab/src/tod_lab/eval_replay.py lab/src/tod_lab/eval_metrics.py \
 		lab/src/tod_lab/evaluate.py lab/src/tod_lab/eval_attacks.py lab/src/tod_lab/eval_explain.py \
+		lab/src/tod_lab/bench_report.py \
 		services/detector/src/tod_detector
 
 test: lint typecheck

@@ -40,3 +40,24 @@ def test_the_committed_reports_are_the_ones_the_json_renders(name: str) -> None:
     report = (EVAL / name / "report.md").read_text(encoding="utf-8")
     assert "\n".join(table5_markdown(rep)) in report and "\n".join(summary_markdown(rep)) in report
     assert rep["rule"]["statement"] in report
+
+
+def test_the_readme_benchmark_tables_equal_the_committed_bench_json(tmp_path: Path) -> None:
+    from tod_lab import bench_report
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    bench = ROOT / "docs/bench"
+    for name, tables in bench_report.README_TABLES.items():
+        for table in tables:
+            assert f"<!-- bench:{name}:{table} -->" in readme, f"the README shows no bench:{name}:{table}"
+    # `python -m tod_lab.bench_report --readme README.md` re-renders them; it must change nothing
+    assert bench_report.render_readme(readme, bench) == readme, "README tables differ from docs/bench: re-render"
+    # and a changed figure is caught
+    doc = json.loads((bench / "console.json").read_text(encoding="utf-8"))
+    doc["js_errors"]["count"] = 7
+    for file in bench_report.README_JSON.values():
+        (tmp_path / file).write_bytes((bench / file).read_bytes())
+    (tmp_path / "console.json").write_text(json.dumps(doc), encoding="utf-8")
+    assert bench_report.render_readme(readme, tmp_path) != readme
+    with pytest.raises(ValueError, match="unknown README block"):
+        bench_report.render_readme("<!-- bench:fleet:nope -->\nx\n<!-- /bench -->", tmp_path)

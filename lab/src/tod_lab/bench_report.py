@@ -1,0 +1,122 @@
+"""The README's benchmark tables, rendered from the committed benchmark JSON (no figure copied by hand).
+
+``python -m tod_lab.bench_report --readme README.md [--bench docs/bench]`` re-renders every
+``<!-- bench:<name>:<table> -->`` ... ``<!-- /bench -->`` block of the README:
+
+- ``bench:fleet:runs``: every run of ``docs/bench/fleet.json`` (``tod bench fleet ... --json docs/bench/fleet.json``
+  appends one per call), one row each;
+- ``bench:console:summary``: ``docs/bench/console.json`` (``tod bench console --json docs/bench/console.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+#: README block name -> the benchmark JSON under docs/bench/
+README_JSON = {"fleet": "fleet.json", "console": "console.json"}
+
+
+def _n(v: float | None, fmt: str = "{:,.0f}") -> str:
+    return "–" if v is None else fmt.format(v)
+
+
+def _ms(v: float | None) -> str:
+    return "–" if v is None else f"{v * 1000:,.0f} ms"
+
+
+def _measured(run: dict[str, Any]) -> str:
+    """The detector a run measured: the commit its label names (a run of an archived tree says so), else the
+    working tree's HEAD at the time."""
+    m = re.match(r"detector at (\w+)", str(run.get("label", "")))
+    return m.group(1) if m else str(run.get("detector_source", {}).get("git_head", "?"))
+
+
+def fleet_rows(doc: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for r in doc["runs"]:
+        det, ceil, naive = r.get("detector", {}), r.get("ceiling", {}), r.get("naive", {})
+        lag, lat = det.get("lag_s", {}), det.get("alerts", {}).get("latency_s", {})
+        load = r.get("machine", {}).get("loadavg_before", [None])[0]
+        ratio = r.get("ratios", {}).get("detector_capacity_vs_ceiling")
+        rows.append([
+            _measured(r), f"{r['vehicles']:,}",
+            _n(load, "{:.1f}"), f"{_n(det.get('accepted'))} / {_n(det.get('offered'))}", _n(det.get("lost")),
+            f"{_ms(lag.get('p50'))} / {_ms(lag.get('p99'))}", _ms(lat.get("p50")),
+            _n(det.get("us_per_msg_cpu")), _n(ceil.get("us_per_msg_cpu")), _n(ratio, "{:.2f}"),
+            _n(naive.get("us_per_msg")),
+        ])
+    return rows
+
+
+def fleet_markdown(doc: dict[str, Any]) -> list[str]:
+    header = ["detector at", "vehicles", "load avg", "accepted / offered", "lost", "lag p50 / p99",
+              "attack -> alert p50", "detector µs CPU/msg", "ceiling µs CPU/msg", "capacity / ceiling",
+              "naive µs/msg"]
+    return _md_table(header, fleet_rows(doc))
+
+
+def console_markdown(doc: dict[str, Any]) -> list[str]:
+    fr, sse, err, rs = doc["first_render_s"], doc["sse_alert_latency_ms"], doc["js_errors"], doc["after_restart"]
+
+    def ok(met: bool) -> str:
+        return "met" if met else "MISSED"
+
+    rows = [
+        [f"first render, {doc['vehicles']} vehicles (median of {len(fr['samples'])} page loads)",
+         _n(fr["median"], "{:.2f} s"), f"<= {fr['target']:g} s", ok(fr["met"])],
+        [f"SSE alert delivery, stored -> in the page (median of {len(sse['samples'])})",
+         _n(sse["median"], "{:.0f} ms"), f"<= {sse['target']:g} ms", ok(sse["met"])],
+        ["JavaScript errors", str(err["count"]), "0", ok(err["met"])],
+        ["works after a detector restart",
+         "not run" if rs["works"] is None else
+         (f"yes, live again {rs['reconnect_s']} s after the restart" if rs["works"] else "no"), "yes", ok(rs["met"])],
+    ]
+    return _md_table(["figure", "measured", "target", ""], rows)
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+README_TABLES: dict[str, dict[str, Callable[[dict[str, Any]], list[str]]]] = {
+    "fleet": {"runs": fleet_markdown}, "console": {"summary": console_markdown},
+}
+_BLOCK = re.compile(r"(<!-- bench:(\w+):(\w+) -->\n)(.*?)(<!-- /bench -->)", re.S)
+
+
+def render_readme(text: str, bench_dir: Path) -> str:
+    """``text`` with every bench block re-rendered from ``bench_dir`` (``ValueError`` for an unknown block)."""
+
+    def block(m: re.Match[str]) -> str:
+        name, table = m.group(2), m.group(3)
+        if table not in README_TABLES.get(name, {}):
+            raise ValueError(f"unknown README block bench:{name}:{table}")
+        doc = json.loads((bench_dir / README_JSON[name]).read_text(encoding="utf-8"))
+        return m.group(1) + "\n".join(README_TABLES[name][table](doc)) + "\n" + m.group(5)
+
+    return _BLOCK.sub(block, text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tod_lab.bench_report --readme README.md [--bench docs/bench]``: re-render the README's tables."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tod_lab.bench_report", description=main.__doc__)
+    p.add_argument("--readme", type=Path, default=Path("README.md"))
+    p.add_argument("--bench", type=Path, default=Path("docs/bench"))
+    a = p.parse_args(argv)
+    text = a.readme.read_text(encoding="utf-8")
+    new = render_readme(text, a.bench)
+    if new != text:
+        a.readme.write_text(new, encoding="utf-8")
+    print(f"{a.readme}: {len(_BLOCK.findall(new))} benchmark tables rendered from {a.bench}"
+          + ("" if new != text else " (unchanged)"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

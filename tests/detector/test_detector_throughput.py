@@ -299,3 +299,22 @@ def test_a_batch_counts_what_one_message_at_a_time_counts(zenoh_client: Any, tmp
     assert counts[("tod_detector_messages_total", (("result", "accepted"), ("stream", "telemetry")))] == 5
     assert counts[("tod_detector_messages_total", (("result", "rejected"), ("stream", "telemetry")))] == 2
     assert lags == 8 and processed == 8 and vehicles == 1
+
+
+def test_every_alert_kind_and_rejection_reason_is_a_series_at_zero_from_the_start() -> None:
+    """rate() and the alerting rules see a kind's first alert and a reason's first rejection (a series born at its
+    first event has no earlier sample to take a difference from)."""
+    from prometheus_client import generate_latest
+
+    from tod_detector.model import AlertKind, AlertStatus
+    from tod_detector.service import REJECT_REASONS, Metrics
+
+    registry = CollectorRegistry()
+    Metrics(registry)
+    text = generate_latest(registry).decode()
+    for kind in AlertKind:
+        for status in AlertStatus:
+            assert f'tod_detector_alerts_total{{kind="{kind}",status="{status}"}} 0.0' in text, (kind, status)
+    for reason in REJECT_REASONS:
+        assert f'tod_detector_rejected_messages_total{{reason="{reason}"}} 0.0' in text, reason
+    assert {"auth", "overflow", "too_many_vehicles", "malformed"} <= set(REJECT_REASONS)

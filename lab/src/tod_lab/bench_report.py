@@ -5,6 +5,7 @@
 
 - ``bench:fleet:runs``: every run of ``docs/bench/fleet.json`` (``tod bench fleet ... --json docs/bench/fleet.json``
   appends one per call), one row each;
+- ``bench:throughput:runs``: ``docs/bench/fleet-throughput.json``, the throughput work's before/after series;
 - ``bench:console:summary``: ``docs/bench/console.json`` (``tod bench console --json docs/bench/console.json``).
 """
 
@@ -17,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 #: README block name -> the benchmark JSON under docs/bench/
-README_JSON = {"fleet": "fleet.json", "console": "console.json"}
+README_JSON = {"fleet": "fleet.json", "throughput": "fleet-throughput.json", "console": "console.json"}
 
 
 def _n(v: float | None, fmt: str = "{:,.0f}") -> str:
@@ -31,8 +32,12 @@ def _ms(v: float | None) -> str:
 def _measured(run: dict[str, Any]) -> str:
     """The detector a run measured: the commit its label names (a run of an archived tree says so), else the
     working tree's HEAD at the time."""
-    m = re.match(r"detector at (\w+)", str(run.get("label", "")))
-    return m.group(1) if m else str(run.get("detector_source", {}).get("git_head", "?"))
+    label = str(run.get("label", ""))
+    m = re.match(r"detector at (\w+)", label)
+    if m:
+        return m.group(1)
+    step = label.split(":", 1)[0]  # "step 1 499319e near matching: ..." (the throughput series)
+    return step if ":" in label else str(run.get("detector_source", {}).get("git_head", "?"))
 
 
 def fleet_rows(doc: dict[str, Any]) -> list[list[str]]:
@@ -83,7 +88,7 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 README_TABLES: dict[str, dict[str, Callable[[dict[str, Any]], list[str]]]] = {
-    "fleet": {"runs": fleet_markdown}, "console": {"summary": console_markdown},
+    "fleet": {"runs": fleet_markdown}, "throughput": {"runs": fleet_markdown}, "console": {"summary": console_markdown},
 }
 _BLOCK = re.compile(r"(<!-- bench:(\w+):(\w+) -->\n)(.*?)(<!-- /bench -->)", re.S)
 

@@ -40,13 +40,13 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
-from tod_common.secoc import AUTH_OFF, AuthConfig, AuthError, AuthGate, Verdict
+from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, Verdict
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
-from tod_detector.model import Alert, NewAlert
+from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertRepository
 from tod_proto import codec, keys, tod_pb2
 
@@ -66,6 +66,8 @@ PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 #: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
 WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
          "publish", "undeclare", "batch")
+#: Every reason of ``tod_detector_rejected_messages_total`` (each series exists at 0 from the start).
+REJECT_REASONS = (*codec.REASONS, "overflow", "too_many_vehicles", REJECT_REASON)
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
 MISSION_ASK_INTERVAL_S = 10.0
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
@@ -130,6 +132,9 @@ class Metrics:
                                 ["stream", "result"], registry=registry)
         self.alerts = Counter("tod_detector_alerts_total", "Alerts raised or updated, by kind and status",
                               ["kind", "status"], registry=registry)
+        for kind in AlertKind:  # every kind x status at 0 from the start, for rate() and the alerting rules
+            for status in AlertStatus:
+                self.alerts.labels(kind=str(kind), status=str(status))
         self.ingest_lag = Histogram("tod_detector_ingest_lag_seconds",
                                     "Wall time from a message's send (t_wall_ns) to its processing",
                                     buckets=LAG_BUCKETS, registry=registry)
@@ -155,7 +160,7 @@ class Metrics:
         self.numeric_resets = Counter("tod_detector_residual_numeric_resets_total",
                                       "Residual predictors reset because a state or score was not finite",
                                       registry=registry)
-        self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log)
+        self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log, reasons=REJECT_REASONS)
         self.errors = errors or ErrorLog(registry, "tod_detector_internal_errors_total", log)
         for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
             self.errors.count(where)

@@ -177,7 +177,9 @@ def test_alerts_reach_the_receiver_in_alertmanager_shape(serve: Callable[..., De
     resolved = rx.alerts()[1]
     assert datetime.fromisoformat(resolved["endsAt"]) <= datetime.now(UTC)  # resolved: ended
     assert resolved["annotations"]["lifecycle"] == "resolved"
-    assert d.metric("tod_detector_webhook_alerts_sent_total", receiver=url.removeprefix("http://")) == 2.0
+    # counted once the receiver's answer is back, which is after the receiver recorded the alert
+    assert wait_until(lambda: d.metric("tod_detector_webhook_alerts_sent_total",
+                                       receiver=url.removeprefix("http://")) == 2.0)
     assert d.metric("tod_detector_webhook_requests_total", receiver=url.removeprefix("http://"), result="ok") == 2.0
 
 
@@ -205,6 +207,8 @@ def test_a_failing_receiver_is_retried_with_backoff(serve: Callable[..., Detecto
     d.repo.upsert(alert(1))
     assert wait_until(lambda: len(rx.alerts()) == 1)
     label = url.removeprefix("http://")
+    # the sender counts the delivery once the receiver's answer is back, which is after the receiver recorded it
+    assert wait_until(lambda: d.metric("tod_detector_webhook_alerts_sent_total", receiver=label) == 1.0)
     assert rx.attempts == 3
     assert d.metric("tod_detector_webhook_retries_total", receiver=label) == 2.0
     assert d.metric("tod_detector_webhook_requests_total", receiver=label, result="failed") == 2.0

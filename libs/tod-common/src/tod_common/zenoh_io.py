@@ -140,11 +140,20 @@ class Inbox:
         self._max_drop_keys = max_drop_keys
         self.drops_unattributed = 0
 
-    def callback(self, stream: str) -> Callable[[Any], None]:
-        """A Zenoh subscriber callback for ``stream``: copies the bytes and enqueues."""
+    def callback(self, stream: str, *, max_bytes: int | None = None,
+                 on_oversized: Callable[[str, int], None] | None = None) -> Callable[[Any], None]:
+        """A Zenoh subscriber callback for ``stream``: copies the bytes and enqueues.
+
+        With ``max_bytes``, a payload over it is neither copied nor queued: ``on_oversized(stream, size)`` is
+        called instead (from the callback thread, must not block), so a flood of big payloads cannot fill the
+        queue with them and the queue's memory stays bounded by ``maxsize * max_bytes``."""
         dropped = self._dropped
 
         def on_sample(sample: Any) -> None:
+            if max_bytes is not None and (size := len(sample.payload)) > max_bytes:
+                if on_oversized is not None:
+                    on_oversized(stream, size)
+                return
             key = str(sample.key_expr)
             n = dropped.get(key, 0) if dropped else 0
             item = Received(stream, key, sample.payload.to_bytes(), time.time_ns(), n)

@@ -216,11 +216,16 @@ class DetectorService:
     # -- Zenoh edges (callbacks only enqueue) ------------------------------------------------------
     def declare(self) -> None:
         for stream in STREAMS:
-            self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), self.inbox.callback(stream)))
+            on_sample = self.inbox.callback(stream, max_bytes=codec.MAX_PAYLOAD_BYTES, on_oversized=self._on_oversized)
+            self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), on_sample))
         self._decl.append(self.session.declare_subscriber(keys.wildcard(keys.MISSION), self._on_mission_sample))
         self._decl.append(self.session.liveliness().declare_subscriber(
             keys.wildcard(ALIVE), self._on_alive, history=True))
         self._declared = True
+
+    def _on_oversized(self, stream: str, size: int) -> None:  # Zenoh callback thread: count, never copy
+        self.metrics.rejected.reject("oversized", f"{stream}: {size} bytes > {codec.MAX_PAYLOAD_BYTES}")
+        self.metrics.messages.labels(stream=stream, result="rejected").inc()
 
     def _on_mission_sample(self, sample: Any) -> None:
         self.offer_mission(Received(keys.MISSION, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))

@@ -17,6 +17,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tod_lab.eval_report import rewrite_readme
+
 #: README block name -> the benchmark JSON under docs/bench/
 README_JSON = {"fleet": "fleet.json", "throughput": "fleet-throughput.json", "console": "console.json"}
 
@@ -114,13 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     p.add_argument("--bench", type=Path, default=Path("docs/bench"))
     a = p.parse_args(argv)
-    text = a.readme.read_text(encoding="utf-8")
-    new = render_readme(text, a.bench)
-    if new != text:
-        a.readme.write_text(new, encoding="utf-8")
-    print(f"{a.readme}: {len(_BLOCK.findall(new))} benchmark tables rendered from {a.bench}"
-          + ("" if new != text else " (unchanged)"))
-    return 0
+    return rewrite_readme(a.readme, lambda t: render_readme(t, a.bench), _BLOCK,
+                          f"benchmark tables rendered from {a.bench}")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -472,6 +473,16 @@ def render_readme(text: str, eval_dir: Path) -> str:
     return eval_attacks.render_readme(_BLOCK.sub(block, text), eval_dir)
 
 
+def rewrite_readme(readme: Path, render: Callable[[str], str], block: re.Pattern[str], what: str) -> int:
+    """Re-render ``readme``'s generated blocks in place and say how many (the edge of both README renderers)."""
+    text = readme.read_text(encoding="utf-8")
+    new = render(text)
+    if new != text:
+        readme.write_text(new, encoding="utf-8")
+    print(f"{readme}: {len(block.findall(new))} {what}" + ("" if new != text else " (unchanged)"))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m tod_lab.eval_report --readme README.md [--eval docs/eval]``: re-render the README's tables."""
     import argparse
@@ -480,13 +491,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     p.add_argument("--eval", type=Path, default=Path("docs/eval"))
     a = p.parse_args(argv)
-    text = a.readme.read_text(encoding="utf-8")
-    new = render_readme(text, a.eval)
-    if new != text:
-        a.readme.write_text(new, encoding="utf-8")
-    print(f"{a.readme}: {len(_BLOCK.findall(new))} evaluation tables rendered from {a.eval}"
-          + ("" if new != text else " (unchanged)"))
-    return 0
+    return rewrite_readme(a.readme, lambda t: render_readme(t, a.eval), _BLOCK,
+                          f"evaluation tables rendered from {a.eval}")
 
 
 if __name__ == "__main__":

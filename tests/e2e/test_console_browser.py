@@ -141,8 +141,8 @@ def test_console_shows_the_vans_a_new_alert_and_persists_an_ack(
     # keyboard: the feed row is a link (Enter opens the alert page), Escape comes back
     page.locator(f"{row} a").focus()
     page.keyboard.press("Enter")
-    page.wait_for_selector("#panel h2", timeout=5_000)
     wait_for(page, f"location.hash === '#/alerts/{alert['id']}'", 5.0)
+    page.wait_for_selector('#panel [aria-label="Lifecycle actions"]', timeout=5_000)  # the alert page, drawn
     page.keyboard.press("Escape")
     wait_for(page, "location.hash === '#/'", 5.0)
 

@@ -25,6 +25,7 @@ export class AlertView {
     this.ctx = ctx;
     this.id = id;
     this.alert = null;
+    this.gone = false;
   }
 
   async render(panel) {
@@ -34,12 +35,14 @@ export class AlertView {
       a = await api(`/api/v1/alerts/${encodeURIComponent(this.id)}`);
       this.ctx.upsert(a);
     } catch (err) {
+      if (this.gone) return;
       if (!a) {
         clear(panel).append(back(), h("h2", { tabindex: -1, text: "Alert not found" }),
           h("p", { text: err instanceof ApiError ? err.message : String(err) }));
         return;
       }
     }
+    if (this.gone) return;  // left while the alert was being fetched: never paint over the next view
     this.alert = a;
     this.fields = h("div");
     this.audit = h("div");
@@ -116,7 +119,7 @@ export class AlertView {
     }
   }
 
-  leave() { this.ctx.map.pinAlert(null); }
+  leave() { this.gone = true; this.ctx.map.pinAlert(null); }
 }
 
 // -- the vehicle page -------------------------------------------------------------------------------------

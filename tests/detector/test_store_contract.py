@@ -14,8 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +24,7 @@ import numpy as np
 import psycopg
 import pytest
 import zenoh
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
@@ -871,15 +871,6 @@ def test_a_lost_connection_is_reconnected_counted_and_loses_nothing(postgres_ser
         assert store.writable()
     finally:
         store.close()
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 30.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 def test_while_the_server_is_down_alerts_are_spooled_then_stored_in_order(postgres_server: PostgresServer) -> None:

@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
@@ -24,6 +23,7 @@ import httpx
 import pytest
 import zenoh
 from fastapi import FastAPI, Request, Response
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 from pydantic import AnyUrl, AwareDatetime, BaseModel, ConfigDict
 
@@ -82,15 +82,6 @@ class Receiver:
     def alerts(self) -> list[dict[str, Any]]:
         with self.lock:
             return [a for post in self.posts for a in post]
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def alert(n: int, vehicle_id: str = "van-1", status: AlertStatus = AlertStatus.FIRING) -> NewAlert:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import stat
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from helpers import wait_until
 
 from tod_cli.certs import certs_main
 from tod_common.zenoh_io import ROLES, TlsFiles, acl_config, connected, free_port, make_config
@@ -41,15 +42,6 @@ def shipped_acl() -> dict[str, Any]:
         known = {item["id"] for item in acl[section]}
         acl[section] += [item for item in own[section] if item["id"] not in known]
     return acl
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ import json
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -22,6 +21,7 @@ import httpx
 import pytest
 import zenoh
 from google.protobuf import json_format
+from helpers import wait_until
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from prometheus_client import CollectorRegistry
@@ -708,15 +708,6 @@ class Collector:
     def snapshot(self) -> list[bytes]:
         with self._lock:
             return list(self.items)
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 TOKEN = "test-adaptive-token-0123456789ab"  # the REST writes need the proxy's token

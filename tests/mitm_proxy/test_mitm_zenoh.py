@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -13,6 +13,7 @@ import httpx
 import pytest
 import zenoh
 from google.protobuf import json_format
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
@@ -55,15 +56,6 @@ class Collector:
     def snapshot(self) -> list[bytes]:
         with self._lock:
             return list(self.items)
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @dataclass

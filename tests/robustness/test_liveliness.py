@@ -6,11 +6,12 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
 import zenoh
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 from pydantic import ValidationError
 
@@ -24,15 +25,6 @@ from tod_operator_sim.settings import OperatorSimSettings
 from tod_proto import codec, keys, tod_pb2
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def alive(session: Any) -> set[str]:

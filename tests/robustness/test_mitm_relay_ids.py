@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
 import zenoh
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import free_port, make_config
@@ -35,15 +36,6 @@ def cmd(vid: str, seq: int) -> bytes:
 def metric(reg: CollectorRegistry, name: str, **labels: str) -> float:
     v = reg.get_sample_value(name, labels)
     return 0.0 if v is None else v
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 @pytest.fixture

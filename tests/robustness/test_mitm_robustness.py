@@ -14,6 +14,7 @@ from typing import Any
 import httpx
 import pytest
 import zenoh
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.tokens import TokenConfig, WriteAuth
@@ -64,15 +65,6 @@ def make_relay(clock: Callable[[], float] = time.monotonic, **kw: Any) -> tuple[
 def metric(reg: CollectorRegistry, name: str, **labels: str) -> float:
     v = reg.get_sample_value(name, labels)
     return 0.0 if v is None else v
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 # -- 1. lockout -------------------------------------------------------------------------------------

@@ -52,6 +52,9 @@ def test_the_readme_benchmark_tables_equal_the_committed_bench_json(tmp_path: Pa
             assert f"<!-- bench:{name}:{table} -->" in readme, f"the README shows no bench:{name}:{table}"
     # `python -m tod_lab.bench_report --readme README.md` re-renders them; it must change nothing
     assert bench_report.render_readme(readme, bench) == readme, "README tables differ from docs/bench: re-render"
+    deploy = (ROOT / "deploy/README.md").read_text(encoding="utf-8")
+    assert "<!-- bench:sizing:table -->" in deploy, "the deploy guide shows no sizing table"
+    assert bench_report.render_readme(deploy, bench) == deploy, "deploy/README.md's sizing differs: re-render"
     # and a changed figure is caught
     doc = json.loads((bench / "console.json").read_text(encoding="utf-8"))
     doc["js_errors"]["count"] = 7
@@ -61,3 +64,20 @@ def test_the_readme_benchmark_tables_equal_the_committed_bench_json(tmp_path: Pa
     assert bench_report.render_readme(readme, tmp_path) != readme
     with pytest.raises(ValueError, match="unknown README block"):
         bench_report.render_readme("<!-- bench:fleet:nope -->\nx\n<!-- /bench -->", tmp_path)
+
+
+def test_sizing_plans_from_the_newest_detectors_best_clean_run() -> None:
+    from tod_lab import bench_report
+
+    def run(head: str, n: int, per_cpu_s: float, lost: int) -> dict[str, object]:
+        return {"label": "", "vehicles": n, "detector_source": {"git_head": head},
+                "detector": {"msgs_per_cpu_s": per_cpu_s, "lost": lost}, "machine": {"loadavg_before": [1.0]}}
+
+    doc = {"runs": [run("old", 250, 99_000.0, 0), run("new", 250, 4_000.0, 0), run("new", 500, 9_000.0, 5),
+                    run("new", 400, 5_000.0, 0)]}
+    cap = bench_report.capacity(doc)
+    # the old detector's figure and the lossy run's inflated one are not the capacity
+    assert cap["detector"] == "new" and cap["msgs_per_cpu_s"] == 5_000.0 and cap["kept_up_vehicles"] == 400
+    text = "\n".join(bench_report.sizing_markdown(doc))
+    # 5,000 msg/CPU-s = 250 vehicles per core, 175 at 70 %: 2,000 vehicles need 12 shards
+    assert "**175 vehicles per detector shard**" in text and "| 2,000 | 40,000 | 12 | 167 |" in text

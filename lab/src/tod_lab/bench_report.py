@@ -6,7 +6,11 @@
 - ``bench:fleet:runs``: every run of ``docs/bench/fleet.json`` (``tod bench fleet ... --json docs/bench/fleet.json``
   appends one per call), one row each;
 - ``bench:throughput:runs``: ``docs/bench/fleet-throughput.json``, the throughput work's before/after series;
-- ``bench:console:summary``: ``docs/bench/console.json`` (``tod bench console --json docs/bench/console.json``).
+- ``bench:console:summary``: ``docs/bench/console.json`` (``tod bench console --json docs/bench/console.json``);
+- ``bench:sizing:table``: how many detector cores a fleet needs, from the per-core capacity the newest detector
+  measured in ``docs/bench/fleet.json`` (:func:`sizing_markdown`).
+
+``--readme`` may be given more than once (the deploy guide carries the sizing table too).
 """
 
 from __future__ import annotations
@@ -20,7 +24,14 @@ from typing import Any
 from tod_lab.eval_report import rewrite_readme
 
 #: README block name -> the benchmark JSON under docs/bench/
-README_JSON = {"fleet": "fleet.json", "throughput": "fleet-throughput.json", "console": "console.json"}
+README_JSON = {"fleet": "fleet.json", "throughput": "fleet-throughput.json", "console": "console.json",
+               "sizing": "fleet.json"}
+#: Messages per vehicle per second: one Telemetry and one ControlCommand every 100 ms.
+MSGS_PER_VEHICLE_S = 20
+#: A detector process is planned at this share of its core (headroom for bursts, missions, the API).
+PLANNED_UTILISATION = 0.7
+#: Fleets the sizing table plans for.
+SIZING_FLEETS = (250, 1_000, 2_000, 10_000)
 
 
 def _n(v: float | None, fmt: str = "{:,.0f}") -> str:
@@ -85,12 +96,49 @@ def console_markdown(doc: dict[str, Any]) -> list[str]:
     return _md_table(["figure", "measured", "target", ""], rows)
 
 
+def capacity(doc: dict[str, Any]) -> dict[str, Any]:
+    """The per-core capacity the newest measured detector showed: among the runs of the detector the last run
+    measured, the one that handled the most messages per CPU second while losing none (its cost per message
+    without the overload's extra work), and the largest fleet it kept up with (0 lost)."""
+    runs = doc["runs"]
+    newest = _measured(runs[-1])
+    mine = [r for r in runs if _measured(r) == newest]
+    clean = [r for r in mine if r.get("detector", {}).get("lost") == 0] or mine
+    best = max(clean, key=lambda r: r["detector"].get("msgs_per_cpu_s") or 0.0)
+    kept_up = max((r["vehicles"] for r in mine if r.get("detector", {}).get("lost") == 0), default=None)
+    per_cpu_s = float(best["detector"]["msgs_per_cpu_s"])
+    return {"detector": newest, "msgs_per_cpu_s": per_cpu_s, "vehicles_per_core": per_cpu_s / MSGS_PER_VEHICLE_S,
+            "from_run_vehicles": best["vehicles"], "loadavg": best.get("machine", {}).get("loadavg_before", [None])[0],
+            "kept_up_vehicles": kept_up, "ceiling_us_per_msg": best.get("ceiling", {}).get("us_per_msg_cpu"),
+            "rss_mb": best["detector"].get("rss_mb")}
+
+
+def sizing_markdown(doc: dict[str, Any]) -> list[str]:
+    """Detector processes (one core each: a process's ingest is one Python thread) for each planned fleet, at
+    :data:`PLANNED_UTILISATION` of the measured per-core capacity."""
+    cap = capacity(doc)
+    per_shard = int(cap["vehicles_per_core"] * PLANNED_UTILISATION)
+    rows = []
+    for n in SIZING_FLEETS:
+        shards = max(1, -(-n // per_shard))
+        rows.append([f"{n:,}", f"{n * MSGS_PER_VEHICLE_S:,}", str(shards), f"{-(-n // shards):,}"])
+    lines = [f"Measured per-core capacity of the detector at {cap['detector']}: "
+             f"{cap['msgs_per_cpu_s']:,.0f} messages per CPU second = {cap['vehicles_per_core']:,.0f} vehicles "
+             "at 10 Hz "
+             f"(the {cap['from_run_vehicles']:,}-vehicle run, load average {_n(cap['loadavg'], '{:.1f}')}; the largest "
+             f"fleet one process kept up with: {_n(cap['kept_up_vehicles'])} vehicles); planned at "
+             f"{PLANNED_UTILISATION:.0%} of a core: **{per_shard:,} vehicles per detector shard**.", "",
+             *_md_table(["vehicles", "messages/s", "detector shards (1 core each)", "vehicles per shard"], rows)]
+    return lines
+
+
 def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
 
 
 README_TABLES: dict[str, dict[str, Callable[[dict[str, Any]], list[str]]]] = {
     "fleet": {"runs": fleet_markdown}, "throughput": {"runs": fleet_markdown}, "console": {"summary": console_markdown},
+    "sizing": {"table": sizing_markdown},
 }
 _BLOCK = re.compile(r"(<!-- bench:(\w+):(\w+) -->\n)(.*?)(<!-- /bench -->)", re.S)
 
@@ -113,11 +161,15 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m tod_lab.bench_report", description=main.__doc__)
-    p.add_argument("--readme", type=Path, default=Path("README.md"))
+    p.add_argument("--readme", type=Path, action="append", help="a Markdown file with bench blocks (repeatable; "
+                   "default README.md)")
     p.add_argument("--bench", type=Path, default=Path("docs/bench"))
     a = p.parse_args(argv)
-    return rewrite_readme(a.readme, lambda t: render_readme(t, a.bench), _BLOCK,
-                          f"benchmark tables rendered from {a.bench}")
+    rc = 0
+    for path in a.readme or [Path("README.md")]:
+        rc = max(rc, rewrite_readme(path, lambda t: render_readme(t, a.bench), _BLOCK,
+                                    f"benchmark tables rendered from {a.bench}"))
+    return rc
 
 
 if __name__ == "__main__":

@@ -133,6 +133,8 @@ MU_MIN = 0.4
 G_MPS2 = 9.81
 FRICTION_USAGE_LO = 0.5
 FRICTION_SIGMA = (0.04, 0.5, 0.06)  # yaw rad/s, ay m/s^2, wheel yaw rad/s
+_FS0, _FS1, _FS2 = FRICTION_SIGMA
+_MU_G = MU_MIN * G_MPS2
 #: Timing: latency jitter, actuator dead-band and backlash shift a van's response in time against the
 #: model's by up to ~0.1 s; the prediction's sensitivity to such a shift is its own rate of change, so each
 #: channel's sigma gains ``TIMING_S * |d pred / dt|`` (the honest prediction's rate: an attack cannot raise it).
@@ -286,6 +288,13 @@ class ResidualModel:
         self.spec = params
         self.cal = calibration or ResidualCalibration()
         self._sig = [self.cal.sigmas[c] for c in CHANNELS]
+        self._sigk = tuple((sg.floor, sg.gain, sg.rate_gain) for sg in self._sig)
+        p = params
+        # the model's loop invariants (the same floats the per-sub-step arithmetic computed each time)
+        self._k = (p.lf_m, p.lr_m, p.iz_per_mass, p.cf_per_mass, p.cr_per_mass, p.tv_per_mass, p.steer_tau_s,
+                   p.road_wheel_lock_rad, p.road_wheel_rate_max_radps, p.kinematic_below_mps,
+                   p.dynamic_above_mps - p.kinematic_below_mps, p.wheelbase_m, p.cr_per_mass * p.lr_m,
+                   p.cr_per_mass * p.lr_m * p.lr_m)
         self.last: Residual | None = None
         #: Times the numeric guard reset the predictor (arithmetic error or non-finite state/score).
         self.numeric_resets = 0
@@ -353,106 +362,172 @@ class ResidualModel:
         self._resync = RESYNC_SAMPLES
 
     # -- prediction ----------------------------------------------------------------------------------
-    def _substep(self, u: float, vx0: float, vx1: float, h: float) -> float:
-        """Advance (delta, vy, r) by ``h`` with commanded road-wheel angle ``u``; returns d delta/dt."""
-        s = self.spec
-        lf, lr, iz = s.lf_m, s.lr_m, s.iz_per_mass  # stiffnesses and moments per unit mass
-        lock = s.road_wheel_lock_rad
-        rate = s.road_wheel_rate_max_radps
-        delta, vy, r = self.delta, self.vy, self.r
-        ddelta = min(rate, max(-rate, (u - delta) / s.steer_tau_s))
-        w0 = smoothstep(vx0, s.kinematic_below_mps, s.dynamic_above_mps)
-        vxe = max(vx0, V_DYN_MIN)
-        sd, cd = math.sin(delta), math.cos(delta)
-        cd2 = cd * cd
-        cf, cr = s.cf_per_mass, s.cr_per_mass
-        kf = cf * cd2 * cd
-        k0 = cf * cd2 * sd
-        a11 = -(kf + cr) / vxe
-        a12 = -(kf * lf - cr * lr) / vxe - vxe
-        a21 = -(kf * lf - cr * lr) / (iz * vxe)
-        a22 = -(kf * lf * lf + cr * lr * lr) / (iz * vxe)
-        b1 = k0
-        b2 = (lf * k0 + s.tv_per_mass * delta * w0) / iz
-        k = 0.5 * h
-        rhs1 = vy + k * (a11 * vy + a12 * r) + h * b1
-        rhs2 = r + k * (a21 * vy + a22 * r) + h * b2
-        m11, m22 = 1.0 - k * a11, 1.0 - k * a22
-        det = m11 * m22 - k * k * a12 * a21
-        vy_dyn = (m22 * rhs1 + k * a12 * rhs2) / det
-        r_dyn = (m11 * rhs2 + k * a21 * rhs1) / det
-        delta = min(lock, max(-lock, delta + h * ddelta))
-        w = smoothstep(vx1, s.kinematic_below_mps, s.dynamic_above_mps)
-        r_kin = vx1 * math.tan(delta) / s.wheelbase_m
-        vy_new = w * vy_dyn + (1.0 - w) * lr * r_kin
-        r_new = w * r_dyn + (1.0 - w) * r_kin
-        self.ay = vx1 * r_new + (vy_new - vy) / h
-        self.delta, self.vy, self.r = delta, vy_new, r_new
-        return ddelta
-
     def _advance(self, u: float, v0: float, v1: float, dt: float) -> float:
+        """Advance the prediction by ``dt`` in sub-steps of at most SUBSTEP_S (the speed interpolated linearly
+        from ``v0`` to ``v1``); returns the peak |d delta/dt|."""
         n = max(1, math.ceil(dt / SUBSTEP_S - 1e-9))
-        h = dt / n
-        peak_rate = 0.0
+        return self._advance_n(u, v0, v1, dt / n, n)
+
+    def _advance_n(self, u: float, v0: float, v1: float, h: float, n: int) -> float:
+        # Per sub-step: the steering actuator (first order, rate limited), the dynamic single-track model in
+        # trapezoidal (implicit) form, blended with the kinematic one at low speed; ay = vx r + dvy/dt. The
+        # float operations are those of the original per-sub-step method in the same order (the golden test
+        # pins them): only loop-invariant products are hoisted (each is the same float).
+        lf, lr, iz, cf, cr, tv, tau, lock, rate, kb, span, wb, crlr, crlr2 = self._k
+        delta, vy, r, ay = self.delta, self.vy, self.r, self.ay
+        sin, cos, tan = math.sin, math.cos, math.tan
+        k = 0.5 * h
+        kk = k * k
+        dv = v1 - v0
+        vx1 = v0 + dv * 0 / n
+        t = (vx1 - kb) / span
+        t = t if t > 0.0 else 0.0  # min(1, max(0, t)) in its order (NaN -> 0)
+        t = t if t < 1.0 else 1.0
+        w = t * t * (3.0 - 2.0 * t)
+        peak = 0.0
         for i in range(n):
-            va = v0 + (v1 - v0) * i / n
-            vb = v0 + (v1 - v0) * (i + 1) / n
-            peak_rate = max(peak_rate, abs(self._substep(u, va, vb, h)))
-        return peak_rate
+            vx0, w0 = vx1, w
+            vx1 = v0 + dv * (i + 1) / n
+            ddelta = (u - delta) / tau
+            ddelta = ddelta if ddelta > -rate else -rate
+            ddelta = ddelta if ddelta < rate else rate
+            vxe = vx0 if not vx0 < V_DYN_MIN else V_DYN_MIN
+            sd, cd = sin(delta), cos(delta)
+            cd2 = cd * cd
+            kf = cf * cd2 * cd
+            k0 = cf * cd2 * sd
+            kflf = kf * lf
+            izv = iz * vxe
+            a11 = -(kf + cr) / vxe
+            a12 = -(kflf - crlr) / vxe - vxe
+            a21 = -(kflf - crlr) / izv
+            a22 = -(kflf * lf + crlr2) / izv
+            b2 = (lf * k0 + tv * delta * w0) / iz
+            rhs1 = vy + k * (a11 * vy + a12 * r) + h * k0
+            rhs2 = r + k * (a21 * vy + a22 * r) + h * b2
+            m11, m22 = 1.0 - k * a11, 1.0 - k * a22
+            det = m11 * m22 - kk * a12 * a21
+            vy_dyn = (m22 * rhs1 + k * a12 * rhs2) / det
+            r_dyn = (m11 * rhs2 + k * a21 * rhs1) / det
+            delta = delta + h * ddelta
+            delta = delta if delta > -lock else -lock
+            delta = delta if delta < lock else lock
+            t = (vx1 - kb) / span
+            t = t if t > 0.0 else 0.0
+            t = t if t < 1.0 else 1.0
+            w = t * t * (3.0 - 2.0 * t)
+            r_kin = vx1 * tan(delta) / wb
+            vy_new = w * vy_dyn + (1.0 - w) * lr * r_kin
+            r = w * r_dyn + (1.0 - w) * r_kin
+            ay = vx1 * r + (vy_new - vy) / h
+            vy = vy_new
+            a = abs(ddelta)
+            if a > peak:
+                peak = a
+        self.delta, self.vy, self.r, self.ay = delta, vy, r, ay
+        return peak
 
     # -- scoring -------------------------------------------------------------------------------------
     def score_one(self, obs: Observation) -> float:
         """Advance the prediction to ``obs.t_sim`` and return the capped chi-square-like score (>= 0, finite).
 
         Never raises for any float inputs: see the numeric guard in the module docstring."""
+        return self.score_values(obs.t_sim, obs.sent_sw_deg, obs.velocity_mps, obs.yaw_rate_radps, obs.ay_mps2,
+                                 obs.wheel_speed_radps)
+
+    def score_values(self, t_sim: float, sent_sw_deg: float | None, velocity_mps: float, yaw_rate_radps: float,
+                     ay_mps2: float, wheel_speed_radps: Sequence[float] = ()) -> float:
+        """:meth:`score_one` of the :class:`Observation` of these values (without building it)."""
         try:
-            score = self._score_one(obs)
+            score = self._score_one(t_sim, sent_sw_deg, velocity_mps, yaw_rate_radps, ay_mps2, wheel_speed_radps)
         except (ArithmeticError, ValueError):
             score = math.nan
-        if math.isfinite(score) and all(math.isfinite(v) for v in (self.delta, self.vy, self.r, self.ay)):
+        isfinite = math.isfinite
+        if isfinite(score) and isfinite(self.delta) and isfinite(self.vy) and isfinite(self.r) and isfinite(self.ay):
             return score
         self.numeric_resets += 1
         self.reset()
         self.last = None
         return 0.0
 
-    def _score_one(self, obs: Observation) -> float:
+    def _score_one(self, t_sim: float, sent_sw: float | None, v_in: float, yaw: float, ay_meas: float,
+                   ws: Sequence[float]) -> float:
         s = self.spec
-        v_meas = obs.velocity_mps if math.isfinite(obs.velocity_mps) else self._v
-        known = obs.sent_sw_deg is not None and math.isfinite(obs.sent_sw_deg)
-        if known:
-            assert obs.sent_sw_deg is not None
-            sw = min(s.sw_lock_deg, max(-s.sw_lock_deg, obs.sent_sw_deg))
+        isfinite = math.isfinite
+        v_meas = v_in if isfinite(v_in) else self._v
+        if sent_sw is not None and isfinite(sent_sw):
+            sw = min(s.sw_lock_deg, max(-s.sw_lock_deg, sent_sw))
             self._u_rad = math.radians(sw) / s.steering_ratio
         else:
             self._resync = RESYNC_SAMPLES
-        dt = obs.t_sim - self._t if self._t is not None else math.nan
-        fresh = math.isfinite(dt) and 0.0 < dt <= MAX_GAP_S
+        dt = t_sim - self._t if self._t is not None else math.nan
+        fresh = isfinite(dt) and 0.0 < dt <= MAX_GAP_S
         self._track_speed(v_meas, dt if fresh else math.nan)
         v = max(0.0, v_meas)
-        if not fresh or self._u_rad is None:
+        u_rad = self._u_rad
+        if not fresh or u_rad is None:
             # start, time jump or nothing known yet: adopt the measured state, wait a few samples
-            if self._u_rad is not None:
-                self.delta = self._u_rad
-            self.r = obs.yaw_rate_radps if math.isfinite(obs.yaw_rate_radps) else 0.0
+            if u_rad is not None:
+                self.delta = u_rad
+            self.r = yaw if isfinite(yaw) else 0.0
             self.vy = s.lr_m * self.r
             self._resync = RESYNC_SAMPLES
             rate = 0.0
         else:
-            rate = self._advance(self._u_rad, self._v, v, dt)
-        if math.isfinite(obs.t_sim):
-            self._t = obs.t_sim
+            rate = self._advance(u_rad, self._v, v, dt)
+        if isfinite(t_sim):
+            self._t = t_sim
         self._v = v
-        score = self._score(obs, rate)
-        last = self.last
-        if last is not None and last.valid and self.learning:
-            self._learn_gain(obs.yaw_rate_radps, self.r, dt)
-            for i, (y, yhat) in enumerate(((last.yaw_meas, last.yaw_pred), (last.ay_meas, last.ay_pred),
-                                           (last.wheel_yaw_meas, last.yaw_pred))):
-                sg = self._sig[i]
-                self._learn_noise(i, y - yhat, sg.floor,
-                                  math.hypot(sg.sigma(yhat, rate, self.noise[i]), self.gain_sd * yhat,
-                                             self._grip * FRICTION_SIGMA[i]), dt)
+        # the score: the three channels' normalised residuals (the operations of the per-channel loop, unrolled)
+        wheel_yaw = math.nan
+        if len(ws) == 4 and all(isfinite(x) for x in ws):
+            fl, fr, rl, rr = ws
+            cd = max(math.cos(self.delta), 0.3)
+            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
+        g, u = self.gain, self.gain_sd
+        p0, p1 = g * self.r, g * self.ay
+        self.friction_usage = math.hypot(self._a, p1) / _MU_G
+        grip = self._grip = smoothstep(self.friction_usage, FRICTION_USAGE_LO, 1.0)
+        dtp = t_sim - self._t_prev_pred
+        prev = self._pred_prev if isfinite(dtp) and 0.0 < dtp <= MAX_GAP_S else None
+        if prev is None:
+            q0 = q1 = q2 = 0.0
+        else:
+            q0, q1, q2 = abs(p0 - prev[0]) / dtp, abs(p1 - prev[1]) / dtp, abs(p0 - prev[2]) / dtp
+        self._pred_prev, self._t_prev_pred = (p0, p1, p0), t_sim
+        hypot = math.hypot
+        n0, n1, n2 = self.noise
+        (f0, g0, c0), (f1, g1, c1), (f2, g2, c2) = self._sigk
+        z0 = z1 = z2 = 0.0
+        total = 0.0
+        if isfinite(yaw):
+            sigma = hypot(hypot(n0 * f0, g0 * p0, c0 * rate), u * p0, grip * _FS0, TIMING_S * q0)
+            z0 = (yaw - p0) / (_EPS if sigma < _EPS else sigma)
+            total += z0 * z0
+        if isfinite(ay_meas):
+            sigma = hypot(hypot(n1 * f1, g1 * p1, c1 * rate), u * p1, grip * _FS1, TIMING_S * q1)
+            z1 = (ay_meas - p1) / (_EPS if sigma < _EPS else sigma)
+            total += z1 * z1
+        if isfinite(wheel_yaw):
+            sigma = hypot(hypot(n2 * f2, g2 * p0, c2 * rate), u * p0, grip * _FS2, TIMING_S * q2)
+            z2 = (wheel_yaw - p0) / (_EPS if sigma < _EPS else sigma)
+            total += z2 * z2
+        valid = self._resync <= 0
+        if not valid:
+            self._resync -= 1
+            total = 0.0
+        score = min(total, self.cal.score_cap)  # inf -> the cap; NaN stays NaN (the guard resets)
+        self.last = Residual(t_sim, score, p0, yaw, p1, ay_meas, wheel_yaw, (z0, z1, z2), self.delta, rate, valid,
+                             u, (n0, n1, n2))
+        if valid and self.learning:
+            self._learn_gain(yaw, self.r, dt)
+            gsd, noise = self.gain_sd, self.noise
+            self._learn_noise(0, yaw - p0, f0, hypot(hypot(noise[0] * f0, g0 * p0, c0 * rate), gsd * p0,
+                                                     grip * _FS0), dt)
+            self._learn_noise(1, ay_meas - p1, f1, hypot(hypot(noise[1] * f1, g1 * p1, c1 * rate), gsd * p1,
+                                                         grip * _FS1), dt)
+            self._learn_noise(2, wheel_yaw - p0, f2, hypot(hypot(noise[2] * f2, g2 * p0, c2 * rate), gsd * p0,
+                                                           grip * _FS2), dt)
         return score
 
     def _track_speed(self, v_meas: float, dt: float) -> None:
@@ -465,43 +540,6 @@ class ResidualModel:
         e = v_meas - pred
         self._a = min(ACCEL_MAX_MPS2, max(-ACCEL_MAX_MPS2, self._a + SPEED_BETA * e / dt))
         self._vt = max(0.0, pred + SPEED_ALPHA * e)
-
-    def _score(self, obs: Observation, rate: float) -> float:
-        s = self.spec
-        ws = obs.wheel_speed_radps
-        wheel_yaw = math.nan
-        if len(ws) == 4 and all(math.isfinite(x) for x in ws):
-            fl, fr, rl, rr = ws
-            cd = max(math.cos(self.delta), 0.3)
-            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
-        meas = (obs.yaw_rate_radps, obs.ay_mps2, wheel_yaw)
-        g, u = self.gain, self.gain_sd
-        pred = (g * self.r, g * self.ay, g * self.r)
-        self.friction_usage = math.hypot(self._a, pred[1]) / (MU_MIN * G_MPS2)
-        grip = self._grip = smoothstep(self.friction_usage, FRICTION_USAGE_LO, 1.0)
-        dtp = obs.t_sim - self._t_prev_pred
-        prev = self._pred_prev if math.isfinite(dtp) and 0.0 < dtp <= MAX_GAP_S else None
-        rates = (0.0, 0.0, 0.0) if prev is None else tuple(abs(a - b) / dtp for a, b in zip(pred, prev, strict=True))
-        self._pred_prev, self._t_prev_pred = pred, obs.t_sim
-        z = [0.0, 0.0, 0.0]
-        total = 0.0
-        for i, (y, yhat, sg) in enumerate(zip(meas, pred, self._sig, strict=True)):
-            if not math.isfinite(y):
-                continue
-            sigma = math.hypot(sg.sigma(yhat, rate, self.noise[i]), u * yhat, grip * FRICTION_SIGMA[i],
-                               TIMING_S * rates[i])
-            z[i] = (y - yhat) / max(sigma, _EPS)
-            total += z[i] * z[i]
-        valid = self._resync <= 0
-        if not valid:
-            self._resync -= 1
-            total = 0.0
-        score = min(total, self.cal.score_cap)  # inf -> the cap; NaN stays NaN (the guard resets)
-        self.last = Residual(obs.t_sim, score, pred[0], obs.yaw_rate_radps, pred[1], obs.ay_mps2, wheel_yaw,
-                             (z[0], z[1], z[2]), self.delta, rate, valid, u,
-                             (self.noise[0], self.noise[1], self.noise[2]))
-        return score
-
 
 class Cusum:
     """One-sided CUSUM on a non-negative score: ``S = max(0, S + x - k)``, alarm when ``S >= h``."""
@@ -609,17 +647,15 @@ class ResidualDetector:
             self.cusum.reset()
         if self.model is None:
             return ResidualStep(False, 0.0, 0.0, None)
+        model, cusum = self.model, self.cusum
         cmd = self.sent.get(echo_seq) if echo_seq is not None else None
-        obs = Observation(
-            t_sim=t_sim, sent_sw_deg=cmd.sw_deg if cmd else None, velocity_mps=velocity_mps,
-            yaw_rate_radps=yaw_rate_radps, ay_mps2=ay_mps2, wheel_speed_radps=tuple(wheel_speed_radps),
-            sent_accel_pct=cmd.accel_pct if cmd else None, sent_brake_pct=cmd.brake_pct if cmd else None,
-            config=config)
-        resets = self.model.numeric_resets
-        self.model.learning = self.cusum.s < LEARN_FREEZE_FRAC * self.cusum.h
-        score = self.model.score_one(obs)
-        alarm = self.cusum.update(score)
-        s = self.cusum.s
+        resets = model.numeric_resets
+        model.learning = cusum.s < LEARN_FREEZE_FRAC * cusum.h
+        # the Observation's values, without building it (its command pedals and config are not scored)
+        score = model.score_values(t_sim, cmd.sw_deg if cmd is not None else None, velocity_mps, yaw_rate_radps,
+                                   ay_mps2, wheel_speed_radps)
+        alarm = cusum.update(score)
+        s = cusum.s
         if alarm:
-            self.cusum.reset()
-        return ResidualStep(alarm, score, s, self.model.last, self.model.numeric_resets != resets)
+            cusum.reset()
+        return ResidualStep(alarm, score, s, model.last, model.numeric_resets != resets)

@@ -23,8 +23,10 @@ feature set that needs more motors than the message carries is an error.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Final
+import math
+from collections.abc import Callable, Sequence
+from operator import attrgetter
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -136,12 +138,50 @@ def _raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
     return out
 
 
+#: Doubles below this magnitude round to a finite float32 (the midpoint between FLT_MAX and 2**128 rounds up).
+_F32_LIMIT: Final = (2.0 - 2.0**-24) * 2.0**127
+
+
+def _direct_plan(feature_set: str) -> tuple[Callable[[Any], tuple[float, ...]], int] | None:
+    """How a set's row is read straight from a message: its scalar fields (one ``attrgetter``) then the first ``n``
+    motors' speed, torque and power, when the set is laid out so (A, B, C, D); None otherwise."""
+    names = FEATURE_SETS.get(feature_set)
+    if names is None:
+        return None
+    scalars = [n for n in names if n in _SCALARS]
+    n = motors_needed(feature_set)
+    if len(scalars) < 2 or tuple(names) != (*scalars, *motor_fields(n)):
+        return None
+    return attrgetter(*scalars), n
+
+
+_DIRECT: Final = {fs: plan for fs in FEATURE_SETS if (plan := _direct_plan(fs)) is not None}
+
+
 def telemetry_features(msg: tod_pb2.Telemetry, feature_set: str) -> FloatRows:
     """One feature row (``float32``, shape ``(F,)``) of ``feature_set`` from one Telemetry message.
 
     Raises ``ValueError`` for an unknown set, a message with fewer motors than the
     set needs, or a non-finite value.
     """
+    plan = _DIRECT.get(feature_set)
+    if plan is not None:
+        # the row of raw_row's columns without building the raw row (the same float32 values)
+        get, need = plan
+        motors = msg.motors
+        if len(motors) < need:
+            raise ValueError(f"feature set {feature_set} needs {need} motors, the telemetry has {len(motors)}")
+        vals = list(get(msg))
+        for k in range(need):
+            m = motors[k]
+            vals += (m.speed_rpm, m.torque_nm, m.power_w)
+        if math.isfinite(sum(vals)) and max(vals) < _F32_LIMIT and min(vals) > -_F32_LIMIT:
+            return np.array(vals, dtype=np.float32)  # every value finite, and finite in float32
+        with np.errstate(over="ignore"):
+            row = np.array(vals, dtype=np.float32)
+        if not np.all(np.isfinite(row)):
+            raise ValueError("telemetry has a non-finite feature value")
+        return row
     need = motors_needed(feature_set)
     if len(msg.motors) < need:
         raise ValueError(f"feature set {feature_set} needs {need} motors, the telemetry has {len(msg.motors)}")

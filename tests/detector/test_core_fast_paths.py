@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tod_common.geo import GeoOrigin
+from tod_common.maneuver import Maneuver
 from tod_detector.features import FEATURE_SETS, PHYSICS_COMMON, TOD_INPUTS, raw_indices, raw_row, telemetry_features
+from tod_detector.reference import Reference, RefIntersection
 from tod_proto import tod_pb2
 
 F32_MAX = float(np.finfo(np.float32).max)
@@ -49,3 +53,27 @@ def test_a_feature_row_read_directly_is_the_raw_rows_selection(scalars: list[flo
     else:
         assert isinstance(got, np.ndarray) and got.dtype == np.float32 and got.shape == want.shape
         assert got.tobytes() == want.tobytes()
+
+
+coord = st.floats(-300.0, 300.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(coord, coord), min_size=1, max_size=30), st.tuples(coord, coord),
+       st.one_of(st.floats(0.0, 120.0), st.sampled_from([0.0, 25.0, 40.0, 1e4, math.inf, math.nan, -1.0])),
+       st.randoms(use_true_random=False))
+def test_the_spatial_index_finds_the_intersections_a_scan_finds(points: list[tuple[float, float]],
+                                                                at: tuple[float, float], radius: float,
+                                                                rnd: Any) -> None:
+    """Reference.near: every intersection within the radius, in route order, as a scan of all of them."""
+    order = list(range(1, len(points) + 1))
+    rnd.shuffle(order)
+    its = tuple(RefIntersection(f"I{k}", x, y, 0.0, 0.0, Maneuver.LEFT, 10.0, 5.0, k, 0.0)
+                for (x, y), k in zip(points, order, strict=True))
+    ref = Reference("m", GeoOrigin(lon=0.0, lat=0.0), np.array([(-400.0, 0.0), (400.0, 0.0)]), its)
+    x, y = at
+    if not (math.isfinite(radius) and radius >= 0):
+        want = []
+    else:
+        want = sorted((it for it in its if math.hypot(x - it.x, y - it.y) <= radius), key=lambda it: it.route_index)
+    assert [it.id for it in ref.near(x, y, radius)] == [it.id for it in want]

@@ -62,6 +62,10 @@ class RefIntersection:
     approach_heading: float  # rad, direction of travel arriving along the route
 
 
+def _route_index(it: RefIntersection) -> int:
+    return it.route_index
+
+
 def _cell(x: float, y: float) -> tuple[int, int]:
     return math.floor(x / INDEX_CELL_M), math.floor(y / INDEX_CELL_M)
 
@@ -128,12 +132,20 @@ class Reference:
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(radius_m)) or radius_m < 0:
             return []
         (i0, j0), (i1, j1) = _cell(x - radius_m, y - radius_m), _cell(x + radius_m, y + radius_m)
-        if (i1 - i0 + 1) * (j1 - j0 + 1) > max(64, len(self._cells)):
-            cand: list[RefIntersection] = list(self.intersections)  # a huge radius: scan them all
+        cells = self._cells
+        hypot = math.hypot
+        if (i1 - i0 + 1) * (j1 - j0 + 1) > max(64, len(cells)):
+            out = [it for it in self.intersections  # a huge radius: scan them all
+                   if hypot(x - it.x, y - it.y) <= radius_m]
         else:
-            cand = [it for i in range(i0, i1 + 1) for j in range(j0, j1 + 1) for it in self._cells.get((i, j), ())]
-        out = [it for it in cand if math.hypot(x - it.x, y - it.y) <= radius_m]
-        out.sort(key=lambda it: it.route_index)
+            out = []
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    cell = cells.get((i, j))
+                    if cell is not None:
+                        out += [it for it in cell if hypot(x - it.x, y - it.y) <= radius_m]
+        if len(out) > 1:
+            out.sort(key=_route_index)
         return out
 
 

@@ -701,26 +701,65 @@ class DetectorCore:
         tr.last_telemetry_mono = now_mono
         self._fresh[vid] = tr
         self._fresh.move_to_end(vid)
-        self._guard("seq", self._seq, tr, "telemetry", t.header, alerts, shed)
-        state_ok = self._guard("state", self._state, tr, t, alerts)
+        # each check isolated as _guard/_build isolate them (written out: this runs per sample)
+        report = self._report
+        header = t.header
+        try:
+            self._seq(tr, "telemetry", header, alerts, shed)
+        except Exception as exc:
+            report("seq", exc)
+        try:
+            self._state(tr, t, alerts)
+            state_ok = True
+        except Exception as exc:
+            report("state", exc)
+            state_ok = False
         if state_ok and tr.last is not None:
             tr.last.authenticated = bool(authenticated)
-            self._wall_anchor = (t.header.t_wall_ns, now_mono)
-        self._guard("check.integrity", self._observe_commands, tr, t)
+            self._wall_anchor = (header.t_wall_ns, now_mono)
+        try:
+            self._observe_commands(tr, t)
+        except Exception as exc:
+            report("check.integrity", exc)
         if t.HasField("echo"):
-            self._build("check.integrity", alerts, self._integrity, tr, t, now_mono)
-        self._guard("check.integrity", self._config, tr, t, bool(authenticated), alerts)
+            try:
+                a = self._integrity(tr, t, now_mono)
+                if a is not None:
+                    alerts.append(a)
+            except Exception as exc:
+                report("check.integrity", exc)
+        try:
+            self._config(tr, t, bool(authenticated), alerts)
+        except Exception as exc:
+            report("check.integrity", exc)
         if HAS_REJECTED_AUTH:
-            self._guard("check.integrity", self._rejected_auth, tr, t, now_mono, alerts)
+            try:
+                self._rejected_auth(tr, t, now_mono, alerts)
+            except Exception as exc:
+                report("check.integrity", exc)
         pinned = tr.pin.pinned
         if self.turn_stage is not None:
-            self._guard("check.turn_signature", self.turn_stage.on_telemetry, vid, pinned or "unknown", t)
+            try:
+                self.turn_stage.on_telemetry(vid, pinned or "unknown", t)
+            except Exception as exc:
+                report("check.turn_signature", exc)
         if tr.residual is not None:
-            self._build("check.residual", alerts, self._residual, tr, t, pinned or CONSERVATIVE)
+            try:
+                a = self._residual(tr, t, pinned or CONSERVATIVE)
+                if a is not None:
+                    alerts.append(a)
+            except Exception as exc:
+                report("check.residual", exc)
         elif tr.trace is not None:
-            self._guard("check.turn_signature", self._record, tr, t, None)
+            try:
+                self._record(tr, t, None)
+            except Exception as exc:
+                report("check.turn_signature", exc)
         if tr.monitor is not None and state_ok and tr.last is not None:
-            self._guard("check.route", self._route, tr, t, alerts)
+            try:
+                self._route(tr, t, alerts)
+            except Exception as exc:
+                report("check.route", exc)
         return alerts
 
     def _state(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:

@@ -675,15 +675,30 @@ class DetectorCore:
         elif tr.ops_authenticated:
             self.commands_ignored_unauthenticated += 1
             return alerts
-        if math.isfinite(cmd.header.t_sim):
-            tr.last_operator_cmd_t = cmd.header.t_sim
-        seq, sw, acc, brk = cmd.header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct
-        self._guard("check.integrity", tr.commands.on_sent, seq, sw, acc, brk)
+        header = cmd.header
+        if math.isfinite(header.t_sim):
+            tr.last_operator_cmd_t = header.t_sim
+        seq, sw, acc, brk = header.seq, cmd.steering_wheel_deg, cmd.accelerator_pct, cmd.brake_pct
+        # each check isolated as _guard isolates them (written out: this runs per command)
+        report = self._report
+        try:
+            tr.commands.on_sent(seq, sw, acc, brk)
+        except Exception as exc:
+            report("check.integrity", exc)
         if tr.residual is not None:
-            self._guard("check.residual", tr.residual.on_command, seq, sw, acc, brk)
+            try:
+                tr.residual.on_command(seq, sw, acc, brk)
+            except Exception as exc:
+                report("check.residual", exc)
         if self.turn_stage is not None:
-            self._guard("check.turn_signature", self.turn_stage.on_command, vid, cmd.header.t_sim, sw)
-        self._guard("seq", self._seq, tr, "cmd/operator", cmd.header, alerts, shed)
+            try:
+                self.turn_stage.on_command(vid, header.t_sim, sw)
+            except Exception as exc:
+                report("check.turn_signature", exc)
+        try:
+            self._seq(tr, "cmd/operator", header, alerts, shed)
+        except Exception as exc:
+            report("seq", exc)
         return alerts
 
     def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float, *,

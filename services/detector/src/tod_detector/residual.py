@@ -132,6 +132,7 @@ ACCEL_MAX_MPS2 = 10.0
 MU_MIN = 0.4
 G_MPS2 = 9.81
 FRICTION_USAGE_LO = 0.5
+_USAGE_SPAN = 1.0 - FRICTION_USAGE_LO
 FRICTION_SIGMA = (0.04, 0.5, 0.06)  # yaw rad/s, ay m/s^2, wheel yaw rad/s
 _FS0, _FS1, _FS2 = FRICTION_SIGMA
 _MU_G = MU_MIN * G_MPS2
@@ -480,14 +481,18 @@ class ResidualModel:
         self._v = v
         # the score: the three channels' normalised residuals (the operations of the per-channel loop, unrolled)
         wheel_yaw = math.nan
-        if len(ws) == 4 and all(isfinite(x) for x in ws):
+        if len(ws) == 4:
             fl, fr, rl, rr = ws
-            cd = max(math.cos(self.delta), 0.3)
-            wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
+            if isfinite(fl) and isfinite(fr) and isfinite(rl) and isfinite(rr):
+                cd = max(math.cos(self.delta), 0.3)
+                wheel_yaw = 0.5 * ((rr - rl) + (fr - fl) / cd) * s.wheel_yaw_gain * s.wheel_radius_m / s.track_m
         g, u = self.gain, self.gain_sd
         p0, p1 = g * self.r, g * self.ay
-        self.friction_usage = math.hypot(self._a, p1) / _MU_G
-        grip = self._grip = smoothstep(self.friction_usage, FRICTION_USAGE_LO, 1.0)
+        usage = self.friction_usage = math.hypot(self._a, p1) / _MU_G
+        x = (usage - FRICTION_USAGE_LO) / _USAGE_SPAN  # smoothstep(usage, FRICTION_USAGE_LO, 1), its operations
+        x = x if x > 0.0 else 0.0
+        x = x if x < 1.0 else 1.0
+        grip = self._grip = x * x * (3.0 - 2.0 * x)
         dtp = t_sim - self._t_prev_pred
         prev = self._pred_prev if isfinite(dtp) and 0.0 < dtp <= MAX_GAP_S else None
         if prev is None:

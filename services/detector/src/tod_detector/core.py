@@ -1006,16 +1006,19 @@ class DetectorCore:
         assert tr.trace is not None
         nan = math.nan
         score = cusum = pred = sent = nan
-        echo = t.echo.steering_wheel_deg if t.HasField("echo") else nan
+        e = t.echo if t.HasField("echo") else None
+        echo = e.steering_wheel_deg if e is not None else nan
+        t_sim = t.header.t_sim
         det = tr.residual
         if det is not None and step is not None:
-            score, cusum = step.score, (det.cusum.h if step.alarm else step.cusum) / det.cusum.h
+            h = det.cusum.h
+            score, cusum = step.score, (h if step.alarm else step.cusum) / h
             r = step.residual
-            if r is not None and r.t_sim == t.header.t_sim:
+            if r is not None and r.t_sim == t_sim:
                 pred = r.yaw_pred * _DEG
-            if t.HasField("echo") and (cmd := det.sent.get(t.echo.seq)) is not None:
+            if e is not None and (cmd := det.sent.get(e.seq)) is not None:
                 sent = cmd.sw_deg
-        tr.trace.add((t.header.t_sim, score, cusum, t.yaw_rate_radps * _DEG, pred, sent, echo, t.velocity_mps))
+        tr.trace.add((t_sim, score, cusum, t.yaw_rate_radps * _DEG, pred, sent, echo, t.velocity_mps))
 
     def _trace(self, tr: VehicleTrack, **marks: float) -> dict[str, Any] | None:
         """The trace for an alert's evidence (None when the vehicle has none)."""

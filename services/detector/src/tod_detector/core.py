@@ -811,6 +811,13 @@ class DetectorCore:
     # -- drivetrain configuration --------------------------------------------------------------------
     def _config(self, tr: VehicleTrack, t: tod_pb2.Telemetry, authenticated: bool, alerts: list[NewAlert]) -> None:
         reported = CONFIG.get(t.config)
+        pin = tr.pin
+        if reported is not None and reported == pin.pinned and pin.unknown is None and pin.change is None:
+            # the pinned drivetrain again with no episode open (nearly every sample): what pin.observe and the
+            # announcements below do then
+            if authenticated:
+                pin.authenticated = True
+            return
         label = reported if reported is not None else (
             "unspecified (0)" if t.config == tod_pb2.DRIVETRAIN_CONFIG_UNSPECIFIED else f"unknown ({int(t.config)})")
         for which, ep, closed in tr.pin.observe(reported, label, authenticated, t.header.t_sim):

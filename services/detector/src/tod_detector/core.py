@@ -882,10 +882,11 @@ class DetectorCore:
         maneuvers, offs = mon.update(now, x, y, h)
         stage = self.turn_stage
         if stage is not None:
-            def approach() -> None:
+            try:
                 if (nxt := mon.approaching(x, y, h, TURN_GATE_M)) is not None:
                     stage.approach(vid, nxt, now)
-            self._guard("check.turn_signature", approach)
+            except Exception as exc:
+                self._report("check.turn_signature", exc)
         for m in maneuvers:
             if stage is not None:
                 self._guard("check.turn_signature", stage.passed, vid, m.intersection.id, m.t_center)

@@ -782,9 +782,10 @@ class DetectorCore:
             x, y = tr.ref.origin.to_xy(t.longitude_deg, t.latitude_deg)
         else:
             x, y = math.nan, math.nan
-        tr.last = LastTelemetry(t.header.t_sim, t.header.t_wall_ns, x, y, t.latitude_deg, t.longitude_deg,
+        header, faults = t.header, t.faults
+        tr.last = LastTelemetry(header.t_sim, header.t_wall_ns, x, y, t.latitude_deg, t.longitude_deg,
                                 t.velocity_mps, t.heading_rad, HEALTH.get(t.health, "unknown"),
-                                [f[:64] for f in t.faults[:8]], CONFIG.get(t.config, "unknown"))
+                                [f[:64] for f in faults[:8]] if faults else [], CONFIG.get(t.config, "unknown"))
         if tr.stale:
             tr.stale = False
             if tr.stale_alert is not None:
@@ -801,7 +802,8 @@ class DetectorCore:
             if tr.last_echo_seq is None or s > tr.last_echo_seq or s + SEQ_RESTART_BACK < tr.last_echo_seq:
                 tr.last_echo_seq = s
         v = t.velocity_mps if math.isfinite(t.velocity_mps) else 0.0
-        if TIMEOUT_FAULT in t.faults[:8]:
+        faults = t.faults
+        if faults and TIMEOUT_FAULT in faults[:8]:
             if tr.claim_since_t is None:
                 tr.claim_since_t, tr.claim_speed_min = now, v
             tr.claim_speed_min = min(tr.claim_speed_min, v)

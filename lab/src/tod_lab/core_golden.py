@@ -22,6 +22,9 @@ Usage (main's core against a worktree's)::
     python -m tod_lab.core_golden run /tmp/drives.json.gz --out /tmp/b.json.gz
     python -m tod_lab.core_golden diff /tmp/a.json.gz /tmp/b.json.gz
 
+and ``fuzz --seed N --out F`` (the residual detector alone on random and hostile inputs) run in both trees, then
+``diff``.
+
 ``tests/detector/test_core_golden.py`` runs the small committed drives (``tests/detector/data``) against the
 committed record of the core before the issue 9 speed work.
 """
@@ -222,6 +225,50 @@ def digest(record: dict[str, Any]) -> dict[str, Any]:
             "counters": record["counters"], "errors": record["errors"]}
 
 
+def fuzz(seed: int, runs: int = 60, samples: int = 400) -> list[Any]:
+    """The residual detector (as the core runs it: :class:`~tod_detector.physics_stage.PinnedResidual`) on random
+    and hostile inputs (NaN, inf, 1e308, subnormals, time jumps back and far ahead, unknown and stale echo seqs,
+    missing wheel speeds, drivetrain changes): every step's outputs and the model's state, exactly (repr)."""
+    import random
+
+    from tod_detector.physics_stage import CONSERVATIVE, PinnedResidual
+    from tod_detector.residual import ResidualCalibration
+
+    cal = ResidualCalibration.load()
+    rng = random.Random(seed)
+    special = [math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, -0.0, 1e-300, 5e-324]
+
+    def val(scale: float) -> float:
+        return rng.choice(special) if rng.random() < 0.03 else rng.gauss(0.0, scale)
+
+    out: list[Any] = []
+    configs = ["ev1", "ev2", "ev4", CONSERVATIVE, "bogus"]
+    for _ in range(runs):
+        det = PinnedResidual(cal)
+        cfg = rng.choice(configs)
+        t = 0.0
+        for k in range(samples):
+            if rng.random() < 0.01:
+                cfg = rng.choice(configs)
+            det.on_command(k, val(200.0), abs(val(30.0)), abs(val(10.0)))
+            t += 0.1 if rng.random() < 0.9 else rng.choice([0.0, -0.1, 2.0, 0.05, 0.33, math.nan, 1e9])
+            echo = k - rng.choice([0, 0, 1, 1, 2, 700]) if rng.random() < 0.97 else None
+            ws = [val(20.0) + 10.0 for _ in range(4)] if rng.random() < 0.95 else [val(20.0)] * rng.choice([0, 2, 3])
+            v = abs(val(10.0)) if rng.random() < 0.9 else val(10.0)
+            st = det.on_telemetry(t, echo, cfg, v, val(0.3), val(3.0), ws)
+            rec: list[Any] = [st.alarm, repr(st.score), repr(st.cusum), st.reset]
+            r = st.residual
+            if r is not None:
+                rec.append([repr(x) for x in (r.t_sim, r.score, r.yaw_pred, r.yaw_meas, r.ay_pred, r.ay_meas,
+                                              r.wheel_yaw_meas, *r.z, r.delta_pred_rad, r.delta_rate_radps, r.gain_sd,
+                                              *r.noise)] + [r.valid])
+            m = det.model
+            if m is not None:
+                rec.append([repr(x) for x in (m.delta, m.vy, m.r, m.ay, m.gain, *m.noise, m.friction_usage)])
+            out.append(rec)
+    return out
+
+
 def _load(path: Path) -> Any:
     return json.loads(gzip.decompress(path.read_bytes()))
 
@@ -268,6 +315,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("a", type=Path)
     d.add_argument("b", type=Path)
     d.add_argument("--rel", type=float, default=0.0)
+    z = sub.add_parser("fuzz", help="the residual on random and hostile inputs: a record for diff")
+    z.add_argument("--seed", type=int, default=1)
+    z.add_argument("--out", type=Path, required=True)
     f = sub.add_parser("freeze", help="write the committed test's digest of this tree's core on its drives")
     f.add_argument("--out", type=Path, default=GOLDEN)
     ns = p.parse_args(argv)
@@ -278,6 +328,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _save(rec, ns.out)
         print(f"{len(rec['alerts'])} alerts, {sum(len(s) for s in rec['steps'].values())} steps, "
               f"{len(rec['verdicts'])} verdicts, {len(rec['errors'])} errors")
+    elif ns.cmd == "fuzz":
+        _save(fuzz(ns.seed), ns.out)
     elif ns.cmd == "freeze":
         ns.out.write_text(json.dumps(digest(run(make(TEST_SECONDS))), indent=1, sort_keys=True) + "\n",
                           encoding="utf-8")

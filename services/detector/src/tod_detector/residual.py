@@ -602,12 +602,10 @@ class SentRing:
         self._d: OrderedDict[int, SentCommand] = OrderedDict()
 
     def add(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
-        d = self._d
-        if seq in d:  # a repeated seq: the newest command, now the most recent entry
-            d.move_to_end(seq)
-        d[seq] = SentCommand(sw_deg, accel_pct, brake_pct)
-        while len(d) > self.size:
-            d.popitem(last=False)
+        self._d[seq] = SentCommand(sw_deg, accel_pct, brake_pct)
+        self._d.move_to_end(seq)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
 
     def get(self, seq: int) -> SentCommand | None:
         return self._d.get(seq)

@@ -8,6 +8,11 @@ the CPU microseconds per telemetry sample, per command and per tick's flush, and
 baseline's own figure on the same recordings, with ``--profile F`` a cProfile of one repeat.
 
     python -m tod_lab.core_bench --recordings /tmp/recs.pickle [--vehicles 200] [--ticks 50] [--repeats 5]
+    python -m tod_lab.core_bench --recordings /tmp/recs.pickle --against /path/to/other/worktree --rounds 5
+
+``--against TREE`` compares two trees' cores in the same session: each round runs this benchmark once with
+the other tree's packages and once with this one's (separate processes, alternating), and prints every run
+and the medians with their ratio.
 
 The recordings file is written on first use (``tod_lab.fleet_wire.record``, 120 s, ~10 s to simulate).
 """
@@ -16,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -116,6 +123,30 @@ def once(missions: list[Any], per_tick: list[Any], stages: bool = False) -> dict
     return out
 
 
+#: The source directories of a tree's packages (as ``/work/wt.env`` sets them).
+PARTS = ("libs/tod-common/src", "proto/src", "services/mitm-proxy/src", "services/operator-sim/src",
+         "services/vehicle-sim/src", "services/detector/src", "lab/src", "cli/src")
+
+
+def _tree_of_this() -> Path:
+    return Path(__file__).resolve().parents[3]
+
+
+def compare(other: Path, rounds: int, args: list[str]) -> dict[str, Any]:
+    """``rounds`` alternating runs of this benchmark against ``other``'s packages and this tree's."""
+    runs: dict[str, list[dict[str, float]]] = {"other": [], "this": []}
+    for _ in range(rounds):
+        for name, tree in (("other", other), ("this", _tree_of_this())):
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / p) for p in PARTS))
+            out = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args, "--json"], env=env,
+                                 check=True, capture_output=True, text=True).stdout
+            runs[name].append(json.loads(out.strip().splitlines()[-1]))
+            print(name, runs[name][-1], flush=True)
+    med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
+    return {"median": med, "ratio": {k: round(med["this"][k] / med["other"][k], 3) for k in med["this"]
+                                     if med["other"].get(k)}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tod_lab.core_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--recordings", type=Path, required=True)
@@ -126,7 +157,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--naive", action="store_true")
     p.add_argument("--profile", type=Path)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--against", type=Path, help="another worktree whose core to compare with, in the same session")
+    p.add_argument("--rounds", type=int, default=5)
     ns = p.parse_args(argv)
+    if ns.against is not None:
+        if not ns.recordings.exists():
+            fleet_wire.save(fleet_wire.record(seconds=120.0), ns.recordings)
+        args = ["--recordings", str(ns.recordings), "--vehicles", str(ns.vehicles), "--ticks", str(ns.ticks),
+                "--repeats", str(ns.repeats)]
+        print(json.dumps(compare(ns.against, ns.rounds, args), indent=1))
+        return 0
     if not ns.recordings.exists():
         fleet_wire.save(fleet_wire.record(seconds=120.0), ns.recordings)
     recs = fleet_wire.load(ns.recordings)

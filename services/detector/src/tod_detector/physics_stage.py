@@ -28,7 +28,7 @@ off for an unknown drivetrain (the core says so in the alert's evidence).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -46,7 +46,6 @@ from tod_detector.residual import (
     ResidualCalibration,
     ResidualDetector,
     ResidualModel,
-    ResidualStep,
 )
 from tod_proto import tod_pb2
 
@@ -347,13 +346,8 @@ class PinnedResidual(ResidualDetector):
         return (f"conservative default ({self.default_config} parameters, noise x{NOISE_MAX:g} held, "
                 f"gain sd {GAIN_PRIOR_SD:g} held)")
 
-    def on_telemetry(self, t_sim: float, echo_seq: int | None, config: str, velocity_mps: float,
-                     yaw_rate_radps: float, ay_mps2: float, wheel_speed_radps: Sequence[float]) -> ResidualStep:
-        if config == CONSERVATIVE and CONSERVATIVE in self.models and not isinstance(
-                self.model, ConservativeResidualModel):
-            # the base class builds a learning model on a config change: build the held one instead
-            self.model = ConservativeResidualModel(self.models[CONSERVATIVE], self.cal)
-            self._config = CONSERVATIVE
-            self.cusum.reset()
-        return super().on_telemetry(t_sim, echo_seq, config, velocity_mps, yaw_rate_radps, ay_mps2,
-                                    wheel_speed_radps)
+    def _model_for(self, config: str) -> ResidualModel | None:
+        # the base class builds a learning model on a config change: for the default, the held one
+        if config == CONSERVATIVE and CONSERVATIVE in self.models:
+            return ConservativeResidualModel(self.models[CONSERVATIVE], self.cal)
+        return super()._model_for(config)

@@ -373,10 +373,11 @@ class ResidualModel:
         # Per sub-step: the steering actuator (first order, rate limited), the dynamic single-track model in
         # trapezoidal (implicit) form, blended with the kinematic one at low speed; ay = vx r + dvy/dt. The
         # float operations are those of the original per-sub-step method in the same order (the golden test
-        # pins them): only loop-invariant products are hoisted (each is the same float).
+        # pins them): only loop-invariant products are hoisted and repeated subexpressions computed once (each is
+        # the same float).
         lf, lr, iz, cf, cr, tv, tau, lock, rate, kb, span, wb, crlr, crlr2 = self._k
         delta, vy, r, ay = self.delta, self.vy, self.r, self.ay
-        sin, cos, tan = math.sin, math.cos, math.tan
+        sin, cos, tan, fabs, vmin = math.sin, math.cos, math.tan, abs, V_DYN_MIN
         k = 0.5 * h
         kk = k * k
         dv = v1 - v0
@@ -392,16 +393,17 @@ class ResidualModel:
             ddelta = (u - delta) / tau
             ddelta = ddelta if ddelta > -rate else -rate
             ddelta = ddelta if ddelta < rate else rate
-            vxe = vx0 if not vx0 < V_DYN_MIN else V_DYN_MIN
+            vxe = vx0 if not vx0 < vmin else vmin
             sd, cd = sin(delta), cos(delta)
-            cd2 = cd * cd
-            kf = cf * cd2 * cd
-            k0 = cf * cd2 * sd
+            cfc = cf * (cd * cd)
+            kf = cfc * cd
+            k0 = cfc * sd
             kflf = kf * lf
             izv = iz * vxe
+            nd = -(kflf - crlr)
             a11 = -(kf + cr) / vxe
-            a12 = -(kflf - crlr) / vxe - vxe
-            a21 = -(kflf - crlr) / izv
+            a12 = nd / vxe - vxe
+            a21 = nd / izv
             a22 = -(kflf * lf + crlr2) / izv
             b2 = (lf * k0 + tv * delta * w0) / iz
             rhs1 = vy + k * (a11 * vy + a12 * r) + h * k0
@@ -418,11 +420,12 @@ class ResidualModel:
             t = t if t < 1.0 else 1.0
             w = t * t * (3.0 - 2.0 * t)
             r_kin = vx1 * tan(delta) / wb
-            vy_new = w * vy_dyn + (1.0 - w) * lr * r_kin
-            r = w * r_dyn + (1.0 - w) * r_kin
+            omw = 1.0 - w
+            vy_new = w * vy_dyn + omw * lr * r_kin
+            r = w * r_dyn + omw * r_kin
             ay = vx1 * r + (vy_new - vy) / h
             vy = vy_new
-            a = abs(ddelta)
+            a = fabs(ddelta)
             if a > peak:
                 peak = a
         self.delta, self.vy, self.r, self.ay = delta, vy, r, ay
@@ -463,7 +466,14 @@ class ResidualModel:
             self._resync = RESYNC_SAMPLES
         dt = t_sim - self._t if self._t is not None else math.nan
         fresh = isfinite(dt) and 0.0 < dt <= MAX_GAP_S
-        self._track_speed(v_meas, dt if fresh else math.nan)
+        # the alpha-beta tracker of the speed and its rate (_vt, _a); a start or a gap adopts the measurement
+        if fresh:
+            pred = self._vt + self._a * dt
+            e = v_meas - pred
+            self._a = min(ACCEL_MAX_MPS2, max(-ACCEL_MAX_MPS2, self._a + SPEED_BETA * e / dt))
+            self._vt = max(0.0, pred + SPEED_ALPHA * e)
+        else:
+            self._vt, self._a = max(0.0, v_meas), 0.0
         v = max(0.0, v_meas)
         u_rad = self._u_rad
         if not fresh or u_rad is None:
@@ -535,16 +545,6 @@ class ResidualModel:
                                                            grip * _FS2), dt)
         return score
 
-    def _track_speed(self, v_meas: float, dt: float) -> None:
-        """Advance the alpha-beta tracker of the speed and its rate (``_vt``, ``_a``); a start or a gap adopts
-        the measurement."""
-        if not math.isfinite(dt):
-            self._vt, self._a = max(0.0, v_meas), 0.0
-            return
-        pred = self._vt + self._a * dt
-        e = v_meas - pred
-        self._a = min(ACCEL_MAX_MPS2, max(-ACCEL_MAX_MPS2, self._a + SPEED_BETA * e / dt))
-        self._vt = max(0.0, pred + SPEED_ALPHA * e)
 
 class Cusum:
     """One-sided CUSUM on a non-negative score: ``S = max(0, S + x - k)``, alarm when ``S >= h``."""
@@ -643,11 +643,15 @@ class ResidualDetector:
     def on_command(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
         self.sent.add(seq, sw_deg, accel_pct, brake_pct)
 
+    def _model_for(self, config: str) -> ResidualModel | None:
+        """The model a change to ``config`` builds (None: no model for it, scoring off)."""
+        spec = self.models.get(config)
+        return ResidualModel(spec, self.cal) if spec is not None else None
+
     def on_telemetry(self, t_sim: float, echo_seq: int | None, config: str, velocity_mps: float,
                      yaw_rate_radps: float, ay_mps2: float, wheel_speed_radps: Sequence[float]) -> ResidualStep:
         if config != self._config:
-            spec = self.models.get(config)
-            self.model = ResidualModel(spec, self.cal) if spec is not None else None
+            self.model = self._model_for(config)
             self._config = config
             self.cusum.reset()
         if self.model is None:

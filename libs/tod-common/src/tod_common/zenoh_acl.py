@@ -20,7 +20,8 @@ mitm           the relay: subscribe ``tod/*/cmd/operator``, ``tod/*/telemetry/ra
                put ``tod/*/cmd/vehicle``, ``tod/*/telemetry``; answer ``tod/mitm/**``
 detector       subscribe ``tod/*/cmd/operator``, ``tod/*/telemetry``, ``tod/*/context``,
                ``tod/*/mission``, liveliness ``tod/*/alive``; query ``tod/*/mission``;
-               put ``tod/*/alerts``
+               put ``tod/*/alerts``; liveliness token and subscriber
+               ``tod/detector/shard/**`` (partitioned detectors' membership)
 infrastructure put and subscribe ``tod/*/context``
 attack-control query ``tod/mitm/**`` (arming attacks over Zenoh; the REST path has its token)
 ============== ====================================================================
@@ -45,6 +46,9 @@ _QUERYABLE = (("declare_queryable", "ingress"), ("query", "egress"), ("reply", "
 _TOKEN = (("liveliness_token", "ingress"),)
 _LIVELINESS_SUB = (("declare_liveliness_subscriber", "ingress"), ("liveliness_token", "egress"),
                    ("liveliness_query", "ingress"), ("reply", "egress"))
+
+#: Liveliness tokens of the partitioned detectors' members (tod_detector.sharding.TOKEN_PREFIX).
+SHARD_TOKENS = "tod/detector/shard/**"
 
 Grant = tuple[tuple[tuple[str, str], ...], tuple[str, ...]]
 
@@ -88,7 +92,8 @@ def role_grants(mitm_forges_context: bool = False) -> dict[str, list[Grant]]:
                  (_QUERYABLE, (f"{keys.MITM_PREFIX}/**",))],
         "detector": [(_SUB, (_k(w, keys.CMD_OPERATOR), _k(w, keys.TELEMETRY), _k(w, keys.CONTEXT),
                              _k(w, keys.MISSION))),
-                     (_LIVELINESS_SUB, (_k(w, keys.ALIVE),)), (_QUERY, (_k(w, keys.MISSION),)),
+                     (_LIVELINESS_SUB, (_k(w, keys.ALIVE), SHARD_TOKENS)), (_TOKEN, (SHARD_TOKENS,)),
+                     (_QUERY, (_k(w, keys.MISSION),)),
                      (_PUT, (_k(w, keys.ALERTS),))],
         "infrastructure": [(_PUT, (_k(w, keys.CONTEXT),)), (_SUB, (_k(w, keys.CONTEXT),))],
         "attack-control": [(_QUERY, (f"{keys.MITM_PREFIX}/**",))],

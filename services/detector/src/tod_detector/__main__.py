@@ -7,6 +7,9 @@ their types and defaults), parsed by pydantic-settings (:mod:`tod_common.cli_set
 from __future__ import annotations
 
 import logging
+import os
+import re
+import socket
 import sys
 import threading
 
@@ -30,6 +33,7 @@ from tod_detector.residual import ResidualCalibration
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.settings import DetectorSettings
+from tod_detector.shard_member import ShardMember
 from tod_detector.store_postgres import PostgresAlertRepository, StoreStartError, is_postgres_url
 from tod_detector.store_sqlite import SqliteAlertRepository
 
@@ -50,7 +54,20 @@ def _no_turn_model(feature_set: str) -> None:
 
 
 def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
-    return make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    if settings.shard_group is not None:  # the router drops a silent shard (and its token) after the lease
+        lease_ms = round(settings.shard_lease_s * 1000)
+        conf.insert_json5("transport/link/tx/lease", str(lease_ms))
+        conf.insert_json5("transport/link/tx/keep_alive", "4")
+    return conf
+
+
+def shard_member_id(settings: DetectorSettings) -> str:
+    """``--shard-member``, else ``<host>-<pid>`` (the host name reduced to the id's characters)."""
+    if settings.shard_member is not None:
+        return settings.shard_member
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "detector"
+    return f"{host}-{os.getpid()}"
 
 
 def open_store(settings: DetectorSettings, registry: CollectorRegistry) -> AlertRepository:
@@ -79,9 +96,12 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
     ), turn_stage=shipped_stage(_no_turn_model), residual=ResidualCalibration.load(), on_error=errors.report)
     try:
         with zenoh.open(zenoh_config(settings)) as session:
+            shard = None if settings.shard_group is None else ShardMember(
+                session, settings.shard_group, shard_member_id(settings), registry)
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
-                                      mission_duty=settings.mission_parse_share, auth=auth)
+                                      mission_duty=settings.mission_parse_share, auth=auth, shard=shard,
+                                      adopt_grace_s=settings.shard_adopt_grace_s)
             app = create_app(settings, repo=repo, vehicles=ConsoleVehicles(core, service.lock, repo),
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry, errors=errors)

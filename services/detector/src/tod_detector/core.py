@@ -438,6 +438,21 @@ class DetectorCore:
         if self.turn_stage is not None:
             self._guard("check.turn_signature", self.turn_stage.forget, vid)
 
+    def release(self, vehicle_id: str) -> bool:
+        """Forget a vehicle another detector now owns (partitioned detectors): its state is dropped without any
+        alert (no stale telemetry, no closed episode: its stream moved, it did not stop). False if unknown."""
+        self._gone.pop(vehicle_id, None)
+        tr = self.tracks.pop(vehicle_id, None)
+        if tr is None:
+            return False
+        self._drop_mission(tr)
+        tr.trace = None
+        self._fresh.pop(vehicle_id, None)
+        self._auth_open.pop(vehicle_id, None)
+        if self.turn_stage is not None:
+            self._guard("check.turn_signature", self.turn_stage.forget, vehicle_id)
+        return True
+
     def _established(self, tr: VehicleTrack) -> bool:
         return tr.last is not None and (tr.telemetry_samples >= self.config.stale_min_samples or tr.ref is not None)
 

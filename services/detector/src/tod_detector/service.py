@@ -34,6 +34,7 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from typing import Any
 
 import zenoh
@@ -47,7 +48,9 @@ from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
-from tod_detector.repository import AlertRepository
+from tod_detector.repository import AlertQuery, AlertRepository
+from tod_detector.shard_member import ShardMember
+from tod_detector.sharding import Inheritance
 from tod_proto import codec, keys, tod_pb2
 
 log = logging.getLogger("tod.detector")
@@ -65,7 +68,7 @@ PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0
 PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 #: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
 WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
-         "publish", "undeclare", "batch")
+         "publish", "undeclare", "batch", "shard")
 #: Every reason of ``tod_detector_rejected_messages_total`` (each series exists at 0 from the start).
 REJECT_REASONS = (*codec.REASONS, "overflow", "too_many_vehicles", REJECT_REASON)
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
@@ -119,6 +122,7 @@ class _Batch:
     lags: list[float] = field(default_factory=list)
     processing: list[float] = field(default_factory=list)
     vehicles: int | None = None
+    skipped: int = 0  # messages of vehicles another shard owns
 
     def count(self, stream: str, result: str) -> None:
         k = (stream, result)
@@ -170,10 +174,14 @@ class DetectorService:
     def __init__(self, session: zenoh.Session, core: DetectorCore, repo: AlertRepository,
                  registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1,
                  errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
-                 auth: AuthConfig = AUTH_OFF) -> None:
+                 auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
+                 adopt_grace_s: float = 30.0) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
-        ``auth``: the keyring and whether authentication is required (off by default)."""
+        ``auth``: the keyring and whether authentication is required (off by default).
+        ``shard``: this detector's membership of a shard group (None: it handles every vehicle); it then
+        handles only the vehicles it owns and inherits the firing alerts of those it adopts, resolving the
+        ones it does not see again within ``adopt_grace_s`` (:mod:`tod_detector.sharding`)."""
         self.tick_s = tick_s
         self.session = session
         self.core = core
@@ -204,17 +212,27 @@ class DetectorService:
         # mission auth failures found by the mission worker, alerted by the ingest worker: (vid, reason, wall ns)
         self._auth_failures: deque[tuple[str, str, int]] = deque(maxlen=MAX_PENDING_AUTH_FAILURES)
         self._auth_failures_lock = threading.Lock()
+        self.shard = shard
+        self.inherit = None if shard is None else Inheritance(shard.me, adopt_grace_s, 4 * core.config.max_vehicles)
+        self._inherit_seen = (0, 0)  # inherit.continued, inherit.resolved already exported
+        self._foreign: OrderedDict[str, None] = OrderedDict()  # vehicles seen that another shard owns (bounded)
+        self._next_shard_check = 0.0
 
     # -- readiness ---------------------------------------------------------------------------------
     def readiness(self) -> dict[str, bool]:
         """``zenoh``: declared and connected to a router or peer right now; ``workers``: the ingest loop
         turns and the mission worker lives (for ``/readyz``, called from the API thread)."""
         ingest = self._heartbeat > 0.0 and time.monotonic() - self._heartbeat < INGEST_STALL_S
-        return {"zenoh": self._declared and connected(self.session),
-                "workers": ingest and self.mission_worker.alive()}
+        checks = {"zenoh": self._declared and connected(self.session),
+                  "workers": ingest and self.mission_worker.alive()}
+        if self.shard is not None:  # its group's members are known (start-up query done, token declared)
+            checks["shard"] = self.shard.ready
+        return checks
 
     # -- Zenoh edges (callbacks only enqueue) ------------------------------------------------------
     def declare(self) -> None:
+        if self.shard is not None:  # members known before the first message is handled
+            self.shard.declare()
         for stream in STREAMS:
             on_sample = self.inbox.callback(stream, max_bytes=codec.MAX_PAYLOAD_BYTES, on_oversized=self._on_oversized)
             self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), on_sample))
@@ -228,7 +246,12 @@ class DetectorService:
         self.metrics.messages.labels(stream=stream, result="rejected").inc()
 
     def _on_mission_sample(self, sample: Any) -> None:
-        self.offer_mission(Received(keys.MISSION, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        key = str(sample.key_expr)
+        if self.shard is not None and (vid := keys.parse_vehicle_key(key, keys.MISSION)) is not None \
+                and not self.shard.membership.mine(vid):  # another shard's vehicle: never parsed here
+            self.shard.skipped.inc()
+            return
+        self.offer_mission(Received(keys.MISSION, key, sample.payload.to_bytes(), time.time_ns()))
 
     def offer_mission(self, item: Received) -> None:
         """Queue one mission sample for the mission worker (never blocks; overflow and superseded are counted)."""
@@ -294,6 +317,12 @@ class DetectorService:
                 return out
             ready, self._parsed = list(self._parsed.values()), {}
         for p in ready:
+            if self.shard is not None:
+                if not self._owns(p.vehicle_id):  # it moved meanwhile
+                    self.shard.skipped.inc()
+                    continue
+                if p.vehicle_id not in self.core.tracks:
+                    self._inherit(p.vehicle_id)
             t0 = time.perf_counter()
             try:
                 with self.lock:
@@ -372,6 +401,8 @@ class DetectorService:
             observe_many(m.processing, b.processing)
         if b.vehicles is not None:
             m.vehicles.set(b.vehicles)
+        if b.skipped and self.shard is not None:
+            self.shard.skipped.inc(b.skipped)
 
     def _handle(self, item: Received, b: _Batch) -> list[Alert]:
         stream = item.stream
@@ -384,6 +415,12 @@ class DetectorService:
             self.metrics.rejected.reject("bad_vehicle_id", item.key[:80])
             b.count(stream, "rejected")
             return []
+        if self.shard is not None:
+            if not self._owns(vid):
+                b.skipped += 1
+                return []
+            if vid not in self.core.tracks:  # adopted (or new): continue its firing alerts, never duplicate them
+                self._inherit(vid)
         try:
             msg = codec.decode(STREAMS[stream], item.payload, key_vehicle=vid)
         except codec.BadMessage as exc:
@@ -437,6 +474,8 @@ class DetectorService:
             log.info("vehicle %s: liveliness token gone", vid)
             return
         self.metrics.liveliness.labels(event="appeared").inc()
+        if self.shard is not None and not self._owns(vid):
+            return
         with self.lock:
             tr = self.core.tracks.get(vid)
             has_mission = tr is not None and tr.ref is not None
@@ -447,6 +486,8 @@ class DetectorService:
         """Persist, then publish, each alert; one that fails is counted and never drops the others."""
         out = []
         for a in new:
+            if self.inherit is not None:
+                a = self.inherit.route(a)
             try:
                 alert, _created = self.repo.upsert(a)  # persisted before it is published
             except Exception as exc:
@@ -504,6 +545,74 @@ class DetectorService:
             self.metrics.processing.observe(time.perf_counter() - t0)
         return self.raise_alerts(new)
 
+    # -- partitioned detectors (tod_detector.sharding) -------------------------------------------------
+    def _owns(self, vid: str) -> bool:
+        """Whether this shard owns ``vid``; one it does not is remembered (bounded) to adopt it at once when the
+        membership changes."""
+        assert self.shard is not None
+        if self.shard.mine(vid):
+            return True
+        if vid not in self._foreign:
+            self._foreign[vid] = None
+            while len(self._foreign) > 4 * self.core.config.max_vehicles:
+                self._foreign.popitem(last=False)
+        return False
+
+    def _inherit(self, vid: str) -> None:
+        """Load the vehicle's firing alerts from the shared store (its previous owner's) to continue them."""
+        assert self.shard is not None and self.inherit is not None
+        try:
+            firing = self.repo.query(AlertQuery(vehicle_id=vid, status=AlertStatus.FIRING), limit=100).items
+        except Exception as exc:
+            self.errors.report("store", exc, f"firing alerts of {vid}")
+            return
+        if (n := self.inherit.adopt(vid, firing, time.monotonic())) > 0:
+            self.shard.inherited.labels(outcome="loaded").inc(n)
+            log.info("vehicle %s: %d firing alert(s) inherited", vid, n)
+
+    def shard_tick(self) -> list[Alert]:
+        """Apply the shard group's joins and leaves (release the vehicles another member owns now, adopt the ones
+        this one owns now), and resolve the inherited alerts whose grace period ended."""
+        assert self.shard is not None and self.inherit is not None
+        if self.shard.poll() is not None:
+            self._reshard()
+        now = time.monotonic()
+        if now < self._next_shard_check:
+            return []
+        self._next_shard_check = now + 0.5
+        out = self.raise_alerts(self.inherit.expired(now, datetime.now(UTC)))
+        continued, resolved = self._inherit_seen
+        self.shard.inherited.labels(outcome="continued").inc(self.inherit.continued - continued)
+        self.shard.inherited.labels(outcome="resolved").inc(self.inherit.resolved - resolved)
+        self._inherit_seen = (self.inherit.continued, self.inherit.resolved)
+        self.shard.owned.set(len(self.core.tracks))
+        return out
+
+    def _reshard(self) -> None:
+        assert self.shard is not None and self.inherit is not None
+        with self.lock:  # released: dropped without alerts (no stale, no gap: the stream moved, it did not stop)
+            released = [vid for vid in self.core.tracks if not self.shard.mine(vid)]
+            for vid in released:
+                self.core.release(vid)
+            self.metrics.vehicles.set(len(self.core.tracks))
+        for vid in released:
+            self._asked.pop(vid, None)
+            self.inherit.release(vid)
+            if (pub := self._pubs.pop(vid, None)) is not None:
+                self._guarded("undeclare", pub.undeclare)
+        adopted = [vid for vid in self._foreign if self.shard.mine(vid)]
+        now = time.monotonic()
+        for vid in adopted:
+            del self._foreign[vid]
+            self._asked.pop(vid, None)
+            self._ask_mission(vid, now)  # its telemetry creates the track; the mission is on its way already
+        for vid in released:
+            self._foreign[vid] = None
+        self.shard.moved.labels(event="released").inc(len(released))
+        self.shard.moved.labels(event="adopted").inc(len(adopted))
+        log.warning("shard %s: members %s; %d vehicle(s) released, %d adopted", self.shard.me,
+                    sorted(self.shard.membership.members), len(released), len(adopted))
+
     def _guarded(self, where: str, fn: Any, *args: Any) -> None:
         try:
             fn(*args)
@@ -525,6 +634,8 @@ class DetectorService:
                 if time.monotonic() >= next_flush:
                     next_flush = time.monotonic() + self.tick_s
                     self._guarded("physics", self.flush)
+                if self.shard is not None:
+                    self._guarded("shard", self.shard_tick)
                 if time.monotonic() >= next_sweep:
                     self.metrics.queue.set(self.inbox.qsize())
                     self.metrics.mission_queue.set(self.missions.qsize())
@@ -536,3 +647,5 @@ class DetectorService:
             self.mission_worker.stop()
             for d in (*self._decl, *self._pubs.values()):
                 self._guarded("undeclare", d.undeclare)
+            if self.shard is not None:
+                self._guarded("undeclare", self.shard.close)

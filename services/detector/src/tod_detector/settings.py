@@ -39,6 +39,19 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     webhook_timeout_s: float = Field(default=5.0, gt=0.0, le=120.0)
     webhook_resend_s: float = Field(default=60.0, gt=0.0, le=3600.0, description="re-send firing alerts this often")
     sse_max_clients: int = Field(default=64, ge=1, le=10_000, description="event-stream clients per stream")
+    shard_group: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_-]{1,64}$", description=(
+        "partitioned detectors: join the shard group NAME (the detectors of a group share the fleet by "
+        "rendezvous hashing of the vehicle id over the live members and one alert store); default: off, this "
+        "detector handles every vehicle"))
+    shard_member: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_-]{1,64}$", description=(
+        "this detector's member id in its shard group (stable across restarts gives it the same vehicles "
+        "back); default: <host>-<pid>"))
+    shard_lease_s: float = Field(default=1.0, ge=0.2, le=10.0, description=(
+        "Zenoh lease of a shard's session: a shard that hangs or loses its link leaves the group after this "
+        "long (a killed one at once)"))
+    shard_adopt_grace_s: float = Field(default=30.0, gt=0.0, le=3600.0, description=(
+        "an adopted vehicle's firing alert that its new shard does not see again within this many seconds is "
+        "resolved by it"))
     sse_send_timeout_s: float = Field(default=10.0, gt=0.0, le=600.0,
                                       description="a stream client that takes longer to accept one event is cut off")
 

@@ -131,7 +131,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
     try:
         fleet = [Vehicle(i, p, recs[p.rec], session, keyring, telemetry_key, epoch, not ns.no_express)
                  for i in range(ns.first, ns.last)
-                 for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked),)]
+                 for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked, ns.attack_frac),)]
         missions = _missions(fleet, keyring)
         queryable: Any = session.declare_queryable(keys.wildcard(keys.MISSION))
         if not ns.no_mission_put:
@@ -211,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--last", type=int, required=True)
     p.add_argument("--seconds", type=float, required=True)
     p.add_argument("--attacked", type=int, default=0)
+    p.add_argument("--attack-frac", type=float, default=0.4,
+                   help="where in the run the attacks of this generator's vehicles start (0..1)")
     p.add_argument("--keys-file", type=Path, default=None)
     p.add_argument("--through-mitm", action="store_true", help="telemetry on telemetry/raw (the MITM relays it)")
     p.add_argument("--no-mission-put", action="store_true")

@@ -2,7 +2,7 @@
 
 No timing assertion (the machine is shared): the JSON has every documented field, the accounting
 closes (offered == accepted + lost, in the detector phase and the ceiling phase), the attacked
-vehicle's attack is found in the alerts the bench received, and --shards answers exit 2.
+vehicle's attack is found in the alerts the bench received; --shards 2 kills one shard and measures the takeover.
 """
 
 from __future__ import annotations
@@ -51,9 +51,32 @@ def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert len(json.loads(out_file.read_text())["runs"]) == 2
 
 
-def test_bench_fleet_shards_not_implemented(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench_fleet.main(["--vehicles", "5", "--shards", "2"]) == 2
-    assert "issue 9 item 4" in capsys.readouterr().err
+@pytest.mark.e2e
+def test_bench_fleet_shards_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--shards 2: two real shards, one killed mid-run; the survivor takes over all its vehicles, no stored alert
+    is lost, and the accounting closes."""
+    out_file = tmp_path / "shards.json"
+    rc = bench_fleet.main(["--vehicles", "8", "--seconds", "10", "--shards", "2", "--json", str(out_file),
+                           "--no-progress", "--drain", "6"])
+    assert rc == 0, capsys.readouterr()
+    (run,) = json.loads(out_file.read_text())["runs"]
+    for key in ("vehicles", "seconds", "msg_rate_nominal", "auth", "machine", "generator", "shards", "wall_s",
+                "detector_source"):
+        assert key in run, key
+    s = run["shards"]
+    assert s["k"] == 2 and len(s["per_shard"]) == 2 and s["victim"] in s["members"]
+    assert sum(p["owns_by_hash"] for p in s["per_shard"]) == 8
+    (dead,) = [p for p in s["per_shard"] if p["killed"]]
+    (alive,) = [p for p in s["per_shard"] if not p["killed"]]
+    assert dead["owned_before_kill"] == dead["owns_by_hash"] and alive["owned_before_kill"] == alive["owns_by_hash"]
+    assert alive["owned_at_end"] == 8 and alive["skipped"] > 0 and alive["accepted"] > 0 and dead["accepted"] > 0
+    t = s["takeover"]
+    assert t["vehicles"] == dead["owns_by_hash"] == t["taken_over"] == t["missions_reinstalled"]
+    assert t["takeover_s"] is not None and t["membership_s"] is not None
+    a = s["alerts"]
+    assert a["stored_before_kill"] > 0 and a["lost"] == 0 and a["firing_left_by_dead_shard"] == 0
+    assert s["offered"] == s["accepted"] + s["lost"] == run["generator"]["published"]
+    assert "takeover" in capsys.readouterr().out
 
 
 def test_fleet_plan_attacks_a_few_and_spreads_phases() -> None:

@@ -80,7 +80,8 @@ field                              meaning
 
 ``--json`` with an existing file holding ``{"runs": [...]}`` appends this run (docs/bench/fleet.json
 collects the sizes); ``tod bench fleet --plot F`` draws its lag p99 and loss against N beside it (``F`` with
-``.png``). ``--shards K`` (K > 1) is issue 9 item 4: not implemented yet (exit 2).
+``.png``). ``--shards K`` (K > 1): K partitioned detectors sharing the fleet, one killed with SIGKILL mid-run,
+the takeover measured (:mod:`tod_lab.bench_shards`, its JSON documented there; the detector phase only).
 Bounded in time: each phase has a deadline; a process that does not answer in time fails the run.
 """
 
@@ -149,7 +150,8 @@ def parse_args(argv: list[str]) -> Options:
                                 "Zenoh router into the real detector, beside the bare ceiling and the naive baseline")
     p.add_argument("--vehicles", type=int, default=100, metavar="N")
     p.add_argument("--seconds", type=float, default=20.0, metavar="S", help="traffic per phase (5..75 s)")
-    p.add_argument("--shards", type=int, default=1, metavar="K", help="detector processes (issue 9 item 4)")
+    p.add_argument("--shards", type=int, default=1, metavar="K",
+                   help="K partitioned detector processes, one killed mid-run (takeover; tod_lab.bench_shards)")
     p.add_argument("--through-mitm", action="store_true", help="telemetry relayed by the real MITM (--insider)")
     p.add_argument("--no-auth", action="store_true", help="no message authentication (default: signed, required)")
     p.add_argument("--json", type=Path, default=None, metavar="F", help="write (or append to {runs: [...]}) here")
@@ -172,6 +174,10 @@ def parse_args(argv: list[str]) -> Options:
         p.error("--vehicles must be in 1..20000")
     if not 5.0 <= ns.seconds <= 75.0:
         p.error("--seconds must be in [5, 75]")
+    if not 1 <= ns.shards <= 16:
+        p.error("--shards must be in 1..16")
+    if ns.shards > 1 and ns.through_mitm:
+        p.error("--shards with --through-mitm: not supported (the shards measure the detectors alone)")
     return Options(ns.vehicles, ns.seconds, ns.shards, ns.through_mitm, not ns.no_auth, ns.json, ns.generators,
                    ns.attacked, ns.drain, not ns.no_ceiling, not ns.no_naive, not ns.no_progress, ns.log_dir,
                    ns.print_json, ns.label, ns.profile_detector, not ns.no_express)
@@ -370,7 +376,9 @@ def _progress(opts: Options) -> Iterator[Progress]:
 
 
 def _generators(opts: Options, run_dir: Path, endpoint: str, recs_path: Path, keys_path: Path | None,
-                phase: str, n_attacked: int) -> list[tuple[Proc, Path]]:
+                phase: str, n_attacked: int, attack_fracs: tuple[float, ...] = ()) -> list[tuple[Proc, Path]]:
+    """``attack_fracs``: where generator ``j``'s attacks start in the run (``attack_fracs[j % len]``; default
+    fleet_gen's 40 %)."""
     g = opts.generators or max(1, math.ceil(opts.vehicles / 1000))
     g = min(g, opts.vehicles)
     out = []
@@ -388,6 +396,8 @@ def _generators(opts: Options, run_dir: Path, endpoint: str, recs_path: Path, ke
             args.append("--no-mission-put")
         if not opts.express:
             args.append("--no-express")
+        if attack_fracs:
+            args += ["--attack-frac", str(attack_fracs[j % len(attack_fracs)])]
         out.append((Proc(f"gen-{phase}-{j}", args, run_dir, pipes=True), stats))
     for p, _ in out:
         p.expect("ready", 120)
@@ -871,16 +881,22 @@ def main(argv: list[str]) -> int:
     opts = parse_args(argv)
     if threading_main():
         signal.signal(signal.SIGTERM, _terminate)
-    if opts.shards != 1:
-        print("tod bench fleet: --shards: not implemented yet: issue 9 item 4 (partitioned detectors)",
-              file=sys.stderr)
-        return 2
     try:
-        out = run(opts)
+        if opts.shards > 1:
+            from tod_lab import bench_shards
+
+            out = bench_shards.run(opts)
+        else:
+            out = run(opts)
     except RuntimeError as exc:
         print(f"tod bench fleet: {exc}", file=sys.stderr)
         return 1
-    print(render(out))
+    if opts.shards > 1:
+        from tod_lab import bench_shards
+
+        print(bench_shards.render(out))
+    else:
+        print(render(out))
     if opts.print_json:
         print(json.dumps(out, indent=1))
     if opts.profile is not None and opts.profile.exists():

@@ -221,3 +221,27 @@ def test_only_attack_control_reaches_the_mitm_queryable(clients: dict[str, Any])
             assert answers(who) == 0, f"{who} reached tod/mitm/**"
     finally:
         queryable.undeclare()
+
+
+@pytest.mark.e2e
+def test_only_detectors_join_a_shard_group(router: str, certs: Path, clients: dict[str, Any]) -> None:
+    """A detector's shard token reaches another detector's liveliness subscriber (partitioned detectors); a token
+    another role declares on the group's keys never does (nobody can fake a member and take vehicles over)."""
+    watcher = zenoh.open(client_config(router, files(certs, "detector")))
+    seen = Collector()
+    sub = watcher.liveliness().declare_subscriber("tod/detector/shard/g/*", seen, history=True)
+    tokens: list[Any] = []
+    try:
+        time.sleep(0.3)
+        for who in ("operator", "vehicle", "mitm", "infrastructure", f"vehicle.{V}"):
+            tokens.append(clients[who].liveliness().declare_token(f"tod/detector/shard/g/{who.replace('.', '-')}"))
+        for member in ("detector", "detector-2"):  # declared after the denied ones: they would have arrived first
+            tokens.append(clients["detector"].liveliness().declare_token(f"tod/detector/shard/g/{member}"))
+        members = lambda: {k.rsplit("/", 1)[1] for k, _ in list(seen.items)}  # noqa: E731
+        assert wait_until(lambda: {"detector", "detector-2"} <= members()), members()
+        assert members() == {"detector", "detector-2"}, members()
+    finally:
+        for t in tokens:
+            t.undeclare()
+        sub.undeclare()
+        watcher.close()

@@ -46,6 +46,15 @@
   (the SSE stream's ``Last-Event-ID``). Listeners (:meth:`listen`) are called after each commit.
 - Schema v3 (lifecycle, change sequence, silences) migrates a v1/v2 file in place: existing
   alerts read back with an open lifecycle and their row id as their change sequence.
+- Several writer processes on one file (partitioned detectors on one host, :mod:`tod_detector.sharding`):
+  safe. Every write is one ``BEGIN IMMEDIATE`` transaction, which takes the file's write lock *before*
+  reading, so the fingerprint lookup and the insert or merge are atomic across processes (one row per
+  fingerprint, every occurrence counted, no ``UNIQUE`` failure), the change counter row is incremented
+  inside it (numbers unique and in commit order for every process), ids are ULIDs with 79 random bits
+  (unique without coordination), and a writer waits up to ``busy_timeout_s`` for the lock. The row count is
+  recounted inside each retention pass (another process's inserts are not in this one's count). A killed
+  writer's open transaction is rolled back by the next opener (WAL), its committed alerts stay. Listeners
+  hear only this process's commits. For several hosts use PostgreSQL.
 - Nothing is bounded silently: SQLite errors (read-only file, lock timeout, disk
   full) of a write propagate to the caller; :meth:`SqliteAlertRepository.writable`
   probes writability without changing anything.
@@ -724,6 +733,8 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
                     " (SELECT seq FROM alerts WHERE updated_at_ns < ? ORDER BY updated_at_ns LIMIT ?)",
                     (cutoff, budget),
                 ).rowcount
+            if self._max_rows > 0:  # recounted: other processes (partitioned detectors) write the file too
+                self._rows = int(self._conn.execute("SELECT count(*) FROM alerts").fetchone()[0]) + by_age
             excess = min(self._rows - by_age - self._max_rows, budget - by_age) if self._max_rows > 0 else 0
             if excess > 0:
                 by_rows = self._conn.execute(

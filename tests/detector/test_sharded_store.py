@@ -1,0 +1,94 @@
+"""One SQLite alert file written by several detector processes at once (partitioned detectors on one host).
+
+Real processes (each its own connection and POSIX locks), real SQLite in WAL mode: one row per fingerprint with
+every occurrence counted, unique ids, a change sequence without holes or repeats in commit order, no write
+failing on the lock, and the row limit holding across the writers.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from tod_detector.repository import AlertQuery
+from tod_detector.store_sqlite import SqliteAlertRepository
+
+WRITER = textwrap.dedent("""
+    import sys
+    from datetime import UTC, datetime
+    from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
+    from tod_detector.store_sqlite import SqliteAlertRepository
+
+    path, w, n, max_rows = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    repo = SqliteAlertRepository(path, max_rows=max_rows, prune_every=10)
+    print("ready", flush=True)
+    sys.stdin.readline()
+    for i in range(n):
+        fp = f"shared-{i % 25}" if i % 2 == 0 else f"own-{w}-{i}"
+        repo.upsert(NewAlert(fingerprint=fp, vehicle_id=f"fv{i % 25:05d}", kind=AlertKind.PHYSICS_RESIDUAL,
+                             severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=float(i),
+                             starts_at=datetime.now(UTC), summary=f"writer {w} write {i}"))
+    repo.close()
+    print("done", flush=True)
+""")
+
+
+def run_writers(path: Path, writers: int, n: int, max_rows: int = 0) -> None:
+    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(path), str(w), str(n), str(max_rows)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for w in range(writers)]
+    for p in procs:
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready", p.stderr
+    for p in procs:  # all at once
+        assert p.stdin is not None
+        p.stdin.write("go\n")
+        p.stdin.flush()
+    for p in procs:
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0 and out.strip() == "done", err[-3000:]
+
+
+def test_writer_processes_deduplicate_number_and_identify_together(tmp_path: Path) -> None:
+    path = tmp_path / "alerts.sqlite"
+    SqliteAlertRepository(path).close()  # the schema exists before the race (the detector's own open does it)
+    writers, n = 3, 300
+    run_writers(path, writers, n)
+    repo = SqliteAlertRepository(path)
+    try:
+        alerts = []
+        cursor = None
+        while True:
+            page = repo.query(AlertQuery(), cursor=cursor, limit=1000)
+            alerts += page.items
+            if (cursor := page.next_cursor) is None:
+                break
+        by_fp = {a.fingerprint: a for a in alerts}
+        assert len(by_fp) == len(alerts)  # one row per fingerprint
+        shared = [a for a in alerts if a.fingerprint.startswith("shared-")]
+        own = [a for a in alerts if a.fingerprint.startswith("own-")]
+        assert len(shared) == 25 and len(own) == writers * n // 2
+        assert sum(a.occurrences for a in shared) == writers * n // 2  # every merge counted, none lost
+        assert all(a.occurrences == 1 for a in own)
+        assert len({a.id for a in alerts}) == len(alerts)
+        assert repo.last_change() == writers * n  # one change per write, across the processes
+        changes = repo.changes(0, limit=1000)
+        seqs = [c.seq for c in changes]
+        assert seqs == sorted(set(seqs))  # in commit order, never repeated
+    finally:
+        repo.close()
+
+
+def test_the_row_limit_holds_across_writer_processes(tmp_path: Path) -> None:
+    path = tmp_path / "alerts.sqlite"
+    SqliteAlertRepository(path).close()
+    run_writers(path, 2, 400, max_rows=50)
+    repo = SqliteAlertRepository(path, max_rows=0)
+    try:
+        rows = len(repo.query(AlertQuery(), limit=1000).items)
+    finally:
+        repo.close()
+    # each writer prunes to the limit every 10 inserts, counting the other's rows too: at most the limit plus
+    # what one pass interval of both writers adds (without the recount each kept ~50 of its own: ~100)
+    assert 50 <= rows <= 50 + 2 * 10, rows

@@ -216,6 +216,7 @@ class DetectorService:
         self.inherit = None if shard is None else Inheritance(shard.me, adopt_grace_s, 4 * core.config.max_vehicles)
         self._inherit_seen = (0, 0)  # inherit.continued, inherit.resolved already exported
         self._foreign: OrderedDict[str, None] = OrderedDict()  # vehicles seen that another shard owns (bounded)
+        self._adopted: OrderedDict[str, None] = OrderedDict()  # vehicles whose firing alerts were loaded (bounded)
         self._next_shard_check = 0.0
 
     # -- readiness ---------------------------------------------------------------------------------
@@ -531,6 +532,7 @@ class DetectorService:
             self.metrics.shed_echoes.inc(echoes)
         for vid in evicted:
             self._asked.pop(vid, None)
+            self._adopted.pop(vid, None)
             pub = self._pubs.pop(vid, None)
             if pub is not None:
                 pub.undeclare()
@@ -561,6 +563,11 @@ class DetectorService:
     def _inherit(self, vid: str) -> None:
         """Load the vehicle's firing alerts from the shared store (its previous owner's) to continue them."""
         assert self.shard is not None and self.inherit is not None
+        if vid in self._adopted:  # once per adoption (a vehicle refused for too_many_vehicles stays untracked)
+            return
+        self._adopted[vid] = None
+        while len(self._adopted) > 4 * self.core.config.max_vehicles:
+            self._adopted.popitem(last=False)
         try:
             firing = self.repo.query(AlertQuery(vehicle_id=vid, status=AlertStatus.FIRING), limit=100).items
         except Exception as exc:
@@ -597,6 +604,7 @@ class DetectorService:
             self.metrics.vehicles.set(len(self.core.tracks))
         for vid in released:
             self._asked.pop(vid, None)
+            self._adopted.pop(vid, None)
             self.inherit.release(vid)
             if (pub := self._pubs.pop(vid, None)) is not None:
                 self._guarded("undeclare", pub.undeclare)

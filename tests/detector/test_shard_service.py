@@ -1,0 +1,139 @@
+"""The detector service as one shard of a group, over a real Zenoh router and a real SQLite store.
+
+Members are real liveliness tokens (another session declares the second member's); samples are handed to the
+ingest path the worker uses (``handle``), the shard's joins and leaves applied by ``shard_tick`` as the worker
+loop does. Default off: a service without a shard handles every vehicle as before.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from helpers import wait_until
+from prometheus_client import CollectorRegistry
+
+from tod_common.zenoh_io import Received, make_config
+from tod_detector.bench_missions import command_message, telemetry_message
+from tod_detector.core import CoreConfig, DetectorCore
+from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
+from tod_detector.repository import AlertQuery
+from tod_detector.service import DetectorService
+from tod_detector.shard_member import ShardMember
+from tod_detector.sharding import owner, token_key
+from tod_detector.store_sqlite import SqliteAlertRepository
+from tod_proto import keys
+
+FLEET = [f"fv{i:05d}" for i in range(12)]
+
+
+def service(session: Any, tmp_path: Path, shard: bool = True, grace_s: float = 30.0
+            ) -> tuple[DetectorService, SqliteAlertRepository, CollectorRegistry]:
+    reg = CollectorRegistry()
+    repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
+    core = DetectorCore(CoreConfig(max_vehicles=64, stale_after_s=0.05, stale_min_samples=3))
+    member = ShardMember(session, "g", "a", reg) if shard else None
+    svc = DetectorService(session, core, repo, reg, shard=member, adopt_grace_s=grace_s)
+    svc.declare()
+    return svc, repo, reg
+
+
+def feed(svc: DetectorService, vids: list[str], seq: int) -> list[Any]:
+    out = []
+    for v in vids:
+        out += svc.handle(Received(keys.TELEMETRY, keys.vehicle_key(v, keys.TELEMETRY),
+                                   telemetry_message(v, seq, 0.1 * seq, float(seq)), time.time_ns()))
+        out += svc.handle(Received(keys.CMD_OPERATOR, keys.vehicle_key(v, keys.CMD_OPERATOR),
+                                   command_message(v, seq, 0.1 * seq), time.time_ns()))
+    return out
+
+
+def value(reg: CollectorRegistry, name: str, **labels: str) -> float:
+    return reg.get_sample_value(name, labels) or 0.0
+
+
+def test_a_join_releases_without_alerts_and_a_leave_adopts(zenoh_endpoint: str, zenoh_client: Any,
+                                                           tmp_path: Path) -> None:
+    svc, repo, reg = service(zenoh_client, tmp_path)
+    other = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    try:
+        assert svc.readiness()["shard"] is True
+        for seq in range(1, 6):
+            assert feed(svc, FLEET, seq) == []
+        assert set(svc.core.tracks) == set(FLEET)  # alone: every vehicle
+        token = other.liveliness().declare_token(token_key("g", "b"))
+        assert wait_until(lambda: (svc.shard_tick(), svc.shard is not None and len(svc.shard.membership.members)
+                                   == 2)[1], 15)
+        b_own = {v for v in FLEET if owner(v, ["a", "b"]) == "b"}
+        assert b_own and b_own != set(FLEET)
+        assert set(svc.core.tracks) == set(FLEET) - b_own  # released at once, no alert
+        assert value(reg, "tod_detector_shard_vehicles_total", event="released") == len(b_own)
+        time.sleep(0.1)  # past stale_after_s: the kept vehicles go stale, the released ones never do here
+        raised = svc.sweep() + feed(svc, FLEET, 6)
+        assert {a.vehicle_id for a in raised} == set(FLEET) - b_own  # stale, then resolved by the new sample
+        assert set(svc.core.tracks) == set(FLEET) - b_own
+        assert value(reg, "tod_detector_shard_skipped_messages_total") == 2 * len(b_own)
+        assert value(reg, "tod_detector_messages_total", stream=keys.TELEMETRY, result="rejected") == 0
+        token.undeclare()
+        assert wait_until(lambda: (svc.shard_tick(), svc.shard is not None and len(svc.shard.membership.members)
+                                   == 1)[1], 15)
+        assert value(reg, "tod_detector_shard_vehicles_total", event="adopted") == len(b_own)
+        assert feed(svc, FLEET, 7) == []  # adopted: handled again, from a fresh state without alerts
+        assert set(svc.core.tracks) == set(FLEET)
+        assert not [a for a in repo.query(AlertQuery()).items if a.vehicle_id in b_own]
+    finally:
+        other.close()
+        repo.close()
+
+
+def stored_firing(repo: SqliteAlertRepository, vid: str, fp: str, kind: AlertKind) -> str:
+    alert, _ = repo.upsert(NewAlert(fingerprint=fp, vehicle_id=vid, kind=kind, severity=Severity.CRITICAL,
+                                    status=AlertStatus.FIRING, starts_at_sim=1.0, starts_at=datetime.now(UTC),
+                                    summary=f"{vid}: stored by a shard that died"))
+    return alert.id
+
+
+def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_duplicated(
+        zenoh_client: Any, tmp_path: Path) -> None:
+    svc, repo, reg = service(zenoh_client, tmp_path, grace_s=0.3)
+    try:
+        vid, quiet = FLEET[0], FLEET[1]
+        continued = stored_firing(repo, vid, "dead-shard-episode", AlertKind.PHYSICS_RESIDUAL)
+        resolved = stored_firing(repo, quiet, "dead-shard-mismatch", AlertKind.INTEGRITY_COMMAND_MISMATCH)
+        kept = stored_firing(repo, quiet, "dead-shard-turn", AlertKind.PHYSICS_TURN_SIGNATURE)
+        feed(svc, [vid, quiet], 1)  # adopted: their firing alerts loaded
+        assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="loaded") == 2
+        # the new owner's core raises the same episode kind for vid: stored into the inherited alert
+        again = NewAlert(fingerprint="new-owner-episode", vehicle_id=vid, kind=AlertKind.PHYSICS_RESIDUAL,
+                         severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=2.0,
+                         starts_at=datetime.now(UTC), summary=f"{vid}: residual")
+        (a,) = svc.raise_alerts([again])
+        assert a.id == continued and a.occurrences == 2
+        (r,) = svc.raise_alerts([again.model_copy(update={"status": AlertStatus.RESOLVED})])
+        assert r.id == continued and r.status is AlertStatus.RESOLVED
+        time.sleep(0.35)
+        svc._next_shard_check = 0.0
+        (done,) = svc.shard_tick()  # the other one was not seen again within the grace period
+        assert done.id == resolved and done.status is AlertStatus.RESOLVED
+        assert done.evidence["resolved_by"] == "shard takeover"
+        assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="continued") == 1
+        assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="resolved") == 1
+        alerts = repo.query(AlertQuery()).items
+        assert sorted(x.id for x in alerts) == sorted([continued, resolved, kept])  # no duplicate
+        assert next(x for x in alerts if x.id == kept).status is AlertStatus.FIRING  # not an episode kind
+    finally:
+        repo.close()
+
+
+def test_without_a_shard_every_vehicle_is_handled(zenoh_client: Any, tmp_path: Path) -> None:
+    svc, repo, reg = service(zenoh_client, tmp_path, shard=False)
+    try:
+        feed(svc, FLEET, 1)
+        assert set(svc.core.tracks) == set(FLEET)
+        assert "shard" not in svc.readiness()
+        assert reg.get_sample_value("tod_detector_shard_skipped_messages_total") is None
+    finally:
+        repo.close()

@@ -37,7 +37,10 @@ field                                  meaning
                                        None if not complete by the end of the traffic), ``membership_s``
                                        (kill -> every survivor's ``tod_detector_shard_members`` is K - 1),
                                        ``missions_reinstalled`` (of those vehicles, with a mission on a
-                                       survivor at the end)
+                                       survivor at the end), ``survivors_queue_at_kill`` (their ingest
+                                       queue depth just before the kill: a survivor handles a message sent
+                                       after the kill only once its queue ahead of it is done, so the
+                                       takeover is the membership change plus the survivor's ingest lag)
 ``shards.alerts``                      ``stored_before_kill`` (alerts in the store at the kill), ``lost`` (of
                                        those, missing at the end: 0 expected), ``firing_left_by_dead_shard``
                                        (episode alerts of the victim's vehicles still firing, last updated
@@ -47,7 +50,8 @@ field                                  meaning
                                        ``detector.alerts``), ``victims_attacked_after_kill`` and
                                        ``victims_detected_after_kill`` (the victim's attacked vehicles whose
                                        attack started after the kill, and of those the ones alerted)
-``shards.lag_hist_s``                  the survivors' ingest lag histogram p50/p99 (merged, whole process)
+``shards.lag_hist_s``                  the survivors' ingest lag histogram p50/p99 (merged, whole process;
+                                       ``clipped``: p99 beyond its last bucket, 2.5 s)
 =====================================  ===================================================================
 """
 
@@ -242,6 +246,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
             prog.update(task, completed=max(0.0, now - t0), info=f"kill {victim} at {kill_at - t0:.1f} s")
             time.sleep(0.25)
         owned_before = {m: set(_vehicles(http, urls[m])) for m in members}
+        queue_at_kill = {m: int(metric(samples(m), "tod_detector_queue_depth")) for m in survivors}
         victim_final = samples(victim)
         cpu[victim] = proc_cpu_s(dets[victim].pid) - cpu0.get(victim, 0.0)
         before_ids = set(_store(db))
@@ -318,13 +323,14 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
         "per_shard": per_shard, "offered": offered, "accepted": accepted, "lost": offered - accepted,
         "takeover": {"vehicles": len(lost_vehicles), "taken_over": len(taken), "takeover_s": _r(takeover_s, 3),
                      "membership_s": _r(membership_s, 3), "poll_s": TAKEOVER_POLL_S,
-                     "missions_reinstalled": missions},
+                     "missions_reinstalled": missions, "survivors_queue_at_kill": queue_at_kill},
         "alerts": {"stored_before_kill": len(before_ids), "lost": len(before_ids - set(store)),
                    "firing_left_by_dead_shard": len(firing_left), "inherited": inherited,
                    "attacked": lat["attacked"], "detected": lat["detected"], "latency_s": lat["latency_s"],
                    "victims_attacked_after_kill": len(late_victims),
                    "victims_detected_after_kill": sum(1 for v in late_victims if v in lat["per_vehicle"])},
-        "lag_hist_s": {"p50": _r(hist.get("p50")), "p99": _r(hist.get("p99"))},
+        "lag_hist_s": {"p50": _r(hist.get("p50")), "p99": _r(hist.get("p99")),
+                       "clipped": bool(hist) and (hist.get("p99") or 0.0) >= 2.5},
     }
     return result, _gen_summary(gstats, opts.seconds)
 
@@ -347,7 +353,9 @@ def render(out: dict[str, Any]) -> str:
         "the takeover)",
         f"  kill -9 {s['victim']} at {s['kill_at_s']} s: membership {t['membership_s']} s, takeover of "
         f"{t['taken_over']}/{t['vehicles']} vehicles {t['takeover_s']} s (poll {t['poll_s']} s), missions "
-        f"reinstalled {t['missions_reinstalled']}",
+        f"reinstalled {t['missions_reinstalled']}; survivors' queue at the kill {t['survivors_queue_at_kill']}, "
+        f"their ingest lag p50 {s['lag_hist_s']['p50']} p99 {s['lag_hist_s']['p99']} s"
+        f"{' (clipped)' if s['lag_hist_s']['clipped'] else ''}",
         f"  alerts: {a['stored_before_kill']} stored before the kill, {a['lost']} lost, "
         f"{a['firing_left_by_dead_shard']} left firing by the dead shard, inherited {a['inherited']}; attacks "
         f"detected {a['detected']}/{a['attacked']} (after the kill on its vehicles: "

@@ -19,6 +19,9 @@ field                                  meaning
 =====================================  ===================================================================
 ``shards.k``, ``members``              K and the member ids
 ``shards.victim``, ``kill_at_s``       the killed member and when (s after the traffic started)
+``shards.missions_installed``          missions the shards accepted before the traffic (of N; waited for at
+                                       most 30 s, ``missions_install_s``; the rest are fetched by their
+                                       owners at the vehicles' first telemetry)
 ``shards.per_shard[]``                 per member: ``owns_by_hash`` (the vehicles rendezvous hashing gives
                                        it among all K), ``owned_before_kill`` (vehicles with live state just
                                        before the kill), ``owned_at_end``, ``accepted`` (telemetry +
@@ -106,6 +109,9 @@ from tod_proto import keys
 GROUP = "bench"
 TAKEOVER_POLL_S = 0.2
 GRACE_S = 5.0
+#: The wait for the missions put at start (a put the router dropped is fetched by its owner at the vehicle's
+#: first telemetry: the run goes on).
+MISSIONS_WAIT_S = 30.0
 
 
 def _ts(text: str | None) -> float | None:
@@ -219,7 +225,9 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
         gens = _generators(opts, run_dir, endpoint, recs_path, keys_path, "detector", n_attacked, ATTACK_FRACS)
         procs.extend(p for p, _ in gens)
         prog.update(task, description="shards: missions", total=n, completed=0)
-        deadline = time.monotonic() + 120
+        t_missions = time.monotonic()
+        deadline = t_missions + MISSIONS_WAIT_S
+        installed = 0.0
         while time.monotonic() < deadline:
             installed = sum(metric(samples(m), "tod_detector_messages_total", stream=keys.MISSION, result="accepted")
                             for m in members)
@@ -227,6 +235,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
             if installed >= n:
                 break
             time.sleep(0.5)
+        missions_s = time.monotonic() - t_missions
         base = {m: samples(m) for m in members}
         alerts_before = len(tap.got)
         t0 = _go(gens)
@@ -291,7 +300,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
     store = _store(db)
     offered = sum(g["published"] for g in gstats)
     span = max(1e-9, opts.seconds)
-    per_shard = []
+    per_shard: list[dict[str, Any]] = []
     for m in members:
         def delta(name: str, m: str = m, **labels: str) -> float:
             return metric(final[m], name, **labels) - metric(base[m], name, **labels)
@@ -305,7 +314,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
             "skipped": int(delta("tod_detector_shard_skipped_messages_total")),
             "rejected_by_cause": {c: v for c, v in causes.items() if v > 0},
             "cpu_pct": round(100 * cpu.get(m, 0.0) / max(1e-9, share), 1), "rss_mb": round(rss[m], 1)})
-    accepted = sum(s["accepted"] for s in per_shard)
+    accepted = sum(int(p["accepted"]) for p in per_shard)
     t_kill_iso_s = t_kill
     after_kill = [vid for vid in lost_vehicles if vid in attacked]
     starts: dict[str, int] = {}
@@ -320,6 +329,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
     hist = histogram_summary("\n".join(texts), "tod_detector_ingest_lag_seconds") or {}
     result = {
         "k": k, "members": members, "victim": victim, "kill_at_s": round(t_kill - t0, 2),
+        "missions_installed": int(installed), "missions_install_s": round(missions_s, 1),
         "per_shard": per_shard, "offered": offered, "accepted": accepted, "lost": offered - accepted,
         "takeover": {"vehicles": len(lost_vehicles), "taken_over": len(taken), "takeover_s": _r(takeover_s, 3),
                      "membership_s": _r(membership_s, 3), "poll_s": TAKEOVER_POLL_S,

@@ -7,16 +7,19 @@ loop does. Default off: a service without a shard handles every vehicle as befor
 
 from __future__ import annotations
 
+import os
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import pytest
 import zenoh
 from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import Received, make_config
+from tod_detector.__main__ import parse_settings, shard_member_id, zenoh_config
 from tod_detector.bench_missions import command_message, telemetry_message
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
@@ -137,3 +140,16 @@ def test_without_a_shard_every_vehicle_is_handled(zenoh_client: Any, tmp_path: P
         assert reg.get_sample_value("tod_detector_shard_skipped_messages_total") is None
     finally:
         repo.close()
+
+
+def test_the_shard_settings() -> None:
+
+    s = parse_settings(["--shard-group", "site1", "--shard-member", "det-a", "--shard-lease-s", "2"])
+    assert (s.shard_group, shard_member_id(s)) == ("site1", "det-a")
+    assert zenoh_config(s).get_json("transport/link/tx/lease") == "2000"
+    assert parse_settings([]).shard_group is None  # off by default
+    assert shard_member_id(parse_settings(["--shard-group", "g"])).endswith(f"-{os.getpid()}")
+    for bad in (["--shard-member", "x"], ["--shard-group", "a/b"], ["--shard-group", "g", "--shard-lease-s", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            parse_settings(bad)
+        assert exc.value.code == 2, bad

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from tod_common.secoc import AuthSettings
@@ -54,6 +54,12 @@ class DetectorSettings(ServiceSettings, AuthSettings):
         "resolved by it"))
     sse_send_timeout_s: float = Field(default=10.0, gt=0.0, le=600.0,
                                       description="a stream client that takes longer to accept one event is cut off")
+
+    @model_validator(mode="after")
+    def _shard_member_needs_a_group(self) -> DetectorSettings:
+        if self.shard_member is not None and self.shard_group is None:
+            raise ValueError("shard_member is set without shard_group: name the group (--shard-group NAME) too")
+        return self
 
     @field_validator("db")
     @classmethod

@@ -67,6 +67,7 @@ field                              meaning
 ``detector.rest_alerts_s``         ``GET /api/v1/alerts?limit=100`` latency p50/p99/max (s), one request per
                                    poll during the traffic (an operator reading alerts), ``errors``
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
+``detector.router_cpu_pct``        the Zenoh router process's CPU % of one core over the run (for sizing routers)
 ``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
                                    for at most 120 s, ``missions_install_s``)
 ``ceiling``                        the sink: ``offered``, ``decoded``, ``lost``, ``lag_s`` (exact p50/p99/
@@ -533,7 +534,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         alerts_before = len(tap.got)
         t0 = _go(gens)
         cpu0: float | None = None
-        mitm_cpu0 = 0.0
+        mitm_cpu0 = router_cpu0 = 0.0
+        router = next((p for p in procs if p.name == "router"), None)
         prog.update(task, description=f"detector: {n} vehicles", total=opts.seconds, completed=0)
         polls: list[tuple[float, float]] = []
         rest_lat: list[float] = []
@@ -548,6 +550,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
             if cpu0 is None and now >= t0:
                 cpu0 = proc_cpu_s(det.pid)
                 mitm_cpu0 = proc_cpu_s(mitm.pid) if mitm is not None else 0.0
+                router_cpu0 = proc_cpu_s(router.pid) if router is not None else 0.0
             if not det.alive():
                 raise RuntimeError(f"the detector died; see {det.log_path}")
             t_req = time.time()
@@ -577,6 +580,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         t_end = time.time()
         cpu = proc_cpu_s(det.pid) - (cpu0 if cpu0 is not None else 0.0)
         mitm_cpu = proc_cpu_s(mitm.pid) - mitm_cpu0 if mitm is not None and cpu0 is not None else None
+        router_cpu = proc_cpu_s(router.pid) - router_cpu0 if router is not None and cpu0 is not None else None
         gstats = _gen_stats(gens, timeout=opts.seconds + 30)
         for p, _ in gens:
             procs.remove(p)
@@ -625,6 +629,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         "alerts": _alert_latency(tap.got[alerts_before:], gstats, n),
         "drain_s": round(max(0.0, t_end - (t0 + opts.seconds)), 2),
         "mitm_cpu_pct": None if mitm_cpu is None else round(100 * mitm_cpu / span, 1),
+        "router_cpu_pct": None if router_cpu is None else round(100 * router_cpu / span, 1),
         "rest_alerts_s": {"p50": _r(pct(rest_lat, 50)), "p99": _r(pct(rest_lat, 99)),
                           "max": _r(max(rest_lat, default=None)),
                           "requests": len(rest_lat), "errors": len(rest_err)},
@@ -785,7 +790,8 @@ def render(out: dict[str, Any]) -> str:
             f"{' CLIPPED at 2.5 s' if d['lag_hist_s']['clipped'] else ''}; queue max {d['queue_depth_max']}",
             f"            CPU {d['cpu_pct']} %, RSS {d['rss_mb']} MB, {d['us_per_msg_cpu']} us CPU/msg; "
             f"missions installed {d['missions_installed']}/{out['vehicles']} in {d['missions_install_s']} s"
-            + (f"; MITM CPU {d['mitm_cpu_pct']} %" if d.get("mitm_cpu_pct") is not None else ""),
+            + (f"; MITM CPU {d['mitm_cpu_pct']} %" if d.get("mitm_cpu_pct") is not None else "")
+            + (f"; router CPU {d['router_cpu_pct']} %" if d.get("router_cpu_pct") is not None else ""),
             f"            REST /api/v1/alerts p50 {_ms(d['rest_alerts_s']['p50'])} p99 {_ms(d['rest_alerts_s']['p99'])}"
             f" ({d['rest_alerts_s']['requests']} requests, {d['rest_alerts_s']['errors']} errors)",
             f"            attacks detected {a['detected']}/{a['attacked']}, attack -> alert p50 "

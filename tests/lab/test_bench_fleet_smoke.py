@@ -36,6 +36,7 @@ def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert sum(d["lost_by_cause"].values()) == d["lost"]
     assert d["missions_installed"] == 5
     assert d["rss_mb"] > 0
+    assert d["router_cpu_pct"] is not None and d["router_cpu_pct"] > 0  # the router carried the traffic
     assert d["rest_alerts_s"]["requests"] > 0 and d["rest_alerts_s"]["p99"] is not None
     for key in ("p50", "p99"):
         assert key in d["lag_s"] and key in d["alerts"]["latency_s"]

@@ -102,7 +102,8 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
                                       mission_duty=settings.mission_parse_share, auth=auth, shard=shard,
                                       adopt_grace_s=settings.shard_adopt_grace_s)
-            app = create_app(settings, repo=repo, vehicles=ConsoleVehicles(core, service.lock, repo),
+            vehicles = ConsoleVehicles(core, service.lock, repo, published=service.views.current)
+            app = create_app(settings, repo=repo, vehicles=vehicles,
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry, errors=errors)
             with ApiServer(app, settings.api_host, settings.api_port, name="detector-api"):

@@ -7,8 +7,8 @@ worker decodes, runs the core and persists every alert through the repository
 *before* publishing it on ``tod/<v>/alerts``. Missions are parsed by their own
 thread (:mod:`tod_detector.missions`), so the ingest worker never parses one and
 never holds the lock longer than a message's checks; it only installs the parsed
-reference. The REST API reads the repository and, through the lock, the live
-vehicle state.
+reference. The REST API reads the repository and the vehicle views the ingest worker
+publishes every tick (:mod:`tod_detector.vehicle_views`: no lock shared with the hot path).
 
 Authentication (:mod:`tod_common.secoc`): with a key file, every command, telemetry sample,
 context event and mission is verified after decoding and before the core sees it; one that
@@ -51,6 +51,7 @@ from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertQuery, AlertRepository
 from tod_detector.shard_member import ShardMember
 from tod_detector.sharding import Inheritance
+from tod_detector.vehicle_views import ViewPublisher
 from tod_proto import codec, keys, tod_pb2
 
 log = logging.getLogger("tod.detector")
@@ -68,7 +69,7 @@ PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0
 PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 #: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
 WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
-         "publish", "undeclare", "batch", "shard")
+         "publish", "undeclare", "batch", "shard", "views")
 #: Every reason of ``tod_detector_rejected_messages_total`` (each series exists at 0 from the start).
 REJECT_REASONS = (*codec.REASONS, "overflow", "too_many_vehicles", REJECT_REASON)
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
@@ -192,7 +193,9 @@ class DetectorService:
         self._shed_echoes_seen = 0
         self.errors = self.metrics.errors
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
-        self.lock = threading.Lock()  # guards the core (ingest worker writes, API reads)
+        self.lock = threading.Lock()  # guards the core (ingest and mission hand-over; the API reads self.views)
+        #: the vehicle views the REST API reads (published by the ingest worker every tick)
+        self.views = ViewPublisher()
         self._decl: list[Any] = []
         self._pubs: OrderedDict[str, Any] = OrderedDict()  # alert publishers, least recently used first
         self.seqs = AlertSeqs(max(4 * core.config.max_vehicles, 1024))
@@ -339,6 +342,7 @@ class DetectorService:
                 self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
                 continue
             self.metrics.messages.labels(stream=keys.MISSION, result="accepted").inc()
+            self.views.touch(p.vehicle_id)
             out += self.raise_alerts(new)
             self.metrics.processing.observe(time.perf_counter() - t0)
         return out
@@ -362,6 +366,7 @@ class DetectorService:
         except TooManyVehicles:
             self.metrics.rejected.reject("too_many_vehicles", vid)
             return []
+        self.views.touch(vid)
         return self.raise_alerts(new)
 
     def _verify(self, msg: Any, stream: str) -> Verdict | str:
@@ -456,6 +461,7 @@ class DetectorService:
             self.metrics.rejected.reject("too_many_vehicles", vid)
             b.count(stream, "rejected")
             return []
+        self.views.touch(vid)
         if needs_mission and (not known or stream == keys.TELEMETRY):
             self._ask_mission(vid, now)
         b.count(stream, "accepted")
@@ -530,6 +536,8 @@ class DetectorService:
                 self.metrics.shed_gaps.labels(stream=s).inc(n)
         if echoes > 0:
             self.metrics.shed_echoes.inc(echoes)
+        self.views.touch_all(a.vehicle_id for a in new)  # stale marks
+        self.views.touch_all(evicted)
         for vid in evicted:
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
@@ -602,6 +610,7 @@ class DetectorService:
             for vid in released:
                 self.core.release(vid)
             self.metrics.vehicles.set(len(self.core.tracks))
+        self.views.touch_all(released)
         for vid in released:
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
@@ -620,6 +629,10 @@ class DetectorService:
         self.shard.moved.labels(event="adopted").inc(len(adopted))
         log.warning("shard %s: members %s; %d vehicle(s) released, %d adopted", self.shard.me,
                     sorted(self.shard.membership.members), len(released), len(adopted))
+
+    def publish_views(self) -> int:
+        """Publish the views of the vehicles touched since the last call (the API reads them); how many."""
+        return self.views.publish(self.core, self.lock)
 
     def _guarded(self, where: str, fn: Any, *args: Any) -> None:
         try:
@@ -642,6 +655,7 @@ class DetectorService:
                 if time.monotonic() >= next_flush:
                     next_flush = time.monotonic() + self.tick_s
                     self._guarded("physics", self.flush)
+                    self._guarded("views", self.publish_views)
                 if self.shard is not None:
                     self._guarded("shard", self.shard_tick)
                 if time.monotonic() >= next_sweep:

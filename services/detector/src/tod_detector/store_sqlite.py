@@ -1,7 +1,10 @@
 """SQLite alert repository: the embedded default behind :class:`~tod_detector.repository.AlertRepository`.
 
-- One connection (WAL, ``synchronous=NORMAL``) guarded by a lock, so the ingest
-  worker can write while uvicorn's threads read.
+- One writer connection (WAL, ``synchronous=NORMAL``) guarded by a lock, and a small pool of
+  read-only connections (:data:`READERS`) for the reads (queries, one alert, changes, firing counts,
+  silences): in WAL mode a reader sees every committed write and never waits for the writer, so the
+  API's reads never queue behind the ingest worker's upserts (issue 9). An in-memory database has
+  no second connection: its reads share the writer's under the lock.
 - Deduplication by fingerprint: an ``upsert`` of a known fingerprint merges into
   the stored alert (same id, same start) and increments ``occurrences``.
 - Ids are ``alr-`` + a 26-character ULID (48-bit ms timestamp + 80 random bits,
@@ -73,6 +76,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -152,6 +156,8 @@ _CURSOR_TEXT = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
 _CURSOR_BODY = re.compile(r"^v1\.([0-9]{1,19})$")
 _MAX_SEQ = 2**63 - 1
 _ULID_MAX_MS = (1 << 48) - 1
+#: Read-only connections a file store opens at most (each read takes one; more concurrent reads wait).
+READERS = 4
 _log = logging.getLogger(__name__)
 
 
@@ -420,6 +426,7 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
         self._throttle = Throttle(60.0)
         self._rows = 0
         self._conn = sqlite3.connect(self.path, timeout=busy_timeout_s, isolation_level=None, check_same_thread=False)
+        self._readers = None if self.path in ("", ":memory:") else _Readers(self.path, busy_timeout_s)
         try:
             self._setup()
             self._rows = int(self._conn.execute("SELECT count(*) FROM alerts").fetchone()[0])
@@ -463,6 +470,17 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
 
     def _transaction(self) -> _Txn:
         return _Txn(self._conn)
+
+    @contextmanager
+    def _reading(self) -> Iterator[sqlite3.Connection]:
+        """A connection for one read: a pooled read-only one (never waits for the writer), or the writer's
+        under the lock for an in-memory database."""
+        if self._readers is None:
+            with self._lock:
+                yield self._conn
+        else:
+            with self._readers.conn() as conn:
+                yield conn
 
     def schema_version(self) -> int:
         with self._lock:
@@ -541,20 +559,20 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
         return stored
 
     def changes(self, after: int, limit: int = 500) -> list[Change]:
-        with self._lock:
-            rows = self._conn.execute(
+        with self._reading() as conn:
+            rows = conn.execute(
                 "SELECT change_seq, body FROM alerts WHERE change_seq > ? ORDER BY change_seq LIMIT ?",
                 (max(min(after, _MAX_SEQ), -1), max(1, min(limit, MAX_PAGE))),
             ).fetchall()
         return [Change(int(seq), Alert.model_validate_json(body)) for seq, body in rows]
 
     def last_change(self) -> int:
-        with self._lock:
-            return int(self._conn.execute("SELECT seq FROM alert_changes WHERE id = 1").fetchone()[0])
+        with self._reading() as conn:
+            return int(conn.execute("SELECT seq FROM alert_changes WHERE id = 1").fetchone()[0])
 
     def firing_by_vehicle(self) -> dict[str, tuple[int, Severity]]:
-        with self._lock:
-            rows = self._conn.execute(
+        with self._reading() as conn:
+            rows = conn.execute(
                 "SELECT vehicle_id, severity, count(*) FROM alerts WHERE status = ? GROUP BY vehicle_id, severity",
                 (AlertStatus.FIRING.value,),
             ).fetchall()
@@ -564,14 +582,14 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
 
     def silences(self) -> list[Silence]:
         now = clamp_time(self._clock())
-        with self._lock:
-            rows = self._conn.execute("SELECT body FROM silences ORDER BY seq DESC LIMIT ?", (MAX_SILENCES,))
+        with self._reading() as conn:
+            rows = conn.execute("SELECT body FROM silences ORDER BY seq DESC LIMIT ?", (MAX_SILENCES,))
             return [with_status(Silence.model_validate_json(b), now) for (b,) in rows.fetchall()]
 
     def get_silence(self, silence_id: str) -> Silence | None:
         now = clamp_time(self._clock())
-        with self._lock:
-            row = self._conn.execute("SELECT body FROM silences WHERE id = ?", (silence_id,)).fetchone()
+        with self._reading() as conn:
+            row = conn.execute("SELECT body FROM silences WHERE id = ?", (silence_id,)).fetchone()
         return None if row is None else with_status(Silence.model_validate_json(row[0]), now)
 
     def add_silence(self, spec: SilenceSpec, created_by: str) -> Silence:
@@ -650,8 +668,8 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
         )
 
     def get(self, alert_id: str) -> Alert | None:
-        with self._lock:
-            row = self._conn.execute("SELECT body FROM alerts WHERE id = ?", (alert_id,)).fetchone()
+        with self._reading() as conn:
+            row = conn.execute("SELECT body FROM alerts WHERE id = ?", (alert_id,)).fetchone()
         return None if row is None else Alert.model_validate_json(row[0])
 
     def query(self, q: AlertQuery, *, cursor: str | None = None, limit: int = 100) -> Page:
@@ -687,8 +705,8 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
             sql += " WHERE " + " AND ".join(where)
         sql += " ORDER BY seq DESC LIMIT ?"
         args.append(limit + 1)
-        with self._lock:
-            rows = self._conn.execute(sql, args).fetchall()
+        with self._reading() as conn:
+            rows = conn.execute(sql, args).fetchall()
         items = [Alert.model_validate_json(body) for _seq, body in rows[:limit]]
         next_cursor = encode_cursor(int(rows[limit - 1][0])) if len(rows) > limit else None
         return Page(items=items, next_cursor=next_cursor)
@@ -790,7 +808,64 @@ class SqliteAlertRepository(RetentionSchedule, Notifier):
         with self._lock:
             if not self._closed:
                 self._closed = True
+                if self._readers is not None:
+                    self._readers.close()
                 self._conn.close()
+
+
+class _Readers:
+    """At most ``size`` read-only connections to one database file, opened on demand and reused."""
+
+    def __init__(self, path: str, timeout_s: float, size: int = READERS) -> None:
+        self._path = path
+        self._timeout_s = timeout_s
+        self._size = size
+        self._free: list[sqlite3.Connection] = []
+        self._opened = 0
+        self._closed = False
+        self._cond = threading.Condition()
+
+    @contextmanager
+    def conn(self) -> Iterator[sqlite3.Connection]:
+        c: sqlite3.Connection | None = None
+        with self._cond:
+            while True:
+                if self._closed:
+                    raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+                if self._free:
+                    c = self._free.pop()
+                    break
+                if self._opened < self._size:
+                    self._opened += 1
+                    break
+                self._cond.wait()
+        if c is None:
+            try:
+                c = sqlite3.connect(self._path, timeout=self._timeout_s, isolation_level=None,
+                                    check_same_thread=False)
+                c.execute("PRAGMA query_only=ON")
+            except BaseException:
+                with self._cond:
+                    self._opened -= 1
+                    self._cond.notify()
+                raise
+        try:
+            yield c
+        finally:
+            with self._cond:
+                if self._closed:
+                    c.close()
+                else:
+                    self._free.append(c)
+                self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            for c in self._free:
+                c.close()
+            self._free.clear()
+            self._cond.notify_all()
 
 
 class _Txn:

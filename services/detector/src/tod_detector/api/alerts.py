@@ -6,14 +6,14 @@ from collections.abc import AsyncIterator, Callable
 from datetime import UTC, datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Path, Query
+from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, ConfigDict, Field
 
 from tod_common.problems import ProblemError, responses, unprocessable
 from tod_detector import lifecycle
 from tod_detector.api.deps import Repo, StreamsDep, Writer, admitted
-from tod_detector.api.params import ALERT_ID_PATTERN, BAD_CURSOR, IsoDateTime
+from tod_detector.api.params import ALERT_ID_PATTERN, BAD_CURSOR, IsoDateTime, json_body
 from tod_detector.model import Alert, AlertKind, AlertStatus, LifecycleState, Severity
 from tod_detector.repository import CURSOR_PATTERN, MAX_PAGE, AlertQuery, exact_ns
 from tod_detector.streams import parse_last_event_id
@@ -46,6 +46,7 @@ class NewComment(_Body):
     "`lifecycle` filters on the operator's state (open, acknowledged, resolved). "
     "Follow `next_cursor` for older alerts: pages stay stable while new alerts arrive and old ones "
     "are pruned by the retention policy.",
+    response_model=AlertPage,
     responses=responses(422),
 )
 def list_alerts(
@@ -62,7 +63,7 @@ def list_alerts(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Page size")] = 100,
     lifecycle: Annotated[LifecycleState | None, Query(description="The operator's state")] = None,
-) -> AlertPage:
+) -> Response:
     # any datetime the parser accepts (years 1..9999, offsets up to +-24 h) is a valid bound: the store
     # compares it exactly with its clamped times; comparing in exact ns cannot overflow like astimezone()
     if since is not None and until is not None and exact_ns(since) > exact_ns(until):
@@ -75,7 +76,7 @@ def list_alerts(
         if cursor is None:
             raise
         raise unprocessable([{"name": "cursor", "reason": BAD_CURSOR}]) from None
-    return AlertPage(items=page.items, next_cursor=page.next_cursor)
+    return json_body(AlertPage(items=page.items, next_cursor=page.next_cursor))
 
 
 @router.get(

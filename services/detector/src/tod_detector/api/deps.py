@@ -3,11 +3,15 @@
 ``Repo``, ``Vehicles``, ``StreamsDep``, ``Registry``, ``Readiness`` read the app's parts; ``Writer`` is
 the principal of a write's bearer token (set by :class:`tod_common.tokens.WriteGuard` before routing,
 checked again here where the middleware is absent) and documents the bearer scheme in OpenAPI.
+
+Every dependency is ``async``: FastAPI runs a plain ``def`` dependency in its thread pool, and each such hop
+is two thread wake-ups that, while the ingest worker holds the GIL, wait up to a switch interval each (issue
+9: ``/api/v1/alerts`` p99 while ingesting 1,000 vehicles). These only read ``app.state``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Annotated, cast
 
 from fastapi import Depends, Request, Security
@@ -60,19 +64,39 @@ async def _writer(request: Request,
     return principal
 
 
-def admitted(stream: str) -> Callable[[Request], None]:
+def admitted(stream: str) -> Callable[[Request], Awaitable[None]]:
     """A dependency refusing a new ``stream`` client over the limit (503): it runs before the response starts."""
 
-    def admit(request: Request) -> None:
+    async def admit(request: Request) -> None:
         if not _streams(request).admit(stream):
             raise ProblemError(503, "too many event-stream clients; retry later", headers={"Retry-After": "5"})
 
     return admit
 
 
-Repo = Annotated[AlertRepository, Depends(_repo)]
-Vehicles = Annotated[VehicleDirectory, Depends(_vehicles)]
-StreamsDep = Annotated[Streams, Depends(_streams)]
-Registry = Annotated[CollectorRegistry, Depends(_registry)]
-Readiness = Annotated[Callable[[], dict[str, bool]], Depends(_readiness)]
+async def _repo_dep(request: Request) -> AlertRepository:
+    return _repo(request)
+
+
+async def _vehicles_dep(request: Request) -> VehicleDirectory:
+    return _vehicles(request)
+
+
+async def _streams_dep(request: Request) -> Streams:
+    return _streams(request)
+
+
+async def _registry_dep(request: Request) -> CollectorRegistry:
+    return _registry(request)
+
+
+async def _readiness_dep(request: Request) -> Callable[[], dict[str, bool]]:
+    return _readiness(request)
+
+
+Repo = Annotated[AlertRepository, Depends(_repo_dep)]
+Vehicles = Annotated[VehicleDirectory, Depends(_vehicles_dep)]
+StreamsDep = Annotated[Streams, Depends(_streams_dep)]
+Registry = Annotated[CollectorRegistry, Depends(_registry_dep)]
+Readiness = Annotated[Callable[[], dict[str, bool]], Depends(_readiness_dep)]
 Writer = Annotated[str, Depends(_writer)]

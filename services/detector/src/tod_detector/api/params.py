@@ -7,7 +7,8 @@ from collections.abc import Mapping
 from datetime import datetime
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator
+from fastapi import Response
+from pydantic import BaseModel, BeforeValidator
 
 ALERT_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 BAD_CURSOR = "not a cursor returned by this API (use next_cursor)"
@@ -28,3 +29,10 @@ IsoDateTime = Annotated[datetime, BeforeValidator(_iso_only)]
 def reason(name: str, error: Mapping[str, Any]) -> str:
     """The 422 reason of one bad parameter: pydantic's message (one text for any bad cursor)."""
     return BAD_CURSOR if name == "cursor" else str(error.get("msg", ""))
+
+
+def json_body(model: BaseModel) -> Response:
+    """``model`` as the JSON response, serialized once by pydantic (the route declares it as its
+    ``response_model`` for the schema). FastAPI would validate the returned model again and serialize it
+    in a second thread-pool hop; a page of 100 alerts with their evidence traces is ~1 MB of JSON."""
+    return Response(model.model_dump_json(), media_type="application/json")

@@ -11,6 +11,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from tod_common.problems import ProblemError, responses
 from tod_detector.api.deps import StreamsDep, Vehicles, admitted
+from tod_detector.api.params import json_body
 from tod_detector.views import VEHICLE_ID_PATTERN, VehicleList, VehicleState
 
 router = APIRouter(prefix="/api/v1/vehicles", tags=["vehicles"])
@@ -24,9 +25,9 @@ _MISSION_SCHEMA: dict[str, Any] = {
 }
 
 
-@router.get("", summary="The vehicles the detector knows")
-def list_vehicles(vehicles: Vehicles) -> VehicleList:
-    return VehicleList(items=vehicles.list_vehicles())
+@router.get("", summary="The vehicles the detector knows", response_model=VehicleList)
+def list_vehicles(vehicles: Vehicles) -> Response:
+    return json_body(VehicleList(items=vehicles.list_vehicles()))
 
 
 @router.get(
@@ -47,13 +48,14 @@ async def fleet_stream(streams: StreamsDep) -> AsyncIterator[ServerSentEvent]:
     "/{vehicle_id}",
     summary="A vehicle's live state",
     description="Position, speed, heading, mission progress, health and its latest alerts (at most 10).",
+    response_model=VehicleState,
     responses=responses(404, 422),
 )
-def get_vehicle(vehicle_id: VehicleId, vehicles: Vehicles) -> VehicleState:
+def get_vehicle(vehicle_id: VehicleId, vehicles: Vehicles) -> Response:
     state = vehicles.vehicle(vehicle_id)
     if state is None:
         raise ProblemError(404, f"no vehicle with id {vehicle_id}")  # pattern-checked: safe to echo
-    return state
+    return json_body(state)
 
 
 @router.get(

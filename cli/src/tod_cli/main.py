@@ -18,7 +18,8 @@ commands:
   eval      reproduce and beat the paper's tables (Table 3, Table 5, FPR, delays, ROC AUC)
   keys      generate, rotate and show the message-authentication key file; `tod keys bench`
   certs     generate the Zenoh mesh's CA, router and per-role client certificates (TLS, mTLS, ACL)
-  bench     benchmarks: physics, relay, fuzz, missions, fleet (load test), console (browser)
+  bench     benchmarks: physics, relay, fuzz, missions, fleet (load test), memory (10,000 vehicles),
+            rest (REST latency under ingest load), console (browser)
 
 `tod <command> --help` shows the options of a command.
 """
@@ -85,6 +86,8 @@ BENCHES: dict[str, str] = {
     "fuzz": "tod_detector.fuzz",
     "missions": "tod_detector.bench_missions",
     "fleet": "tod_lab.bench_fleet",
+    "memory": "tod_lab.bench_memory",
+    "rest": "tod_lab.bench_rest",
     "console": "tod_lab.bench_console",
 }
 

@@ -77,7 +77,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections import OrderedDict
+from array import array
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -594,24 +594,114 @@ class SentCommand:
     brake_pct: float
 
 
+#: The largest seq a :class:`SentRing` holds (the header's ``seq`` is a uint64).
+SEQ_MAX = 2**64 - 1
+
+
 class SentRing:
-    """The operator's recent commands by seq (bounded; the oldest are evicted)."""
+    """The operator's recent commands by seq: the last ``size`` distinct seqs by most recent insertion (adding a
+    seq again replaces its command and makes it the newest; the oldest are evicted).
+
+    Compact (issue 9: 10,000 vehicles hold two rings each within the 1 GB budget): flat typed arrays in
+    insertion order, 33 bytes an entry (the seq, the three values, a live flag), instead of an ``OrderedDict``
+    of command objects (~250 bytes an entry, ~125 KiB a full ring). An entry is appended at the end; a re-added
+    seq's older entry is marked dead; beyond ``size`` live entries the oldest are marked dead from the front;
+    when the arrays are full the entries still in the window move to the front (one C ``memmove``; the dead
+    ones are dropped only when the window is all there is). A lookup tries the slot a consecutive seq stream
+    puts it in, then searches the window (the arrays' C ``index``). Exactly the ``OrderedDict`` it replaces
+    (pinned by a property test), for seqs in 0..:data:`SEQ_MAX`.
+    """
+
+    __slots__ = ("_alive", "_cap", "_end", "_live", "_max", "_seq", "_start", "_val", "size")
 
     def __init__(self, size: int = 512) -> None:
+        if size < 1:
+            raise ValueError("size must be >= 1")
         self.size = size
-        self._d: OrderedDict[int, SentCommand] = OrderedDict()
+        self._cap = size + max(8, size // 8)
+        self._seq = array("Q", bytes(8 * self._cap))
+        self._val = array("d", bytes(24 * self._cap))
+        self._alive = bytearray(self._cap)
+        self._start = 0  # window [start, end): every live entry is in it, oldest first
+        self._end = 0
+        self._live = 0
+        self._max = -1  # >= every seq in the window (a seq above it is not held: no search)
+
+    def _find(self, seq: int) -> int:
+        """The slot of ``seq``'s live entry, or -1."""
+        end, seqs, alive = self._end, self._seq, self._alive
+        if end == 0 or not 0 <= seq <= self._max:
+            return -1
+        i = end - 1 - (seqs[end - 1] - seq)  # where a stream of consecutive seqs put it
+        if self._start <= i < end and seqs[i] == seq and alive[i]:
+            return i
+        i = self._start
+        while True:
+            try:
+                i = seqs.index(seq, i, end)
+            except ValueError:
+                return -1
+            if alive[i]:
+                return i
+            i += 1
+
+    def _make_room(self) -> None:
+        s, e = self._start, self._end
+        if s == 0:  # the window fills the arrays (re-added seqs left dead entries): keep the live ones only
+            keep = [i for i in range(e) if self._alive[i]]
+            for j, i in enumerate(keep):
+                self._seq[j] = self._seq[i]
+                self._val[3 * j:3 * j + 3] = self._val[3 * i:3 * i + 3]
+            n = len(keep)
+            self._alive[:] = bytes(n * [1] + (self._cap - n) * [0])
+        else:
+            n = e - s
+            self._seq[:n] = self._seq[s:e]
+            self._val[:3 * n] = self._val[3 * s:3 * e]
+            self._alive[:n] = self._alive[s:e]
+            self._alive[n:] = bytes(self._cap - n)
+        self._start, self._end = 0, n
+        self._max = max(self._seq[:n]) if n else -1
 
     def add(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
-        self._d[seq] = SentCommand(sw_deg, accel_pct, brake_pct)
-        self._d.move_to_end(seq)
-        while len(self._d) > self.size:
-            self._d.popitem(last=False)
+        if not 0 <= seq <= SEQ_MAX:
+            raise ValueError("seq must be a uint64")
+        alive = self._alive
+        old = self._find(seq)
+        if old >= 0:
+            alive[old] = 0
+            self._live -= 1
+        if self._end == self._cap:
+            self._make_room()
+        e = self._end
+        self._seq[e] = seq
+        v = self._val
+        v[3 * e] = sw_deg
+        v[3 * e + 1] = accel_pct
+        v[3 * e + 2] = brake_pct
+        alive[e] = 1
+        self._max = max(self._max, seq)
+        self._end = e + 1
+        self._live += 1
+        s = self._start
+        while self._live > self.size:
+            if alive[s]:
+                alive[s] = 0
+                self._live -= 1
+            s += 1
+        while s < self._end and not alive[s]:
+            s += 1
+        self._start = s
 
     def get(self, seq: int) -> SentCommand | None:
-        return self._d.get(seq)
+        i = self._find(seq)
+        if i < 0:
+            return None
+        v = self._val
+        return SentCommand(v[3 * i], v[3 * i + 1], v[3 * i + 2])
 
     def __len__(self) -> int:
-        return len(self._d)
+        return self._live
 
 
 @dataclass(frozen=True, slots=True)

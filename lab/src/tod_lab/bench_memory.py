@@ -26,6 +26,8 @@ before the missions; it slows the run ~2x and its own bookkeeping is excluded fr
 JSON fields: ``vehicles``, ``ticks``, ``auth``, ``rss_mb`` {setup, missions, traffic, filled}, ``per_vehicle_bytes``,
 ``target_mb`` (1024), ``within_target``, ``messages``, ``alerts``, ``tracked`` (the core's vehicles at the end),
 ``with_mission`` (of them), ``sent_rings_min_fill`` (the least filled sent-command ring of any vehicle, of 512),
+``publish_views_ms`` (mean, max: the ingest worker's publication of the REST API's vehicle views, every vehicle
+touched since the previous tick),
 ``wall_s`` {missions, traffic, fill}, ``top_allocations`` [{where, mb, blocks}], ``loadavg`` (1-minute, before,
 after).
 """
@@ -132,6 +134,7 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
         t0 = time.monotonic()
         task = prog.add_task("traffic", total=ticks, info="")
         messages = alerts = 0
+        publish_s: list[float] = []  # the ingest worker's publication of the API's vehicle views, per tick
         for k in range(ticks):
             items = []
             for vid, rec, off, tel, cmd in fleet:
@@ -144,7 +147,11 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
             for j in range(0, len(items), INGEST_BATCH):
                 alerts += len(svc.handle_batch(items[j:j + INGEST_BATCH]))
             alerts += len(svc.flush())
-            svc.publish_views()
+            publish = getattr(svc, "publish_views", None)  # the REST API's views (absent before issue 9's)
+            if publish is not None:
+                tp = time.perf_counter()
+                publish()
+                publish_s.append(time.perf_counter() - tp)
             messages += len(items)
             prog.update(task, completed=k + 1, info=f"RSS {rss_mb():.0f} MB")
         alerts += len(svc.sweep())
@@ -187,7 +194,10 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
             "rss_mb": {k: round(v, 1) for k, v in rss.items()}, "per_vehicle_bytes": round(per_vehicle),
             "target_mb": TARGET_MB, "within_target": rss["filled"] <= TARGET_MB, "messages": messages,
             "alerts": alerts, "tracked": tracked, "with_mission": missions,
-            "sent_rings_min_fill": min(fill, default=0), "wall_s": wall, "top_allocations": top_allocs,
+            "sent_rings_min_fill": min(fill, default=0), "wall_s": wall,
+            "publish_views_ms": {"mean": round(1000 * sum(publish_s) / len(publish_s), 2) if publish_s else None,
+                                 "max": round(1000 * max(publish_s), 2) if publish_s else None},
+            "top_allocations": top_allocs,
             "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)]}
 
 
@@ -208,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['loadavg'][1]}")
     print(f"  RSS setup {r['setup']} MB, missions {r['missions']} MB, traffic {r['traffic']} MB, "
           f"filled {r['filled']} MB (target {TARGET_MB} MB: {'ok' if res['within_target'] else 'EXCEEDED'})")
-    print(f"  per vehicle {res['per_vehicle_bytes'] / 1024:.1f} KiB; wall {res['wall_s']}")
+    print(f"  per vehicle {res['per_vehicle_bytes'] / 1024:.1f} KiB; wall {res['wall_s']}; views published in "
+          f"{res['publish_views_ms']} ms per tick")
     for a in res["top_allocations"]:
         print(f"  {a['mb']:8.2f} MB {a['blocks']:9d} blocks  {a['where']}")
     if ns.json is not None:

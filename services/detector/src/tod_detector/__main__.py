@@ -6,6 +6,7 @@ their types and defaults), parsed by pydantic-settings (:mod:`tod_common.cli_set
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import re
@@ -107,6 +108,11 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
                              registry=registry, errors=errors)
             with ApiServer(app, settings.api_host, settings.api_port, name="detector-api"):
+                # everything built so far (modules, the app, the models) lives as long as the process: out of the
+                # cyclic collector's full passes, which stop every thread (the REST API's p99 under ingest load:
+                # ~330k -> ~150k objects scanned per pass, pauses 0.8 -> 0.4 s per 12 s at 1,000 vehicles)
+                gc.collect()
+                gc.freeze()
                 service.run(stop)
     finally:
         repo.close()

@@ -405,6 +405,9 @@ class DetectorCore:
             tr = self.tracks[vehicle_id] = VehicleTrack(vehicle_id)
             if self.residual_calibration is not None:
                 tr.residual = PinnedResidual(self.residual_calibration)
+                # one ring of the operator's sent commands per vehicle: the residual's and the integrity check's
+                # are fed the same commands (on_command; the second add of the newest entry is a no-op)
+                tr.residual.sent = tr.commands.sent
             if self.residual_calibration is not None or self.turn_stage is not None:
                 tr.trace = TraceRing()
             if (open_stale := self._gone.pop(vehicle_id, None)) is not None:

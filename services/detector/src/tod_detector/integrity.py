@@ -42,6 +42,11 @@ class CommandIntegrity:
         #: echoes of an unknown seq not counted because the detector had shed commands (``on_echo(shed=True)``)
         self.excused_unknown = 0
 
+    @property
+    def sent(self) -> SentRing:
+        """The operator's recent commands (the core shares the ring with the vehicle's residual detector)."""
+        return self._sent
+
     def on_sent(self, seq: int, sw: float, acc: float, brk: float) -> None:
         self._sent.add(seq, sw, acc, brk)
 

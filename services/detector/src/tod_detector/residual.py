@@ -609,7 +609,8 @@ class SentRing:
     when the arrays are full the entries still in the window move to the front (one C ``memmove``; the dead
     ones are dropped only when the window is all there is). A lookup tries the slot a consecutive seq stream
     puts it in, then searches the window (the arrays' C ``index``). Exactly the ``OrderedDict`` it replaces
-    (pinned by a property test), for seqs in 0..:data:`SEQ_MAX`.
+    (pinned by a property test), for seqs in 0..:data:`SEQ_MAX`. Adding the newest entry again is a no-op (as
+    for the ``OrderedDict``), so two checks fed the same commands share one ring.
     """
 
     __slots__ = ("_alive", "_cap", "_end", "_live", "_max", "_seq", "_start", "_val", "size")
@@ -666,7 +667,10 @@ class SentRing:
     def add(self, seq: int, sw_deg: float, accel_pct: float, brake_pct: float) -> None:
         if not 0 <= seq <= SEQ_MAX:
             raise ValueError("seq must be a uint64")
-        alive = self._alive
+        alive, e, v = self._alive, self._end, self._val
+        if e and self._seq[e - 1] == seq and alive[e - 1] and v[3 * e - 3] == sw_deg and v[3 * e - 2] == accel_pct \
+                and v[3 * e - 1] == brake_pct:
+            return  # the newest entry again (a ring shared by two checks): nothing changes
         old = self._find(seq)
         if old >= 0:
             alive[old] = 0
@@ -675,7 +679,6 @@ class SentRing:
             self._make_room()
         e = self._end
         self._seq[e] = seq
-        v = self._val
         v[3 * e] = sw_deg
         v[3 * e + 1] = accel_pct
         v[3 * e + 2] = brake_pct

@@ -22,6 +22,7 @@ def test_bench_memory_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     doc = json.loads(out.read_text())
     for key in ("vehicles", "ticks", "auth", "rss_mb", "per_vehicle_bytes", "target_mb", "within_target",
                 "messages", "alerts", "tracked", "with_mission", "sent_rings_min_fill", "wall_s", "top_allocations",
+                "gc_full_pass_ms", "gc_tracked_objects", "publish_views_ms",
                 "loadavg"):
         assert key in doc, key
     assert doc["vehicles"] == doc["tracked"] == doc["with_mission"] == 200 and doc["messages"] == 200 * 3 * 2

@@ -27,7 +27,8 @@ JSON fields: ``vehicles``, ``ticks``, ``auth``, ``rss_mb`` {setup, missions, tra
 ``target_mb`` (1024), ``within_target``, ``messages``, ``alerts``, ``tracked`` (the core's vehicles at the end),
 ``with_mission`` (of them), ``sent_rings_min_fill`` (the least filled sent-command ring of any vehicle, of 512),
 ``publish_views_ms`` (mean, max: the ingest worker's publication of the REST API's vehicle views, every vehicle
-touched since the previous tick),
+touched since the previous tick), ``gc_full_pass_ms`` and ``gc_tracked_objects`` (one full pass of the cyclic
+garbage collector over this state, which stops every thread, and the objects it walks),
 ``wall_s`` {missions, traffic, fill}, ``top_allocations`` [{where, mb, blocks}], ``loadavg`` (1-minute, before,
 after).
 """
@@ -174,6 +175,10 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
                 prog.update(task, completed=i + 1, info=f"RSS {rss_mb():.0f} MB")
         wall["fill"] = round(time.monotonic() - t0, 1)
         gc.collect()
+        tg = time.perf_counter()
+        gc.collect()  # a full pass over this state: how long the cyclic collector stops every thread
+        gc_full_ms = round(1000 * (time.perf_counter() - tg), 1)
+        gc_objects = len(gc.get_objects())
         rss["filled"] = rss_mb()
         top_allocs: list[dict[str, Any]] = []
         if top:
@@ -197,7 +202,7 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
             "sent_rings_min_fill": min(fill, default=0), "wall_s": wall,
             "publish_views_ms": {"mean": round(1000 * sum(publish_s) / len(publish_s), 2) if publish_s else None,
                                  "max": round(1000 * max(publish_s), 2) if publish_s else None},
-            "top_allocations": top_allocs,
+            "gc_full_pass_ms": gc_full_ms, "gc_tracked_objects": gc_objects, "top_allocations": top_allocs,
             "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)]}
 
 
@@ -220,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
           f"filled {r['filled']} MB (target {TARGET_MB} MB: {'ok' if res['within_target'] else 'EXCEEDED'})")
     print(f"  per vehicle {res['per_vehicle_bytes'] / 1024:.1f} KiB; wall {res['wall_s']}; views published in "
           f"{res['publish_views_ms']} ms per tick")
+    print(f"  a full gc pass over {res['gc_tracked_objects']} tracked objects: {res['gc_full_pass_ms']} ms")
     for a in res["top_allocations"]:
         print(f"  {a['mb']:8.2f} MB {a['blocks']:9d} blocks  {a['where']}")
     if ns.json is not None:

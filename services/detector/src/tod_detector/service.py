@@ -324,31 +324,37 @@ class DetectorService:
             if not self._parsed:
                 return out
             ready, self._parsed = list(self._parsed.values()), {}
-        for p in ready:
-            if self.shard is not None:
-                if not self._owns(p.vehicle_id):  # it moved meanwhile
-                    self.shard.skipped.inc()
+        accepted = 0
+        try:
+            for p in ready:
+                if self.shard is not None:
+                    if not self._owns(p.vehicle_id):  # it moved meanwhile
+                        self.shard.skipped.inc()
+                        continue
+                    if p.vehicle_id not in self.core.tracks:
+                        self._inherit(p.vehicle_id)
+                t0 = time.perf_counter()
+                try:
+                    with self.lock:
+                        new = self.core.on_reference(p.vehicle_id, p.reference, time.monotonic(),
+                                                      geojson=p.mission.geojson)
+                        self.metrics.vehicles.set(len(self.core.tracks))
+                except TooManyVehicles:
+                    self.metrics.rejected.reject("too_many_vehicles", p.vehicle_id)
+                    self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
                     continue
-                if p.vehicle_id not in self.core.tracks:
-                    self._inherit(p.vehicle_id)
-            t0 = time.perf_counter()
-            try:
-                with self.lock:
-                    new = self.core.on_reference(p.vehicle_id, p.reference, time.monotonic(),
-                                                  geojson=p.mission.geojson)
-                    self.metrics.vehicles.set(len(self.core.tracks))
-            except TooManyVehicles:
-                self.metrics.rejected.reject("too_many_vehicles", p.vehicle_id)
-                self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
-                continue
-            except ValueError as exc:  # a reference the core cannot use (the parser's bounds are tighter)
-                self.metrics.rejected.reject("malformed", f"mission: {exc}")
-                self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
-                continue
-            self.metrics.messages.labels(stream=keys.MISSION, result="accepted").inc()
-            self.views.touch(p.vehicle_id)
-            out += self.raise_alerts(new)
-            self.metrics.processing.observe(time.perf_counter() - t0)
+                except ValueError as exc:  # a reference the core cannot use (the parser's bounds are tighter)
+                    self.metrics.rejected.reject("malformed", f"mission: {exc}")
+                    self.metrics.messages.labels(stream=keys.MISSION, result="rejected").inc()
+                    continue
+                accepted += 1
+                self.views.touch(p.vehicle_id)
+                out += self.raise_alerts(new)
+                self.metrics.processing.observe(time.perf_counter() - t0)
+        finally:
+            if accepted:  # in the REST API's views before it is counted
+                self._guarded("views", self.publish_views)
+                self.metrics.messages.labels(stream=keys.MISSION, result="accepted").inc(accepted)
         return out
 
     def _mission_auth_failures(self) -> list[Alert]:
@@ -388,7 +394,11 @@ class DetectorService:
     def handle_batch(self, items: Sequence[Received]) -> list[Alert]:
         """Handle samples in order; the metrics of the batch are exported once at its end (counters by their
         total, histograms bucket by bucket, :func:`observe_many`). A sample whose handling raises is counted
-        in the internal errors and never drops the others."""
+        in the internal errors and never drops the others.
+
+        A batch smaller than :data:`INGEST_BATCH` (the worker keeps up) publishes the vehicle views before its
+        metrics are exported, so a message counted there is in the REST API's views; under saturation they are
+        published every :data:`VIEWS_PERIOD_S` by :meth:`run`."""
         b = _Batch()
         stored: list[Alert] = []
         try:
@@ -398,6 +408,8 @@ class DetectorService:
                 except Exception as exc:  # never let one message take the batch (or the detector) down
                     self.errors.report(item.stream, exc)
         finally:
+            if len(items) < INGEST_BATCH:
+                self._guarded("views", self.publish_views)
             self._export(b)
         return stored
 

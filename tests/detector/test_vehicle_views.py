@@ -1,11 +1,11 @@
 """The REST API reads published vehicle views and its own store connections, never a lock of the hot path (issue 9).
 
-The ingest worker publishes an immutable snapshot of the vehicle views every 0.25 s
-(:class:`tod_detector.vehicle_views.ViewPublisher`); ``/api/v1/vehicles`` and friends read it, and the alert
-list reads the SQLite store through a read-only connection of its own (WAL). The end-to-end test runs the real
-service loop on a real Zenoh session, telemetry published over the router, the real app behind uvicorn, and
-answers while the test holds both the core's lock and the store's writer lock: an API that took either would
-block there (and the request time out).
+The ingest worker publishes an immutable snapshot of the vehicle views (after each batch while it keeps up, every
+0.25 s when saturated: :class:`tod_detector.vehicle_views.ViewPublisher`); ``/api/v1/vehicles`` and friends read it,
+and the alert list reads the SQLite store through a read-only connection of its own (WAL). The end-to-end test
+runs the real service loop on a real Zenoh session, telemetry published over the router, the real app behind
+uvicorn, and answers while the test holds both the core's lock and the store's writer lock: an API that took
+either would block there (and the request time out).
 """
 
 from __future__ import annotations

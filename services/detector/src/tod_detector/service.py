@@ -8,7 +8,8 @@ worker decodes, runs the core and persists every alert through the repository
 thread (:mod:`tod_detector.missions`), so the ingest worker never parses one and
 never holds the lock longer than a message's checks; it only installs the parsed
 reference. The REST API reads the repository and the vehicle views the ingest worker
-publishes every :data:`VIEWS_PERIOD_S` (:mod:`tod_detector.vehicle_views`: no lock shared with the hot path).
+publishes (:mod:`tod_detector.vehicle_views`: no lock shared with the hot path) after each batch while it keeps
+up, every :data:`VIEWS_PERIOD_S` when saturated.
 
 Authentication (:mod:`tod_common.secoc`): with a key file, every command, telemetry sample,
 context event and mission is verified after decoding and before the core sees it; one that
@@ -86,9 +87,9 @@ SHED_WINDOW_NS = 2_000_000_000
 #: Most samples the ingest worker takes from the inbox at once (~40 ms of work at saturation: the physics
 #: flush and the sweep run between batches).
 INGEST_BATCH = 256
-#: The ingest worker publishes the REST API's vehicle views this often (wall s): ~3 us per vehicle touched
-#: (measured, ``tod bench memory``), so at most 4 per vehicle per second whatever its message rate; the map's
-#: stream refreshes every 0.5 s.
+#: A saturated ingest worker (full batches) publishes the REST API's vehicle views this often (wall s): ~3 us
+#: per vehicle touched (measured, ``tod bench memory``), so at most 4 per vehicle per second whatever its message
+#: rate; the map's stream refreshes every 0.5 s. A worker that keeps up publishes after every batch.
 VIEWS_PERIOD_S = 0.25
 
 
@@ -198,7 +199,7 @@ class DetectorService:
         self.errors = self.metrics.errors
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.lock = threading.Lock()  # guards the core (ingest and mission hand-over; the API reads self.views)
-        #: the vehicle views the REST API reads (published by the ingest worker every VIEWS_PERIOD_S)
+        #: the vehicle views the REST API reads (published by the ingest worker, see handle_batch and run)
         self.views = ViewPublisher()
         self._decl: list[Any] = []
         self._pubs: OrderedDict[str, Any] = OrderedDict()  # alert publishers, least recently used first

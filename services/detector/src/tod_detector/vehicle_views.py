@@ -2,12 +2,13 @@
 
 The API never takes the core's lock for ``/api/v1/vehicles``, ``/api/v1/vehicles/{id}`` or the map's stream:
 the ingest worker, which owns the core, rebuilds the :class:`VehicleView` of every vehicle it touched since
-its last publication (every 0.25 s) and swaps in a new read-only mapping (:meth:`ViewPublisher.publish`, one reference
+its last publication and swaps in a new read-only mapping (:meth:`ViewPublisher.publish`, one reference
 assignment: a reader holds either the old or the new mapping, never a half-built one). A published mapping
 and its views are never modified afterwards. The work is proportional to the vehicles touched (each one at
 most once per publication, whatever its message count) plus a C-level copy of the mapping, never a Python
-walk over every vehicle. Views lag the core by at most one publication period
-(:data:`tod_detector.service.VIEWS_PERIOD_S`) plus a batch.
+walk over every vehicle. The service publishes after every batch while its ingest worker keeps up (before the
+batch's metrics are exported) and every :data:`tod_detector.service.VIEWS_PERIOD_S` when it is saturated, so
+the views lag the core by at most that period plus a batch.
 
 A view holds the vehicle's :class:`~tod_detector.core.LastTelemetry` by reference: the core replaces that
 object on every sample and never changes it after the sample was handled, so sharing it is safe.

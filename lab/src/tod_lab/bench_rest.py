@@ -206,6 +206,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 if ns.gc_freeze:
                     gc.collect()
                     gc.freeze()
+                if ns.gc_threshold:
+                    gc.set_threshold(*(int(x) for x in ns.gc_threshold.split(",")))
                 worker.start()
                 for f in feeders:
                     f.start()
@@ -264,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--switch-interval", type=float, default=None, metavar="MS",
                    help="override sys.setswitchinterval for this run (ms)")
     p.add_argument("--gc-freeze", action="store_true", help="gc.freeze() once the service is set up")
+    p.add_argument("--gc-threshold", default="", metavar="G0,G1,G2", help="gc.set_threshold for this run")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--client", default=None, help=argparse.SUPPRESS)
     p.add_argument("--vid", default="", help=argparse.SUPPRESS)

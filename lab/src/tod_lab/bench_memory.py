@@ -26,9 +26,10 @@ before the missions; it slows the run ~2x and its own bookkeeping is excluded fr
 JSON fields: ``vehicles``, ``ticks``, ``auth``, ``rss_mb`` {setup, missions, traffic, filled}, ``per_vehicle_bytes``,
 ``target_mb`` (1024), ``within_target``, ``messages``, ``alerts``, ``tracked`` (the core's vehicles at the end),
 ``with_mission`` (of them), ``sent_rings_min_fill`` (the least filled sent-command ring of any vehicle, of 512),
-``publish_views_ms`` (mean, max: the ingest worker's publication of the REST API's vehicle views, every vehicle
-touched since the previous tick), ``gc_full_pass_ms`` and ``gc_tracked_objects`` (one full pass of the cyclic
-garbage collector over this state, which stops every thread, and the objects it walks),
+``publish_views_ms`` (publications, mean, max: the ingest worker's publications of the REST API's vehicle views,
+after each batch and mission install; with every vehicle touched in each tick), ``gc_full_pass_ms`` and
+``gc_tracked_objects`` (one full pass of the cyclic garbage collector over this state, which stops every thread,
+and the objects it walks),
 ``wall_s`` {missions, traffic, fill}, ``top_allocations`` [{where, mb, blocks}], ``loadavg`` (1-minute, before,
 after).
 """
@@ -135,7 +136,6 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
         t0 = time.monotonic()
         task = prog.add_task("traffic", total=ticks, info="")
         messages = alerts = 0
-        publish_s: list[float] = []  # the ingest worker's publication of the API's vehicle views, per tick
         for k in range(ticks):
             items = []
             for vid, rec, off, tel, cmd in fleet:
@@ -150,9 +150,7 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
             alerts += len(svc.flush())
             publish = getattr(svc, "publish_views", None)  # the REST API's views (absent before issue 9's)
             if publish is not None:
-                tp = time.perf_counter()
                 publish()
-                publish_s.append(time.perf_counter() - tp)
             messages += len(items)
             prog.update(task, completed=k + 1, info=f"RSS {rss_mb():.0f} MB")
         alerts += len(svc.sweep())
@@ -190,6 +188,10 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
                                    "mb": round(stat.size / 2**20, 2), "blocks": stat.count})
             tracemalloc.stop()
         tracked = len(core.tracks)
+        pub = getattr(svc, "views", None)
+        views_ms = {"publications": pub.publications,
+                    "mean": round(1000 * pub.publish_s / pub.publications, 2) if pub.publications else None,
+                    "max": round(1000 * pub.publish_max_s, 2)} if pub is not None else None
         fill = [min(len(tr.commands._sent), len(tr.residual.sent) if tr.residual is not None else 0)
                 for tr in core.tracks.values()]
         missions = sum(1 for tr in core.tracks.values() if tr.ref is not None)
@@ -200,8 +202,7 @@ def run(vehicles: int, ticks: int, *, top: int = 0, progress: bool = True) -> di
             "target_mb": TARGET_MB, "within_target": rss["filled"] <= TARGET_MB, "messages": messages,
             "alerts": alerts, "tracked": tracked, "with_mission": missions,
             "sent_rings_min_fill": min(fill, default=0), "wall_s": wall,
-            "publish_views_ms": {"mean": round(1000 * sum(publish_s) / len(publish_s), 2) if publish_s else None,
-                                 "max": round(1000 * max(publish_s), 2) if publish_s else None},
+            "publish_views_ms": views_ms,
             "gc_full_pass_ms": gc_full_ms, "gc_tracked_objects": gc_objects, "top_allocations": top_allocs,
             "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)]}
 
@@ -224,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  RSS setup {r['setup']} MB, missions {r['missions']} MB, traffic {r['traffic']} MB, "
           f"filled {r['filled']} MB (target {TARGET_MB} MB: {'ok' if res['within_target'] else 'EXCEEDED'})")
     print(f"  per vehicle {res['per_vehicle_bytes'] / 1024:.1f} KiB; wall {res['wall_s']}; views published in "
-          f"{res['publish_views_ms']} ms per tick")
+          f"{res['publish_views_ms']} ms")
     print(f"  a full gc pass over {res['gc_tracked_objects']} tracked objects: {res['gc_full_pass_ms']} ms")
     for a in res["top_allocations"]:
         print(f"  {a['mb']:8.2f} MB {a['blocks']:9d} blocks  {a['where']}")

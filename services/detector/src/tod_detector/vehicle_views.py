@@ -17,6 +17,7 @@ object on every sample and never changes it after the sample was handled, so sha
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -65,6 +66,9 @@ class ViewPublisher:
         self._current: Views = EMPTY
         self._dirty: set[str] = set()
         self.publications = 0
+        #: wall time spent publishing (s), in total and the longest publication (``tod bench memory`` prints them)
+        self.publish_s = 0.0
+        self.publish_max_s = 0.0
 
     def current(self) -> Views:
         """The latest published mapping (read-only; never changes once returned)."""
@@ -86,6 +90,7 @@ class ViewPublisher:
         returns how many were rebuilt or dropped. Nothing touched: nothing published."""
         if not self._dirty:
             return 0
+        t0 = time.perf_counter()
         dirty, self._dirty = self._dirty, set()
         new = dict(self._current)
         with lock:
@@ -98,6 +103,9 @@ class ViewPublisher:
                     new[vid] = view_of(tr)
         self._current = MappingProxyType(new)
         self.publications += 1
+        dt = time.perf_counter() - t0
+        self.publish_s += dt
+        self.publish_max_s = max(self.publish_max_s, dt)
         return len(dirty)
 
 

@@ -71,13 +71,18 @@ def test_sizing_plans_from_the_newest_detectors_best_clean_run() -> None:
 
     def run(head: str, n: int, per_cpu_s: float, lost: int) -> dict[str, object]:
         return {"label": "", "vehicles": n, "detector_source": {"git_head": head},
-                "detector": {"msgs_per_cpu_s": per_cpu_s, "lost": lost}, "machine": {"loadavg_before": [1.0]}}
+                "detector": {"msgs_per_cpu_s": per_cpu_s, "lost": lost, "rss_mb": 300.0},
+                "machine": {"loadavg_before": [1.0]}}
 
     doc = {"runs": [run("old", 250, 99_000.0, 0), run("new", 250, 4_000.0, 0), run("new", 500, 9_000.0, 5),
                     run("new", 400, 5_000.0, 0)]}
     cap = bench_report.capacity(doc)
     # the old detector's figure and the lossy run's inflated one are not the capacity
     assert cap["detector"] == "new" and cap["msgs_per_cpu_s"] == 5_000.0 and cap["kept_up_vehicles"] == 400
-    text = "\n".join(bench_report.sizing_markdown(doc))
-    # 5,000 msg/CPU-s = 250 vehicles per core, 175 at 70 %: 2,000 vehicles need 12 shards
-    assert "**175 vehicles per detector shard**" in text and "| 2,000 | 40,000 | 12 | 167 |" in text
+    text = "\n".join(bench_report.sizing_markdown({"fleet.json": doc}))
+    # 5,000 msg/CPU-s = 250 vehicles per core, 175 at 70 %: 2,000 vehicles need 12 shards and a spare
+    assert "**175 vehicles per detector shard**" in text and "| 2,000 | 40,000 | 13 | 154 (167) | – |" in text
+    mem = {"vehicles": 10, "per_vehicle_bytes": 2**20, "rss_mb": {"setup": 100.0, "filled": 110.0}}
+    text = "\n".join(bench_report.sizing_markdown({"fleet.json": doc, "memory.json": mem}))
+    # the 400-vehicle run's 300 MB less 400 x 1 MiB of state, plus 167 vehicles x 1 MiB
+    assert "| 2,000 | 40,000 | 13 | 154 (167) | 67 MB |" in text

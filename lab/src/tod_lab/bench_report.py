@@ -26,6 +26,8 @@ from tod_lab.eval_report import rewrite_readme
 #: README block name -> the benchmark JSON under docs/bench/
 README_JSON = {"fleet": "fleet.json", "throughput": "fleet-throughput.json", "console": "console.json",
                "sizing": "fleet.json"}
+#: The sizing table's inputs (fleet.json is required, the others are used when present).
+SIZING_JSON = ("fleet.json", "memory.json", "fleet-shards.json")
 #: Messages per vehicle per second: one Telemetry and one ControlCommand every 100 ms.
 MSGS_PER_VEHICLE_S = 20
 #: A detector process is planned at this share of its core (headroom for bursts, missions, the API).
@@ -107,28 +109,63 @@ def capacity(doc: dict[str, Any]) -> dict[str, Any]:
     best = max(clean, key=lambda r: r["detector"].get("msgs_per_cpu_s") or 0.0)
     kept_up = max((r["vehicles"] for r in mine if r.get("detector", {}).get("lost") == 0), default=None)
     per_cpu_s = float(best["detector"]["msgs_per_cpu_s"])
+    routed = [(r["detector"]["router_cpu_pct"], r["detector"]["throughput_msgs_s"]) for r in mine
+              if r.get("detector", {}).get("router_cpu_pct") and r["detector"].get("throughput_msgs_s")]
+    # the router's CPU per message it carried to the detector (the generator's publications in, the detector out)
+    router_us = min((pct / 100 / rate * 1e6 for pct, rate in routed), default=None)
     return {"detector": newest, "msgs_per_cpu_s": per_cpu_s, "vehicles_per_core": per_cpu_s / MSGS_PER_VEHICLE_S,
             "from_run_vehicles": best["vehicles"], "loadavg": best.get("machine", {}).get("loadavg_before", [None])[0],
             "kept_up_vehicles": kept_up, "ceiling_us_per_msg": best.get("ceiling", {}).get("us_per_msg_cpu"),
-            "rss_mb": best["detector"].get("rss_mb")}
+            "rss_mb": best["detector"].get("rss_mb"), "router_us_per_msg": router_us}
 
 
-def sizing_markdown(doc: dict[str, Any]) -> list[str]:
-    """Detector processes (one core each: a process's ingest is one Python thread) for each planned fleet, at
-    :data:`PLANNED_UTILISATION` of the measured per-core capacity."""
-    cap = capacity(doc)
+def sizing_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
+    """Detector shards for each planned fleet: one core each (a process's ingest is one Python thread), loaded to
+    :data:`PLANNED_UTILISATION` of the measured per-core capacity, plus one spare so that the fleet still fits
+    when a shard dies and the others take its vehicles over; memory from ``memory.json``, the takeover from
+    ``fleet-shards.json``. ``docs``: the JSON of :data:`SIZING_JSON` by file name."""
+    cap = capacity(docs["fleet.json"])
     per_shard = int(cap["vehicles_per_core"] * PLANNED_UTILISATION)
+    mem = docs.get("memory.json")
+    per_vehicle_mb = mem["per_vehicle_bytes"] / 2**20 if mem else None
+    # a real shard's RSS (the fleet run's detector process: Zenoh, the API, the models) less its vehicles' state
+    base_mb = (cap["rss_mb"] - cap["from_run_vehicles"] * per_vehicle_mb
+               if per_vehicle_mb is not None and cap["rss_mb"] else None)
     rows = []
     for n in SIZING_FLEETS:
-        shards = max(1, -(-n // per_shard))
-        rows.append([f"{n:,}", f"{n * MSGS_PER_VEHICLE_S:,}", str(shards), f"{-(-n // shards):,}"])
+        shards = max(1, -(-n // per_shard)) + 1
+        per = -(-n // (shards - 1))  # what each carries after one died
+        ram = "–" if per_vehicle_mb is None or base_mb is None else f"{base_mb + per * per_vehicle_mb:,.0f} MB"
+        rows.append([f"{n:,}", f"{n * MSGS_PER_VEHICLE_S:,}", f"{shards}", f"{-(-n // shards):,} ({per:,})", ram])
     lines = [f"Measured per-core capacity of the detector at {cap['detector']}: "
              f"{cap['msgs_per_cpu_s']:,.0f} messages per CPU second = {cap['vehicles_per_core']:,.0f} vehicles "
-             "at 10 Hz "
-             f"(the {cap['from_run_vehicles']:,}-vehicle run, load average {_n(cap['loadavg'], '{:.1f}')}; the largest "
-             f"fleet one process kept up with: {_n(cap['kept_up_vehicles'])} vehicles); planned at "
-             f"{PLANNED_UTILISATION:.0%} of a core: **{per_shard:,} vehicles per detector shard**.", "",
-             *_md_table(["vehicles", "messages/s", "detector shards (1 core each)", "vehicles per shard"], rows)]
+             f"at 10 Hz (the {cap['from_run_vehicles']:,}-vehicle run of `fleet.json`, load average "
+             f"{_n(cap['loadavg'], '{:.1f}')}; the largest fleet one process kept up with: "
+             f"{_n(cap['kept_up_vehicles'])} vehicles). Planned at {PLANNED_UTILISATION:.0%} of a core: "
+             f"**{per_shard:,} vehicles per detector shard**, plus one spare shard.", ""]
+    if cap["router_us_per_msg"] is not None:
+        lines += [f"Zenoh router: {cap['router_us_per_msg']:,.1f} µs of CPU per message it delivered "
+                  f"(`detector.router_cpu_pct` over the detector's throughput): one core routes "
+                  f"~{1e6 / cap['router_us_per_msg'] / MSGS_PER_VEHICLE_S:,.0f} vehicles.", ""]
+    if mem:
+        lines += [f"Memory (`memory.json`, {mem['vehicles']:,} vehicles tracked with missions and filled rings): "
+                  f"{mem['rss_mb']['filled']:,.0f} MB RSS, {mem['per_vehicle_bytes'] / 1024:,.0f} KiB per vehicle; "
+                  f"a shard's RSS below is the fleet run's detector ({_n(cap['rss_mb'])} MB with "
+                  f"{cap['from_run_vehicles']:,} vehicles) scaled by that.", ""]
+    shards_doc = docs.get("fleet-shards.json")
+    if shards_doc:
+        takeovers = [r["shards"]["takeover"]["takeover_s"] for r in shards_doc["runs"]
+                     if r.get("shards", {}).get("takeover", {}).get("takeover_s") is not None
+                     and not r["shards"].get("lag_hist_s", {}).get("clipped")]
+        lost = sum(r["shards"]["alerts"]["lost"] for r in shards_doc["runs"] if "shards" in r)
+        if takeovers:
+            takeovers.sort()
+            lines += [f"Takeover after a shard is killed with SIGKILL (`fleet-shards.json`, the runs whose survivors' "
+                      f"lag stayed below 2.5 s): median {takeovers[len(takeovers) // 2]:.2f} s, "
+                      f"{takeovers[0]:.2f}-{takeovers[-1]:.2f} s over {len(takeovers)} runs; stored alerts lost in all "
+                      f"{len(shards_doc['runs'])} runs: {lost}.", ""]
+    lines += _md_table(["vehicles", "messages/s", "detector shards (1 core each, one spare)",
+                        "vehicles per shard (after one died)", "RSS per shard after one died"], rows)
     return lines
 
 
@@ -150,7 +187,11 @@ def render_readme(text: str, bench_dir: Path) -> str:
         name, table = m.group(2), m.group(3)
         if table not in README_TABLES.get(name, {}):
             raise ValueError(f"unknown README block bench:{name}:{table}")
-        doc = json.loads((bench_dir / README_JSON[name]).read_text(encoding="utf-8"))
+        if name == "sizing":
+            doc: dict[str, Any] = {f: json.loads((bench_dir / f).read_text(encoding="utf-8")) for f in SIZING_JSON
+                                   if f == "fleet.json" or (bench_dir / f).exists()}
+        else:
+            doc = json.loads((bench_dir / README_JSON[name]).read_text(encoding="utf-8"))
         return m.group(1) + "\n".join(README_TABLES[name][table](doc)) + "\n" + m.group(5)
 
     return _BLOCK.sub(block, text)

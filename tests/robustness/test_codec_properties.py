@@ -250,3 +250,124 @@ def test_the_issue_11_regressions_are_rejected_with_out_of_range() -> None:
     with pytest.raises(codec.BadMessage) as err:
         codec.decode(tod_pb2.Telemetry, t.SerializeToString(), key_vehicle=VID)
     assert err.value.reason == "out_of_range"
+
+
+# -- the compiled checker (codec._valid_fn) against the generic walk (codec._check, the reference) -------------
+
+def _reference_decode(cls: type[Message], payload: bytes, key_vehicle: str | None = VID) -> tuple[str, str] | None:
+    """What ``decode`` answered before the compiled checker: the same steps with the generic walk only."""
+    limit = codec.MAX_MISSION_BYTES if cls is tod_pb2.Mission else codec.MAX_PAYLOAD_BYTES
+    if len(payload) > limit:
+        return ("oversized", f"{len(payload)} bytes > {limit}")
+    try:
+        msg = cls.FromString(payload)
+    except Exception:
+        return None  # malformed: decided before any check, the same code in both
+    header = getattr(msg, "header", None)
+    try:
+        if header is not None:
+            if header.schema_version != SCHEMA_VERSION:
+                return ("schema_version", f"schema_version={header.schema_version}")
+            if not keys.valid_vehicle_id(header.vehicle_id):
+                return ("bad_vehicle_id", "header.vehicle_id invalid")
+            if key_vehicle is not None and header.vehicle_id != key_vehicle:
+                return ("key_mismatch", "header.vehicle_id differs from the key")
+        codec._check(msg)
+    except codec.BadMessage as exc:
+        return (exc.reason, exc.detail)
+    return ("ok", "")
+
+
+def _same_verdict(cls: type[Message], msg: Message) -> None:
+    ref_ok = True
+    try:
+        codec._check(msg)
+    except codec.BadMessage:
+        ref_ok = False
+    assert codec._valid_fn(cls)(msg) is ref_ok, msg
+    payload = msg.SerializeToString()
+    want = _reference_decode(cls, payload)
+    try:
+        codec.decode(cls, payload, key_vehicle=VID)
+        got: tuple[str, str] | None = ("ok", "")
+    except codec.BadMessage as exc:
+        got = None if exc.reason == "malformed" else (exc.reason, exc.detail)
+    assert got == want, (got, want)
+
+
+@SETTINGS
+@given(cls=st.sampled_from(KINDS), data=st.data())
+def test_the_compiled_checker_agrees_with_the_generic_walk(cls: type[Message], data: st.DataObject) -> None:
+    """Same verdict, reason and detail (first offending field) for structurally random messages with wild values."""
+    _same_verdict(cls, _build(cls, data.draw(messages(cls.DESCRIPTOR))))
+
+
+def _leaf_paths(desc: Descriptor, depth: int = 0) -> list[tuple[FieldDescriptor, ...]]:
+    out: list[tuple[FieldDescriptor, ...]] = []
+    for f in desc.fields:
+        if f.type == FieldDescriptor.TYPE_MESSAGE:
+            assert f.message_type is not None
+            if depth < 3:
+                out += [(f, *rest) for rest in _leaf_paths(f.message_type, depth + 1)]
+        else:
+            out.append((f,))
+    return out
+
+
+def _edge_values(f: FieldDescriptor) -> list[Any]:
+    owner = f.containing_type.name
+    if f.type in (FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FLOAT):
+        vals = list(EXTREME_FLOATS)
+        lo_hi = codec.RANGES.get(owner, {}).get(f.name)
+        if lo_hi is not None:
+            for b in lo_hi:
+                vals += [b, math.nextafter(b, math.inf), math.nextafter(b, -math.inf)]
+        if f.type == FieldDescriptor.TYPE_FLOAT:
+            vals = [v for v in vals if not math.isfinite(v) or abs(v) < 3e38]
+        return vals
+    if f.type in INT_RANGES:
+        lo, hi = INT_RANGES[f.type]
+        vals = [v for v in EXTREME_INTS if lo <= v <= hi]
+        lo_hi = codec.RANGES.get(owner, {}).get(f.name)
+        if lo_hi is not None:
+            vals += [int(b) + d for b in lo_hi for d in (-1, 0, 1) if lo <= int(b) + d <= hi]
+        return vals
+    if f.type == FieldDescriptor.TYPE_STRING:
+        n = codec.MAX_STR.get(owner, {}).get(f.name, 300)
+        return ["", "x" * n, "x" * (n + 1), "é" * n]
+    return []
+
+
+@pytest.mark.parametrize("cls", KINDS, ids=[k.DESCRIPTOR.name for k in KINDS])
+def test_the_compiled_checker_agrees_on_every_field_at_its_edges(cls: type[Message]) -> None:
+    """Every leaf field (nested too, singular and repeated) at its bounds, one step beyond, NaN, +-inf, huge ints
+    and strings at and over their limit; repeated fields with :data:`COUNTS` elements."""
+    for path in _leaf_paths(cls.DESCRIPTOR):
+        for value in _edge_values(path[-1]):
+            for count in (COUNTS if any(f.is_repeated for f in path) else (1,)):
+                msg = cls()
+                if "header" in cls.DESCRIPTOR.fields_by_name:
+                    msg.header.CopyFrom(codec.header(VID, 1, 1.0, 1))  # type: ignore[attr-defined]
+                _set_path(msg, path, value, count)
+                _same_verdict(cls, msg)
+
+
+#: Element counts of repeated fields: 1, 2 and at and one over every count limit.
+COUNTS = sorted({1, 2, *(n + d for lim in codec.MAX_COUNT.values() for n in lim.values() for d in (0, 1))})
+
+
+def _set_path(target: Any, path: tuple[FieldDescriptor, ...], value: Any, count: int) -> None:
+    """``value`` at ``path``; every repeated field on the way gets ``count`` elements."""
+    f = path[0]
+    if len(path) == 1:
+        if f.is_repeated:
+            getattr(target, f.name).extend([value] * count)
+        else:
+            setattr(target, f.name, value)
+    elif f.is_repeated:
+        for _ in range(count):
+            _set_path(getattr(target, f.name).add(), path[1:], value, count)
+    else:
+        sub = getattr(target, f.name)
+        sub.SetInParent()
+        _set_path(sub, path[1:], value, count)

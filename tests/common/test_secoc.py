@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from tod_common import keyring as kr
@@ -317,3 +317,166 @@ def test_bench_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
     assert secoc.main(["--bench", "-n", "20"]) == 0
     out = capsys.readouterr().out
     assert "telemetry_hmac_verify_us" in out and "context_ed25519_sign_us" in out
+
+
+# -- the cached verifier against the verification as first written (the reference) ----------------------------
+
+def _reference_verify(v: secoc.Verifier, msg: Any, stream: str) -> secoc.Verdict:
+    """``Verifier.verify`` before its caches (commit 4ce070b), on ``v``'s keyring and freshness state."""
+    import hmac as _hmac
+
+    keyring = v.keyring
+    assert keyring is not None
+    if not msg.HasField("auth"):
+        if v.require:
+            raise secoc.AuthError("missing", f"{msg.DESCRIPTOR.name} without an authenticator")
+        return secoc.UNAUTHENTICATED
+    type_name = msg.DESCRIPTOR.full_name
+    vid = str(msg.header.vehicle_id)
+    bind = secoc.binding(vid, stream)
+    auth = msg.auth
+    key_id, alg, epoch, tag = str(auth.key_id), str(auth.alg), int(auth.epoch), bytes(auth.tag)
+    msg.ClearField("auth")
+    want_alg, roles = secoc.POLICY[type_name]
+    key = keyring.get(key_id)
+    if key is None:
+        raise secoc.AuthError("unknown_key", f"key id {key_id[:64]!r} is not held")
+    if key.alg != alg or alg != want_alg or key.role not in roles:
+        raise secoc.AuthError("unknown_key", f"key {key_id} ({key.role}, {key.alg}) may not sign a "
+                                             f"{msg.DESCRIPTOR.name} as {alg[:32]}")
+    if len(tag) != secoc.TAG_BYTES[alg]:
+        raise secoc.AuthError("bad_tag", f"tag of {len(tag)} bytes, expected {secoc.TAG_BYTES[alg]}")
+    data = secoc.auth_input(type_name, bind, key_id, alg, epoch, msg.SerializeToString(deterministic=True))
+    if alg == kr.ALG_HMAC:
+        if not _hmac.compare_digest(keyring.mac(key, vid, data)[:16], tag):
+            raise secoc.AuthError("bad_tag", f"{msg.DESCRIPTOR.name} tag does not verify on {bind}")
+    else:
+        assert key.public is not None
+        try:
+            key.public.verify(tag, data)
+        except secoc.InvalidSignature:
+            raise secoc.AuthError("bad_tag", f"{msg.DESCRIPTOR.name} signature does not verify on {bind}") from None
+    h = msg.header
+    why = v.freshness.check((bind, key.role), epoch, int(h.seq), float(h.t_sim), int(h.t_wall_ns),
+                            repeatable=type_name in secoc.REPEATABLE)
+    if why is not None:
+        raise secoc.AuthError("stale", f"{bind}: {why}")
+    return secoc.Verdict(key.role, key_id)
+
+
+#: Per type: a field record at its default value (or overridden later) that canonical serialization drops.
+_DEFAULT_FIELD = {tod_pb2.ControlCommand: b"\x21" + bytes(8), tod_pb2.Telemetry: b"\x10\x00",
+                  tod_pb2.ContextEvent: b"\x62\x00", tod_pb2.Mission: b"\x1a\x00"}
+
+
+def _reencoded(payload: bytes, cls: Any, sign_on: str) -> list[bytes]:
+    """Non-canonical encodings of ``payload``'s message: an explicit default first, the authenticator first (out
+    of field order), the header twice (merged) and, signed by a key holder over exactly these non-canonical bytes
+    (what a verifier MACing the received bytes would accept and the canonical form rejects), an explicit default."""
+    out = [payload, _DEFAULT_FIELD[cls] + payload]
+    try:
+        m = cls.FromString(payload)
+    except Exception:
+        return out
+    if m.HasField("header"):
+        h = m.header.SerializeToString()
+        out.append(b"\x0a" + bytes([len(h)]) + h + payload)
+    if not m.HasField("auth"):
+        return out
+    a = m.auth.SerializeToString()
+    rec = b"\xf2\x01" + bytes([len(a)]) + a
+    if payload.endswith(rec):
+        out.append(rec + payload[: -len(rec)])
+        key = RING.get(m.auth.key_id)
+        if key is not None and key.alg == kr.ALG_HMAC:
+            m.ClearField("auth")
+            body = _DEFAULT_FIELD[cls] + m.SerializeToString(deterministic=True)
+            data = secoc.auth_input(cls.DESCRIPTOR.full_name, secoc.binding(m.header.vehicle_id, sign_on), key.id,
+                                    key.alg, int(cls.FromString(payload).auth.epoch), body)
+            signed = cls.FromString(payload).auth
+            signed.tag = RING.mac(key, m.header.vehicle_id, data)[:16]
+            s = signed.SerializeToString()
+            out.append(body + b"\xf2\x01" + bytes([len(s)]) + s)
+    return out
+
+
+def _outcome(fn: Any, *args: Any) -> tuple[str, str | None, str | None]:
+    try:
+        verdict = fn(*args)
+    except secoc.AuthError as exc:
+        return ("rejected", exc.reason, str(exc))
+    return ("accepted", verdict.role, verdict.key_id)
+
+
+OTHER_RING = kr.parse_keyring(kr.generate())
+#: (message maker, signer role, stream signed on, stream received on)
+_CASES = [(_cmd, "operator", "cmd/operator", "cmd/vehicle"), (_tel, "vehicle", "telemetry/raw", "telemetry"),
+          (_ev, "operator", "context", "context"), (_ev, "infrastructure", "context", "context"),
+          (_mission, "operator", "mission", "mission"), (_cmd, "vehicle", "cmd/operator", "cmd/operator"),
+          (_tel, "vehicle", "telemetry", "cmd/vehicle")]
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data())
+def test_the_cached_verifier_gives_the_reference_verdict_on_every_stream(data: st.DataObject) -> None:
+    """A stream of signed, replayed, re-ordered, tampered, re-encoded (non-canonical: fields out of order, an
+    explicit default, a duplicated field) and foreign-key messages: the same verdict, reason and detail from the
+    cached verifier as from the reference, message by message, and the same freshness state at the end."""
+    now = [10**18]
+    new = _verifier(require=data.draw(st.booleans()), max_streams=data.draw(st.sampled_from([1, 2, 64])),
+                    clock_ns=lambda: now[0])
+    ref = _verifier(require=new.require, max_streams=new.freshness.max_streams, clock_ns=lambda: now[0])
+    rings = {"vehicle": RING, "operator": RING, "infrastructure": RING}
+    signers: dict[tuple[str, int], secoc.Signer] = {}
+    sent: list[tuple[bytes, Any, str]] = []
+    for _ in range(data.draw(st.integers(1, 30))):
+        make, role, sign_on, recv_on = data.draw(st.sampled_from(_CASES))
+        action = data.draw(st.sampled_from(["fresh", "fresh", "replay", "tamper", "reencode", "foreign", "plain",
+                                            "clock"]))
+        if action == "clock":
+            now[0] += data.draw(st.sampled_from([10**9, 61 * 10**9, -(3 * 10**9)]))
+            continue
+        if action == "replay" and sent:
+            payload, cls, recv_on = data.draw(st.sampled_from(sent))
+        else:
+            vid = data.draw(st.sampled_from(["van-1", "van-2"]))
+            seq = data.draw(st.integers(0, 40))
+            t = data.draw(st.sampled_from([0.0, 1.0, 2.0, 9.0, 30.0]))
+            base = make(seq=seq, vid=vid) if make in (_cmd, _tel) else make(seq=seq)
+            if make in (_cmd, _tel):
+                base.header.t_sim = t
+            base.header.t_wall_ns = now[0] + data.draw(st.sampled_from([0, -(10**9), -(120 * 10**9), 5 * 10**9]))
+            epoch = data.draw(st.sampled_from([1, 2, 3]))
+            ring = OTHER_RING if action == "foreign" else rings[role]
+            signer = signers.setdefault((role, epoch), secoc.Signer(RING, role, epoch=epoch)) \
+                if action != "foreign" else secoc.Signer(ring, role, epoch=epoch)
+            cls = type(base)
+            if action == "plain" or not signer.can_sign(cls.DESCRIPTOR.full_name):
+                payload = base.SerializeToString()
+            else:
+                payload = signer.payload(base, sign_on)
+            if action == "tamper":
+                b = bytearray(payload)
+                i = data.draw(st.integers(0, len(b) - 1))
+                b[i] ^= 1 << data.draw(st.integers(0, 7))
+                payload = bytes(b)
+            elif action == "reencode":  # non-canonical bytes of the same message
+                payload = data.draw(st.sampled_from(_reencoded(payload, cls, sign_on)))
+            sent.append((payload, cls, recv_on))
+        try:
+            m_new, m_ref = cls.FromString(payload), cls.FromString(payload)
+        except Exception:
+            continue
+        try:
+            got = _outcome(new.verify, m_new, recv_on)
+        except ValueError as exc:  # a stream without an authenticator: the same error from both
+            with pytest.raises(ValueError, match=str(exc)):
+                _reference_verify(ref, m_ref, recv_on)
+            continue
+        assert got == _outcome(_reference_verify, ref, m_ref, recv_on)
+        event(f"{got[0]} {got[1]}")
+        assert m_new == m_ref  # the authenticator consumed the same way
+    assert {k: (s.epoch, s.last_seq, s.newest_t_sim, s.newest_wall_ns, list(s.retired))
+            for k, s in new.freshness._streams.items()} == \
+        {k: (s.epoch, s.last_seq, s.newest_t_sim, s.newest_wall_ns, list(s.retired))
+         for k, s in ref.freshness._streams.items()}

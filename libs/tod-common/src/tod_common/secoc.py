@@ -50,6 +50,7 @@ verified, so forgeries cannot poison it. Failures have a bounded reason
 from __future__ import annotations
 
 import argparse
+import hashlib
 import hmac
 import logging
 import os
@@ -306,7 +307,11 @@ class Verifier:
         self.require = require
         self.freshness = Freshness(max_streams, window_s=window_s, skew_s=skew_s, max_age_s=max_age_s,
                                    clock_ns=clock_ns)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the freshness state and the caches below
+        #: (key id, vehicle, type, binding, epoch) -> (key, HMAC state after the prefix), least recently used first
+        self._prefixed: OrderedDict[tuple[str, str, str, str, int], tuple[Key, Any]] = OrderedDict()
+        self._max_prefixed = max_streams
+        self._verdicts: dict[tuple[str, str], Verdict] = {}
 
     @property
     def enabled(self) -> bool:
@@ -315,7 +320,14 @@ class Verifier:
     def verify(self, msg: Message, stream: str) -> Verdict:
         """The verdict on a decoded message that arrived on ``tod/<msg.header.vehicle_id>/<stream>``;
         raises :class:`AuthError` when it must be rejected. The authenticator is consumed: ``msg.auth`` is
-        cleared once it was read (what it said is in the verdict), nothing else of ``msg`` changes."""
+        cleared once it was read (what it said is in the verdict), nothing else of ``msg`` changes.
+
+        Cost (~3 us for a telemetry sample, HMAC): the type's policy, the keyed HMAC state that already absorbed
+        the stream's prefix (domain, type, binding, key id, algorithm, epoch) and the verdict are cached, so a
+        message costs one deterministic serialization (~0.5 us), a state copy and the hashing of its bytes.
+        The tag is not checked over the received bytes with the authenticator cut out: that skips only the
+        serialization, and it would accept what a key holder signed over a non-canonical encoding, which the
+        canonical form rejects (``bad_tag``); telling the two apart needs the serialization again."""
         keyring = self.keyring
         if keyring is None:
             return UNAUTHENTICATED
@@ -323,13 +335,16 @@ class Verifier:
             if self.require:
                 raise AuthError("missing", f"{msg.DESCRIPTOR.name} without an authenticator")
             return UNAUTHENTICATED
-        type_name = msg.DESCRIPTOR.full_name
-        vid = _header_vehicle(msg)
+        cls = type(msg)
+        info = _TYPES.get(cls) or _type_info(cls)
+        type_name, want_alg, roles, repeatable = info
+        m: Any = msg
+        h = m.header
+        vid = str(h.vehicle_id)
         bind = binding(vid, stream)
-        auth: Any = getattr(msg, AUTH_FIELD)
+        auth: Any = m.auth
         key_id, alg, epoch, tag = str(auth.key_id), str(auth.alg), int(auth.epoch), bytes(auth.tag)
         msg.ClearField(AUTH_FIELD)
-        want_alg, roles = POLICY[type_name]
         key = keyring.get(key_id)
         if key is None:
             raise AuthError("unknown_key", f"key id {key_id[:64]!r} is not held")
@@ -338,23 +353,59 @@ class Verifier:
                                            f"{msg.DESCRIPTOR.name} as {alg[:32]}")
         if len(tag) != TAG_BYTES[alg]:
             raise AuthError("bad_tag", f"tag of {len(tag)} bytes, expected {TAG_BYTES[alg]}")
-        data = auth_input(type_name, bind, key_id, alg, epoch, msg.SerializeToString(deterministic=True))
+        body = msg.SerializeToString(deterministic=True)
         if alg == ALG_HMAC:
-            if not hmac.compare_digest(_mac(keyring, key, vid, data), tag):
+            state = self._keyed(keyring, key, vid, type_name, bind, epoch).copy()
+            state.update(body)
+            if not hmac.compare_digest(state.digest()[: TAG_BYTES[ALG_HMAC]], tag):
                 raise AuthError("bad_tag", f"{msg.DESCRIPTOR.name} tag does not verify on {bind}")
         else:
             assert key.public is not None
             try:
-                key.public.verify(tag, data)
+                key.public.verify(tag, auth_input(type_name, bind, key_id, alg, epoch, body))
             except InvalidSignature:
                 raise AuthError("bad_tag", f"{msg.DESCRIPTOR.name} signature does not verify on {bind}") from None
-        h = _header(msg)
         with self._lock:
             why = self.freshness.check((bind, key.role), epoch, int(h.seq), float(h.t_sim), int(h.t_wall_ns),
-                                       repeatable=type_name in REPEATABLE)
+                                       repeatable=repeatable)
+            verdict = self._verdicts.get((key.role, key_id))
+            if verdict is None:
+                if len(self._verdicts) >= MAX_CACHED_VERDICTS:
+                    self._verdicts.clear()
+                verdict = self._verdicts[(key.role, key_id)] = Verdict(key.role, key_id)
         if why is not None:
             raise AuthError("stale", f"{bind}: {why}")
-        return Verdict(key.role, key_id)
+        return verdict
+
+    def _keyed(self, keyring: Keyring, key: Key, vid: str, type_name: str, bind: str, epoch: int) -> Any:
+        """The vehicle's HMAC state after the stream's :func:`auth_input` prefix (cached per stream, LRU)."""
+        ck = (key.id, vid, type_name, bind, epoch)
+        with self._lock:
+            got = self._prefixed.get(ck)
+            if got is not None and got[0] is key:
+                self._prefixed.move_to_end(ck)
+                return got[1]
+        state = hmac.new(keyring.hmac_key(key, vid), auth_input(type_name, bind, key.id, key.alg, epoch, b""),
+                         hashlib.sha256)
+        with self._lock:
+            self._prefixed[ck] = (key, state)
+            self._prefixed.move_to_end(ck)
+            while len(self._prefixed) > self._max_prefixed:
+                self._prefixed.popitem(last=False)
+        return state
+
+
+#: Per message class: (full type name, algorithm, roles that may sign it, repeatable), from :data:`POLICY`.
+_TYPES: dict[type[Message], tuple[str, str, frozenset[str], bool]] = {}
+#: Distinct (role, key id) verdicts kept (a bound: key ids come from the key file, so there are a handful).
+MAX_CACHED_VERDICTS: Final = 256
+
+
+def _type_info(cls: type[Message]) -> tuple[str, str, frozenset[str], bool]:
+    type_name = cls.DESCRIPTOR.full_name
+    alg, roles = POLICY[type_name]
+    info = _TYPES[cls] = (type_name, alg, roles, type_name in REPEATABLE)
+    return info
 
 
 # -- the service edge: settings, config, metrics ---------------------------------------------------
@@ -440,8 +491,9 @@ class AuthGate:
                                 ["stream"], registry=registry)
         self.seconds = Histogram(f"{prefix}_auth_verify_seconds", "Time to verify one authenticator",
                                  buckets=VERIFY_BUCKETS, registry=registry)
+        self._verified_by_stream: dict[str, Any] = {}  # the counter's children (a labels() lookup costs ~1 us)
         for stream in streams:
-            self.verified.labels(stream=stream)
+            self._verified_by_stream[stream] = self.verified.labels(stream=stream)
             for reason in REASONS:
                 self.failures.labels(stream=stream, reason=reason)
 
@@ -462,7 +514,8 @@ class AuthGate:
         finally:
             self.seconds.observe(time.perf_counter() - t0)
         if verdict.authenticated:
-            self.verified.labels(stream=stream).inc()
+            child = self._verified_by_stream.get(stream)
+            (child if child is not None else self.verified.labels(stream=stream)).inc()
         return verdict
 
     def failure_count(self, stream: str, reason: str) -> float:

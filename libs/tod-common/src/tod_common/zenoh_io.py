@@ -11,10 +11,13 @@ import json
 import os
 import queue
 import socket
+import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import zenoh
 
@@ -103,9 +106,9 @@ def free_port(host: str = "127.0.0.1") -> int:
         return port
 
 
-@dataclass(frozen=True, slots=True)
-class Received:
-    """One sample as handed over by a Zenoh callback."""
+class Received(NamedTuple):
+    """One sample as handed over by a Zenoh callback (a named tuple: immutable, and built in half the time of a
+    frozen dataclass, once per sample)."""
 
     stream: str
     key: str
@@ -129,11 +132,19 @@ class Inbox:
     (:attr:`Received.dropped_before`), so the worker knows which gaps are its own;
     beyond ``max_drop_keys`` keys with pending drops, further keys' drops are only
     counted (:attr:`drops_unattributed`).
+
+    A deque under one short lock (the length check, the drop accounting and the append of a callback; the pops
+    of a worker's batch), and an event set only when a sample lands in an empty queue: a callback costs a lock
+    and an append, not a condition variable's notify, and a sample of a full queue is counted without copying
+    its payload. ``maxsize`` <= 0 is unbounded (as :class:`queue.Queue`).
     """
 
     def __init__(self, maxsize: int = 10_000, on_overflow: Callable[[str], None] | None = None, *,
                  max_drop_keys: int = MAX_DROP_KEYS) -> None:
-        self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self._items: deque[Received] = deque()
+        self._maxsize = maxsize if maxsize > 0 else sys.maxsize
+        self._lock = threading.Lock()
+        self._ready = threading.Event()  # set when a sample was queued into an empty queue
         self._on_overflow = on_overflow
         self._dropped: dict[str, int] = {}  # key -> samples dropped since its last queued one
         self._last_drop_ns: dict[str, int] = {}  # key -> when its latest drop happened (oldest key first)
@@ -147,7 +158,9 @@ class Inbox:
         With ``max_bytes``, a payload over it is neither copied nor queued: ``on_oversized(stream, size)`` is
         called instead (from the callback thread, must not block), so a flood of big payloads cannot fill the
         queue with them and the queue's memory stays bounded by ``maxsize * max_bytes``."""
-        dropped = self._dropped
+        items, lock, ready, dropped, maxsize = self._items, self._lock, self._ready, self._dropped, self._maxsize
+        on_overflow = self._on_overflow
+        time_ns = time.time_ns
 
         def on_sample(sample: Any) -> None:
             if max_bytes is not None and (size := len(sample.payload)) > max_bytes:
@@ -155,21 +168,26 @@ class Inbox:
                     on_oversized(stream, size)
                 return
             key = str(sample.key_expr)
-            n = dropped.get(key, 0) if dropped else 0
-            item = Received(stream, key, sample.payload.to_bytes(), time.time_ns(), n)
-            try:
-                self._q.put_nowait(item)
-            except queue.Full:
-                self._drop(key, n, item.recv_ns)
-                if self._on_overflow is not None:
-                    self._on_overflow(stream)
-                return
-            if n:
-                dropped.pop(key, None)
+            payload = sample.payload.to_bytes() if len(items) < maxsize else None  # no copy for a full queue
+            now = time_ns()
+            with lock:
+                n = len(items)
+                if n < maxsize:
+                    if payload is None:
+                        payload = sample.payload.to_bytes()
+                    items.append(Received(stream, key, payload, now, dropped.pop(key, 0) if dropped else 0))
+                else:
+                    self._drop(key, now)
+            if n >= maxsize:
+                if on_overflow is not None:
+                    on_overflow(stream)
+            elif n == 0:
+                ready.set()
 
         return on_sample
 
-    def _drop(self, key: str, pending: int, now_ns: int) -> None:
+    def _drop(self, key: str, now_ns: int) -> None:  # under the lock
+        pending = self._dropped.get(key, 0)
         if pending or len(self._dropped) < self._max_drop_keys:
             self._dropped[key] = pending + 1
         else:
@@ -190,31 +208,34 @@ class Inbox:
         return self._last_drop_ns.get(key, -1) >= since_ns
 
     def put(self, item: Received) -> None:
-        self._q.put_nowait(item)
+        """Queue ``item`` (:class:`queue.Full` when the queue is full; no drop accounting)."""
+        with self._lock:
+            n = len(self._items)
+            if n >= self._maxsize:
+                raise queue.Full
+            self._items.append(item)
+        if n == 0:
+            self._ready.set()
 
     def get(self, timeout: float) -> Received | None:
-        try:
-            return self._q.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        got = self.get_batch(1, timeout)
+        return got[0] if got else None
 
     def get_batch(self, max_items: int, timeout: float) -> list[Received]:
         """Up to ``max_items`` samples in arrival order: waits up to ``timeout`` for the first, then takes what is
         queued without waiting (empty when nothing came)."""
-        try:
-            out = [self._q.get(timeout=timeout)]
-        except queue.Empty:
-            return []
-        get = self._q.get_nowait
-        try:
-            while len(out) < max_items:
-                out.append(get())
-        except queue.Empty:
-            pass
-        return out
+        items = self._items
+        if not items:
+            self._ready.clear()
+            if not items and (timeout <= 0 or not self._ready.wait(timeout)) and not items:
+                return []
+        with self._lock:
+            n = min(max_items, len(items))
+            pop = items.popleft
+            return [pop() for _ in range(n)]
 
     def qsize(self) -> int:
-        return self._q.qsize()
+        return len(self._items)
 
 
 def connected(session: Any) -> bool:

@@ -38,7 +38,10 @@ field                              meaning
 =================================  =======================================================================
 ``vehicles``, ``seconds``          N and S; ``msg_rate_nominal`` = 20 N messages/s
 ``auth``, ``through_mitm``         whether messages were signed (and required), whether the MITM relayed
-``express``                        whether the generators published express (as the services do) or batched
+``publishers``                     how the generators declared their publishers (``fleet_gen.PUBLISHERS``):
+                                   ``services`` (telemetry batched, commands express, as the services do),
+                                   ``express`` (every one express), ``batched`` (none express)
+``express``                        whether every publisher was express (``publishers == "express"``)
 ``detector_source``                the measured detector package's path, git HEAD, uncommitted changes
 ``machine``                        ``cpus``, ``loadavg`` (1/5/15 min) before and after the run
 ``generator``                      ``processes``, ``cpu_pct`` (of one core), ``late_s`` (p50/p99/max behind
@@ -143,7 +146,7 @@ class Options:
     print_json: bool = False
     label: str = ""
     profile: Path | None = None  # run the detector under cProfile, stats written here
-    express: bool = True  # the generators publish as the services do (express); False: Zenoh batches
+    publishers: str = "services"  # the generators' publishers (fleet_gen.PUBLISHERS): as the services declare them
 
 
 def parse_args(argv: list[str]) -> Options:
@@ -168,8 +171,11 @@ def parse_args(argv: list[str]) -> Options:
     p.add_argument("--profile-detector", type=Path, default=None, metavar="FILE",
                    help="run the detector under cProfile (its ingest thread; ~2x slower) and write the stats here")
     p.add_argument("--no-express", action="store_true",
-                   help="the generators' publishers without express, so Zenoh batches per link (the services "
-                        "publish express: one frame per message)")
+                   help="every generator publisher without express, so Zenoh batches per link (the services "
+                        "batch telemetry and send commands express)")
+    p.add_argument("--all-express", action="store_true",
+                   help="every generator publisher express (one frame per message: the services before telemetry "
+                        "was batched)")
     ns = p.parse_args(argv)
     if not 1 <= ns.vehicles <= 20_000:
         p.error("--vehicles must be in 1..20000")
@@ -181,7 +187,8 @@ def parse_args(argv: list[str]) -> Options:
         p.error("--shards with --through-mitm: not supported (the shards measure the detectors alone)")
     return Options(ns.vehicles, ns.seconds, ns.shards, ns.through_mitm, not ns.no_auth, ns.json, ns.generators,
                    ns.attacked, ns.drain, not ns.no_ceiling, not ns.no_naive, not ns.no_progress, ns.log_dir,
-                   ns.print_json, ns.label, ns.profile_detector, not ns.no_express)
+                   ns.print_json, ns.label, ns.profile_detector,
+                   "batched" if ns.no_express else "express" if ns.all_express else "services")
 
 
 # -- /proc and /metrics ------------------------------------------------------------------------------
@@ -395,8 +402,7 @@ def _generators(opts: Options, run_dir: Path, endpoint: str, recs_path: Path, ke
             args.append("--through-mitm")
         if phase != "detector":
             args.append("--no-mission-put")
-        if not opts.express:
-            args.append("--no-express")
+        args += ["--publishers", opts.publishers]
         if attack_fracs:
             args += ["--attack-frac", str(attack_fracs[j % len(attack_fracs)])]
         out.append((Proc(f"gen-{phase}-{j}", args, run_dir, pipes=True), stats))
@@ -451,7 +457,7 @@ def run(opts: Options) -> dict[str, Any]:
     env_keys = {"TOD_KEYS_FILE": str(keys_path) if keys_path else "", "TOD_KEYS": ""}
     out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds,
                            "msg_rate_nominal": 20 * n, "auth": opts.auth, "through_mitm": opts.through_mitm,
-                           "express": opts.express,
+                           "publishers": opts.publishers, "express": opts.publishers == "express",
                            "detector_source": detector_source(),
                            "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
     procs: list[Proc] = []
@@ -775,7 +781,7 @@ def render(out: dict[str, Any]) -> str:
     d, c, nv, g = out.get("detector", {}), out.get("ceiling", {}), out.get("naive", {}), out.get("generator", {})
     lines = [f"fleet {out['vehicles']} vehicles x {out['seconds']:g} s ({out['msg_rate_nominal']} msg/s nominal), "
              f"auth {'on' if out['auth'] else 'off'}{', through the MITM' if out['through_mitm'] else ''}"
-             f"{'' if out.get('express', True) else ', publishers batched (no express)'}; "
+             f", publishers {out.get('publishers', 'express' if out.get('express', True) else 'batched')}; "
              f"load average {out['machine']['loadavg_before']} -> {out['machine'].get('loadavg_after')}"]
     if g:
         lines.append(f"  generator: {g['processes']} process(es), {g['published']}/{g['nominal']} published, "

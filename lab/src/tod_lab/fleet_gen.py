@@ -28,7 +28,7 @@ import zenoh
 
 from tod_common.keyring import Keyring, read_key_file
 from tod_common.secoc import Signer, new_epoch
-from tod_common.zenoh_io import declare_publisher, make_config
+from tod_common.zenoh_io import declare_publisher, declare_telemetry_publisher, make_config
 from tod_lab import fleet_wire
 from tod_operator_sim.mission import to_geojson
 from tod_proto import codec, keys, tod_pb2
@@ -79,7 +79,7 @@ def plan(i: int, n: int, recs: list[fleet_wire.Recording], seconds: float, n_att
 
 class Vehicle:
     def __init__(self, i: int, p: Plan, rec: fleet_wire.Recording, session: Any, keyring: Keyring | None,
-                 telemetry_key: str, epoch: int, express: bool = True) -> None:
+                 telemetry_key: str, epoch: int, publishers: str = "services") -> None:
         self.i = i
         self.vid = vehicle_id(i)
         self.plan = p
@@ -87,8 +87,8 @@ class Vehicle:
         self.tel = fleet_wire.StreamEncoder(self.vid, keys.TELEMETRY, "tod.v1.Telemetry", keyring, "vehicle", epoch)
         self.cmd = fleet_wire.StreamEncoder(self.vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", keyring,
                                             "operator", epoch)
-        self.tel_pub = publisher(session, keys.vehicle_key(self.vid, telemetry_key), express)
-        self.cmd_pub = publisher(session, keys.vehicle_key(self.vid, keys.CMD_OPERATOR), express)
+        self.tel_pub = publisher(session, keys.vehicle_key(self.vid, telemetry_key), publishers, telemetry=True)
+        self.cmd_pub = publisher(session, keys.vehicle_key(self.vid, keys.CMD_OPERATOR), publishers, telemetry=False)
 
     def publish(self, k: int) -> int:
         """Tick ``k`` of the run: the telemetry, then the operator's command (2 messages; 0 past the recording)."""
@@ -102,12 +102,18 @@ class Vehicle:
         return 2
 
 
-def publisher(session: Any, key: str, express: bool) -> Any:
-    """The services' publisher (:func:`declare_publisher`: blocking, express), or the same without ``express``
-    (Zenoh batches what is queued for one link: ``--no-express``)."""
-    if express:
-        return declare_publisher(session, key)
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
+#: ``--publishers``: as the services (telemetry batched, commands express), every one express (the services
+#: before telemetry was batched), every one batched (``--no-express``).
+PUBLISHERS = ("services", "express", "batched")
+
+
+def publisher(session: Any, key: str, mode: str, *, telemetry: bool) -> Any:
+    """A blocking publisher of ``key`` as ``mode`` (:data:`PUBLISHERS`) declares it."""
+    if mode == "services":
+        return declare_telemetry_publisher(session, key) if telemetry else declare_publisher(session, key)
+    if mode not in PUBLISHERS:
+        raise ValueError(f"publishers mode {mode!r} not in {PUBLISHERS}")
+    return declare_publisher(session, key, express=mode == "express")
 
 
 def _cpu_s() -> float:
@@ -129,7 +135,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
     telemetry_key = keys.TELEMETRY_RAW if ns.through_mitm else keys.TELEMETRY
     session: Any = zenoh.open(make_config("client", connect=[ns.connect]))
     try:
-        fleet = [Vehicle(i, p, recs[p.rec], session, keyring, telemetry_key, epoch, not ns.no_express)
+        mode = "batched" if ns.no_express else ns.publishers
+        fleet = [Vehicle(i, p, recs[p.rec], session, keyring, telemetry_key, epoch, mode)
                  for i in range(ns.first, ns.last)
                  for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked, ns.attack_frac),)]
         missions = _missions(fleet, keyring)
@@ -216,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keys-file", type=Path, default=None)
     p.add_argument("--through-mitm", action="store_true", help="telemetry on telemetry/raw (the MITM relays it)")
     p.add_argument("--no-mission-put", action="store_true")
-    p.add_argument("--no-express", action="store_true", help="publishers without express (Zenoh batches)")
+    p.add_argument("--publishers", choices=PUBLISHERS, default="services",
+                   help="services: telemetry batched, commands express (default); express: every publisher express; "
+                        "batched: none")
+    p.add_argument("--no-express", action="store_true", help="= --publishers batched")
     p.add_argument("--stats", type=Path, required=True)
     ns = p.parse_args(argv)
     out = run(ns)

@@ -251,7 +251,21 @@ def connected(session: Any) -> bool:
         return False
 
 
-def declare_publisher(session: Any, key: str) -> Any:
-    """A publisher that blocks instead of dropping under congestion (nothing silently lost) and
-    sends each sample at once (``express``: 10 Hz control traffic wants latency, not batching)."""
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+def declare_publisher(session: Any, key: str, *, express: bool = True) -> Any:
+    """A publisher that blocks instead of dropping under congestion (nothing silently lost).
+
+    ``express`` (the default: commands, alerts, missions, context events) sends each sample in a frame of its
+    own at once. Without it (:func:`declare_telemetry_publisher`) Zenoh batches the samples queued for a link
+    while the link pushes back, each held at most ``transport/link/tx/queue/batching/time_limit`` (1 ms by
+    default), and sends at once on an idle link: at fleet rates a receiver then pays one frame for many
+    samples instead of one per sample (half its cost per sample, docs/bench/fleet.md)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
+
+
+def declare_telemetry_publisher(session: Any, key: str) -> Any:
+    """The publisher of a telemetry stream (10 Hz per vehicle, many vehicles per link): batched, not express.
+
+    Commands stay express: they close the operator -> vehicle control loop, and the back-pressure that makes
+    Zenoh batch is exactly when their latency matters; telemetry feeds monitors (the detector, the operator's
+    display) that work per 100 ms tick, and a batch holds a sample 1 ms at most."""
+    return declare_publisher(session, key, express=False)

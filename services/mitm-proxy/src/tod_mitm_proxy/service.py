@@ -49,7 +49,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter
 
 from tod_common.keyring import Keyring, symmetric_only
-from tod_common.zenoh_io import Inbox, connected, declare_publisher
+from tod_common.zenoh_io import Inbox, connected, declare_publisher, declare_telemetry_publisher
 from tod_mitm_proxy import specwire
 from tod_mitm_proxy.api import ApiServer, create_app, errors_of
 from tod_mitm_proxy.attacks import AttackSpec
@@ -79,6 +79,8 @@ def load_attacks_file(path: Path) -> list[AttackSpec]:
     """The specs of an ``--attacks-file`` (JSON list, ``{"attacks": [...]}``, or binary ``tod.v1.AttackList``;
     each spec in any JSON form, see :mod:`tod_mitm_proxy.specwire`); raises OSError or SpecError."""
     return specwire.specs_from_file(path.read_bytes())
+#: The relayed telemetry (tod/<v>/telemetry) is published batched (not express), as vehicle-sim's; commands express.
+_TELEMETRY_SUFFIX = "/" + keys.TELEMETRY
 
 
 class ControlHandler:
@@ -314,7 +316,8 @@ class MitmService:
                 self.metrics.errors.report(where, exc, item.key[:80])
 
     def _put(self, publishers: IdleLru[str, Any], key: str, payload: bytes, where: str) -> None:
-        pub, evicted = publishers.touch(key, partial(declare_publisher, self.session, key))
+        declare = declare_telemetry_publisher if key.endswith(_TELEMETRY_SUFFIX) else declare_publisher
+        pub, evicted = publishers.touch(key, partial(declare, self.session, key))
         self._undeclare(evicted, where)
         pub.put(payload)
 

@@ -49,7 +49,7 @@ from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.clock import SIM_DT, Pacer
 from tod_common.geo import GeoOrigin
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate
-from tod_common.zenoh_io import Inbox, Received, declare_publisher
+from tod_common.zenoh_io import Inbox, Received, declare_telemetry_publisher
 from tod_proto import codec, keys, tod_pb2
 from tod_vehicle_sim.loop import FAILSAFE_BRAKE_PCT, StepLoop, VehicleSlot
 from tod_vehicle_sim.physics import Controls
@@ -191,7 +191,7 @@ class VehicleSimService:
         origin, x, y, heading = start_pose(mission.geojson)
         config, plant = self.wanted[vehicle_id]
         draw = draw_vehicle(config, plant, plant_seed(self.settings.seed, vehicle_id))
-        publisher = declare_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
+        publisher = declare_telemetry_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
         token = self.session.liveliness().declare_token(keys.alive_key(vehicle_id))
         self.index[vehicle_id] = self.loop.join(vehicle_id, config, origin, x, y, heading, draw)
         self.outlets.append(Outlet(publisher, token))

@@ -98,3 +98,43 @@ def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: 
             "cpu_s": round(cpu, 4), "wall_s": round(wall, 4),
             "us_per_msg": round(cpu / n * 1e6, 2) if n else None,
             "msgs_per_cpu_s": round(n / cpu, 1) if cpu > 0 else None}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tod_lab.fleet_naive``: the baseline alone, ``--repeats`` times on the same recordings (their
+    median and every run's figure); ``--recordings F`` keeps the drives between invocations (recorded if absent)."""
+    import argparse
+    import statistics
+    import sys
+
+    from tod_common.keyring import generate, parse_keyring
+
+    p = argparse.ArgumentParser(prog="python -m tod_lab.fleet_naive", description=__doc__.splitlines()[0])
+    p.add_argument("--vehicles", type=int, default=200)
+    p.add_argument("--ticks", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-auth", action="store_true", help="unsigned messages, authentication off")
+    p.add_argument("--recordings", type=Path, default=None, metavar="F", help="load (or record and save) drives here")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ns = p.parse_args(argv)
+    if ns.recordings is not None and ns.recordings.exists():
+        recs = fleet_wire.load(ns.recordings)
+    else:
+        recs = fleet_wire.record(seconds=max(30.0, ns.ticks * fleet_gen.TICK_S + 10.0))
+        if ns.recordings is not None:
+            fleet_wire.save(recs, ns.recordings)
+    ring = None if ns.no_auth else parse_keyring(generate())
+    runs = [run(recs, ring, vehicles=ns.vehicles, ticks=ns.ticks) for _ in range(max(1, ns.repeats))]
+    us = [r["us_per_msg"] for r in runs]
+    out = {**runs[-1], "repeats": len(runs), "us_per_msg_runs": us, "us_per_msg": statistics.median(us)}
+    if ns.json:
+        print(json.dumps(out))
+    else:
+        print(f"naive baseline: {out['messages']} messages x {len(runs)}, {out['accepted']} accepted, "
+              f"median {out['us_per_msg']:.1f} us CPU per message (runs: {', '.join(f'{u:.1f}' for u in us)})",
+              file=sys.stdout)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -159,7 +159,8 @@ def run(opts: Options, kill_at_frac: float = KILL_AT) -> dict[str, Any]:
         ring = keyring.read_key_file(keys_path)
     env_keys = {"TOD_KEYS_FILE": str(keys_path) if keys_path else "", "TOD_KEYS": ""}
     out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds, "msg_rate_nominal": 20 * n,
-                           "auth": opts.auth, "through_mitm": False, "express": opts.express,
+                           "auth": opts.auth, "through_mitm": False, "publishers": opts.publishers,
+                           "express": opts.publishers == "express",
                            "detector_source": detector_source(),
                            "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
     procs: list[Proc] = []

@@ -146,8 +146,10 @@ def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still
     (both counted in metrics instead). The same gaps made on the wire (never published) still raise both."""
     reg = CollectorRegistry()
     repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
-    core = DetectorCore(CoreConfig(max_vehicles=8, stale_after_s=300.0))
-    svc = DetectorService(zenoh_client, core, repo, reg, queue_size=40)
+    # the shed-echo windows (2 s by default) widened: on a loaded machine the burst, its drain and the resumed
+    # telemetry can take longer than 2 s, and the excuse being timed is not what this test checks
+    core = DetectorCore(CoreConfig(max_vehicles=8, stale_after_s=300.0, shed_grace_s=120.0))
+    svc = DetectorService(zenoh_client, core, repo, reg, queue_size=40, shed_window_s=120.0)
     svc.declare()
     pub_session = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     pubs: dict[str, Any] = {}

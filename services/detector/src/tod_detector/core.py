@@ -352,6 +352,8 @@ class CoreConfig:
     stale_after_s: float = 2.0  # wall seconds without telemetry before integrity.stream_gap (stale)
     #: telemetry samples (or a mission) before a vehicle's stream counts as established (stale alerts)
     stale_min_samples: int = 10
+    #: wall seconds after its ingest shed a vehicle's commands during which an unknown echo seq is excused
+    shed_grace_s: float = SHED_GRACE_S
 
 
 class DetectorCore:
@@ -892,7 +894,7 @@ class DetectorCore:
         cmds = tr.commands
         excused = cmds.excused_unknown
         ep = cmds.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg, t.echo.accelerator_pct,
-                          t.echo.brake_pct, shed=now_mono - tr.commands_shed_mono <= SHED_GRACE_S)
+                          t.echo.brake_pct, shed=now_mono - tr.commands_shed_mono <= self.config.shed_grace_s)
         self.shed_echoes_excused += cmds.excused_unknown - excused
         return None if ep is None else self._mismatch_alert(tr, ep, t)
 

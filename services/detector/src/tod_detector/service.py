@@ -181,14 +181,17 @@ class DetectorService:
                  registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1,
                  errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
                  auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
-                 adopt_grace_s: float = 30.0) -> None:
+                 adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
         ``auth``: the keyring and whether authentication is required (off by default).
         ``shard``: this detector's membership of a shard group (None: it handles every vehicle); it then
         handles only the vehicles it owns and inherits the firing alerts of those it adopts, resolving the
-        ones it does not see again within ``adopt_grace_s`` (:mod:`tod_detector.sharding`)."""
+        ones it does not see again within ``adopt_grace_s`` (:mod:`tod_detector.sharding`).
+        ``shed_window_s``: how long after the inbox dropped a vehicle's commands its telemetry may echo them
+        (:data:`SHED_WINDOW_NS`)."""
         self.tick_s = tick_s
+        self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session
         self.core = core
         self.repo = repo
@@ -463,7 +466,7 @@ class DetectorService:
                 known = vid in self.core.tracks
                 if stream == keys.TELEMETRY:
                     commands_shed = self.inbox.dropped_since(keys.vehicle_key(vid, keys.CMD_OPERATOR),
-                                                             item.recv_ns - SHED_WINDOW_NS)
+                                                             item.recv_ns - self._shed_window_ns)
                     new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated,
                                                  shed=item.dropped_before, commands_shed=commands_shed)
                 elif stream == keys.CMD_OPERATOR:

@@ -5,7 +5,9 @@ It replays its share of the fleet (vehicles ``--first`` .. ``--last - 1`` of ``-
 inside the 100 ms tick (vehicle ``i`` at ``i / N`` of the tick, in 5 ms slots, as independent
 vans are). Every message is stamped with the wall clock when it is encoded (``t_wall_ns``) and,
 with a key file, signed as its publisher role would (:mod:`tod_lab.fleet_wire`). Each vehicle's
-mission is put at start (signed with the operator's Ed25519 key) and answered by a queryable.
+mission is put at start (signed with the operator's Ed25519 key) and answered by a queryable, and its
+liveliness token ``tod/<v>/alive`` is declared while the generator runs (as vehicle-sim's; partitioned
+detectors discover their vehicles by it).
 
 Protocol with the bench: it prints ``ready`` once its publishers and missions are out, then waits
 for a line ``go <T0 unix seconds>`` on stdin, publishes from T0 for ``--seconds`` and writes its
@@ -140,6 +142,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                  for i in range(ns.first, ns.last)
                  for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked, ns.attack_frac),)]
         missions = _missions(fleet, keyring)
+        # each vehicle's liveliness token, as vehicle-sim declares it (shards discover their vehicles by it)
+        tokens = [session.liveliness().declare_token(keys.alive_key(v.vid)) for v in fleet]
         queryable: Any = session.declare_queryable(keys.wildcard(keys.MISSION))
         if not ns.no_mission_put:
             for v in fleet:
@@ -185,6 +189,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
         cpu = _cpu_s() - cpu0
         wall = time.time() - t0
         queryable.undeclare()
+        for token in tokens:
+            token.undeclare()
         return {
             "first": ns.first, "last": ns.last, "published": published,
             "published_telemetry": published // 2, "published_commands": published // 2,

@@ -51,6 +51,7 @@ from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Off
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertQuery, AlertRepository
 from tod_detector.shard_member import ShardMember
+from tod_detector.shard_streams import ShardStreams
 from tod_detector.sharding import Inheritance
 from tod_detector.vehicle_views import ViewPublisher
 from tod_proto import codec, keys, tod_pb2
@@ -226,7 +227,10 @@ class DetectorService:
         self.shard = shard
         self.inherit = None if shard is None else Inheritance(shard.me, adopt_grace_s, 4 * core.config.max_vehicles)
         self._inherit_seen = (0, 0)  # inherit.continued, inherit.resolved already exported
-        self._foreign: OrderedDict[str, None] = OrderedDict()  # vehicles seen that another shard owns (bounded)
+        # sharded: per-vehicle subscribers of the vehicles this shard owns, and every vehicle it heard of
+        self.streams = None if shard is None else ShardStreams(
+            session, {s: self._stream_callback(s) for s in STREAMS}, core.config.max_vehicles, registry,
+            self.errors.report, linger_s=core.config.idle_ttl_s)
         self._adopted: OrderedDict[str, None] = OrderedDict()  # vehicles whose firing alerts were loaded (bounded)
         self._next_shard_check = 0.0
 
@@ -243,15 +247,20 @@ class DetectorService:
 
     # -- Zenoh edges (callbacks only enqueue) ------------------------------------------------------
     def declare(self) -> None:
+        """Subscribe. Sharded, the vehicles' streams are subscribed per owned vehicle by the ingest worker
+        (:mod:`tod_detector.shard_streams`); only missions and liveliness tokens stay wildcard (discovery)."""
         if self.shard is not None:  # members known before the first message is handled
             self.shard.declare()
-        for stream in STREAMS:
-            on_sample = self.inbox.callback(stream, max_bytes=codec.MAX_PAYLOAD_BYTES, on_oversized=self._on_oversized)
-            self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), on_sample))
+        else:
+            for stream in STREAMS:
+                self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), self._stream_callback(stream)))
         self._decl.append(self.session.declare_subscriber(keys.wildcard(keys.MISSION), self._on_mission_sample))
         self._decl.append(self.session.liveliness().declare_subscriber(
             keys.wildcard(ALIVE), self._on_alive, history=True))
         self._declared = True
+
+    def _stream_callback(self, stream: str) -> Any:
+        return self.inbox.callback(stream, max_bytes=codec.MAX_PAYLOAD_BYTES, on_oversized=self._on_oversized)
 
     def _on_oversized(self, stream: str, size: int) -> None:  # Zenoh callback thread: count, never copy
         self.metrics.rejected.reject("oversized", f"{stream}: {size} bytes > {codec.MAX_PAYLOAD_BYTES}")
@@ -259,10 +268,11 @@ class DetectorService:
 
     def _on_mission_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
-        if self.shard is not None and (vid := keys.parse_vehicle_key(key, keys.MISSION)) is not None \
-                and not self.shard.membership.mine(vid):  # another shard's vehicle: never parsed here
-            self.shard.skipped.inc()
-            return
+        if self.streams is not None and self.shard is not None \
+                and (vid := keys.parse_vehicle_key(key, keys.MISSION)) is not None:
+            self.streams.discovered(vid)  # any shard's: known for a takeover; its own subscribed by the worker
+            if not self.shard.membership.mine(vid):  # another shard's vehicle: never parsed here
+                return
         self.offer_mission(Received(keys.MISSION, key, sample.payload.to_bytes(), time.time_ns()))
 
     def offer_mission(self, item: Received) -> None:
@@ -499,10 +509,15 @@ class DetectorService:
         if item.stream == ALIVE_GONE:
             self.metrics.liveliness.labels(event="gone").inc()
             log.info("vehicle %s: liveliness token gone", vid)
+            if self.streams is not None:
+                self._token_gone(vid)
             return
         self.metrics.liveliness.labels(event="appeared").inc()
-        if self.shard is not None and not self._owns(vid):
-            return
+        if self.streams is not None:
+            self.streams.known.heard(vid, alive=True)
+            if not self._owns(vid):
+                return
+            self.streams.subscribe(vid, time.monotonic())
         with self.lock:
             tr = self.core.tracks.get(vid)
             has_mission = tr is not None and tr.ref is not None
@@ -561,6 +576,9 @@ class DetectorService:
         for vid in evicted:
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
+            if self.streams is not None and not self.streams.known.alive(vid):  # gone: its token too
+                self.streams.unsubscribe(vid)
+                self.streams.known.forget(vid)
             pub = self._pubs.pop(vid, None)
             if pub is not None:
                 pub.undeclare()
@@ -577,16 +595,24 @@ class DetectorService:
 
     # -- partitioned detectors (tod_detector.sharding) -------------------------------------------------
     def _owns(self, vid: str) -> bool:
-        """Whether this shard owns ``vid``; one it does not is remembered (bounded) to adopt it at once when the
-        membership changes."""
+        """Whether this shard owns ``vid`` (a message of one it does not own is a late one after a release, or a
+        mission: the vehicle is known from its discovery, :mod:`tod_detector.shard_streams`)."""
         assert self.shard is not None
-        if self.shard.mine(vid):
-            return True
-        if vid not in self._foreign:
-            self._foreign[vid] = None
-            while len(self._foreign) > 4 * self.core.config.max_vehicles:
-                self._foreign.popitem(last=False)
-        return False
+        return self.shard.mine(vid)
+
+    def _token_gone(self, vid: str) -> None:
+        """A vehicle's token went: one without state here is forgotten (unsubscribed if it was this shard's);
+        one with state stays subscribed until the core evicts it (:meth:`sweep`)."""
+        assert self.streams is not None
+        if vid in self.core.tracks:
+            self.streams.known.heard(vid, alive=False)
+            return
+        self.streams.unsubscribe(vid)
+        self.streams.known.forget(vid)
+
+    def _keep_subscribed(self, vid: str) -> bool:
+        assert self.streams is not None
+        return self.streams.known.alive(vid) or vid in self.core.tracks
 
     def _inherit(self, vid: str) -> None:
         """Load the vehicle's firing alerts from the shared store (its previous owner's) to continue them."""
@@ -608,13 +634,17 @@ class DetectorService:
     def shard_tick(self) -> list[Alert]:
         """Apply the shard group's joins and leaves (release the vehicles another member owns now, adopt the ones
         this one owns now), and resolve the inherited alerts whose grace period ended."""
-        assert self.shard is not None and self.inherit is not None
+        assert self.shard is not None and self.inherit is not None and self.streams is not None
         if self.shard.poll() is not None:
             self._reshard()
         now = time.monotonic()
+        for vid in self.streams.drain():  # discovered by a mission sample
+            if self.shard.mine(vid):
+                self.streams.subscribe(vid, now)
         if now < self._next_shard_check:
             return []
         self._next_shard_check = now + 0.5
+        self.streams.due(now, self._keep_subscribed)  # subscribed without a token or state for linger_s: gone
         out = self.raise_alerts(self.inherit.expired(now, datetime.now(UTC)))
         continued, resolved = self._inherit_seen
         self.shard.inherited.labels(outcome="continued").inc(self.inherit.continued - continued)
@@ -624,27 +654,32 @@ class DetectorService:
         return out
 
     def _reshard(self) -> None:
-        assert self.shard is not None and self.inherit is not None
+        assert self.shard is not None and self.inherit is not None and self.streams is not None
+        streams = self.streams
         with self.lock:  # released: dropped without alerts (no stale, no gap: the stream moved, it did not stop)
             released = [vid for vid in self.core.tracks if not self.shard.mine(vid)]
             for vid in released:
                 self.core.release(vid)
             self.metrics.vehicles.set(len(self.core.tracks))
         self.views.touch_all(released)
+        released_set = set(released)
+        released += [vid for vid in list(streams) if vid not in released_set and not self.shard.mine(vid)]
         for vid in released:
+            streams.unsubscribe(vid)  # a sample of it already queued is dropped by the ownership filter
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
             self.inherit.release(vid)
             if (pub := self._pubs.pop(vid, None)) is not None:
                 self._guarded("undeclare", pub.undeclare)
-        adopted = [vid for vid in self._foreign if self.shard.mine(vid)]
+        adopted = [vid for vid in streams.known if vid not in streams and self.shard.mine(vid)]
         now = time.monotonic()
+        for vid in adopted:  # subscribed at once, all of them, before any mission is asked
+            streams.subscribe(vid, now)
         for vid in adopted:
-            del self._foreign[vid]
             self._asked.pop(vid, None)
             self._ask_mission(vid, now)  # its telemetry creates the track; the mission is on its way already
         for vid in released:
-            self._foreign[vid] = None
+            streams.known.heard(vid)  # known: adopted again if its new owner leaves
         self.shard.moved.labels(event="released").inc(len(released))
         self.shard.moved.labels(event="adopted").inc(len(adopted))
         log.warning("shard %s: members %s; %d vehicle(s) released, %d adopted", self.shard.me,
@@ -692,5 +727,7 @@ class DetectorService:
             self.mission_worker.stop()
             for d in (*self._decl, *self._pubs.values()):
                 self._guarded("undeclare", d.undeclare)
+            if self.streams is not None:
+                self._guarded("undeclare", self.streams.close)
             if self.shard is not None:
                 self._guarded("undeclare", self.shard.close)

@@ -24,8 +24,9 @@ from tod_detector.bench_missions import command_message, telemetry_message
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
 from tod_detector.repository import AlertQuery
-from tod_detector.service import DetectorService
+from tod_detector.service import STREAMS, DetectorService
 from tod_detector.shard_member import ShardMember
+from tod_detector.shard_streams import KnownVehicles, ShardStreams
 from tod_detector.sharding import owner, token_key
 from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_proto import keys
@@ -153,3 +154,120 @@ def test_the_shard_settings() -> None:
         with pytest.raises(SystemExit) as exc:
             parse_settings(bad)
         assert exc.value.code == 2, bad
+
+
+def pump(svc: DetectorService) -> None:
+    """One turn of the ingest worker's loop (the inbox's batch, then the shard's tick)."""
+    items = svc.inbox.get_batch(256, timeout=0.05)
+    if items:
+        svc.handle_batch(items)
+    svc.shard_tick()
+
+
+def test_a_shard_subscribes_only_to_the_vehicles_it_owns(zenoh_endpoint: str, zenoh_client: Any,
+                                                         tmp_path: Path) -> None:
+    """Sharded, the streams are subscribed per owned vehicle (discovered by its token or mission): the other
+    member's vehicles' messages never reach this shard; on the other's leave its vehicles are subscribed in the
+    same tick; a vehicle whose token goes while it has no state is unsubscribed."""
+    svc, repo, reg = service(zenoh_client, tmp_path)
+    other = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    assert svc.streams is not None and svc.shard is not None
+    streams, shard = svc.streams, svc.shard
+    try:
+        member_b = other.liveliness().declare_token(token_key("g", "b"))
+        assert wait_until(lambda: (pump(svc), len(shard.membership.members) == 2)[1], 15)
+        a_own = {v for v in FLEET if owner(v, ["a", "b"]) == "a"}
+        b_own = set(FLEET) - a_own
+        assert a_own and b_own
+        tokens = {v: other.liveliness().declare_token(keys.alive_key(v)) for v in FLEET[:-1]}
+        last = FLEET[-1]  # no token: discovered by its mission put
+        other.put(keys.vehicle_key(last, keys.MISSION), b"not a mission")
+        assert wait_until(lambda: (pump(svc), set(streams) == a_own)[1], 15), (sorted(streams), sorted(a_own))
+        assert value(reg, "tod_detector_shard_subscribed_vehicles") == len(a_own)
+        assert value(reg, "tod_detector_shard_vehicle_subscriptions_total", event="declared") == len(a_own)
+        assert len(streams.known) == len(FLEET)  # the other's vehicles too: adopted at once on a leave
+
+        pubs = {v: other.declare_publisher(keys.vehicle_key(v, keys.TELEMETRY)) for v in FLEET}
+        seq = 0
+
+        def send() -> None:
+            nonlocal seq
+            seq += 1
+            for v, p in pubs.items():
+                p.put(telemetry_message(v, seq, 0.1 * seq, float(seq)))
+
+        assert wait_until(lambda: (send(), pump(svc), set(svc.core.tracks) == a_own)[2], 15), (
+            set(svc.core.tracks) ^ a_own, value(reg, "tod_detector_shard_skipped_messages_total"))
+        def accepted() -> float:
+            return value(reg, "tod_detector_messages_total", stream=keys.TELEMETRY, result="accepted")
+
+        want = accepted() + 5 * len(a_own)
+        for _ in range(5):
+            send()
+        assert wait_until(lambda: (pump(svc), accepted() >= want)[1], 15), (accepted(), want)
+        assert set(svc.core.tracks) == a_own
+        # the other member's vehicles' samples never reached this shard (the wildcard subscribers received and
+        # skipped them: one per vehicle and send; published in one order on one link, they would be here)
+        assert value(reg, "tod_detector_shard_skipped_messages_total") == 0
+
+        member_b.undeclare()  # b left: a subscribes to b's vehicles in the tick that applies the leave
+        assert wait_until(lambda: (svc.shard_tick(), len(shard.membership.members) == 1)[1], 15)
+        assert set(streams) == set(FLEET)
+        assert value(reg, "tod_detector_shard_vehicles_total", event="adopted") == len(b_own)
+        assert wait_until(lambda: (send(), pump(svc), set(svc.core.tracks) == set(FLEET))[2], 15)
+        assert value(reg, "tod_detector_shard_skipped_messages_total") == 0
+
+        # a vehicle whose token goes while it has no state here is unsubscribed and forgotten
+        gone = "fv99999"  # online (a token) but silent: no state here
+        tokens[gone] = other.liveliness().declare_token(keys.alive_key(gone))
+        assert wait_until(lambda: (pump(svc), gone in streams)[1], 15)
+        tokens.pop(gone).undeclare()
+        assert wait_until(lambda: (pump(svc), gone not in streams)[1], 15)
+        assert gone not in streams.known
+        assert value(reg, "tod_detector_shard_vehicle_subscriptions_total", event="undeclared") == 1
+        for t in tokens.values():
+            t.undeclare()
+    finally:
+        streams.close()
+        other.close()
+        repo.close()
+
+
+def test_per_vehicle_subscriptions_are_bounded_and_a_vehicle_gone_is_undeclared(zenoh_client: Any) -> None:
+    reg = CollectorRegistry()
+    errors: list[str] = []
+    streams = ShardStreams(zenoh_client, {s: (lambda _sample: None) for s in STREAMS}, 2, reg,
+                           lambda where, exc: errors.append(where), linger_s=10.0)
+    try:
+        assert streams.subscribe("fv00001", 0.0) and streams.subscribe("fv00002", 1.0)
+        assert streams.subscribe("fv00001", 2.0)  # already: nothing declared
+        assert not streams.subscribe("fv00003", 2.0)  # max_vehicles subscribed: refused, counted
+        assert set(streams) == {"fv00001", "fv00002"}
+        assert value(reg, "tod_detector_shard_vehicle_subscriptions_total", event="refused") == 1
+        assert value(reg, "tod_detector_shard_vehicle_subscriptions_total", event="declared") == 2
+        streams.known.heard("fv00001")
+        streams.known.heard("fv00002", alive=True)
+        assert streams.due(9.9, lambda v: False) == []  # nothing due yet
+        # fv00001's check is due: not kept (no token, no state) -> undeclared and forgotten; fv00002 kept
+        assert streams.due(10.5, lambda v: streams.known.alive(v)) == ["fv00001"]
+        assert "fv00001" not in streams.known and set(streams) == {"fv00002"}
+        assert streams.due(11.0, lambda v: False) == ["fv00002"]  # its first check (subscribed at 1.0)
+        assert streams.subscribe("fv00003", 12.0)
+        assert streams.unsubscribe("fv00003") and not streams.unsubscribe("fv00003")
+        assert streams.due(100.0, lambda v: False) == []  # an unsubscribed vehicle's check is void
+        assert value(reg, "tod_detector_shard_subscribed_vehicles") == 0
+        assert value(reg, "tod_detector_shard_vehicle_subscriptions_total", event="undeclared") == 3
+        assert errors == []
+    finally:
+        streams.close()
+
+
+def test_known_vehicles_are_bounded_oldest_forgotten_first() -> None:
+    known = KnownVehicles(3)
+    for v in ("a", "b", "c"):
+        known.heard(v, alive=v == "b")
+    known.heard("a")  # heard again: the most recent, its token flag unchanged
+    known.heard("d")
+    assert list(known) == ["c", "a", "d"] and not known.alive("a")
+    known.heard("c", alive=True)
+    assert known.alive("c") and list(known) == ["a", "d", "c"]

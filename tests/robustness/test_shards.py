@@ -76,6 +76,11 @@ def metric(samples: dict[tuple[str, frozenset[tuple[str, str]]], float], name: s
     return sum(v for (n, lab), v in samples.items() if n == name and want <= lab)
 
 
+def accepted(samples: dict[tuple[str, frozenset[tuple[str, str]]], float]) -> float:
+    return sum(metric(samples, "tod_detector_messages_total", stream=st, result="accepted")
+               for st in ("telemetry", "cmd/operator"))
+
+
 def vehicles(d: Any) -> dict[str, dict[str, Any]]:
     r = d.get("/api/v1/vehicles")
     assert r.status_code == 200, r.text
@@ -119,9 +124,22 @@ def test_two_shards_split_the_fleet_and_the_survivor_takes_over_a_killed_one(
         sm, vm = s.metrics(), v.metrics()
         assert metric(sm, "tod_detector_shard_members") == 2 == metric(vm, "tod_detector_shard_members")
         assert metric(sm, "tod_detector_shard_vehicles_total", event="released") == len(v_own)
-        assert metric(sm, "tod_detector_shard_skipped_messages_total") > 0
-        assert metric(vm, "tod_detector_shard_skipped_messages_total") > 0
         assert s.get("/readyz").json()["shard"] is True
+        # each subscribes to its own vehicles' streams only: V never received one of S's vehicles' messages
+        # (it knew S before it discovered a vehicle), and once S undeclared V's vehicles' subscribers and handled
+        # what was queued before (FIFO: more accepted than a queue of this fleet holds), S receives none of V's
+        assert metric(vm, "tod_detector_shard_skipped_messages_total") == 0
+        assert metric(sm, "tod_detector_shard_subscribed_vehicles") == N - len(v_own)
+        assert metric(vm, "tod_detector_shard_subscribed_vehicles") == len(v_own)
+        assert metric(sm, "tod_detector_shard_vehicle_subscriptions_total", event="undeclared") == len(v_own)
+        settle = accepted(sm) + 20 * N  # >= 2.5 s of S's own traffic
+        assert wait_until(lambda: accepted(s.metrics()) >= settle, 60)
+        skipped = metric(s.metrics(), "tod_detector_shard_skipped_messages_total")
+        steady = accepted(s.metrics()) + 20 * N
+        assert wait_until(lambda: accepted(s.metrics()) >= steady, 60)
+        sm, vm = s.metrics(), v.metrics()
+        assert metric(sm, "tod_detector_shard_skipped_messages_total") == skipped  # was ~20 per V vehicle and s
+        assert metric(vm, "tod_detector_shard_skipped_messages_total") == 0
 
         # V stores the early attacked vehicle's alerts; then V dies without a word
         assert wait_until(lambda: any(a["vehicle_id"] == early for a in s.alerts()), 60), s.alerts()
@@ -144,6 +162,7 @@ def test_two_shards_split_the_fleet_and_the_survivor_takes_over_a_killed_one(
         sm = s.metrics()
         assert metric(sm, "tod_detector_shard_members") == 1
         assert metric(sm, "tod_detector_shard_membership_changes_total", event="left") == 1
+        assert metric(sm, "tod_detector_shard_subscribed_vehicles") == N  # V's vehicles' streams adopted
 
         # the late attack on one of V's vehicles alerts from S
         assert wait_until(lambda: any(a["vehicle_id"] == late and ts(a["updated_at"]) > t_kill

@@ -27,9 +27,13 @@ field                                  meaning
                                        before the kill), ``owned_at_end``, ``accepted`` (telemetry +
                                        commands; the victim's as last read before the kill),
                                        ``skipped`` (messages of other shards' vehicles,
-                                       ``tod_detector_shard_skipped_messages_total``), ``rejected_by_cause``,
-                                       ``cpu_pct`` (of one core, over its share of the run), ``rss_mb``
-                                       (peak), ``killed``
+                                       ``tod_detector_shard_skipped_messages_total``: late ones after a
+                                       release, a shard subscribing to its own vehicles only),
+                                       ``subscribed`` (``tod_detector_shard_subscribed_vehicles`` at the end,
+                                       the victim's before the kill), ``rejected_by_cause``, ``cpu_pct`` (of
+                                       one core, over its share of the run), ``cpu_us_per_accepted`` (its CPU
+                                       time over that share per accepted message, the whole process's),
+                                       ``rss_mb`` (peak), ``killed``
 ``shards.offered``                     messages the generators published (telemetry + commands)
 ``shards.accepted``                    the sum of ``per_shard[].accepted``
 ``shards.lost``                        offered - accepted: the victim's queue and what was sent to it after
@@ -308,13 +312,15 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
         causes = {c: int(v - by_label(base[m], "tod_detector_rejected_messages_total", "reason").get(c, 0.0))
                   for c, v in by_label(final[m], "tod_detector_rejected_messages_total", "reason").items()}
         share = (t_kill - t0) if m == victim else span
+        n_acc = int(sum(delta("tod_detector_messages_total", stream=s, result="accepted") for s in STREAMS))
         per_shard.append({
             "member": m, "killed": m == victim, "owns_by_hash": len(own[m]),
             "owned_before_kill": len(owned_before[m]), "owned_at_end": len(owned_end.get(m, ())),
-            "accepted": int(sum(delta("tod_detector_messages_total", stream=s, result="accepted") for s in STREAMS)),
-            "skipped": int(delta("tod_detector_shard_skipped_messages_total")),
+            "accepted": n_acc, "skipped": int(delta("tod_detector_shard_skipped_messages_total")),
+            "subscribed": int(metric(final[m], "tod_detector_shard_subscribed_vehicles")),
             "rejected_by_cause": {c: v for c, v in causes.items() if v > 0},
-            "cpu_pct": round(100 * cpu.get(m, 0.0) / max(1e-9, share), 1), "rss_mb": round(rss[m], 1)})
+            "cpu_pct": round(100 * cpu.get(m, 0.0) / max(1e-9, share), 1),
+            "cpu_us_per_accepted": round(1e6 * cpu.get(m, 0.0) / max(1, n_acc), 1), "rss_mb": round(rss[m], 1)})
     accepted = sum(int(p["accepted"]) for p in per_shard)
     t_kill_iso_s = t_kill
     after_kill = [vid for vid in lost_vehicles if vid in attacked]
@@ -358,7 +364,8 @@ def render(out: dict[str, Any]) -> str:
     for p in s["per_shard"]:
         lines.append(f"  {p['member']}{' (killed)' if p['killed'] else ''}: owned {p['owned_before_kill']} -> "
                      f"{p['owned_at_end']}, accepted {p['accepted']}, skipped {p['skipped']}, "
-                     f"rejected {p['rejected_by_cause']}, CPU {p['cpu_pct']} %, RSS {p['rss_mb']} MB")
+                     f"subscribed {p.get('subscribed')}, rejected {p['rejected_by_cause']}, CPU {p['cpu_pct']} % "
+                     f"({p.get('cpu_us_per_accepted')} us per accepted message), RSS {p['rss_mb']} MB")
     lines += [
         f"  offered {s['offered']}, accepted {s['accepted']}, lost {s['lost']} (the killed shard's queue and "
         "the takeover)",

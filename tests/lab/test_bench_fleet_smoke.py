@@ -70,7 +70,10 @@ def test_bench_fleet_shards_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[
     (dead,) = [p for p in s["per_shard"] if p["killed"]]
     (alive,) = [p for p in s["per_shard"] if not p["killed"]]
     assert dead["owned_before_kill"] == dead["owns_by_hash"] and alive["owned_before_kill"] == alive["owns_by_hash"]
-    assert alive["owned_at_end"] == 8 and alive["skipped"] > 0 and alive["accepted"] > 0 and dead["accepted"] > 0
+    assert alive["owned_at_end"] == 8 and alive["accepted"] > 0 and dead["accepted"] > 0
+    # each subscribed to its own vehicles only (the survivor to all of them after the kill): nothing to skip
+    assert alive["skipped"] == 0 == dead["skipped"]
+    assert alive["subscribed"] == 8 and dead["subscribed"] == dead["owns_by_hash"]
     t = s["takeover"]
     assert t["vehicles"] == dead["owns_by_hash"] == t["taken_over"] == t["missions_reinstalled"]
     assert t["takeover_s"] is not None and t["membership_s"] is not None

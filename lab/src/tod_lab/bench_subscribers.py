@@ -1,0 +1,125 @@
+"""``python -m tod_lab.bench_subscribers``: a Zenoh client's receive cost with wildcard or per-vehicle subscribers.
+
+What a partitioned detector's receive costs in the Zenoh client alone (docs/bench/fleet.md, "Per-vehicle
+subscriptions"): a router process, a publisher process putting ``--messages`` 300-byte samples on
+``tod/<v>/telemetry`` of ``--vehicles`` vehicles, and this process subscribed either with the three wildcards
+of an unsharded detector (``wild``) or with one subscriber per stream and vehicle (``exact``; ``declared``: the
+same on key expressions declared first), its callback only counting. Prints the CPU time of this process per
+received sample for each mode, ``--rounds`` times alternated. A benchmark (figures printed), not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from tod_common.zenoh_io import free_port, make_config
+
+STREAMS = ("telemetry", "cmd/operator", "context")
+MODES = ("wild", "exact", "declared")
+
+
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _router(endpoint: str) -> None:
+    session: Any = zenoh.open(make_config("router", listen=[endpoint]))
+    sys.stdin.readline()
+    session.close()
+
+
+def _publisher(endpoint: str, vehicles: int, messages: int) -> None:
+    session: Any = zenoh.open(make_config("client", connect=[endpoint]))
+    pubs = [session.declare_publisher(f"tod/fv{i:05d}/telemetry") for i in range(vehicles)]
+    sys.stdin.readline()
+    payload = b"x" * 300
+    for _ in range(max(1, messages // vehicles)):
+        for p in pubs:
+            p.put(payload)
+        time.sleep(0.002)
+    session.close()
+
+
+def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
+    """(samples received, CPU µs of this process per received sample)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    me = [sys.executable, "-m", "tod_lab.bench_subscribers"]
+    router = subprocess.Popen([*me, "--role", "router", "--endpoint", endpoint], stdin=subprocess.PIPE)
+    time.sleep(1.0)
+    session: Any = zenoh.open(make_config("client", connect=[endpoint]))
+    got = [0]
+
+    def on_sample(_sample: Any) -> None:
+        got[0] += 1
+
+    subs: list[Any] = []
+    try:
+        if mode == "wild":
+            subs = [session.declare_subscriber(f"tod/*/{s}", on_sample) for s in STREAMS]
+        else:
+            for i in range(vehicles):
+                for s in STREAMS:
+                    key: Any = f"tod/fv{i:05d}/{s}"
+                    if mode == "declared":
+                        key = session.declare_keyexpr(key)
+                    subs.append(session.declare_subscriber(key, on_sample))
+        pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
+                                "--messages", str(messages)], stdin=subprocess.PIPE)
+        assert pub.stdin is not None
+        time.sleep(1.5)
+        c0 = _cpu_s()
+        pub.stdin.write(b"go\n")
+        pub.stdin.flush()
+        pub.wait(timeout=120)
+        time.sleep(0.3)
+        cpu = _cpu_s() - c0
+        return got[0], 1e6 * cpu / max(1, got[0])
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+        assert router.stdin is not None
+        router.stdin.write(b"\n")
+        router.stdin.flush()
+        router.wait(timeout=10)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tod_lab.bench_subscribers", description=__doc__)
+    p.add_argument("--vehicles", type=int, default=400)
+    p.add_argument("--messages", type=int, default=60_000)
+    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--modes", default=",".join(MODES))
+    p.add_argument("--role", choices=("bench", "router", "pub"), default="bench", help=argparse.SUPPRESS)
+    p.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
+    ns = p.parse_args(argv)
+    if ns.role == "router":
+        _router(ns.endpoint)
+        return 0
+    if ns.role == "pub":
+        _publisher(ns.endpoint, ns.vehicles, ns.messages)
+        return 0
+    modes = [m for m in ns.modes.split(",") if m]
+    if not modes or any(m not in MODES for m in modes) or ns.vehicles < 1 or ns.messages < 1:
+        p.error(f"--modes from {','.join(MODES)}; --vehicles and --messages >= 1")
+    print(f"load average {os.getloadavg()[0]:.2f}")
+    for r in range(ns.rounds):
+        for mode in modes:
+            n, us = measure(mode, ns.vehicles, ns.messages)
+            subs = 3 if mode == "wild" else 3 * ns.vehicles
+            print(f"round {r + 1} {mode:8} {subs:5} subscribers: received {n}/{ns.messages}, {us:.1f} us CPU per "
+                  "sample", flush=True)
+    print(f"load average {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -271,3 +271,13 @@ def test_known_vehicles_are_bounded_oldest_forgotten_first() -> None:
     assert list(known) == ["c", "a", "d"] and not known.alive("a")
     known.heard("c", alive=True)
     assert known.alive("c") and list(known) == ["a", "d", "c"]
+
+
+def test_a_failed_declaration_is_counted_not_raised(zenoh_endpoint: str) -> None:
+    session = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    errors: list[str] = []
+    streams = ShardStreams(session, {s: (lambda _sample: None) for s in STREAMS}, 4, CollectorRegistry(),
+                           lambda where, exc: errors.append(where))
+    session.close()  # declaring on a closed session fails
+    assert not streams.subscribe("fv00001", 0.0)
+    assert errors == ["shard"] and "fv00001" not in streams and len(streams) == 0

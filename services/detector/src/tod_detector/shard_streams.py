@@ -79,7 +79,8 @@ class ShardStreams:
                  registry: CollectorRegistry, on_error: Callable[[str, BaseException], None],
                  linger_s: float = 300.0) -> None:
         """``callbacks``: the subscriber callback of each stream (the inbox's), shared by every vehicle's
-        subscriber of that stream. ``on_error(where, exc)``: an undeclare that failed (counted, never raised).
+        subscriber of that stream. ``on_error(where, exc)``: a declare (``shard``) or undeclare (``undeclare``)
+        that failed (counted, never raised).
         ``linger_s``: a subscribed vehicle is checked this long after its subscription, then again every
         ``linger_s`` while it stays (:meth:`due`: the shell undeclares one without a token and without state)."""
         self.session = session
@@ -137,7 +138,8 @@ class ShardStreams:
         return pending
 
     def subscribe(self, vid: str, now_mono: float) -> bool:
-        """Declare ``vid``'s subscribers unless they are; False if refused (``max_vehicles`` subscribed)."""
+        """Declare ``vid``'s subscribers unless they are; False if refused (``max_vehicles`` subscribed) or the
+        declaration failed (reported to ``on_error``; a later discovery or membership change tries again)."""
         if vid in self._subs:
             return True
         if len(self._subs) >= self.max_vehicles:
@@ -147,9 +149,10 @@ class ShardStreams:
         try:
             for stream, cb in self.callbacks.items():
                 subs.append(self.session.declare_subscriber(keys.vehicle_key(vid, stream), cb))
-        except BaseException:
+        except Exception as exc:  # a closing session: counted, the others' subscriptions go on
             self._undeclare(subs)
-            raise
+            self._on_error("shard", exc)
+            return False
         self._subs[vid] = subs
         self._check(vid, now_mono + self.linger_s)
         self.events.labels(event="declared").inc()

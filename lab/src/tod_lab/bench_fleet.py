@@ -841,43 +841,52 @@ def _terminate(signum: int, _frame: Any) -> None:
 
 
 def plot(json_path: Path, png_path: Path | None = None) -> Path:
-    """Ingest lag p99 and loss against N, detector beside the ceiling, for every run in ``json_path``
-    (``{"runs": [...]}``); written beside it as ``<name>.png`` unless ``png_path``."""
+    """Ingest lag p99 and loss against N, one line per measured detector (its git HEAD) beside the same runs'
+    ceiling, for every run in ``json_path`` (``{"runs": [...]}``); written beside it as ``<name>.png`` unless
+    ``png_path``."""
     import matplotlib
     import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = sorted(json.loads(json_path.read_text())["runs"], key=lambda r: r["vehicles"])
-    ns = [r["vehicles"] for r in runs]
+    from tod_lab.bench_report import measured_detector
 
-    def series(part: str, field: str) -> list[float]:
-        out = []
-        for r in runs:
-            v = r.get(part, {}).get(field, {})
-            out.append(float("nan") if not isinstance(v, dict) or v.get("p99") is None else float(v["p99"]))
-        return out
+    runs = json.loads(json_path.read_text())["runs"]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        groups.setdefault(measured_detector(r), []).append(r)
 
-    def loss(part: str, key: str) -> list[float]:
-        return [100.0 * r[part]["lost"] / r[part][key] if r.get(part) and r[part][key] else float("nan")
-                for r in runs]
+    def p99(rs: list[dict[str, Any]], part: str) -> list[float]:
+        vals = [r.get(part, {}).get("lag_s", {}) for r in rs]
+        return [float("nan") if not isinstance(v, dict) or v.get("p99") is None else float(v["p99"]) for v in vals]
+
+    def loss(rs: list[dict[str, Any]], part: str) -> list[float]:
+        return [100.0 * r[part]["lost"] / r[part]["offered"] if r.get(part) and r[part]["offered"] else float("nan")
+                for r in rs]
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
-    a1.plot(ns, series("detector", "lag_s"), "o-", label="detector")
-    a1.plot(ns, series("ceiling", "lag_s"), "s--", label="ceiling (subscribe + decode)")
+    for i, (head, rs) in enumerate(groups.items()):
+        rs = sorted(rs, key=lambda r: r["vehicles"])
+        ns = [r["vehicles"] for r in rs]
+        color = f"C{i}"
+        a1.plot(ns, p99(rs, "detector"), "o-", color=color, label=f"detector at {head}")
+        a1.plot(ns, p99(rs, "ceiling"), "s--", color=color, alpha=0.6, label=f"ceiling, same runs ({head})")
+        a2.plot(ns, loss(rs, "detector"), "o-", color=color, label=f"detector at {head}")
+        a2.plot(ns, loss(rs, "ceiling"), "s--", color=color, alpha=0.6, label=f"ceiling ({head})")
     a1.axhline(0.1, color="grey", lw=0.8, ls=":", label="target 100 ms")
     a1.set(xscale="log", yscale="log", xlabel="vehicles (10 Hz telemetry + commands)", ylabel="ingest lag p99 (s)")
-    a2.plot(ns, loss("detector", "offered"), "o-", label="detector")
-    a2.plot(ns, loss("ceiling", "offered"), "s--", label="ceiling")
     a2.set(xscale="log", xlabel="vehicles", ylabel="lost (% of offered)", ylim=(-2, 100))
+    all_n = sorted({r["vehicles"] for r in runs})
     for a in (a1, a2):
-        a.set_xticks(ns, [str(n) for n in ns])
+        a.set_xticks(all_n, [str(n) for n in all_n])
         a.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    loads = ", ".join(f"{r['vehicles']}: {r['machine']['loadavg_before'][0]:g}" for r in runs)
-    fig.suptitle(f"tod bench fleet on {runs[0]['machine']['cpus']} CPUs (1-min load average at start: {loads})",
+        a.legend(fontsize=7)
+    loads = "; ".join(f"{head}: " + ", ".join(f"{r['machine']['loadavg_before'][0]:g}"
+                                              for r in sorted(rs, key=lambda r: r["vehicles"]))
+                      for head, rs in groups.items())
+    fig.suptitle(f"tod bench fleet on {runs[0]['machine']['cpus']} CPUs (1-min load average at start, by N: {loads})",
                  fontsize=9)
     fig.tight_layout()
     out = png_path or json_path.with_suffix(".png")

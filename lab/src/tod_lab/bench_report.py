@@ -44,7 +44,7 @@ def _ms(v: float | None) -> str:
     return "–" if v is None else f"{v * 1000:,.0f} ms"
 
 
-def _measured(run: dict[str, Any]) -> str:
+def measured_detector(run: dict[str, Any]) -> str:
     """The detector a run measured: the commit its label names (a run of an archived tree says so), else the
     working tree's HEAD at the time."""
     label = str(run.get("label", ""))
@@ -63,7 +63,7 @@ def fleet_rows(doc: dict[str, Any]) -> list[list[str]]:
         load = r.get("machine", {}).get("loadavg_before", [None])[0]
         ratio = r.get("ratios", {}).get("detector_capacity_vs_ceiling")
         rows.append([
-            _measured(r), f"{r['vehicles']:,}",
+            measured_detector(r), f"{r['vehicles']:,}",
             _n(load, "{:.1f}"), f"{_n(det.get('accepted'))} / {_n(det.get('offered'))}", _n(det.get("lost")),
             f"{_ms(lag.get('p50'))} / {_ms(lag.get('p99'))}", _ms(lat.get("p50")),
             _n(det.get("us_per_msg_cpu")), _n(ceil.get("us_per_msg_cpu")), _n(ratio, "{:.2f}"),
@@ -101,13 +101,14 @@ def console_markdown(doc: dict[str, Any]) -> list[str]:
 def capacity(doc: dict[str, Any]) -> dict[str, Any]:
     """The per-core capacity the newest measured detector showed: among the runs of the detector the last run
     measured, the one that handled the most messages per CPU second while losing none (its cost per message
-    without the overload's extra work), and the largest fleet it kept up with (0 lost)."""
+    without the overload's extra work), and the largest fleet it handled without loss (and that run's lag)."""
     runs = doc["runs"]
-    newest = _measured(runs[-1])
-    mine = [r for r in runs if _measured(r) == newest]
+    newest = measured_detector(runs[-1])
+    mine = [r for r in runs if measured_detector(r) == newest]
     clean = [r for r in mine if r.get("detector", {}).get("lost") == 0] or mine
     best = max(clean, key=lambda r: r["detector"].get("msgs_per_cpu_s") or 0.0)
-    kept_up = max((r["vehicles"] for r in mine if r.get("detector", {}).get("lost") == 0), default=None)
+    lossless = [r for r in mine if r.get("detector", {}).get("lost") == 0]
+    kept_up = max(lossless, key=lambda r: r["vehicles"], default=None)
     per_cpu_s = float(best["detector"]["msgs_per_cpu_s"])
     routed = [(r["detector"]["router_cpu_pct"], r["detector"]["throughput_msgs_s"]) for r in mine
               if r.get("detector", {}).get("router_cpu_pct") and r["detector"].get("throughput_msgs_s")]
@@ -115,7 +116,9 @@ def capacity(doc: dict[str, Any]) -> dict[str, Any]:
     router_us = min((pct / 100 / rate * 1e6 for pct, rate in routed), default=None)
     return {"detector": newest, "msgs_per_cpu_s": per_cpu_s, "vehicles_per_core": per_cpu_s / MSGS_PER_VEHICLE_S,
             "from_run_vehicles": best["vehicles"], "loadavg": best.get("machine", {}).get("loadavg_before", [None])[0],
-            "kept_up_vehicles": kept_up, "ceiling_us_per_msg": best.get("ceiling", {}).get("us_per_msg_cpu"),
+            "kept_up_vehicles": kept_up["vehicles"] if kept_up else None,
+            "kept_up_lag_p99_s": kept_up["detector"].get("lag_s", {}).get("p99") if kept_up else None,
+            "ceiling_us_per_msg": best.get("ceiling", {}).get("us_per_msg_cpu"),
             "rss_mb": best["detector"].get("rss_mb"), "router_us_per_msg": router_us}
 
 
@@ -140,8 +143,9 @@ def sizing_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
     lines = [f"Measured per-core capacity of the detector at {cap['detector']}: "
              f"{cap['msgs_per_cpu_s']:,.0f} messages per CPU second = {cap['vehicles_per_core']:,.0f} vehicles "
              f"at 10 Hz (the {cap['from_run_vehicles']:,}-vehicle run of `fleet.json`, load average "
-             f"{_n(cap['loadavg'], '{:.1f}')}; the largest fleet one process kept up with: "
-             f"{_n(cap['kept_up_vehicles'])} vehicles). Planned at {PLANNED_UTILISATION:.0%} of a core: "
+             f"{_n(cap['loadavg'], '{:.1f}')}; the largest fleet one process handled without loss: "
+             f"{_n(cap['kept_up_vehicles'])} vehicles, ingest lag p99 {_ms(cap['kept_up_lag_p99_s'])}). "
+             f"Planned at {PLANNED_UTILISATION:.0%} of a core: "
              f"**{per_shard:,} vehicles per detector shard**, plus one spare shard.", ""]
     if cap["router_us_per_msg"] is not None:
         lines += [f"Zenoh router: {cap['router_us_per_msg']:,.1f} µs of CPU per message it delivered "

@@ -437,24 +437,45 @@ def _gen_summary(stats: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class RunDir:
+    """A run's directory (``own``: a temporary one the run deletes) and, with authentication, its key file."""
+
+    path: Path
+    own: bool
+    keys_path: Path | None
+    ring: keyring.Keyring | None
+
+    @property
+    def env_keys(self) -> dict[str, str]:
+        """The key file's environment for the processes of the run (none without authentication)."""
+        return {"TOD_KEYS_FILE": str(self.keys_path) if self.keys_path else "", "TOD_KEYS": ""}
+
+
+def prepare_run_dir(opts: Options, prefix: str) -> RunDir:
+    """The run directory (``--log-dir`` or a temporary one), emptied of an earlier run's store, and a fresh key
+    file in it when the run authenticates."""
+    own = opts.log_dir is None
+    path = Path(tempfile.mkdtemp(prefix=prefix)) if own else opts.log_dir
+    assert path is not None
+    path.mkdir(parents=True, exist_ok=True)
+    for old in path.glob("alerts.sqlite*"):  # a kept run directory: a fresh store each run
+        old.unlink()
+    keys_path = ring = None
+    if opts.auth:
+        keys_path = path / "keys.json"
+        keyring.write_key_file(keys_path, keyring.generate(), overwrite=True)
+        ring = keyring.read_key_file(keys_path)
+    return RunDir(path, own, keys_path, ring)
+
+
 def run(opts: Options) -> dict[str, Any]:
     t_start = time.monotonic()
     load_before = os.getloadavg()
-    own_dir = opts.log_dir is None
-    run_dir = Path(tempfile.mkdtemp(prefix="tod-fleet-")) if own_dir else opts.log_dir
-    assert run_dir is not None
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for old in run_dir.glob("alerts.sqlite*"):  # a kept run directory: a fresh store each run
-        old.unlink()
+    rd = prepare_run_dir(opts, "tod-fleet-")
+    own_dir, run_dir, keys_path, ring, env_keys = rd.own, rd.path, rd.keys_path, rd.ring, rd.env_keys
     n = opts.vehicles
     n_attacked = opts.attacked if opts.attacked >= 0 else min(10, max(1, n // 100))
-    keys_path: Path | None = None
-    ring = None
-    if opts.auth:
-        keys_path = run_dir / "keys.json"
-        keyring.write_key_file(keys_path, keyring.generate(), overwrite=True)
-        ring = keyring.read_key_file(keys_path)
-    env_keys = {"TOD_KEYS_FILE": str(keys_path) if keys_path else "", "TOD_KEYS": ""}
     out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds,
                            "msg_rate_nominal": 20 * n, "auth": opts.auth, "through_mitm": opts.through_mitm,
                            "publishers": opts.publishers, "express": opts.publishers == "express",

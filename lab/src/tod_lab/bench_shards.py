@@ -73,7 +73,6 @@ import shutil
 import signal
 import sqlite3
 import sys
-import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
@@ -82,7 +81,6 @@ from typing import Any
 import httpx
 
 from tod_cli.metrics import histogram_summary
-from tod_common import keyring
 from tod_common.zenoh_io import free_port
 from tod_detector.sharding import EPISODE_KINDS, owner
 from tod_lab import fleet_gen, fleet_wire
@@ -104,6 +102,7 @@ from tod_lab.bench_fleet import (
     detector_source,
     metric,
     parse_metrics,
+    prepare_run_dir,
     proc_cpu_s,
     proc_rss_mb,
     start_router,
@@ -146,22 +145,11 @@ ATTACK_FRACS = (0.1, 0.6)
 def run(opts: Options, kill_at_frac: float = KILL_AT) -> dict[str, Any]:
     t_start = time.monotonic()
     load_before = os.getloadavg()
-    own_dir = opts.log_dir is None
-    run_dir = Path(tempfile.mkdtemp(prefix="tod-shards-")) if own_dir else opts.log_dir
-    assert run_dir is not None
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for old in run_dir.glob("alerts.sqlite*"):
-        old.unlink()
+    rd = prepare_run_dir(opts, "tod-shards-")
+    own_dir, run_dir, keys_path, ring, env_keys = rd.own, rd.path, rd.keys_path, rd.ring, rd.env_keys
     n = opts.vehicles
     n_attacked = opts.attacked if opts.attacked >= 0 else min(10, max(4, n // 100))
     opts = dataclasses.replace(opts, generators=max(2, opts.generators or math.ceil(n / 1000)))
-    keys_path: Path | None = None
-    ring = None
-    if opts.auth:
-        keys_path = run_dir / "keys.json"
-        keyring.write_key_file(keys_path, keyring.generate(), overwrite=True)
-        ring = keyring.read_key_file(keys_path)
-    env_keys = {"TOD_KEYS_FILE": str(keys_path) if keys_path else "", "TOD_KEYS": ""}
     out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds, "msg_rate_nominal": 20 * n,
                            "auth": opts.auth, "through_mitm": False, "publishers": opts.publishers,
                            "express": opts.publishers == "express",

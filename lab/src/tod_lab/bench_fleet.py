@@ -469,6 +469,15 @@ def prepare_run_dir(opts: Options, prefix: str) -> RunDir:
     return RunDir(path, own, keys_path, ring)
 
 
+def run_header(opts: Options, load_before: tuple[float, float, float], *, through_mitm: bool) -> dict[str, Any]:
+    """The first fields of a run's JSON: what was run, on which detector, on what machine."""
+    return {"label": opts.label, "vehicles": opts.vehicles, "seconds": opts.seconds,
+            "msg_rate_nominal": 20 * opts.vehicles, "auth": opts.auth, "through_mitm": through_mitm,
+            "publishers": opts.publishers, "express": opts.publishers == "express",
+            "detector_source": detector_source(),
+            "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
+
+
 def run(opts: Options) -> dict[str, Any]:
     t_start = time.monotonic()
     load_before = os.getloadavg()
@@ -476,11 +485,7 @@ def run(opts: Options) -> dict[str, Any]:
     own_dir, run_dir, keys_path, ring, env_keys = rd.own, rd.path, rd.keys_path, rd.ring, rd.env_keys
     n = opts.vehicles
     n_attacked = opts.attacked if opts.attacked >= 0 else min(10, max(1, n // 100))
-    out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds,
-                           "msg_rate_nominal": 20 * n, "auth": opts.auth, "through_mitm": opts.through_mitm,
-                           "publishers": opts.publishers, "express": opts.publishers == "express",
-                           "detector_source": detector_source(),
-                           "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
+    out = run_header(opts, load_before, through_mitm=opts.through_mitm)
     procs: list[Proc] = []
     with _progress(opts) as prog:
         task = prog.add_task("recording drives", total=None, info="")

@@ -99,12 +99,12 @@ from tod_lab.bench_fleet import (
     _status,
     _wait,
     by_label,
-    detector_source,
     metric,
     parse_metrics,
     prepare_run_dir,
     proc_cpu_s,
     proc_rss_mb,
+    run_header,
     start_router,
 )
 from tod_proto import keys
@@ -150,11 +150,7 @@ def run(opts: Options, kill_at_frac: float = KILL_AT) -> dict[str, Any]:
     n = opts.vehicles
     n_attacked = opts.attacked if opts.attacked >= 0 else min(10, max(4, n // 100))
     opts = dataclasses.replace(opts, generators=max(2, opts.generators or math.ceil(n / 1000)))
-    out: dict[str, Any] = {"label": opts.label, "vehicles": n, "seconds": opts.seconds, "msg_rate_nominal": 20 * n,
-                           "auth": opts.auth, "through_mitm": False, "publishers": opts.publishers,
-                           "express": opts.publishers == "express",
-                           "detector_source": detector_source(),
-                           "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before]}}
+    out = run_header(opts, load_before, through_mitm=False)
     procs: list[Proc] = []
     with _progress(opts) as prog:
         task = prog.add_task("recording drives", total=None, info="")

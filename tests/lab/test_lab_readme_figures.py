@@ -86,3 +86,15 @@ def test_sizing_plans_from_the_newest_detectors_best_clean_run() -> None:
     text = "\n".join(bench_report.sizing_markdown({"fleet.json": doc, "memory.json": mem}))
     # the 400-vehicle run's 300 MB less 400 x 1 MiB of state, plus 167 vehicles x 1 MiB
     assert "| 2,000 | 40,000 | 13 | 154 (167) | 67 MB |" in text
+
+
+def test_the_targets_table_says_met_only_when_the_figure_meets_the_target() -> None:
+    from tod_lab import bench_report
+
+    root = ROOT / "docs/bench"
+    docs = {f: json.loads((root / f).read_text(encoding="utf-8")) for f in bench_report.SIZING_JSON}
+    base = "\n".join(bench_report.targets_markdown(docs))
+    assert "| RSS <= 1 GB with 10,000 vehicles tracked |" in base
+    mem = dict(docs["memory.json"], rss_mb={**docs["memory.json"]["rss_mb"], "filled": 1500.0})
+    worse = "\n".join(bench_report.targets_markdown({**docs, "memory.json": mem}))
+    assert "| RSS <= 1 GB with 10,000 vehicles tracked | 1,500 MB | not met |" in worse

@@ -8,7 +8,8 @@
 - ``bench:throughput:runs``: ``docs/bench/fleet-throughput.json``, the throughput work's before/after series;
 - ``bench:console:summary``: ``docs/bench/console.json`` (``tod bench console --json docs/bench/console.json``);
 - ``bench:sizing:table``: how many detector cores a fleet needs, from the per-core capacity the newest detector
-  measured in ``docs/bench/fleet.json`` (:func:`sizing_markdown`).
+  measured in ``docs/bench/fleet.json`` (:func:`sizing_markdown`); ``bench:sizing:targets``: issue 9's targets
+  against the same runs, ``memory.json`` and ``fleet-shards.json`` (:func:`targets_markdown`).
 
 ``--readme`` may be given more than once (the deploy guide carries the sizing table too).
 """
@@ -173,13 +174,79 @@ def sizing_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _newest_at(doc: dict[str, Any], n: int) -> dict[str, Any] | None:
+    runs = doc["runs"]
+    newest = measured_detector(runs[-1])
+    return next((r for r in reversed(runs) if measured_detector(r) == newest and r["vehicles"] == n), None)
+
+
+def targets_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
+    """Issue 9's targets against the newest detector's runs (``fleet.json``), ``memory.json`` and
+    ``fleet-shards.json``: one row each, measured and whether it is met."""
+    fleet = docs["fleet.json"]
+    head = measured_detector(fleet["runs"][-1])
+    mine = [r for r in fleet["runs"] if measured_detector(r) == head]
+    rows: list[list[str]] = []
+
+    def row(target: str, measured: str, met: bool | None) -> None:
+        rows.append([target, measured, "–" if met is None else ("met" if met else "not met")])
+
+    r2k = _newest_at(fleet, 2000)
+    if r2k:
+        d, c = r2k["detector"], r2k.get("ceiling", {})
+        p99 = d.get("lag_s", {}).get("p99")
+        row("2,000 vehicles on 2 cores: 0 lost, ingest lag p99 <= 100 ms",
+            f"{d['lost']:,} lost of {d['offered']:,} offered ({r2k['generator']['published']:,} of "
+            f"{r2k['generator']['nominal']:,} published), p99 {_ms(p99)}; the same run's bare ceiling lost "
+            f"{_n(c.get('lost'))}, p99 {_ms(c.get('lag_s', {}).get('p99'))}",
+            d["lost"] == 0 and p99 is not None and p99 <= 0.1)
+    lossless = [r for r in mine if r["detector"].get("lost") == 0 and r["detector"]["alerts"]["latency_s"].get("p99")]
+    if lossless:
+        big = max(lossless, key=lambda r: r["vehicles"])
+        lat = big["detector"]["alerts"]["latency_s"]
+        row("attack -> alert p99 <= 200 ms above the detection delay",
+            f"p50 {_ms(lat['p50'])} / p99 {_ms(lat['p99'])} at {big['vehicles']:,} vehicles (detection delay "
+            "included)", None)
+    ratios = [(r["ratios"].get("detector_capacity_vs_ceiling"), r["ratios"].get("detector_capacity_vs_naive"))
+              for r in mine if r.get("ratios")]
+    vs_ceiling = [a for a, _ in ratios if a is not None]
+    vs_naive = [b for _, b in ratios if b is not None]
+    if vs_ceiling:
+        row(">= 50 % of the same run's bare ceiling (capacity per CPU second)",
+            f"{min(vs_ceiling):.2f}-{max(vs_ceiling):.2f}", max(vs_ceiling) >= 0.5)
+    if vs_naive:
+        row(">= 10x the naive per-message baseline", f"{min(vs_naive):.2f}-{max(vs_naive):.2f}x", max(vs_naive) >= 10)
+    r1k = _newest_at(fleet, 1000)
+    if r1k:
+        rest = r1k["detector"]["rest_alerts_s"]
+        row("REST /api/v1/alerts p99 <= 50 ms while ingesting 1,000 vehicles",
+            f"p50 {_ms(rest['p50'])} / p99 {_ms(rest['p99'])}", rest["p99"] is not None and rest["p99"] <= 0.05)
+    mem = docs.get("memory.json")
+    if mem:
+        row(f"RSS <= 1 GB with {mem['vehicles']:,} vehicles tracked", f"{mem['rss_mb']['filled']:,.0f} MB",
+            mem["rss_mb"]["filled"] <= 1024 and mem["vehicles"] >= 10_000)
+    sh = docs.get("fleet-shards.json")
+    if sh:
+        runs = [r["shards"] for r in sh["runs"] if "shards" in r]
+        ok = sorted(x["takeover"]["takeover_s"] for x in runs if x["takeover"].get("takeover_s") is not None
+                    and not x.get("lag_hist_s", {}).get("clipped"))
+        lost = sum(x["alerts"]["lost"] for x in runs)
+        if ok:
+            row("2 shards: takeover <= 5 s, 0 alerts lost",
+                f"median {ok[len(ok) // 2]:.2f} s ({ok[0]:.2f}-{ok[-1]:.2f} s over the {len(ok)} runs whose "
+                f"survivors' lag stayed below 2.5 s); {lost} stored alerts lost in {len(runs)} runs",
+                ok[len(ok) // 2] <= 5.0 and lost == 0)
+    return [f"Issue 9's targets, measured (detector at {head}; `fleet.json`, `memory.json`, `fleet-shards.json`):",
+            "", *_md_table(["target", "measured", ""], rows)]
+
+
 def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
 
 
 README_TABLES: dict[str, dict[str, Callable[[dict[str, Any]], list[str]]]] = {
     "fleet": {"runs": fleet_markdown}, "throughput": {"runs": fleet_markdown}, "console": {"summary": console_markdown},
-    "sizing": {"table": sizing_markdown},
+    "sizing": {"table": sizing_markdown, "targets": targets_markdown},
 }
 _BLOCK = re.compile(r"(<!-- bench:(\w+):(\w+) -->\n)(.*?)(<!-- /bench -->)", re.S)
 

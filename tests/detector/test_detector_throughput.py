@@ -207,10 +207,20 @@ def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still
         gaps = sorted((a.evidence["stream"], a.evidence["missing"]) for a in alerts
                       if a.vehicle_id == wire and str(a.kind) == "integrity.stream_gap")
         assert gaps == [("cmd/operator", 10), ("telemetry", 10)]
-        # the 20 dropped (10 of each, give or take how Zenoh interleaved the two keys' callbacks)
-        assert metric("tod_detector_shed_gap_messages_total", stream=keys.TELEMETRY) + \
-            metric("tod_detector_shed_gap_messages_total", stream=keys.CMD_OPERATOR) == 20
-        assert metric("tod_detector_shed_echoes_excused_total") >= 8
+        # the 20 dropped (10 of each, give or take how Zenoh interleaved the two keys' callbacks): the queue took
+        # the first 40 to arrive, so the shed ones are the last C commands and the last T telemetry samples
+        shed_cmds = int(metric("tod_detector_shed_gap_messages_total", stream=keys.CMD_OPERATOR))
+        shed_tel = int(metric("tod_detector_shed_gap_messages_total", stream=keys.TELEMETRY))
+        assert shed_cmds + shed_tel == 20
+        # every echo the detector handled of a command it shed is excused (the burst's telemetry 1..30-T echoes its
+        # own seq, the resumed 31..38 echo 21..28); an echo handled before its own command (the two keys' callbacks
+        # interleave) is unknown at that moment and excused too, so that is a lower bound, the echoes handled the
+        # upper one
+        shed_seqs = set(range(31 - shed_cmds, 31))
+        echoes = [*range(1, 31 - shed_tel), *range(21, 29)]
+        of_shed = sum(1 for e in echoes if e in shed_seqs)
+        assert of_shed >= 5  # the interleaving left commands to shed and echo
+        assert of_shed <= metric("tod_detector_shed_echoes_excused_total") <= len(echoes)
     finally:
         for p in pubs.values():
             p.undeclare()

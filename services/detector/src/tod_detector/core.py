@@ -369,8 +369,11 @@ class DetectorCore:
         self._fresh: OrderedDict[str, VehicleTrack] = OrderedDict()
         self._memory = max(1024, 4 * self.config.max_vehicles)  # bound of the ids remembered after eviction
         self._evicted: deque[str] = deque(maxlen=self._memory)
-        #: Open stale alerts of evicted vehicles (bounded): resolved if the vehicle comes back.
+        #: Open stale alerts of evicted vehicles, and of adopted ones never heard (bounded): resolved if the vehicle
+        #: comes back.
         self._gone: OrderedDict[str, NewAlert] = OrderedDict()
+        #: Adopted vehicles whose stream a previous owner established (:meth:`vouch`), bounded.
+        self._vouched: OrderedDict[str, None] = OrderedDict()
         self._outbox: list[NewAlert] = []  # alerts built outside a return path (eviction on admission)
         self.turn_stage = turn_stage
         self.residual_calibration = residual
@@ -447,6 +450,7 @@ class DetectorCore:
         """Forget a vehicle another detector now owns (partitioned detectors): its state is dropped without any
         alert (no stale telemetry, no closed episode: its stream moved, it did not stop). False if unknown."""
         self._gone.pop(vehicle_id, None)
+        self._vouched.pop(vehicle_id, None)
         tr = self.tracks.pop(vehicle_id, None)
         if tr is None:
             return False
@@ -459,7 +463,37 @@ class DetectorCore:
         return True
 
     def _established(self, tr: VehicleTrack) -> bool:
-        return tr.last is not None and (tr.telemetry_samples >= self.config.stale_min_samples or tr.ref is not None)
+        return tr.last is not None and (tr.telemetry_samples >= self.config.stale_min_samples or tr.ref is not None
+                                        or tr.vehicle_id in self._vouched)
+
+    # -- partitioned detectors (tod_detector.sharding) -------------------------------------------------
+    def vouch(self, vehicle_id: str) -> None:
+        """The vehicle was adopted from a shard that heard it (its liveliness token is up, or it has firing alerts):
+        its stream counts as established here from its first telemetry sample, as it was at its previous owner
+        (stale alerts need no ``stale_min_samples`` again). Bounded; forgotten on :meth:`release`."""
+        self._vouched[vehicle_id] = None
+        self._vouched.move_to_end(vehicle_id)
+        while len(self._vouched) > self._memory:
+            self._vouched.popitem(last=False)
+
+    def adopted_silent(self, vehicle_id: str, t_wall_ns: int, adopted_by: str, vouched_by: str) -> NewAlert | None:
+        """The ``integrity.stream_gap`` stale alert of a vehicle this detector adopted ``stale_after_s`` ago (at
+        wall time ``t_wall_ns``) and has not heard since: its previous owner's stale timer died with it. The
+        shell calls it once per adoption (``tod_detector.sharding.AdoptionWatch``) for a vehicle some evidence
+        says was talking (``vouched_by``: its token, its firing alerts). None if it has telemetry here or an open
+        stale alert already. Its first telemetry resolves it, as any stale alert (:meth:`track`, ``_state``)."""
+        tr = self.tracks.get(vehicle_id)
+        if (tr is not None and (tr.last is not None or tr.stale)) or vehicle_id in self._gone:
+            return None
+        alert = stale_alert(vehicle_id, 0.0, t_wall_ns, None, self.config.stale_after_s,
+                            adopted_by=adopted_by, vouched_by=vouched_by)
+        if tr is not None:  # a mission or a command arrived, no telemetry: its next telemetry resolves it
+            tr.stale, tr.stale_alert = True, alert
+        else:  # untracked: like an evicted vehicle's open stale alert, resolved when it comes back
+            self._gone[vehicle_id] = alert
+            while len(self._gone) > self._memory:
+                self._gone.popitem(last=False)
+        return alert
 
     def _drain(self) -> list[NewAlert]:
         out, self._outbox = self._outbox, []
@@ -949,14 +983,8 @@ class DetectorCore:
     def _mark_stale(self, tr: VehicleTrack) -> NewAlert:
         assert tr.last is not None
         tr.stale = True
-        tr.stale_alert = NewAlert(
-            fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_STREAM_GAP, "stale", tr.last.t_sim),
-            vehicle_id=tr.vehicle_id, kind=AlertKind.INTEGRITY_STREAM_GAP, severity=Severity.WARNING,
-            status=AlertStatus.FIRING, starts_at_sim=tr.last.t_sim, starts_at=wall(tr.last.t_wall_ns),
-            location=self._where(tr),
-            evidence={"stream": "telemetry", "stale_after_s": self.config.stale_after_s},
-            summary=f"{tr.vehicle_id}: telemetry stale since t_sim={tr.last.t_sim:.1f}s",
-        )
+        tr.stale_alert = stale_alert(tr.vehicle_id, tr.last.t_sim, tr.last.t_wall_ns, self._where(tr),
+                                     self.config.stale_after_s)
         return tr.stale_alert
 
     @staticmethod
@@ -966,7 +994,7 @@ class DetectorCore:
         return a.model_copy(update={
             "status": AlertStatus.RESOLVED, "ends_at_sim": end_sim, "ends_at": end_wall,
             "evidence": {**a.evidence, "resumed_at_sim": end_sim},
-            "summary": f"{a.vehicle_id}: telemetry was stale from t_sim={a.starts_at_sim:.1f}s to {end_sim:.1f}s",
+            "summary": stale_summary(a.vehicle_id, a.starts_at_sim, end_sim, a.evidence.get("adopted_by")),
         })
 
     def flush_physics(self) -> list[NewAlert]:
@@ -1182,6 +1210,34 @@ class DetectorCore:
             summary=(f"{tr.vehicle_id}: executed command differs from the operator's "
                      f"(steering up to {ep.max_sw_dev_deg:.0f} deg off) since t={ep.t_start:.1f}s"),
         )
+
+
+def stale_summary(vid: str, since_sim: float, end_sim: float | None = None, adopted_by: object = None) -> str:
+    """The text of a stale-telemetry alert (``end_sim``: resolved); ``adopted_by``: raised by that shard for a
+    vehicle it adopted and never heard (:meth:`DetectorCore.adopted_silent`; no sample, so no sim time)."""
+    if adopted_by is not None:
+        since = f"its adoption by shard {adopted_by} (never heard by it)"
+        return (f"{vid}: telemetry stale since {since}" if end_sim is None
+                else f"{vid}: telemetry was stale from {since} to t_sim={end_sim:.1f}s")
+    return (f"{vid}: telemetry stale since t_sim={since_sim:.1f}s" if end_sim is None
+            else f"{vid}: telemetry was stale from t_sim={since_sim:.1f}s to {end_sim:.1f}s")
+
+
+def stale_alert(vid: str, t_sim: float, t_wall_ns: int, location: Location | None, stale_after_s: float, *,
+                adopted_by: str | None = None, vouched_by: str | None = None) -> NewAlert:
+    """The firing ``integrity.stream_gap`` stale-telemetry alert of ``vid`` silent since ``t_sim`` /
+    ``t_wall_ns`` (its last sample; for an adopted vehicle never heard, the adoption's wall time and sim 0.0)."""
+    evidence: dict[str, Any] = {"stream": "telemetry", "stale_after_s": stale_after_s}
+    parts: tuple[object, ...] = (t_sim,)
+    if adopted_by is not None:
+        evidence.update(reason="adopted, never heard", adopted_by=adopted_by, vouched_by=vouched_by)
+        parts = ("adopted", adopted_by, t_wall_ns)
+    return NewAlert(
+        fingerprint=fingerprint(vid, AlertKind.INTEGRITY_STREAM_GAP, "stale", *parts),
+        vehicle_id=vid, kind=AlertKind.INTEGRITY_STREAM_GAP, severity=Severity.WARNING,
+        status=AlertStatus.FIRING, starts_at_sim=t_sim, starts_at=wall(t_wall_ns), location=location,
+        evidence=evidence, summary=stale_summary(vid, t_sim, adopted_by=adopted_by),
+    )
 
 
 def _traced(trace: dict[str, Any] | None) -> dict[str, Any]:

@@ -52,7 +52,7 @@ from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertQuery, AlertRepository
 from tod_detector.shard_member import ShardMember
 from tod_detector.shard_streams import ShardStreams
-from tod_detector.sharding import Inheritance
+from tod_detector.sharding import AdoptionWatch, Inheritance
 from tod_detector.vehicle_views import ViewPublisher
 from tod_proto import codec, keys, tod_pb2
 
@@ -231,7 +231,10 @@ class DetectorService:
         self.streams = None if shard is None else ShardStreams(
             session, {s: self._stream_callback(s) for s in STREAMS}, core.config.max_vehicles, registry,
             self.errors.report, linger_s=core.config.idle_ttl_s)
-        self._adopted: OrderedDict[str, None] = OrderedDict()  # vehicles whose firing alerts were loaded (bounded)
+        # vehicles whose firing alerts were loaded -> how many were firing (bounded)
+        self._adopted: OrderedDict[str, int] = OrderedDict()
+        # adopted vehicles not heard yet: alerted stale if still silent stale_after_s after the adoption
+        self.watch = None if shard is None else AdoptionWatch(core.config.stale_after_s, 4 * core.config.max_vehicles)
         self._next_shard_check = 0.0
 
     # -- readiness ---------------------------------------------------------------------------------
@@ -614,22 +617,61 @@ class DetectorService:
         assert self.streams is not None
         return self.streams.known.alive(vid) or vid in self.core.tracks
 
-    def _inherit(self, vid: str) -> None:
-        """Load the vehicle's firing alerts from the shared store (its previous owner's) to continue them."""
+    def _inherit(self, vid: str) -> int:
+        """Load the vehicle's firing alerts from the shared store (its previous owner's) to continue them; how many
+        alerts of it are firing (any kind: someone heard it, so its stream is vouched for, ``core.vouch``)."""
         assert self.shard is not None and self.inherit is not None
-        if vid in self._adopted:  # once per adoption (a vehicle refused for too_many_vehicles stays untracked)
-            return
-        self._adopted[vid] = None
+        if (seen := self._adopted.get(vid)) is not None:  # once per adoption (one refused stays untracked)
+            return seen
+        self._adopted[vid] = 0
         while len(self._adopted) > 4 * self.core.config.max_vehicles:
             self._adopted.popitem(last=False)
         try:
             firing = self.repo.query(AlertQuery(vehicle_id=vid, status=AlertStatus.FIRING), limit=100).items
         except Exception as exc:
             self.errors.report("store", exc, f"firing alerts of {vid}")
-            return
+            return 0
+        self._adopted[vid] = len(firing)
+        if firing:
+            with self.lock:
+                self.core.vouch(vid)
         if (n := self.inherit.adopt(vid, firing, time.monotonic())) > 0:
             self.shard.inherited.labels(outcome="loaded").inc(n)
             log.info("vehicle %s: %d firing alert(s) inherited", vid, n)
+        return len(firing)
+
+    def _silent_adoptions(self, now: float) -> list[Alert]:
+        """The adopted vehicles whose window ended without their telemetry reaching this shard: the core's
+        ``integrity.stream_gap`` stale alert for each one vouched for by its token (up at the adoption or now) or
+        by a firing alert in the store (loaded here, so a stale alert the dead shard left firing is continued under
+        its id); one known from a mission only is counted, not alerted (module doc of
+        :mod:`tod_detector.sharding`: parity with an unsharded detector)."""
+        assert self.shard is not None and self.streams is not None and self.watch is not None
+        checks = self.shard.adopted_checks
+        new: list[NewAlert] = []
+        for a in self.watch.due(now):
+            vid = a.vehicle_id
+            if not self.shard.mine(vid):  # moved on meanwhile
+                continue
+            with self.lock:
+                tr = self.core.tracks.get(vid)
+                heard = tr is not None and tr.telemetry_samples > 0
+            if heard:
+                checks.labels(outcome="heard").inc()
+                continue
+            firing = self._inherit(vid)
+            vouched_by = "token" if a.token or self.streams.known.alive(vid) else "firing_alerts" if firing else None
+            if vouched_by is None:
+                checks.labels(outcome="unvouched").inc()
+                continue
+            with self.lock:
+                alert = self.core.adopted_silent(vid, a.wall_ns, self.shard.me, vouched_by)
+            if alert is not None:
+                checks.labels(outcome="stale").inc()
+                log.warning("vehicle %s: adopted %.1f s ago and never heard: stale", vid, self.watch.window_s)
+                new.append(alert)
+        self.views.touch_all(a.vehicle_id for a in new)
+        return self.raise_alerts(new)
 
     def shard_tick(self) -> list[Alert]:
         """Apply the shard group's joins and leaves (release the vehicles another member owns now, adopt the ones
@@ -645,7 +687,8 @@ class DetectorService:
             return []
         self._next_shard_check = now + 0.5
         self.streams.due(now, self._keep_subscribed)  # subscribed without a token or state for linger_s: gone
-        out = self.raise_alerts(self.inherit.expired(now, datetime.now(UTC)))
+        out = self._silent_adoptions(now)
+        out += self.raise_alerts(self.inherit.expired(now, datetime.now(UTC)))
         continued, resolved = self._inherit_seen
         self.shard.inherited.labels(outcome="continued").inc(self.inherit.continued - continued)
         self.shard.inherited.labels(outcome="resolved").inc(self.inherit.resolved - resolved)
@@ -655,6 +698,7 @@ class DetectorService:
 
     def _reshard(self) -> None:
         assert self.shard is not None and self.inherit is not None and self.streams is not None
+        assert self.watch is not None
         streams = self.streams
         with self.lock:  # released: dropped without alerts (no stale, no gap: the stream moved, it did not stop)
             released = [vid for vid in self.core.tracks if not self.shard.mine(vid)]
@@ -669,12 +713,19 @@ class DetectorService:
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
             self.inherit.release(vid)
+            self.watch.release(vid)
             if (pub := self._pubs.pop(vid, None)) is not None:
                 self._guarded("undeclare", pub.undeclare)
         adopted = [vid for vid in streams.known if vid not in streams and self.shard.mine(vid)]
         now = time.monotonic()
+        wall_ns = time.time_ns()
         for vid in adopted:  # subscribed at once, all of them, before any mission is asked
-            streams.subscribe(vid, now)
+            if streams.subscribe(vid, now):  # and watched: alerted stale if never heard (_silent_adoptions)
+                token = streams.known.alive(vid)
+                self.watch.arm(vid, now, wall_ns, token)
+                if token:
+                    with self.lock:
+                        self.core.vouch(vid)
         for vid in adopted:
             self._asked.pop(vid, None)
             self._ask_mission(vid, now)  # its telemetry creates the track; the mission is on its way already

@@ -57,12 +57,20 @@ class ShardMember:
                                  "Firing alerts of adopted vehicles: loaded from the store, continued by this "
                                  "shard's core (merged, never duplicated), or resolved after the grace period",
                                  ["outcome"], registry=registry)
+        self.adopted_checks = Counter(
+            "tod_detector_shard_adopted_checks_total",
+            "Adopted vehicles checked stale_after_s after their adoption: heard (their telemetry arrived), stale "
+            "(never heard, vouched by their token or a firing alert: integrity.stream_gap stale raised), unvouched "
+            "(never heard and known from a mission only: not alerted, as an unsharded detector alerts no vehicle "
+            "it never heard)", ["outcome"], registry=registry)
         for event in ("joined", "left"):
             self.changes.labels(event=event)
         for event in ("adopted", "released"):
             self.moved.labels(event=event)
         for outcome in ("loaded", "continued", "resolved"):
             self.inherited.labels(outcome=outcome)
+        for outcome in ("heard", "stale", "unvouched"):
+            self.adopted_checks.labels(outcome=outcome)
         self.members.set(1)
 
     @property

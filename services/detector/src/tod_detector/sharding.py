@@ -24,6 +24,17 @@ alert its new owner does not see again within ``grace_s`` is resolved by it (the
 anomaly is no longer observed. The other kinds (a wrong maneuver, a time window or a turn signature at one
 intersection, a stream gap in one minute) have fingerprints of the mission and place, the same in every
 process: the store merges them by fingerprint already, and nobody resolves them automatically.
+
+**Silent adoptions** (:class:`AdoptionWatch`): the new owner's core creates a vehicle's state on its first
+message, and the stale-telemetry timer of the old owner died with it, so a vehicle that stops talking when its
+shard dies would never be alerted stale. Every adopted vehicle is therefore watched from its adoption: if no
+telemetry of it reached the new owner ``stale_after_s`` after the adoption (the conservative start: nobody alive
+knows when the dead shard last heard it), the new owner raises the core's ``integrity.stream_gap`` stale alert
+(:meth:`tod_detector.core.DetectorCore.adopted_silent`, resolved by its next telemetry). Parity with an unsharded
+detector, which alerts only a vehicle it has heard (a mission alone never raises a stale alert): the alert is
+raised only when something says the vehicle was talking, its liveliness token (declared by the vehicle itself)
+or a firing alert of it in the shared store (its previous owner heard it); a vehicle known from its mission only
+is counted (``tod_detector_shard_adopted_checks_total{outcome="unvouched"}``), not alerted.
 """
 
 from __future__ import annotations
@@ -273,3 +284,51 @@ class Inheritance:
             "summary": f"{a.summary} (resolved: not observed by {self.me} within {self.grace_s:g} s of taking "
                        "the vehicle over)",
         })
+
+
+@dataclass(frozen=True)
+class Adoption:
+    vehicle_id: str
+    wall_ns: int  # the adoption's wall time (the stale alert's start)
+    token: bool  # the vehicle's liveliness token was up at the adoption
+
+
+class AdoptionWatch:
+    """Adopted vehicles waiting for their check, ``window_s`` after their adoption (module doc: silent
+    adoptions). Pure state, in deadline order (one window, a monotonic clock: arming order), so :meth:`due`
+    visits only the due entries; at most ``max_entries`` (the oldest is dropped first, counted in ``dropped``)."""
+
+    def __init__(self, window_s: float, max_entries: int) -> None:
+        self.window_s = window_s
+        self._max = max_entries
+        self._due: OrderedDict[str, tuple[float, Adoption]] = OrderedDict()
+        self.dropped = 0
+
+    def __len__(self) -> int:
+        return len(self._due)
+
+    def __contains__(self, vid: object) -> bool:
+        return vid in self._due
+
+    def arm(self, vehicle_id: str, now_mono: float, wall_ns: int, token: bool) -> None:
+        """Watch ``vehicle_id`` from now (adopted again: from now, its earlier adoption's check void)."""
+        self._due.pop(vehicle_id, None)
+        self._due[vehicle_id] = (now_mono + self.window_s, Adoption(vehicle_id, wall_ns, token))
+        while len(self._due) > self._max:
+            self._due.popitem(last=False)
+            self.dropped += 1
+
+    def release(self, vehicle_id: str) -> None:
+        """The vehicle moved to another owner before its check: that owner watches it."""
+        self._due.pop(vehicle_id, None)
+
+    def due(self, now_mono: float) -> list[Adoption]:
+        """The adoptions whose window ended by ``now_mono`` (forgotten here), oldest first."""
+        out: list[Adoption] = []
+        while self._due:
+            vid, (deadline, adoption) = next(iter(self._due.items()))
+            if deadline > now_mono:
+                break
+            del self._due[vid]
+            out.append(adoption)
+        return out

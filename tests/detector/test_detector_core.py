@@ -359,3 +359,43 @@ def test_a_vehicle_that_comes_back_after_eviction_resolves_its_stale_alert() -> 
     assert core.sweep(now_mono=6.0) == ([], ["v0"])
     (back,) = core.on_telemetry("v0", _tlm("v0", 100, 60.0), now_mono=100.0)
     assert (back.fingerprint, back.status, back.ends_at_sim) == (stale.fingerprint, AlertStatus.RESOLVED, 60.0)
+
+
+def test_an_adopted_vehicle_never_heard_gets_the_stale_alert_once_resolved_by_its_telemetry() -> None:
+    """Partitioned detectors: the shell asks ``adopted_silent`` for a vehicle adopted ``stale_after_s`` ago and not
+    heard since; the alert is the core's stale alert (kind, severity, evidence, text) and its first telemetry
+    resolves it, whether the vehicle was untracked or had a track from a mission or command only."""
+    core = DetectorCore(CoreConfig(stale_after_s=1.0))
+    adopted_ns = 1_700_000_000_000_000_000
+    a = core.adopted_silent("v0", adopted_ns, "b", "token")
+    assert a is not None and a.kind is AlertKind.INTEGRITY_STREAM_GAP and a.status is AlertStatus.FIRING
+    assert a.evidence == {"stream": "telemetry", "stale_after_s": 1.0, "reason": "adopted, never heard",
+                          "adopted_by": "b", "vouched_by": "token"}
+    assert a.starts_at == wall(adopted_ns) and a.summary == "v0: telemetry stale since its adoption by shard b " \
+        "(never heard by it)"
+    assert core.adopted_silent("v0", adopted_ns, "b", "token") is None  # once: its open stale alert is kept
+    assert core.sweep(now_mono=5.0) == ([], [])  # no track, nothing else raised
+    (back,) = core.on_telemetry("v0", _tlm("v0", 1, 42.0), now_mono=6.0)
+    assert (back.fingerprint, back.status, back.ends_at_sim) == (a.fingerprint, AlertStatus.RESOLVED, 42.0)
+    assert back.summary == "v0: telemetry was stale from its adoption by shard b (never heard by it) to t_sim=42.0s"
+    assert core.adopted_silent("v0", adopted_ns, "b", "token") is None  # heard: the core's own staleness applies
+
+    core.on_command("v1", tod_pb2.ControlCommand(header=codec.header("v1", 1, 0.0, 1_000_000_000)), now_mono=6.0)
+    b = core.adopted_silent("v1", adopted_ns, "b", "firing_alerts")  # a track without telemetry: still never heard
+    assert b is not None and core.tracks["v1"].stale_alert == b
+    resolved = [x for x in core.on_telemetry("v1", _tlm("v1", 1, 3.0), now_mono=7.0) if x.fingerprint == b.fingerprint]
+    assert [x.status for x in resolved] == [AlertStatus.RESOLVED]
+
+
+def test_a_vouched_vehicle_counts_as_established_from_its_first_sample() -> None:
+    """An adopted vehicle whose stream its previous owner established needs no ``stale_min_samples`` again; an
+    unvouched one does (as before), and release forgets the vouch."""
+    core = DetectorCore(CoreConfig(stale_after_s=1.0, stale_min_samples=10))
+    core.vouch("v0")
+    core.on_telemetry("v0", _tlm("v0", 1, 1.0), now_mono=0.0)
+    core.on_telemetry("v1", _tlm("v1", 1, 1.0), now_mono=0.0)
+    alerts, _ = core.sweep(now_mono=2.0)
+    assert [a.vehicle_id for a in alerts] == ["v0"] and "adopted_by" not in alerts[0].evidence
+    assert core.release("v0")
+    core.on_telemetry("v0", _tlm("v0", 2, 2.0), now_mono=3.0)
+    assert core.sweep(now_mono=5.0) == ([], [])  # released: no longer vouched for

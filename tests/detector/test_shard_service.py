@@ -34,12 +34,13 @@ from tod_proto import keys
 FLEET = [f"fv{i:05d}" for i in range(12)]
 
 
-def service(session: Any, tmp_path: Path, shard: bool = True, grace_s: float = 30.0
-            ) -> tuple[DetectorService, SqliteAlertRepository, CollectorRegistry]:
+def service(session: Any, tmp_path: Path, shard: bool = True, grace_s: float = 30.0, member_id: str = "a",
+            stale_after_s: float = 0.05) -> tuple[DetectorService, SqliteAlertRepository, CollectorRegistry]:
+    """A service (shard ``member_id`` of group ``g``); every one of a test shares one SQLite store (WAL)."""
     reg = CollectorRegistry()
     repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
-    core = DetectorCore(CoreConfig(max_vehicles=64, stale_after_s=0.05, stale_min_samples=3))
-    member = ShardMember(session, "g", "a", reg) if shard else None
+    core = DetectorCore(CoreConfig(max_vehicles=64, stale_after_s=stale_after_s, stale_min_samples=3))
+    member = ShardMember(session, "g", member_id, reg) if shard else None
     svc = DetectorService(session, core, repo, reg, shard=member, adopt_grace_s=grace_s)
     svc.declare()
     return svc, repo, reg
@@ -281,3 +282,106 @@ def test_a_failed_declaration_is_counted_not_raised(zenoh_endpoint: str) -> None
     session.close()  # declaring on a closed session fails
     assert not streams.subscribe("fv00001", 0.0)
     assert errors == ["shard"] and "fv00001" not in streams and len(streams) == 0
+
+
+def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(zenoh_endpoint: str,
+                                                                              zenoh_client: Any,
+                                                                              tmp_path: Path) -> None:
+    """Shards ``a`` and ``b`` (each its own Zenoh session) share a store; four vehicles are ``a``'s. When ``a``'s
+    session closes (its token goes, as on a kill), ``b`` adopts them and checks each ``stale_after_s`` after the
+    adoption: ``silent`` (its token up; it talked to ``a`` until ``a`` died, then stopped) gets the core's stale
+    alert, raised by ``b`` once and resolved when it talks again; ``stale`` (silent before, ``a`` stored its stale
+    alert) keeps that alert firing under the same id (continued, not resolved after the grace period as "not
+    observed"); ``talker`` keeps talking and gets no stale alert; ``planned`` (a mission only, never sent
+    anything) gets none, as an unsharded detector alerts no vehicle it never heard."""
+    window = 1.0  # stale_after_s: short, but well above a pump turn
+    fleet = [f"fv{i:05d}" for i in range(200)]
+    silent, stale, talker, planned = [v for v in fleet if owner(v, ["a", "b"]) == "a"][:4]
+    sess_a = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    sess_b = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    svc_a, repo_a, _reg_a = service(sess_a, tmp_path, member_id="a", stale_after_s=window)
+    svc_b, repo_b, reg_b = service(sess_b, tmp_path, member_id="b", stale_after_s=window)
+    assert svc_a.shard is not None and svc_b.shard is not None and svc_a.streams is not None
+    assert svc_b.streams is not None
+    shard_a, shard_b, streams_a, streams_b = svc_a.shard, svc_b.shard, svc_a.streams, svc_b.streams
+    other = zenoh_client  # the fleet: tokens, a mission put, telemetry
+    tokens: list[Any] = []
+    try:
+        assert wait_until(lambda: (pump(svc_a), pump(svc_b), len(shard_a.membership.members)
+                                   == len(shard_b.membership.members) == 2)[2], 15)
+        tokens += [other.liveliness().declare_token(keys.alive_key(v)) for v in (silent, stale, talker)]
+        other.put(keys.vehicle_key(planned, keys.MISSION), b"not a mission")  # discovered by its mission only
+        mine = {silent, stale, talker, planned}
+        assert wait_until(lambda: (pump(svc_a), pump(svc_b), set(streams_a) == mine
+                                   and all(v in streams_b.known for v in mine))[2], 15)
+        assert len(streams_b) == 0
+        pubs = {v: other.declare_publisher(keys.vehicle_key(v, keys.TELEMETRY)) for v in (silent, stale, talker)}
+        seq = 0
+
+        def send(*vids: str) -> None:
+            nonlocal seq
+            seq += 1
+            for v in vids:
+                pubs[v].put(telemetry_message(v, seq, 0.1 * seq, float(seq)))
+
+        def samples(svc: DetectorService, v: str) -> int:
+            tr = svc.core.tracks.get(v)
+            return 0 if tr is None else tr.telemetry_samples
+
+        assert wait_until(lambda: (send(silent, stale, talker), pump(svc_a),
+                                   min(samples(svc_a, v) for v in (silent, stale, talker)) >= 5)[2], 15)
+
+        def stream_gaps(v: str) -> list[Any]:
+            return repo_b.query(AlertQuery(vehicle_id=v, kind=AlertKind.INTEGRITY_STREAM_GAP)).items
+
+        # `stale` stops first: a's own sweep stores its stale alert (the others keep talking to a)
+        assert wait_until(lambda: (send(silent, talker), pump(svc_a), svc_a.sweep(), stream_gaps(stale) != [])[3], 15)
+        (left_by_a,) = stream_gaps(stale)
+        assert left_by_a.status is AlertStatus.FIRING and stream_gaps(silent) == stream_gaps(talker) == []
+
+        sess_a.close()  # a dies: its token goes; `silent` stops talking at the same moment
+        assert wait_until(lambda: (send(talker), pump(svc_b), svc_b.sweep(),
+                                   len(shard_b.membership.members) == 1)[3], 15)
+        assert set(streams_b) == mine  # all of a's vehicles adopted and watched
+        assert value(reg_b, "tod_detector_shard_vehicles_total", event="adopted") == 4
+
+        def checked() -> float:
+            return sum(value(reg_b, "tod_detector_shard_adopted_checks_total", outcome=o)
+                       for o in ("heard", "stale", "unvouched"))
+
+        assert wait_until(lambda: (send(talker), pump(svc_b), svc_b.sweep(), checked() == 4)[3], 30)
+        (raised,) = stream_gaps(silent)
+        assert raised.status is AlertStatus.FIRING and raised.occurrences == 1
+        assert raised.evidence["reason"] == "adopted, never heard" and raised.evidence["adopted_by"] == "b"
+        assert raised.evidence["vouched_by"] == "token" and raised.evidence["stale_after_s"] == window
+        assert raised.summary == f"{silent}: telemetry stale since its adoption by shard b (never heard by it)"
+        (continued,) = stream_gaps(stale)  # the dead shard's stale alert: continued by b, one alert
+        assert continued.id == left_by_a.id and continued.status is AlertStatus.FIRING
+        assert continued.occurrences == 2
+        assert stream_gaps(talker) == []  # the control: it kept talking through the takeover
+        assert repo_b.query(AlertQuery(vehicle_id=planned)).items == []  # parity: never heard by anyone
+        assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="stale") == 2
+        assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="heard") == 1
+        assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="unvouched") == 1
+
+        # once: more ticks raise nothing more; then `silent` talks again and b's core resolves the alert
+        for _ in range(3):
+            send(talker)
+            pump(svc_b)
+            svc_b._next_shard_check = 0.0
+            svc_b.shard_tick()
+        assert stream_gaps(silent) == [raised]
+        assert wait_until(lambda: (send(silent, talker), pump(svc_b),
+                                   stream_gaps(silent)[0].status is AlertStatus.RESOLVED)[2], 15)
+        (back,) = stream_gaps(silent)
+        assert back.id == raised.id and back.summary.startswith(
+            f"{silent}: telemetry was stale from its adoption by shard b (never heard by it) to t_sim=")
+        assert stream_gaps(talker) == [] and checked() == 4
+        assert value(reg_b, "tod_detector_shard_inherited_alerts_total", outcome="continued") == 1
+    finally:
+        for t in tokens:
+            t.undeclare()
+        streams_b.close()
+        sess_b.close()
+        repo_a.close()
+        repo_b.close()

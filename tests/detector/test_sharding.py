@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert, Severity
 from tod_detector.sharding import (
+    Adoption,
+    AdoptionWatch,
     Inheritance,
     Membership,
     OwnershipCache,
@@ -189,3 +191,19 @@ def test_the_same_fingerprint_raised_again_is_left_to_the_store() -> None:
     assert inh.expired(100.0, T0) == []  # confirmed by the same fingerprint
     assert inh.route(new("same", AlertKind.ROUTE_OFF_ROUTE, AlertStatus.RESOLVED)).fingerprint == "same"
     assert len(inh) == 0
+
+
+def test_the_adoption_watch_returns_due_adoptions_in_order_once_and_is_bounded() -> None:
+    w = AdoptionWatch(window_s=2.0, max_entries=3)
+    w.arm("a", 0.0, 10, token=True)
+    w.arm("b", 0.5, 11, token=False)
+    w.arm("c", 1.0, 12, token=True)
+    assert w.due(1.9) == []
+    w.arm("a", 1.5, 13, token=False)  # adopted again: its check counts from now
+    assert w.due(2.6) == [Adoption("b", 11, False)]
+    w.release("c")  # moved on before its check
+    assert w.due(3.4) == [] and w.due(3.5) == [Adoption("a", 13, False)] and w.due(100.0) == []
+    for i, v in enumerate("defg"):
+        w.arm(v, 4.0 + i, i, token=True)
+    assert len(w) == 3 and "d" not in w and w.dropped == 1  # bounded: the oldest dropped, counted
+    assert [x.vehicle_id for x in w.due(100.0)] == ["e", "f", "g"]

@@ -141,3 +141,14 @@ def test_maxsize_zero_is_unbounded_as_a_queue() -> None:
     for i in range(20_000):
         cb(_Sample("k", bytes([i % 256])))
     assert inbox.qsize() == 20_000
+
+
+def test_oldest_ns_is_the_receive_time_of_the_next_sample_handed_out() -> None:
+    inbox = Inbox(maxsize=4)
+    assert inbox.oldest_ns() is None
+    inbox.put(Received("s", "k", b"a", 5))
+    inbox.put(Received("s", "k", b"b", 7))
+    assert inbox.oldest_ns() == 5
+    assert [r.payload for r in inbox.get_batch(1, timeout=0.0)] == [b"a"] and inbox.oldest_ns() == 7
+    inbox.get_batch(4, timeout=0.0)
+    assert inbox.oldest_ns() is None

@@ -203,6 +203,9 @@ def test_the_adoption_watch_returns_due_adoptions_in_order_once_and_is_bounded()
     assert w.due(2.6) == [Adoption("b", 11, False)]
     w.release("c")  # moved on before its check
     assert w.due(3.4) == [] and w.due(3.5) == [Adoption("a", 13, False)] and w.due(100.0) == []
+    w.arm("x", 3.6, 1_000_000_000, token=True)  # window ends at wall 3e9 ns
+    assert w.due(10.0, queued_since_ns=3_000_000_000) == []  # a sample received within it is still queued
+    assert w.due(10.0, queued_since_ns=3_000_000_001) == [Adoption("x", 1_000_000_000, True)]
     for i, v in enumerate("defg"):
         w.arm(v, 4.0 + i, i, token=True)
     assert len(w) == 3 and "d" not in w and w.dropped == 1  # bounded: the oldest dropped, counted

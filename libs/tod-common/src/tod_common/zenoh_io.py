@@ -237,6 +237,13 @@ class Inbox:
     def qsize(self) -> int:
         return len(self._items)
 
+    def oldest_ns(self) -> int | None:
+        """The receive time (``recv_ns``) of the oldest queued sample; None when empty."""
+        try:
+            return self._items[0].recv_ns
+        except IndexError:
+            return None
+
 
 def connected(session: Any) -> bool:
     """Whether ``session`` is connected to at least one router or peer right now (for readiness).

@@ -645,11 +645,12 @@ class DetectorService:
         ``integrity.stream_gap`` stale alert for each one vouched for by its token (up at the adoption or now) or
         by a firing alert in the store (loaded here, so a stale alert the dead shard left firing is continued under
         its id); one known from a mission only is counted, not alerted (module doc of
-        :mod:`tod_detector.sharding`: parity with an unsharded detector)."""
+        :mod:`tod_detector.sharding`: parity with an unsharded detector). A check waits while the inbox still
+        holds a sample received before its window ended (this shard's backlog, not the vehicle's silence)."""
         assert self.shard is not None and self.streams is not None and self.watch is not None
         checks = self.shard.adopted_checks
         new: list[NewAlert] = []
-        for a in self.watch.due(now):
+        for a in self.watch.due(now, self.inbox.oldest_ns()):  # after the samples received within the window
             vid = a.vehicle_id
             if not self.shard.mine(vid):  # moved on meanwhile
                 continue

@@ -322,12 +322,16 @@ class AdoptionWatch:
         """The vehicle moved to another owner before its check: that owner watches it."""
         self._due.pop(vehicle_id, None)
 
-    def due(self, now_mono: float) -> list[Adoption]:
-        """The adoptions whose window ended by ``now_mono`` (forgotten here), oldest first."""
+    def due(self, now_mono: float, queued_since_ns: int | None = None) -> list[Adoption]:
+        """The adoptions whose window ended by ``now_mono`` (forgotten here), oldest first. ``queued_since_ns``:
+        the receive time of the oldest sample still queued for the shard's worker; an adoption whose window ended
+        after it waits (a sample received in time may be the vehicle's: the shard's own backlog is no silence)."""
         out: list[Adoption] = []
+        window_ns = int(self.window_s * 1e9)
         while self._due:
             vid, (deadline, adoption) = next(iter(self._due.items()))
-            if deadline > now_mono:
+            if deadline > now_mono or (queued_since_ns is not None
+                                       and queued_since_ns <= adoption.wall_ns + window_ns):
                 break
             del self._due[vid]
             out.append(adoption)

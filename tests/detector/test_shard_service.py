@@ -292,11 +292,12 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
     adoption: ``silent`` (its token up; it talked to ``a`` until ``a`` died, then stopped) gets the core's stale
     alert, raised by ``b`` once and resolved when it talks again; ``stale`` (silent before, ``a`` stored its stale
     alert) keeps that alert firing under the same id (continued, not resolved after the grace period as "not
-    observed"); ``talker`` keeps talking and gets no stale alert; ``planned`` (a mission only, never sent
-    anything) gets none, as an unsharded detector alerts no vehicle it never heard."""
+    observed"); ``vanished`` drops its token just before ``a`` dies (``b`` forgets it first, having no state of it)
+    and is adopted and alerted all the same; ``talker`` keeps talking and gets no stale alert; ``planned`` (a
+    mission only, never sent anything) gets none, as an unsharded detector alerts no vehicle it never heard."""
     window = 1.0  # stale_after_s: short, but well above a pump turn
     fleet = [f"fv{i:05d}" for i in range(200)]
-    silent, stale, talker, planned = [v for v in fleet if owner(v, ["a", "b"]) == "a"][:4]
+    silent, stale, talker, planned, vanished = [v for v in fleet if owner(v, ["a", "b"]) == "a"][:5]
     sess_a = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     sess_b = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     svc_a, repo_a, _reg_a = service(sess_a, tmp_path, member_id="a", stale_after_s=window)
@@ -310,12 +311,14 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
         assert wait_until(lambda: (pump(svc_a), pump(svc_b), len(shard_a.membership.members)
                                    == len(shard_b.membership.members) == 2)[2], 15)
         tokens += [other.liveliness().declare_token(keys.alive_key(v)) for v in (silent, stale, talker)]
+        vanishing = other.liveliness().declare_token(keys.alive_key(vanished))
         other.put(keys.vehicle_key(planned, keys.MISSION), b"not a mission")  # discovered by its mission only
-        mine = {silent, stale, talker, planned}
+        mine = {silent, stale, talker, planned, vanished}
+        talking = (silent, stale, talker, vanished)
         assert wait_until(lambda: (pump(svc_a), pump(svc_b), set(streams_a) == mine
                                    and all(v in streams_b.known for v in mine))[2], 15)
         assert len(streams_b) == 0
-        pubs = {v: other.declare_publisher(keys.vehicle_key(v, keys.TELEMETRY)) for v in (silent, stale, talker)}
+        pubs = {v: other.declare_publisher(keys.vehicle_key(v, keys.TELEMETRY)) for v in talking}
         seq = 0
 
         def send(*vids: str) -> None:
@@ -328,28 +331,31 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
             tr = svc.core.tracks.get(v)
             return 0 if tr is None else tr.telemetry_samples
 
-        assert wait_until(lambda: (send(silent, stale, talker), pump(svc_a),
-                                   min(samples(svc_a, v) for v in (silent, stale, talker)) >= 5)[2], 15)
+        assert wait_until(lambda: (send(*talking), pump(svc_a), min(samples(svc_a, v) for v in talking) >= 5)[2],
+                          15)
 
         def stream_gaps(v: str) -> list[Any]:
             return repo_b.query(AlertQuery(vehicle_id=v, kind=AlertKind.INTEGRITY_STREAM_GAP)).items
 
         # `stale` stops first: a's own sweep stores its stale alert (the others keep talking to a)
-        assert wait_until(lambda: (send(silent, talker), pump(svc_a), svc_a.sweep(), stream_gaps(stale) != [])[3], 15)
+        assert wait_until(lambda: (send(silent, talker, vanished), pump(svc_a), svc_a.sweep(),
+                                   stream_gaps(stale) != [])[3], 15)
         (left_by_a,) = stream_gaps(stale)
         assert left_by_a.status is AlertStatus.FIRING and stream_gaps(silent) == stream_gaps(talker) == []
 
+        vanishing.undeclare()  # `vanished` goes dark, token and all: b (no state of it) forgets it
+        assert wait_until(lambda: (send(talker), pump(svc_b), vanished not in streams_b.known)[2], 15)
         sess_a.close()  # a dies: its token goes; `silent` stops talking at the same moment
         assert wait_until(lambda: (send(talker), pump(svc_b), svc_b.sweep(),
                                    len(shard_b.membership.members) == 1)[3], 15)
         assert set(streams_b) == mine  # all of a's vehicles adopted and watched
-        assert value(reg_b, "tod_detector_shard_vehicles_total", event="adopted") == 4
+        assert value(reg_b, "tod_detector_shard_vehicles_total", event="adopted") == 5
 
         def checked() -> float:
             return sum(value(reg_b, "tod_detector_shard_adopted_checks_total", outcome=o)
                        for o in ("heard", "stale", "unvouched"))
 
-        assert wait_until(lambda: (send(talker), pump(svc_b), svc_b.sweep(), checked() == 4)[3], 30)
+        assert wait_until(lambda: (send(talker), pump(svc_b), svc_b.sweep(), checked() == 5)[3], 30)
         (raised,) = stream_gaps(silent)
         assert raised.status is AlertStatus.FIRING and raised.occurrences == 1
         assert raised.evidence["reason"] == "adopted, never heard" and raised.evidence["adopted_by"] == "b"
@@ -358,9 +364,11 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
         (continued,) = stream_gaps(stale)  # the dead shard's stale alert: continued by b, one alert
         assert continued.id == left_by_a.id and continued.status is AlertStatus.FIRING
         assert continued.occurrences == 2
+        (dark,) = stream_gaps(vanished)
+        assert dark.status is AlertStatus.FIRING and dark.evidence["vouched_by"] == "token"
         assert stream_gaps(talker) == []  # the control: it kept talking through the takeover
         assert repo_b.query(AlertQuery(vehicle_id=planned)).items == []  # parity: never heard by anyone
-        assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="stale") == 2
+        assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="stale") == 3
         assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="heard") == 1
         assert value(reg_b, "tod_detector_shard_adopted_checks_total", outcome="unvouched") == 1
 
@@ -376,7 +384,7 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
         (back,) = stream_gaps(silent)
         assert back.id == raised.id and back.summary.startswith(
             f"{silent}: telemetry was stale from its adoption by shard b (never heard by it) to t_sim=")
-        assert stream_gaps(talker) == [] and checked() == 4
+        assert stream_gaps(talker) == [] and checked() == 5
         assert value(reg_b, "tod_detector_shard_inherited_alerts_total", outcome="continued") == 1
     finally:
         for t in tokens:

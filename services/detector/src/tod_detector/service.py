@@ -235,6 +235,9 @@ class DetectorService:
         self._adopted: OrderedDict[str, int] = OrderedDict()
         # adopted vehicles not heard yet: alerted stale if still silent stale_after_s after the adoption
         self.watch = None if shard is None else AdoptionWatch(core.config.stale_after_s, 4 * core.config.max_vehicles)
+        # another shard's vehicles whose token went (forgotten) -> when (monotonic; bounded): adopted if their
+        # shard dies within stale_after_s, so a van that drops its token as its shard dies is still watched
+        self._tokens_went: OrderedDict[str, float] = OrderedDict()
         self._next_shard_check = 0.0
 
     # -- readiness ---------------------------------------------------------------------------------
@@ -610,6 +613,11 @@ class DetectorService:
         if vid in self.core.tracks:
             self.streams.known.heard(vid, alive=False)
             return
+        if self.streams.known.alive(vid) and not self._owns(vid):
+            self._tokens_went[vid] = time.monotonic()
+            self._tokens_went.move_to_end(vid)
+            while len(self._tokens_went) > 4 * self.core.config.max_vehicles:
+                self._tokens_went.popitem(last=False)
         self.streams.unsubscribe(vid)
         self.streams.known.forget(vid)
 
@@ -642,7 +650,8 @@ class DetectorService:
 
     def _silent_adoptions(self, now: float) -> list[Alert]:
         """The adopted vehicles whose window ended without their telemetry reaching this shard: the core's
-        ``integrity.stream_gap`` stale alert for each one vouched for by its token (up at the adoption or now) or
+        ``integrity.stream_gap`` stale alert for each one vouched for by its token (up at the adoption or now, or gone
+        at most ``stale_after_s`` before the adoption: :meth:`_token_gone`, :meth:`_reshard`) or
         by a firing alert in the store (loaded here, so a stale alert the dead shard left firing is continued under
         its id); one known from a mission only is counted, not alerted (module doc of
         :mod:`tod_detector.sharding`: parity with an unsharded detector). A check waits while the inbox still
@@ -671,7 +680,7 @@ class DetectorService:
                 checks.labels(outcome="stale").inc()
                 log.warning("vehicle %s: adopted %.1f s ago and never heard: stale", vid, self.watch.window_s)
                 new.append(alert)
-        self.views.touch_all(a.vehicle_id for a in new)
+        self.views.touch_all(x.vehicle_id for x in new)
         return self.raise_alerts(new)
 
     def shard_tick(self) -> list[Alert]:
@@ -720,9 +729,17 @@ class DetectorService:
         adopted = [vid for vid in streams.known if vid not in streams and self.shard.mine(vid)]
         now = time.monotonic()
         wall_ns = time.time_ns()
+        # forgotten when their token went, at most stale_after_s ago: online until just before their shard died
+        window = self.core.config.stale_after_s
+        went = [vid for vid, t in self._tokens_went.items()
+                if now - t <= window and vid not in streams.known and self.shard.mine(vid)]
+        for vid in went:
+            self._tokens_went.pop(vid, None)
+            streams.known.heard(vid, alive=False)
+        adopted += went
         for vid in adopted:  # subscribed at once, all of them, before any mission is asked
             if streams.subscribe(vid, now):  # and watched: alerted stale if never heard (_silent_adoptions)
-                token = streams.known.alive(vid)
+                token = streams.known.alive(vid) or vid in went
                 self.watch.arm(vid, now, wall_ns, token)
                 if token:
                     with self.lock:

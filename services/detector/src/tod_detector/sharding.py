@@ -32,10 +32,12 @@ telemetry of it reached the new owner ``stale_after_s`` after the adoption (the 
 knows when the dead shard last heard it), the new owner raises the core's ``integrity.stream_gap`` stale alert
 (:meth:`tod_detector.core.DetectorCore.adopted_silent`, resolved by its next telemetry). Parity with an unsharded
 detector, which alerts only a vehicle it has heard (a mission alone never raises a stale alert): the alert is
-raised only when something says the vehicle was talking, its liveliness token (declared by the vehicle itself)
-or a firing alert of it in the shared store (its previous owner heard it); a vehicle known from its mission only
-is counted (``tod_detector_shard_adopted_checks_total{outcome="unvouched"}``), not alerted.
-"""
+raised only when something says the vehicle was talking, its liveliness token (declared by the vehicle itself;
+up at the adoption, or gone at most ``stale_after_s`` before it: a van that drops its token as its shard dies
+is adopted all the same) or a firing alert of it in the shared store (its previous owner heard it); a vehicle
+known from its mission only is counted (``tod_detector_shard_adopted_checks_total{outcome="unvouched"}``), not
+alerted. A check waits while the shard's inbox still holds a sample received within the window (its own
+backlog is no silence of the vehicle's)."""
 
 from __future__ import annotations
 

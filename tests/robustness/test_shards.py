@@ -7,7 +7,8 @@ hashing says (S releases V's vehicles without a stale or gap alert); V stores th
 vehicle; V is killed with SIGKILL; S takes over all of V's vehicles (their telemetry reaches S's state again,
 their missions are installed), every alert stored before the kill is still in the store, the episode alerts
 V left firing are continued or resolved by S (never left firing by a dead shard), and a vehicle of V's
-attacked after the kill alerts from S. Waits are bounded generously; the takeover time is the benchmark's
+attacked after the kill alerts from S, and every vehicle S adopted is checked ``stale_after_s`` later and found
+heard (a silent one would be alerted stale). Waits are bounded generously; the takeover time is the benchmark's
 (``tod bench fleet --shards 2``), not asserted here.
 """
 
@@ -177,6 +178,10 @@ def test_two_shards_split_the_fleet_and_the_survivor_takes_over_a_killed_one(
                 and a["kind"] in EPISODE_KINDS and a["status"] == "firing" and ts(a["updated_at"]) <= t_kill]
 
         assert wait_until(settled, 60), s.alerts()
+        # S checked every adopted vehicle stale_after_s after the takeover: all heard (none silent, none alerted)
+        sm = s.metrics()
+        assert metric(sm, "tod_detector_shard_adopted_checks_total", outcome="heard") == len(v_own)
+        assert metric(sm, "tod_detector_shard_adopted_checks_total", outcome="stale") == 0
         after = {a["id"]: a for a in s.alerts()}
         assert set(before) <= set(after)
         # no duplicate: one alert per fingerprint; no stale or gap alert from the handovers

@@ -737,9 +737,10 @@ class DetectorService:
             self._tokens_went.pop(vid, None)
             streams.known.heard(vid, alive=False)
         adopted += went
+        went_set = set(went)
         for vid in adopted:  # subscribed at once, all of them, before any mission is asked
             if streams.subscribe(vid, now):  # and watched: alerted stale if never heard (_silent_adoptions)
-                token = streams.known.alive(vid) or vid in went
+                token = streams.known.alive(vid) or vid in went_set
                 self.watch.arm(vid, now, wall_ns, token)
                 if token:
                     with self.lock:

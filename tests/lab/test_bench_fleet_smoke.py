@@ -2,17 +2,20 @@
 
 No timing assertion (the machine is shared): the JSON has every documented field, the accounting
 closes (offered == accepted + lost, in the detector phase and the ceiling phase), the attacked
-vehicle's attack is found in the alerts the bench received; --shards 2 kills one shard and measures the takeover.
+vehicle's attack is found in the alerts the bench received, its latency split into the detection delay (attack
+start -> the message the alert was raised on) and the rest; --shards 2 kills one shard and measures the takeover.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 
 from tod_lab import bench_fleet, fleet_gen, fleet_wire
+from tod_proto import keys, tod_pb2
 
 
 @pytest.mark.e2e
@@ -41,12 +44,27 @@ def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     for key in ("p50", "p99"):
         assert key in d["lag_s"] and key in d["alerts"]["latency_s"]
     assert d["alerts"]["attacked"] == 1
+    # the attack -> alert latency split into the detection delay and what the system adds above it
+    a = d["alerts"]
+    assert a["detected"] == 1, a
+    assert a["trigger_unmatched"] == 0, a
+    for part in ("latency_s", "detection_delay_s", "latency_over_delay_s"):
+        for key in ("p50", "p99", "max"):
+            assert a[part][key] is not None and math.isfinite(a[part][key]), (part, a)
+    for vid, pv in a["per_vehicle"].items():
+        assert pv["trigger"]["stream"] in (keys.TELEMETRY, keys.CMD_OPERATOR) and pv["trigger"]["seq"] >= 0, pv
+        assert pv["trigger"]["ticks_after_attack"] >= 0, pv
+        assert 0.0 <= pv["detection_delay_s"] <= pv["latency_s"], (vid, pv)
+        assert pv["latency_over_delay_s"] > 0.0, (vid, pv)
+        assert pv["detection_delay_s"] + pv["latency_over_delay_s"] == pytest.approx(pv["latency_s"], abs=2e-4)
+    assert a["detection_delay_s"]["p99"] <= a["latency_s"]["p99"]
     c = run["ceiling"]
     assert c["offered"] == c["decoded"] + c["lost"]
     assert c["lag_s"]["p99"] is not None
     assert run["naive"].get("msgs_per_cpu_s"), run["naive"]
     assert run["generator"]["published"] == d["offered"]
-    assert "detector" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "detector" in printed and "of which detection delay" in printed
     # a second run appends to the same file (docs/bench/fleet.json collects the sizes)
     bench_fleet.write_json(out_file, {"vehicles": 1})
     assert len(json.loads(out_file.read_text())["runs"]) == 2
@@ -101,3 +119,37 @@ def test_fleet_wire_matches_the_signer(tmp_path: Path) -> None:
     fleet_wire.self_check(recs, keyring.read_key_file(path))
     fleet_wire.self_check(recs, None)
     assert fleet_wire.header_field(b"\x12\x01a", 0, 0.0, 0) == b"\x0a\x05\x08\x01\x12\x01a"
+
+
+def test_alert_latency_splits_each_attack_at_the_message_the_alert_was_raised_on() -> None:
+    """The split is found from the alert's own starts_at_wall_ns: delay = that message's stamp - attack start, the
+    rest = received - that stamp; an alert raised on a message before the attack is not this attack's detection."""
+    t0 = 1_800_000_000_000_000_000
+    ticks = [[k, 100 + k, t0 + k * 100_000_000, 200 + k, t0 + k * 100_000_000 + 40_000] for k in range(20)]
+    gstats = [{"attack_start_ns": {"fv00001": ticks[8][2]},
+               "attacked_sent": {"fv00001": {"attack_k": 8, "ticks": ticks}}}]
+
+    def alert(vid: str, starts_at_ns: int, kind: str) -> tuple[str, bytes]:
+        # the store keeps microseconds: the wire value is the stamp truncated (and off by float rounding)
+        a = tod_pb2.Alert(kind=kind, starts_at_wall_ns=(starts_at_ns // 1000) * 1000 - 1)
+        return keys.vehicle_key(vid, keys.ALERTS), a.SerializeToString()
+
+    got = [
+        (ticks[9][2], *alert("fv00001", ticks[3][2], "integrity.stream_gap")),  # an update of an earlier alert
+        (ticks[11][2] + 70_000_000, *alert("fv00001", ticks[11][2], "physics.residual")),  # tick 11's telemetry
+        (ticks[12][2], *alert("fv00001", ticks[12][2], "route.off_route")),  # a later one: not the first
+        (ticks[5][2], *alert("fv00003", ticks[5][2], "integrity.stream_gap")),  # a clean vehicle
+    ]
+    a = bench_fleet._alert_latency(got, gstats, 5)
+    assert a["attacked"] == 1 and a["detected"] == 1 and a["earlier_alerts_skipped"] == 1
+    assert a["trigger_unmatched"] == 0 and a["clean_vehicles_alerting"] == 1
+    pv = a["per_vehicle"]["fv00001"]
+    assert pv["kind"] == "physics.residual"
+    assert pv["trigger"] == {"stream": keys.TELEMETRY, "seq": 111, "ticks_after_attack": 3}
+    assert pv["detection_delay_s"] == pytest.approx(0.3) and pv["latency_over_delay_s"] == pytest.approx(0.07)
+    assert pv["latency_s"] == pytest.approx(0.37)
+    assert a["latency_over_delay_s"]["p99"] == pytest.approx(0.07)
+    # an alert whose starts_at is no published message: detected, but left out of the split (and counted)
+    lost = bench_fleet._alert_latency([(ticks[10][2], *alert("fv00001", ticks[10][2] + 50_000_000, "x"))], gstats, 5)
+    assert lost["detected"] == 1 and lost["trigger_unmatched"] == 1
+    assert lost["latency_over_delay_s"]["p99"] is None and lost["per_vehicle"]["fv00001"]["trigger"] is None

@@ -65,8 +65,13 @@ field                              meaning
                                    callback and API threads included; meaningful when saturated)
 ``detector.msgs_per_cpu_s``        handled / CPU seconds: the capacity of one core at this cost
 ``detector.alerts``                ``attacked`` vehicles, ``detected`` (an alert after the attack start),
-                                   ``latency_s`` p50/p99/max (attack start as published -> alert received),
-                                   ``per_vehicle``, ``clean_vehicles_alerting`` and their alert kinds
+                                   ``latency_s`` p50/p99/max (attack start as published -> alert received; the
+                                   detection delay included), ``detection_delay_s`` and ``latency_over_delay_s``
+                                   p50/p99/max (``latency_s`` split per attack, see below), ``trigger_unmatched``
+                                   (detections whose triggering message was not found: left out of the split),
+                                   ``earlier_alerts_skipped``, ``per_vehicle`` (``latency_s``, ``kind``, the split
+                                   and ``trigger``: ``stream``, ``seq``, ``ticks_after_attack``),
+                                   ``clean_vehicles_alerting`` and their alert kinds
 ``detector.rest_alerts_s``         ``GET /api/v1/alerts?limit=100`` latency p50/p99/max (s), one request per
                                    poll during the traffic (an operator reading alerts), ``errors``
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
@@ -81,6 +86,21 @@ field                              meaning
                                    ``detector_capacity_vs_naive`` (messages per CPU second, detector / naive)
 ``wall_s``                         the whole run
 =================================  =======================================================================
+
+Attack -> alert latency, split (issue 9's target is "p99 <= 200 ms above the detection delay"). Every message's
+header carries the wall time it was published (``t_wall_ns``, stamped by the generator); the detector stores an
+alert with ``starts_at`` = the ``t_wall_ns`` of the message it was raised on (the telemetry it was handling, or
+the last one before the tick's batched turn check), and publishes that stored alert on ``tod/<v>/alerts``. The
+generator keeps every published tick of the attacked vehicles (both messages' ``seq`` and ``t_wall_ns``) and the
+attack start (the stamp of the first attacked tick's telemetry), so for each attack, on the same clock:
+``detection_delay_s`` = triggering message's stamp - attack start (the data's own time: how long the attack had
+to show before a check fired, ticks of 100 ms plus the generator's jitter; ``trigger.ticks_after_attack`` counts
+the ticks) and ``latency_over_delay_s`` = alert received - triggering message's stamp = ``latency_s`` -
+``detection_delay_s`` (what the system adds: transport, queue, decoding, checks, store, the alert's publication).
+The triggering message is looked up by the alert's ``starts_at_wall_ns`` (within 1 ms; ticks are 100 ms apart),
+so the split is exact per alert and needs nothing extra from the detector; an alert whose ``starts_at`` is a
+message before the attack (an update of an earlier alert) is not counted as the attack's detection. With 1-10
+attacked vehicles per run, p99 is the worst attack: pool runs (``--attacked 10``) for a better tail.
 
 ``--json`` with an existing file holding ``{"runs": [...]}`` appends this run (docs/bench/fleet.json
 collects the sizes); ``tod bench fleet --plot F`` draws its lag p99 and loss against N beside it (``F`` with
@@ -736,12 +756,36 @@ def _ceiling_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str, 
             "generator": _gen_summary(gstats, opts.seconds)}
 
 
+#: An alert's ``starts_at_wall_ns`` names the message it was raised on when it is within this of one of the
+#: vehicle's published stamps (the store keeps microseconds; ticks are 100 ms apart).
+TRIGGER_MATCH_NS = 1_000_000
+
+
+def find_trigger(ticks: list[list[int]], starts_at_wall_ns: int) -> dict[str, Any] | None:
+    """The published message whose ``t_wall_ns`` an alert's ``starts_at_wall_ns`` is: ``ticks`` are an attacked
+    vehicle's published ticks (``fleet_gen``'s ``attacked_sent``: ``[k, telemetry seq, t_wall_ns, command seq,
+    t_wall_ns]``); ``None`` when no stamp is within :data:`TRIGGER_MATCH_NS`."""
+    best: tuple[int, dict[str, Any]] | None = None
+    for k, tseq, tns, cseq, cns in ticks:
+        for stream, seq, ns in ((keys.TELEMETRY, tseq, tns), (keys.CMD_OPERATOR, cseq, cns)):
+            d = abs(ns - starts_at_wall_ns)
+            if d <= TRIGGER_MATCH_NS and (best is None or d < best[0]):
+                best = (d, {"k": k, "stream": stream, "seq": seq, "t_wall_ns": ns})
+    return None if best is None else best[1]
+
+
 def _alert_latency(got: list[tuple[int, str, bytes]], gstats: list[dict[str, Any]], n: int) -> dict[str, Any]:
+    """Attack start -> first alert received, per attacked vehicle, split into the detection delay (attack start ->
+    the publication of the message the alert was raised on, both on the stream's own ``t_wall_ns`` stamps) and
+    the rest (that message's publication -> the alert received: transport, queue, processing, store)."""
     starts: dict[str, int] = {}
+    sent: dict[str, dict[str, Any]] = {}
     for g in gstats:
         starts.update(g["attack_start_ns"])
-    first: dict[str, tuple[int, str]] = {}
+        sent.update(g.get("attacked_sent", {}))
+    first: dict[str, tuple[int, str, dict[str, Any] | None]] = {}
     clean: dict[str, list[str]] = {}
+    earlier = 0
     for recv_ns, key, payload in got:
         vid = keys.parse_vehicle_key(key, keys.ALERTS)
         if vid is None:
@@ -752,19 +796,45 @@ def _alert_latency(got: list[tuple[int, str, bytes]], gstats: list[dict[str, Any
             continue
         if vid in starts:
             if recv_ns >= starts[vid] and vid not in first:
-                first[vid] = (recv_ns, a.kind)
+                v_sent = sent.get(vid)
+                trig = find_trigger(v_sent["ticks"], a.starts_at_wall_ns) if v_sent else None
+                if trig is not None and v_sent is not None and v_sent["attack_k"] is not None \
+                        and trig["k"] < v_sent["attack_k"]:
+                    earlier += 1  # raised on a message before the attack (an earlier alert's update): not this one
+                    continue
+                first[vid] = (recv_ns, a.kind, trig)
         else:
             clean.setdefault(vid, []).append(a.kind)
     lat = [(first[v][0] - starts[v]) / 1e9 for v in first]
+    split = {v: _split(first[v][0], starts[v], first[v][2], sent[v]["attack_k"] if v in sent else None)
+             for v in first}
+    delay = [s["detection_delay_s"] for s in split.values() if s]
+    over = [s["latency_over_delay_s"] for s in split.values() if s]
     kinds: dict[str, int] = {}
     for ks in clean.values():
         for k in ks:
             kinds[k] = kinds.get(k, 0) + 1
     return {"attacked": len(starts), "detected": len(first),
             "latency_s": {"p50": _r(pct(lat, 50)), "p99": _r(pct(lat, 99)), "max": _r(max(lat, default=None))},
-            "per_vehicle": {v: {"latency_s": _r((first[v][0] - starts[v]) / 1e9), "kind": first[v][1]}
+            "detection_delay_s": {"p50": _r(pct(delay, 50)), "p99": _r(pct(delay, 99)),
+                                  "max": _r(max(delay, default=None))},
+            "latency_over_delay_s": {"p50": _r(pct(over, 50)), "p99": _r(pct(over, 99)),
+                                     "max": _r(max(over, default=None))},
+            "trigger_unmatched": sum(1 for s in split.values() if not s), "earlier_alerts_skipped": earlier,
+            "per_vehicle": {v: {"latency_s": _r((first[v][0] - starts[v]) / 1e9), "kind": first[v][1],
+                                **(split[v] or {"trigger": None})}
                             for v in sorted(first)},
             "clean_vehicles_alerting": len(clean), "clean_alert_kinds": kinds}
+
+
+def _split(recv_ns: int, start_ns: int, trig: dict[str, Any] | None, attack_k: int | None) -> dict[str, Any]:
+    """One detection's latency as detection delay + the rest (empty when the triggering message is unknown)."""
+    if trig is None:
+        return {}
+    return {"detection_delay_s": _r((trig["t_wall_ns"] - start_ns) / 1e9, 6),
+            "latency_over_delay_s": _r((recv_ns - trig["t_wall_ns"]) / 1e9, 6),
+            "trigger": {"stream": trig["stream"], "seq": trig["seq"],
+                        "ticks_after_attack": None if attack_k is None else trig["k"] - attack_k}}
 
 
 def _ratios(out: dict[str, Any]) -> dict[str, Any]:
@@ -829,6 +899,12 @@ def render(out: dict[str, Any]) -> str:
             f"            attacks detected {a['detected']}/{a['attacked']}, attack -> alert p50 "
             f"{_ms(a['latency_s']['p50'])} p99 {_ms(a['latency_s']['p99'])}; clean vehicles alerting "
             f"{a['clean_vehicles_alerting']} {a['clean_alert_kinds']}"]
+        if "latency_over_delay_s" in a:
+            dd, ov = a["detection_delay_s"], a["latency_over_delay_s"]
+            lines.append(f"            of which detection delay p50 {_ms(dd['p50'])} p99 {_ms(dd['p99'])}; above it "
+                         f"(transport, queue, processing, store) p50 {_ms(ov['p50'])} p99 {_ms(ov['p99'])} "
+                         f"max {_ms(ov['max'])}" + (f"; triggering message unknown for {a['trigger_unmatched']}"
+                                                    if a.get("trigger_unmatched") else ""))
     if c:
         lines.append(f"  ceiling:  offered {c['offered']}, decoded {c['decoded']}, lost {c['lost']}, lag p50 "
                      f"{_ms(c['lag_s']['p50'])} p99 {_ms(c['lag_s']['p99'])}, CPU {c['cpu_pct']} %, "

@@ -12,7 +12,9 @@ detectors discover their vehicles by it).
 Protocol with the bench: it prints ``ready`` once its publishers and missions are out, then waits
 for a line ``go <T0 unix seconds>`` on stdin, publishes from T0 for ``--seconds`` and writes its
 figures to ``--stats`` (JSON): messages published by stream, the cumulative count over time, how
-late it was on its schedule, the wall time each attacked vehicle's attack started, its CPU time.
+late it was on its schedule, the wall time each attacked vehicle's attack started (``attack_start_ns``: the
+``t_wall_ns`` stamped on the telemetry of its first attacked tick), every published tick of the attacked
+vehicles with the ``seq`` and ``t_wall_ns`` of both messages (``attacked_sent``), its CPU time.
 """
 
 from __future__ import annotations
@@ -91,6 +93,9 @@ class Vehicle:
                                             "operator", epoch)
         self.tel_pub = publisher(session, keys.vehicle_key(self.vid, telemetry_key), publishers, telemetry=True)
         self.cmd_pub = publisher(session, keys.vehicle_key(self.vid, keys.CMD_OPERATOR), publishers, telemetry=False)
+        #: an attacked vehicle's published ticks ``[k, telemetry seq, its t_wall_ns, command seq, its t_wall_ns]``:
+        #: the bench finds the message an alert was raised on by the alert's ``starts_at_wall_ns`` among them
+        self.sent: list[tuple[int, int, int, int, int]] | None = [] if p.attacked else None
 
     def publish(self, k: int) -> int:
         """Tick ``k`` of the run: the telemetry, then the operator's command (2 messages; 0 past the recording)."""
@@ -99,9 +104,19 @@ class Vehicle:
         if rk >= len(rec):
             return 0
         t_sim = rec.t_sim[rk]
-        self.tel_pub.put(self.tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], t_sim, time.time_ns()))
-        self.cmd_pub.put(self.cmd.encode(rec.commands[rk], rec.command_seq[rk], t_sim, time.time_ns()))
+        tel_ns = time.time_ns()
+        self.tel_pub.put(self.tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], t_sim, tel_ns))
+        cmd_ns = time.time_ns()
+        self.cmd_pub.put(self.cmd.encode(rec.commands[rk], rec.command_seq[rk], t_sim, cmd_ns))
+        if self.sent is not None:
+            self.sent.append((k, rec.telemetry_seq[rk], tel_ns, rec.command_seq[rk], cmd_ns))
         return 2
+
+    @property
+    def attack_k(self) -> int | None:
+        """The run tick at which this vehicle's attack starts (None: clean, or its attack is before the run)."""
+        at = self.rec.attack_tick
+        return at - self.plan.offset if self.plan.attacked and at is not None and at >= self.plan.offset else None
 
 
 #: ``--publishers``: as the services (telemetry batched, commands express), every one express (the services
@@ -176,10 +191,10 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 if now > t0 + ns.seconds + 1.0:  # hopelessly behind: the run is bounded in time
                     break
                 for v in group:
-                    published += v.publish(k)
-                    at = v.rec.attack_tick
-                    if v.plan.attacked and at is not None and v.plan.offset + k == at:
-                        attack_start[v.vid] = time.time_ns()
+                    sent = v.publish(k)
+                    published += sent
+                    if sent and v.attack_k == k and v.sent:  # the attack starts as its tick is published
+                        attack_start[v.vid] = v.sent[-1][2]
                 timeline.append((round(time.time() - t0, 4), published))
                 while (q := queryable.try_recv()) is not None:
                     queries += 1
@@ -197,7 +212,9 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
             "nominal": 2 * len(fleet) * ticks, "timeline": timeline,
             "late_s": {"p50": _pct(late, 0.5), "p99": _pct(late, 0.99), "max": max(late, default=0.0),
                        "slots_late": len(late), "slots": ticks * SLOTS},
-            "attack_start_ns": attack_start, "mission_queries": queries,
+            "attack_start_ns": attack_start,
+            "attacked_sent": {v.vid: {"attack_k": v.attack_k, "ticks": v.sent} for v in fleet if v.sent is not None},
+            "mission_queries": queries,
             "cpu_s": cpu, "wall_s": wall,
         }
     finally:

@@ -98,3 +98,34 @@ def test_the_targets_table_says_met_only_when_the_figure_meets_the_target() -> N
     mem = dict(docs["memory.json"], rss_mb={**docs["memory.json"]["rss_mb"], "filled": 1500.0})
     worse = "\n".join(bench_report.targets_markdown({**docs, "memory.json": mem}))
     assert "| RSS <= 1 GB with 10,000 vehicles tracked | 1,500 MB | not met |" in worse
+
+
+def test_the_attack_target_row_uses_the_latency_above_the_detection_delay_when_measured() -> None:
+    import copy
+
+    from tod_lab import bench_report
+
+    root = ROOT / "docs/bench"
+    docs = {f: json.loads((root / f).read_text(encoding="utf-8")) for f in bench_report.SIZING_JSON}
+    old = "\n".join(bench_report.targets_markdown(docs))
+    # a committed run without the split: the wall latency, the delay included, no verdict
+    assert "| attack -> alert p99 <= 200 ms above the detection delay |" in old
+    assert "(detection delay included) | – |" in old
+    fleet = copy.deepcopy(docs["fleet.json"])
+    last = fleet["runs"][-1]
+    last["detector"]["lost"] = 0
+    last["detector"]["alerts"].update(
+        detected=4, latency_s={"p50": 0.2, "p99": 0.45, "max": 0.45},
+        detection_delay_s={"p50": 0.15, "p99": 0.3, "max": 0.3},
+        latency_over_delay_s={"p50": 0.05, "p99": 0.15, "max": 0.15})
+
+    def attack_row(doc: dict[str, object]) -> str:
+        text = "\n".join(bench_report.targets_markdown({**docs, "fleet.json": doc}))
+        (line,) = [ln for ln in text.splitlines() if ln.startswith("| attack -> alert")]
+        return line
+
+    met = attack_row(fleet)
+    assert f"p50 50 ms / p99 150 ms above it at {last['vehicles']:,} vehicles (4 attacks; detection delay p50 " \
+           "150 ms / p99 300 ms, both together p50 200 ms / p99 450 ms) | met |" in met, met
+    last["detector"]["alerts"]["latency_over_delay_s"]["p99"] = 0.25
+    assert attack_row(fleet).endswith("| not met |")

@@ -201,7 +201,16 @@ def targets_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
             f"{_n(c.get('lost'))}, p99 {_ms(c.get('lag_s', {}).get('p99'))}",
             d["lost"] == 0 and p99 is not None and p99 <= 0.1)
     lossless = [r for r in mine if r["detector"].get("lost") == 0 and r["detector"]["alerts"]["latency_s"].get("p99")]
-    if lossless:
+    split = [r for r in lossless if (r["detector"]["alerts"].get("latency_over_delay_s") or {}).get("p99") is not None]
+    if split:  # runs that split each attack's latency at the message its alert was raised on (bench_fleet)
+        big = max(split, key=lambda r: r["vehicles"])
+        a = big["detector"]["alerts"]
+        lat, dd, ov = a["latency_s"], a["detection_delay_s"], a["latency_over_delay_s"]
+        row("attack -> alert p99 <= 200 ms above the detection delay",
+            f"p50 {_ms(ov['p50'])} / p99 {_ms(ov['p99'])} above it at {big['vehicles']:,} vehicles "
+            f"({a['detected']} attacks; detection delay p50 {_ms(dd['p50'])} / p99 {_ms(dd['p99'])}, "
+            f"both together p50 {_ms(lat['p50'])} / p99 {_ms(lat['p99'])})", ov["p99"] <= 0.2)
+    elif lossless:
         big = max(lossless, key=lambda r: r["vehicles"])
         lat = big["detector"]["alerts"]["latency_s"]
         row("attack -> alert p99 <= 200 ms above the detection delay",

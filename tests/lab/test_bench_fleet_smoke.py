@@ -58,6 +58,12 @@ def test_bench_fleet_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         assert pv["latency_over_delay_s"] > 0.0, (vid, pv)
         assert pv["detection_delay_s"] + pv["latency_over_delay_s"] == pytest.approx(pv["latency_s"], abs=2e-4)
     assert a["detection_delay_s"]["p99"] <= a["latency_s"]["p99"]
+    # the cross-check: the attacked vehicle replayed in-process, no transport, is alerted too (on which tick,
+    # against the run's, is reported: the streams' interleaving over the wire may move it)
+    rp = a["replay"]
+    assert "error" not in rp, rp
+    assert rp["attacked"] == 1 and rp["detected"] == 1, rp
+    assert rp["same_tick"] + len(rp["differ"]) == 1 and rp["ticks_after_attack"]["max"] >= 0, rp
     c = run["ceiling"]
     assert c["offered"] == c["decoded"] + c["lost"]
     assert c["lag_s"]["p99"] is not None

@@ -72,6 +72,10 @@ field                              meaning
                                    ``earlier_alerts_skipped``, ``per_vehicle`` (``latency_s``, ``kind``, the split
                                    and ``trigger``: ``stream``, ``seq``, ``ticks_after_attack``),
                                    ``clean_vehicles_alerting`` and their alert kinds
+``detector.alerts.replay``         the attacked vehicles replayed in-process with no transport
+                                   (:func:`tod_lab.fleet_naive.replay_detections`): ``detected``,
+                                   ``ticks_after_attack`` p50/p99/max of the first alert there, ``same_tick`` (the
+                                   run's alert was raised on the same tick of the data), ``differ``, ``per_vehicle``
 ``detector.rest_alerts_s``         ``GET /api/v1/alerts?limit=100`` latency p50/p99/max (s), one request per
                                    poll during the traffic (an operator reading alerts), ``errors``
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
@@ -99,7 +103,10 @@ the ticks) and ``latency_over_delay_s`` = alert received - triggering message's 
 ``detection_delay_s`` (what the system adds: transport, queue, decoding, checks, store, the alert's publication).
 The triggering message is looked up by the alert's ``starts_at_wall_ns`` (within 1 ms; ticks are 100 ms apart),
 so the split is exact per alert and needs nothing extra from the detector; an alert whose ``starts_at`` is a
-message before the attack (an update of an earlier alert) is not counted as the attack's detection. With 1-10
+message before the attack (an update of an earlier alert) is not counted as the attack's detection. A cross-check
+(``detector.alerts.replay``): the attacked vehicles' recordings replayed tick by tick through the detector's
+per-message path with no transport say at which tick of the data each attack is first alerted; the run's
+triggering tick should be the same (it differs when the run lost or shed that vehicle's messages). With 1-10
 attacked vehicles per run, p99 is the worst attack: pool runs (``--attacked 10``) for a better tail.
 
 ``--json`` with an existing file holding ``{"runs": [...]}`` appends this run (docs/bench/fleet.json
@@ -527,6 +534,16 @@ def run(opts: Options) -> dict[str, Any]:
         finally:
             for p in reversed(procs):
                 p.stop()
+        alerts = out["detector"]["alerts"]
+        if alerts["attacked"]:
+            t = prog.add_task("detection delay replay", total=None, info="attacked vehicles, in-process")
+            try:
+                replay = fleet_naive.replay_detections(recs, ring, vehicles=n, seconds=opts.seconds,
+                                                       attacked=n_attacked)
+                alerts["replay"] = compare_replay(alerts, replay)
+            except Exception as exc:  # the detector's per-message API changed: say so, keep the rest
+                alerts["replay"] = {"error": f"{type(exc).__name__}: {exc}"}
+            prog.update(t, total=1, completed=1, info=f"{alerts['replay'].get('same_tick')} same tick")
         if opts.naive:
             t = prog.add_task("naive baseline", total=None, info="in-process, no transport")
             try:
@@ -827,6 +844,22 @@ def _alert_latency(got: list[tuple[int, str, bytes]], gstats: list[dict[str, Any
             "clean_vehicles_alerting": len(clean), "clean_alert_kinds": kinds}
 
 
+def compare_replay(alerts: dict[str, Any], replay: dict[str, Any]) -> dict[str, Any]:
+    """The real run's triggering ticks against the in-process replay's (:func:`fleet_naive.replay_detections`):
+    ``same_tick`` detections raised on the same tick of the data, ``differ`` the others ({vehicle: [run, replay]}
+    in ticks after the attack), the replay's own delay ``ticks_after_attack`` p50/p99 and per vehicle."""
+    mine = {v: (pv.get("trigger") or {}).get("ticks_after_attack") for v, pv in alerts["per_vehicle"].items()}
+    theirs = {v: r["ticks_after_attack"] for v, r in replay["per_vehicle"].items()}
+    both = [v for v in mine if mine[v] is not None and v in theirs]
+    ticks = list(theirs.values())
+    return {"definition": replay["definition"], "attacked": replay["attacked"], "detected": len(theirs),
+            "ticks_after_attack": {"p50": _r(pct(ticks, 50)), "p99": _r(pct(ticks, 99)),
+                                   "max": max(ticks, default=None)},
+            "same_tick": sum(1 for v in both if mine[v] == theirs[v]),
+            "differ": {v: [mine[v], theirs[v]] for v in both if mine[v] != theirs[v]},
+            "per_vehicle": replay["per_vehicle"]}
+
+
 def _split(recv_ns: int, start_ns: int, trig: dict[str, Any] | None, attack_k: int | None) -> dict[str, Any]:
     """One detection's latency as detection delay + the rest (empty when the triggering message is unknown)."""
     if trig is None:
@@ -905,6 +938,13 @@ def render(out: dict[str, Any]) -> str:
                          f"(transport, queue, processing, store) p50 {_ms(ov['p50'])} p99 {_ms(ov['p99'])} "
                          f"max {_ms(ov['max'])}" + (f"; triggering message unknown for {a['trigger_unmatched']}"
                                                     if a.get("trigger_unmatched") else ""))
+        rp = a.get("replay")
+        if rp:
+            lines.append(f"            replayed in-process: {rp['error']}" if "error" in rp else
+                         f"            replayed in-process (no transport): {rp['detected']}/{rp['attacked']} detected, "
+                         f"{rp['ticks_after_attack']['p50']}/{rp['ticks_after_attack']['p99']} ticks after the attack "
+                         f"(p50/p99); the run's alert on the same tick for {rp['same_tick']}/{a['detected']}"
+                         + (f", differ (run, replay) {rp['differ']}" if rp["differ"] else ""))
     if c:
         lines.append(f"  ceiling:  offered {c['offered']}, decoded {c['decoded']}, lost {c['lost']}, lag p50 "
                      f"{_ms(c['lag_s']['p50'])} p99 {_ms(c['lag_s']['p99'])}, CPU {c['cpu_pct']} %, "

@@ -14,10 +14,12 @@ Its figure is ``msgs_per_cpu_s`` (messages handled per CPU second of this thread
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,11 +35,11 @@ from tod_operator_sim.mission import to_geojson
 from tod_proto import codec, keys, tod_pb2
 
 
-def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: int = 200,
-        ticks: int = 50) -> dict[str, Any]:
-    """Handle ``vehicles`` x ``ticks`` x 2 messages through the detector's per-message path; the figures."""
+@contextlib.contextmanager
+def _detector(keyring: Keyring | None, max_vehicles: int) -> Iterator[tuple[Any, Any]]:
+    """The detector's service (its per-message path) over a SQLite store in a temporary directory and a real
+    Zenoh session with no endpoint (its publications go nowhere): ``(service, repository)``."""
     from tod_detector.core import CoreConfig, DetectorCore
-    from tod_detector.missions import parse_mission
     from tod_detector.physics_stage import shipped_stage
     from tod_detector.residual import ResidualCalibration
     from tod_detector.service import DetectorService
@@ -45,33 +47,49 @@ def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: 
 
     logging.getLogger("tod.detector").setLevel(logging.ERROR)
     auth = AuthConfig(keyring, True) if keyring is not None else AUTH_OFF
-    epoch = new_epoch()
-    mission_signer = Signer(keyring, "operator") if keyring is not None else None
-    with tempfile.TemporaryDirectory(prefix="tod-naive-") as tmp, \
-            zenoh.open(make_config("peer")) as session:  # a real session with no endpoint: publishes go nowhere
+    with tempfile.TemporaryDirectory(prefix="tod-naive-") as tmp, zenoh.open(make_config("peer")) as session:
         registry = CollectorRegistry()
         errors = ErrorLog(registry, "tod_detector_internal_errors_total", logging.getLogger("tod.detector"))
         repo = SqliteAlertRepository(str(Path(tmp) / "naive.sqlite"), registry=registry)
-        core = DetectorCore(CoreConfig(max_vehicles=vehicles + 16), turn_stage=shipped_stage(lambda _f: None),
+        core = DetectorCore(CoreConfig(max_vehicles=max_vehicles), turn_stage=shipped_stage(lambda _f: None),
                             residual=ResidualCalibration.load(), on_error=errors.report)
-        svc = DetectorService(session, core, repo, registry, auth=auth, errors=errors)
+        try:
+            yield DetectorService(session, core, repo, registry, auth=auth, errors=errors), repo
+        finally:
+            repo.close()
+
+
+def _install_missions(svc: Any, recs: list[fleet_wire.Recording], fleet: list[tuple[str, fleet_gen.Plan]],
+                      keyring: Keyring | None) -> None:
+    """Each vehicle's mission, signed as the operator's, through the mission worker's hand-over."""
+    from tod_detector.missions import parse_mission
+
+    mission_signer = Signer(keyring, "operator") if keyring is not None else None
+    for vid, p in fleet:
+        m = fleet_wire.mission_for(recs[p.rec], vid)
+        msg = tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
+                              geojson=json.dumps(to_geojson(m)))
+        payload = msg.SerializeToString() if mission_signer is None else mission_signer.payload(msg, keys.MISSION)
+        parsed = parse_mission(Received(keys.MISSION, keys.vehicle_key(vid, keys.MISSION), payload, time.time_ns()))
+        svc._on_parsed(parsed)  # the mission worker's hand-over (authenticated there)
+    svc.install_missions()
+
+
+def _encoders(vid: str, keyring: Keyring | None, epoch: int) -> tuple[fleet_wire.StreamEncoder,
+                                                                      fleet_wire.StreamEncoder]:
+    return (fleet_wire.StreamEncoder(vid, keys.TELEMETRY, "tod.v1.Telemetry", keyring, "vehicle", epoch),
+            fleet_wire.StreamEncoder(vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", keyring, "operator", epoch))
+
+
+def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: int = 200,
+        ticks: int = 50) -> dict[str, Any]:
+    """Handle ``vehicles`` x ``ticks`` x 2 messages through the detector's per-message path; the figures."""
+    epoch = new_epoch()
+    with _detector(keyring, vehicles + 16) as (svc, _repo):
         plans = [fleet_gen.plan(i, vehicles, recs, ticks * fleet_gen.TICK_S, 0) for i in range(vehicles)]
-        encoders = []
-        for i, p in enumerate(plans):
-            vid = fleet_gen.vehicle_id(i)
-            m = fleet_wire.mission_for(recs[p.rec], vid)
-            msg = tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
-                                  geojson=json.dumps(to_geojson(m)))
-            payload = msg.SerializeToString() if mission_signer is None else mission_signer.payload(msg, keys.MISSION)
-            parsed = parse_mission(Received(keys.MISSION, keys.vehicle_key(vid, keys.MISSION), payload,
-                                            time.time_ns()))
-            svc._on_parsed(parsed)  # the mission worker's hand-over (authenticated there)
-            encoders.append((vid, p,
-                             fleet_wire.StreamEncoder(vid, keys.TELEMETRY, "tod.v1.Telemetry", keyring, "vehicle",
-                                                      epoch),
-                             fleet_wire.StreamEncoder(vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", keyring,
-                                                      "operator", epoch)))
-        svc.install_missions()
+        fleet = [(fleet_gen.vehicle_id(i), p) for i, p in enumerate(plans)]
+        _install_missions(svc, recs, fleet, keyring)
+        encoders = [(vid, p, *_encoders(vid, keyring, epoch)) for vid, p in fleet]
         items: list[Received] = []
         for k in range(ticks):
             for vid, p, tel, cmd in encoders:
@@ -91,13 +109,55 @@ def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: 
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         accepted = sum(svc.metrics.messages.labels(stream=s, result="accepted")._value.get()
                        for s in (keys.TELEMETRY, keys.CMD_OPERATOR))
-        repo.close()
     n = len(items)
     return {"definition": "DetectorService.handle per message + flush per tick, one thread, no transport",
             "vehicles": vehicles, "ticks": ticks, "messages": n, "accepted": int(accepted),
             "cpu_s": round(cpu, 4), "wall_s": round(wall, 4),
             "us_per_msg": round(cpu / n * 1e6, 2) if n else None,
             "msgs_per_cpu_s": round(n / cpu, 1) if cpu > 0 else None}
+
+
+def replay_detections(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: int,
+                      seconds: float, attacked: int) -> dict[str, Any]:
+    """The attacked vehicles of a ``tod bench fleet`` run (the same plan: recording, offset, attack tick), replayed
+    tick by tick through the detector's per-message path with no transport (each tick's telemetry and command,
+    then the tick's batched flush): for each, the run tick of the first alert at or after its attack tick and
+    ``ticks_after_attack`` (the detection delay in the data, in 100 ms ticks, with nothing else in the way).
+    The bench compares it with the tick the real run's alert was raised on."""
+    ticks = round(seconds / fleet_gen.TICK_S)
+    fleet = [(fleet_gen.vehicle_id(i), fleet_gen.plan(i, vehicles, recs, seconds, attacked))
+             for i in fleet_gen.attacked_indices(vehicles, attacked)]
+    fleet = [(vid, p) for vid, p in fleet if p.attacked]
+    plans = dict(fleet)
+    epoch = new_epoch()
+    out: dict[str, Any] = {}
+    with _detector(keyring, len(fleet) + 16) as (svc, _repo):
+        _install_missions(svc, recs, fleet, keyring)
+        encoders = [(vid, p, *_encoders(vid, keyring, epoch)) for vid, p in fleet]
+        earlier: set[str] = set()  # alerts first raised before their vehicle's attack (updates are not detections)
+        for k in range(ticks):
+            raised: list[Any] = []
+            for vid, p, tel, cmd in encoders:
+                rec, rk = recs[p.rec], p.offset + k
+                if rk >= len(rec):
+                    continue
+                for stream, enc, body, seq in ((keys.TELEMETRY, tel, rec.telemetry[rk], rec.telemetry_seq[rk]),
+                                               (keys.CMD_OPERATOR, cmd, rec.commands[rk], rec.command_seq[rk])):
+                    now = time.time_ns()
+                    item = Received(stream, keys.vehicle_key(vid, stream), enc.encode(body, seq, rec.t_sim[rk], now),
+                                    now)
+                    raised += svc.handle(item)
+            raised += svc.flush()
+            for a in raised:
+                p = plans[a.vehicle_id]
+                at = recs[p.rec].attack_tick
+                attack_k = None if at is None else at - p.offset
+                if attack_k is None or k < attack_k:
+                    earlier.add(a.id)
+                elif a.vehicle_id not in out and a.id not in earlier:
+                    out[a.vehicle_id] = {"k": k, "ticks_after_attack": k - attack_k, "kind": str(a.kind)}
+    return {"definition": "the attacked vehicles replayed tick by tick through DetectorService.handle + flush, no "
+                          "transport", "attacked": len(fleet), "per_vehicle": out}
 
 
 def main(argv: list[str] | None = None) -> int:

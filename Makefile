@@ -21,7 +21,7 @@ $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | post
 
 install: $(STAMP)
 
-# PostgreSQL server binaries for the alert store's contract tests (tests/detector/conftest.py starts a
+# PostgreSQL server binaries for the alert store's contract tests (tests/pg_server.py starts a
 # throw-away server with initdb + pg_ctl from /usr/lib/postgresql/<ver>/bin). Debian/Ubuntu package;
 # skipped when pg_ctl is already there (or on PATH). Needs root (or sudo) only when it installs.
 postgres:

@@ -7,6 +7,7 @@ from typing import Any
 
 import pytest
 import zenoh
+from pg_server import alert_store_url, postgres_server  # noqa: F401  # fixtures for every test directory
 
 from tod_common.zenoh_io import free_port, make_config
 

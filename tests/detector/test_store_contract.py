@@ -55,7 +55,7 @@ from tod_detector.store_sqlite import SqliteAlertRepository, encode_cursor
 from tod_proto import codec, keys, tod_pb2
 
 if TYPE_CHECKING:
-    from conftest import PostgresServer
+    from pg_server import PostgresServer
 
 T0 = datetime(2026, 5, 1, 12, 0, tzinfo=UTC)
 DAY = 86400.0

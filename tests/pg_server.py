@@ -1,6 +1,7 @@
-"""A real PostgreSQL server for the detector's store tests: the Debian package's initdb + pg_ctl on loopback.
+"""A real PostgreSQL server for the alert store tests: the Debian package's initdb + pg_ctl on loopback.
 
-One server per test session, in a temporary directory, listening on 127.0.0.1 and a free port only
+The ``postgres_server`` fixture (registered in ``tests/conftest.py``, so the detector's and the robustness tests
+share it): one server per test session, in a temporary directory, listening on 127.0.0.1 and a free port only
 (no Unix socket), trust authentication, durability off (fsync) since the data dies with the session.
 As root, the server runs as the ``postgres`` user the package creates (initdb refuses root).
 Each test gets its own schema (or database) in it. PostgreSQL missing is a failure naming ``make postgres``.
@@ -18,12 +19,16 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import psycopg
 import pytest
 
 from tod_common.zenoh_io import free_port
+
+if TYPE_CHECKING:
+    from tod_detector.repository import AlertRepository
 
 MISSING = ("PostgreSQL server binaries (initdb, pg_ctl) not found under /usr/lib/postgresql/*/bin or on PATH: "
            "run `make postgres` (installs the Debian package postgresql)")
@@ -142,3 +147,24 @@ def postgres_server() -> Iterator[PostgresServer]:
         if server.data.exists():
             server.pg_ctl("-m", "fast", "-w", "stop", check=False)
         shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def alert_store_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """The ``--db`` of a test's one alert store, shared by every detector of the test: a SQLite file (WAL) in
+    ``tmp_path``, or a fresh schema of the session's PostgreSQL server (partitioned detectors run on both)."""
+    if request.param == "sqlite":
+        return str(tmp_path / "alerts.sqlite")
+    server: PostgresServer = request.getfixturevalue("postgres_server")
+    schema = server.new_schema()
+    return server.url(schema=schema, app=schema)
+
+
+def open_alert_store(url: str, **kw: Any) -> AlertRepository:
+    """The store ``url`` names, as ``--db`` does: PostgreSQL for a ``postgresql://`` URL, else a SQLite file."""
+    from tod_detector.store_postgres import PostgresAlertRepository, is_postgres_url
+    from tod_detector.store_sqlite import SqliteAlertRepository
+
+    if is_postgres_url(url):
+        return PostgresAlertRepository(url, **kw)
+    return SqliteAlertRepository(url, **kw)

@@ -1,4 +1,7 @@
-"""The detector service as one shard of a group, over a real Zenoh router and a real SQLite store.
+"""The detector service as one shard of a group, over a real Zenoh router and a real alert store.
+
+The tests of a takeover's alerts run on both stores (``alert_store_url``): one SQLite file (WAL) and one
+PostgreSQL schema, every shard of a test with its own connection to it.
 
 Members are real liveliness tokens (another session declares the second member's); samples are handed to the
 ingest path the worker uses (``handle``), the shard's joins and leaves applied by ``shard_tick`` as the worker
@@ -16,6 +19,7 @@ from typing import Any
 import pytest
 import zenoh
 from helpers import wait_until
+from pg_server import open_alert_store
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import Received, make_config
@@ -23,22 +27,21 @@ from tod_detector.__main__ import parse_settings, shard_member_id, zenoh_config
 from tod_detector.bench_missions import command_message, telemetry_message
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
-from tod_detector.repository import AlertQuery
+from tod_detector.repository import AlertQuery, AlertRepository
 from tod_detector.service import STREAMS, DetectorService
 from tod_detector.shard_member import ShardMember
 from tod_detector.shard_streams import KnownVehicles, ShardStreams
 from tod_detector.sharding import owner, token_key
-from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_proto import keys
 
 FLEET = [f"fv{i:05d}" for i in range(12)]
 
 
-def service(session: Any, tmp_path: Path, shard: bool = True, grace_s: float = 30.0, member_id: str = "a",
-            stale_after_s: float = 0.05) -> tuple[DetectorService, SqliteAlertRepository, CollectorRegistry]:
-    """A service (shard ``member_id`` of group ``g``); every one of a test shares one SQLite store (WAL)."""
+def service(session: Any, db: str, shard: bool = True, grace_s: float = 30.0, member_id: str = "a",
+            stale_after_s: float = 0.05) -> tuple[DetectorService, AlertRepository, CollectorRegistry]:
+    """A service (shard ``member_id`` of group ``g``) on its own connection to the store ``db`` (as ``--db``)."""
     reg = CollectorRegistry()
-    repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
+    repo = open_alert_store(db)
     core = DetectorCore(CoreConfig(max_vehicles=64, stale_after_s=stale_after_s, stale_min_samples=3))
     member = ShardMember(session, "g", member_id, reg) if shard else None
     svc = DetectorService(session, core, repo, reg, shard=member, adopt_grace_s=grace_s)
@@ -61,8 +64,8 @@ def value(reg: CollectorRegistry, name: str, **labels: str) -> float:
 
 
 def test_a_join_releases_without_alerts_and_a_leave_adopts(zenoh_endpoint: str, zenoh_client: Any,
-                                                           tmp_path: Path) -> None:
-    svc, repo, reg = service(zenoh_client, tmp_path)
+                                                           alert_store_url: str) -> None:
+    svc, repo, reg = service(zenoh_client, alert_store_url)
     other = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     try:
         assert svc.readiness()["shard"] is True
@@ -94,7 +97,7 @@ def test_a_join_releases_without_alerts_and_a_leave_adopts(zenoh_endpoint: str, 
         repo.close()
 
 
-def stored_firing(repo: SqliteAlertRepository, vid: str, fp: str, kind: AlertKind) -> str:
+def stored_firing(repo: AlertRepository, vid: str, fp: str, kind: AlertKind) -> str:
     alert, _ = repo.upsert(NewAlert(fingerprint=fp, vehicle_id=vid, kind=kind, severity=Severity.CRITICAL,
                                     status=AlertStatus.FIRING, starts_at_sim=1.0, starts_at=datetime.now(UTC),
                                     summary=f"{vid}: stored by a shard that died"))
@@ -102,8 +105,8 @@ def stored_firing(repo: SqliteAlertRepository, vid: str, fp: str, kind: AlertKin
 
 
 def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_duplicated(
-        zenoh_client: Any, tmp_path: Path) -> None:
-    svc, repo, reg = service(zenoh_client, tmp_path, grace_s=0.3)
+        zenoh_client: Any, alert_store_url: str) -> None:
+    svc, repo, reg = service(zenoh_client, alert_store_url, grace_s=0.3)
     try:
         vid, quiet = FLEET[0], FLEET[1]
         continued = stored_firing(repo, vid, "dead-shard-episode", AlertKind.PHYSICS_RESIDUAL)
@@ -134,7 +137,7 @@ def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_dupli
 
 
 def test_without_a_shard_every_vehicle_is_handled(zenoh_client: Any, tmp_path: Path) -> None:
-    svc, repo, reg = service(zenoh_client, tmp_path, shard=False)
+    svc, repo, reg = service(zenoh_client, str(tmp_path / "a.sqlite"), shard=False)
     try:
         feed(svc, FLEET, 1)
         assert set(svc.core.tracks) == set(FLEET)
@@ -170,7 +173,7 @@ def test_a_shard_subscribes_only_to_the_vehicles_it_owns(zenoh_endpoint: str, ze
     """Sharded, the streams are subscribed per owned vehicle (discovered by its token or mission): the other
     member's vehicles' messages never reach this shard; on the other's leave its vehicles are subscribed in the
     same tick; a vehicle whose token goes while it has no state is unsubscribed."""
-    svc, repo, reg = service(zenoh_client, tmp_path)
+    svc, repo, reg = service(zenoh_client, str(tmp_path / "a.sqlite"))
     other = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     assert svc.streams is not None and svc.shard is not None
     streams, shard = svc.streams, svc.shard
@@ -286,7 +289,7 @@ def test_a_failed_declaration_is_counted_not_raised(zenoh_endpoint: str) -> None
 
 def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(zenoh_endpoint: str,
                                                                               zenoh_client: Any,
-                                                                              tmp_path: Path) -> None:
+                                                                              alert_store_url: str) -> None:
     """Shards ``a`` and ``b`` (each its own Zenoh session) share a store; four vehicles are ``a``'s. When ``a``'s
     session closes (its token goes, as on a kill), ``b`` adopts them and checks each ``stale_after_s`` after the
     adoption: ``silent`` (its token up; it talked to ``a`` until ``a`` died, then stopped) gets the core's stale
@@ -300,8 +303,8 @@ def test_a_vehicle_silent_when_its_shard_dies_is_alerted_stale_by_its_adopter(ze
     silent, stale, talker, planned, vanished = [v for v in fleet if owner(v, ["a", "b"]) == "a"][:5]
     sess_a = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
     sess_b = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
-    svc_a, repo_a, _reg_a = service(sess_a, tmp_path, member_id="a", stale_after_s=window)
-    svc_b, repo_b, reg_b = service(sess_b, tmp_path, member_id="b", stale_after_s=window)
+    svc_a, repo_a, _reg_a = service(sess_a, alert_store_url, member_id="a", stale_after_s=window)
+    svc_b, repo_b, reg_b = service(sess_b, alert_store_url, member_id="b", stale_after_s=window)
     assert svc_a.shard is not None and svc_b.shard is not None and svc_a.streams is not None
     assert svc_b.streams is not None
     shard_a, shard_b, streams_a, streams_b = svc_a.shard, svc_b.shard, svc_a.streams, svc_b.streams

@@ -1,8 +1,9 @@
-"""One SQLite alert file written by several detector processes at once (partitioned detectors on one host).
+"""One alert store written by several detector processes at once (partitioned detectors sharing a store).
 
-Real processes (each its own connection and POSIX locks), real SQLite in WAL mode: one row per fingerprint with
-every occurrence counted, unique ids, a change sequence without holes or repeats in commit order, no write
-failing on the lock, and the row limit holding across the writers.
+Real processes, each its own connection, on both stores (``alert_store_url``): one SQLite file in WAL mode (POSIX
+locks) and one schema of a real PostgreSQL server (row locks, advisory locks). One row per fingerprint with every
+occurrence counted, unique ids, a change sequence without holes or repeats in commit order, no write failing on
+a lock, and the row limit holding across the writers.
 """
 
 from __future__ import annotations
@@ -10,19 +11,21 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
+
+from pg_server import open_alert_store
 
 from tod_detector.repository import AlertQuery
-from tod_detector.store_sqlite import SqliteAlertRepository
 
 WRITER = textwrap.dedent("""
     import sys
     from datetime import UTC, datetime
     from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
+    from tod_detector.store_postgres import PostgresAlertRepository, is_postgres_url
     from tod_detector.store_sqlite import SqliteAlertRepository
 
-    path, w, n, max_rows = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-    repo = SqliteAlertRepository(path, max_rows=max_rows, prune_every=10)
+    db, w, n, max_rows = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    store = PostgresAlertRepository if is_postgres_url(db) else SqliteAlertRepository
+    repo = store(db, max_rows=max_rows, prune_every=10)
     print("ready", flush=True)
     sys.stdin.readline()
     for i in range(n):
@@ -35,8 +38,8 @@ WRITER = textwrap.dedent("""
 """)
 
 
-def run_writers(path: Path, writers: int, n: int, max_rows: int = 0) -> None:
-    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(path), str(w), str(n), str(max_rows)],
+def run_writers(db: str, writers: int, n: int, max_rows: int = 0) -> None:
+    procs = [subprocess.Popen([sys.executable, "-c", WRITER, db, str(w), str(n), str(max_rows)],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for w in range(writers)]
     for p in procs:
@@ -50,12 +53,11 @@ def run_writers(path: Path, writers: int, n: int, max_rows: int = 0) -> None:
         assert p.returncode == 0 and out.strip() == "done", err[-3000:]
 
 
-def test_writer_processes_deduplicate_number_and_identify_together(tmp_path: Path) -> None:
-    path = tmp_path / "alerts.sqlite"
-    SqliteAlertRepository(path).close()  # the schema exists before the race (the detector's own open does it)
+def test_writer_processes_deduplicate_number_and_identify_together(alert_store_url: str) -> None:
+    open_alert_store(alert_store_url).close()  # the schema exists before the race (the detector's own open does it)
     writers, n = 3, 300
-    run_writers(path, writers, n)
-    repo = SqliteAlertRepository(path)
+    run_writers(alert_store_url, writers, n)
+    repo = open_alert_store(alert_store_url)
     try:
         alerts = []
         cursor = None
@@ -80,11 +82,10 @@ def test_writer_processes_deduplicate_number_and_identify_together(tmp_path: Pat
         repo.close()
 
 
-def test_the_row_limit_holds_across_writer_processes(tmp_path: Path) -> None:
-    path = tmp_path / "alerts.sqlite"
-    SqliteAlertRepository(path).close()
-    run_writers(path, 2, 400, max_rows=50)
-    repo = SqliteAlertRepository(path, max_rows=0)
+def test_the_row_limit_holds_across_writer_processes(alert_store_url: str) -> None:
+    open_alert_store(alert_store_url).close()
+    run_writers(alert_store_url, 2, 400, max_rows=50)
+    repo = open_alert_store(alert_store_url, max_rows=0)
     try:
         rows = len(repo.query(AlertQuery(), limit=1000).items)
     finally:

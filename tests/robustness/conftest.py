@@ -89,10 +89,11 @@ def metric(samples: dict[tuple[str, frozenset[tuple[str, str]]], float], name: s
 
 @dataclass
 class DetectorProc:
-    """``python -m tod_detector`` as a child process, its REST API at ``url``."""
+    """``python -m tod_detector`` as a child process, its REST API at ``url``; ``db`` its ``--db`` (a SQLite file or
+    a ``postgresql://`` URL)."""
 
     endpoint: str
-    db: Path
+    db: Path | str
     log: Path
     extra: tuple[str, ...] = ()
     env: dict[str, str] = field(default_factory=dict)
@@ -173,7 +174,7 @@ def detectors(tmp_path: Path) -> Iterator[Callable[..., DetectorProc]]:
     """``detectors(endpoint, db=..., *extra flags, ready=True, env=...)`` starts one; all are stopped at the end."""
     started: list[DetectorProc] = []
 
-    def start(endpoint: str, *extra: str, db: Path | None = None, ready: bool = True,
+    def start(endpoint: str, *extra: str, db: Path | str | None = None, ready: bool = True,
               env: dict[str, str] | None = None) -> DetectorProc:
         n = len(started)
         d = DetectorProc(endpoint, db or tmp_path / "alerts.sqlite", tmp_path / f"detector-{n}.log", extra,

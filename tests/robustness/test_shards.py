@@ -1,7 +1,9 @@
 """Partitioned detectors end to end (issue 9 item 4): two real ``python -m tod_detector`` shards on a real router.
 
 A small fleet (:mod:`tod_lab.fleet_gen` processes replaying recorded drives, missions put and queryable)
-streams over a Zenoh router process on loopback into two shards of one group sharing one SQLite store (WAL).
+streams over a Zenoh router process on loopback into two shards of one group sharing one alert store: a SQLite
+file (WAL), or a schema of a real PostgreSQL server (``--db postgresql://...``, as a fleet operator at scale runs
+them).
 Shard ``S`` starts alone and handles the whole fleet; shard ``V`` joins, and the fleet splits as rendezvous
 hashing says (S releases V's vehicles without a stale or gap alert); V stores the alert of an attacked
 vehicle; V is killed with SIGKILL; S takes over all of V's vehicles (their telemetry reaches S's state again,
@@ -24,7 +26,9 @@ from typing import Any
 
 import pytest
 from helpers import wait_until
+from pg_server import open_alert_store
 
+from tod_detector.repository import AlertQuery
 from tod_detector.sharding import EPISODE_KINDS, owner
 from tod_lab import fleet_gen, fleet_wire
 
@@ -94,19 +98,18 @@ def ts(text: str) -> float:
 
 @pytest.mark.e2e
 def test_two_shards_split_the_fleet_and_the_survivor_takes_over_a_killed_one(
-        router: Any, detectors: Callable[..., Any], tmp_path: Path) -> None:
+        router: Any, detectors: Callable[..., Any], alert_store_url: str, tmp_path: Path) -> None:
     s_id, v_id = pick_members()
     fleet = [fleet_gen.vehicle_id(i) for i in range(N)]
     early, late = (fleet_gen.vehicle_id(i) for i in fleet_gen.attacked_indices(N, 2))
     v_own = {vid for vid in fleet if owner(vid, [s_id, v_id]) == v_id}
     recs_path = tmp_path / "recordings.pickle"
     fleet_wire.save(fleet_wire.record(2, (("pulse", 90.0, False),), seconds=SECONDS + 40.0), recs_path)
-    db = tmp_path / "alerts.sqlite"
     shard = ("--shard-group", GROUP, "--shard-adopt-grace-s", "5")
     gens: list[Generator] = []
 
     def detector(member: str) -> Any:
-        return detectors(router.endpoint, *shard, "--shard-member", member, db=db)
+        return detectors(router.endpoint, *shard, "--shard-member", member, db=alert_store_url)
 
     try:
         s = detector(s_id)
@@ -189,6 +192,11 @@ def test_two_shards_split_the_fleet_and_the_survivor_takes_over_a_killed_one(
         assert len(fps) == len(set(fps))
         assert not [a for a in after.values() if a["kind"] == "integrity.stream_gap"], after
         assert any(a["vehicle_id"] == early for a in after.values())
+        stored = open_alert_store(alert_store_url)  # the store itself, not S's view of it: every alert S serves
+        try:
+            assert set(after) <= {a.id for a in stored.query(AlertQuery(), limit=1000).items}
+        finally:
+            stored.close()
     finally:
         for g in gens:
             g.stop()

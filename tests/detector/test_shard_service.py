@@ -136,6 +136,44 @@ def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_dupli
         repo.close()
 
 
+def test_firing_alerts_of_a_vehicle_adopted_while_postgres_is_unreachable_are_inherited_once_it_is_back(
+        zenoh_client: Any, postgres_server: Any) -> None:
+    """A PostgreSQL store can be unreachable when a vehicle is adopted (a failover during a takeover): the failed
+    load of its firing alerts is counted and retried at the shard ticks, once per tick, until the store answers;
+    then the dead shard's alert is continued under its id by the new owner's episode of that kind, as when the
+    store was up (not left firing by a dead shard beside a duplicate)."""
+    db = postgres_server.new_database()
+    svc, repo, reg = service(zenoh_client, postgres_server.url(db, app=db), grace_s=0.3)
+    admin = postgres_server.admin()
+    try:
+        vid = FLEET[0]
+        continued = stored_firing(repo, vid, "dead-shard-episode", AlertKind.PHYSICS_RESIDUAL)
+        admin.execute(f"ALTER DATABASE {db} ALLOW_CONNECTIONS false")
+        admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (db,))
+        feed(svc, [vid, FLEET[1]], 1)  # adopted while the store is down: their firing alerts cannot be read
+        assert value(reg, "tod_detector_internal_errors_total", where="store") == 1  # one try for both, counted
+        svc._next_shard_check = 0.0
+        assert svc.shard_tick() == []  # still down: tried again (once), nothing loaded, nothing resolved
+        assert value(reg, "tod_detector_internal_errors_total", where="store") == 2
+        assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="loaded") == 0
+        admin.execute(f"ALTER DATABASE {db} ALLOW_CONNECTIONS true")
+        feed(svc, [vid, FLEET[1]], 2)
+        svc._next_shard_check = 0.0
+        svc.shard_tick()  # back: loaded now
+        assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="loaded") == 1
+        again = NewAlert(fingerprint="new-owner-episode", vehicle_id=vid, kind=AlertKind.PHYSICS_RESIDUAL,
+                         severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=2.0,
+                         starts_at=datetime.now(UTC), summary=f"{vid}: residual")
+        (a,) = svc.raise_alerts([again])
+        assert a.id == continued and a.occurrences == 2
+        assert [x.id for x in repo.query(AlertQuery(vehicle_id=vid)).items] == [continued]  # no duplicate
+        assert value(reg, "tod_detector_internal_errors_total", where="store") == 2
+    finally:
+        admin.execute(f"ALTER DATABASE {db} ALLOW_CONNECTIONS true")
+        admin.close()
+        repo.close()
+
+
 def test_without_a_shard_every_vehicle_is_handled(zenoh_client: Any, tmp_path: Path) -> None:
     svc, repo, reg = service(zenoh_client, str(tmp_path / "a.sqlite"), shard=False)
     try:

@@ -233,6 +233,8 @@ class DetectorService:
             self.errors.report, linger_s=core.config.idle_ttl_s)
         # vehicles whose firing alerts were loaded -> how many were firing (bounded)
         self._adopted: OrderedDict[str, int] = OrderedDict()
+        # adopted vehicles whose load failed (the store unreachable), oldest first: retried at the shard ticks
+        self._unloaded: OrderedDict[str, None] = OrderedDict()
         # adopted vehicles not heard yet: alerted stale if still silent stale_after_s after the adoption
         self.watch = None if shard is None else AdoptionWatch(core.config.stale_after_s, 4 * core.config.max_vehicles)
         # another shard's vehicles whose token went (forgotten) -> when (monotonic; bounded): adopted if their
@@ -631,15 +633,22 @@ class DetectorService:
         assert self.shard is not None and self.inherit is not None
         if (seen := self._adopted.get(vid)) is not None:  # once per adoption (one refused stays untracked)
             return seen
-        self._adopted[vid] = 0
-        while len(self._adopted) > 4 * self.core.config.max_vehicles:
-            self._adopted.popitem(last=False)
+        if self._unloaded:  # a load failed: queued behind it for the tick's retry (no store round trip per
+            self._unload(vid, retry_first=False)  # message while the store is unreachable)
+            return 0
+        return self._load(vid)
+
+    def _load(self, vid: str) -> int:
+        assert self.shard is not None and self.inherit is not None
         try:
             firing = self.repo.query(AlertQuery(vehicle_id=vid, status=AlertStatus.FIRING), limit=100).items
         except Exception as exc:
             self.errors.report("store", exc, f"firing alerts of {vid}")
+            self._unload(vid, retry_first=True)
             return 0
         self._adopted[vid] = len(firing)
+        while len(self._adopted) > 4 * self.core.config.max_vehicles:
+            self._adopted.popitem(last=False)
         if firing:
             with self.lock:
                 self.core.vouch(vid)
@@ -647,6 +656,23 @@ class DetectorService:
             self.shard.inherited.labels(outcome="loaded").inc(n)
             log.info("vehicle %s: %d firing alert(s) inherited", vid, n)
         return len(firing)
+
+    def _unload(self, vid: str, *, retry_first: bool) -> None:
+        self._unloaded[vid] = None
+        self._unloaded.move_to_end(vid, last=not retry_first)
+        while len(self._unloaded) > 4 * self.core.config.max_vehicles:
+            self._unloaded.popitem(last=False)
+
+    def _retry_loads(self) -> None:
+        """Load the firing alerts of the adopted vehicles whose load failed, oldest first, until one fails again
+        (one failed store round trip per tick while it is unreachable)."""
+        assert self.shard is not None
+        while self._unloaded:
+            vid, _ = self._unloaded.popitem(last=False)
+            if self.shard.mine(vid) and vid not in self._adopted:
+                self._load(vid)
+                if vid in self._unloaded:  # failed again: the store is still unreachable
+                    return
 
     def _silent_adoptions(self, now: float) -> list[Alert]:
         """The adopted vehicles whose window ended without their telemetry reaching this shard: the core's
@@ -697,6 +723,7 @@ class DetectorService:
             return []
         self._next_shard_check = now + 0.5
         self.streams.due(now, self._keep_subscribed)  # subscribed without a token or state for linger_s: gone
+        self._retry_loads()
         out = self._silent_adoptions(now)
         out += self.raise_alerts(self.inherit.expired(now, datetime.now(UTC)))
         continued, resolved = self._inherit_seen
@@ -722,6 +749,7 @@ class DetectorService:
             streams.unsubscribe(vid)  # a sample of it already queued is dropped by the ownership filter
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)
+            self._unloaded.pop(vid, None)
             self.inherit.release(vid)
             self.watch.release(vid)
             if (pub := self._pubs.pop(vid, None)) is not None:

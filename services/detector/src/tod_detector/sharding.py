@@ -17,7 +17,9 @@ The new owner's core starts without the old owner's state, so an episode alert (
 auth failure, configuration, off-route, stale telemetry: the kinds the core resolves itself when the episode
 ends, whose fingerprints carry per-process episode numbers) would come back under a new fingerprint: a
 duplicate, and the old one firing for ever. The new owner therefore loads the vehicle's firing alerts of
-those kinds when it adopts the vehicle; the first alert its core raises of the same vehicle and kind is
+those kinds when it adopts the vehicle (a load failing on an unreachable store is retried at the shard ticks,
+one failed try per tick, the vehicles adopted meanwhile queued behind it); the first alert its core raises of
+the same vehicle and kind is
 stored under the inherited fingerprint (the store merges it into the inherited alert: same id, start and
 lifecycle, one more occurrence), and so is the rest of that episode, its resolution included. An inherited
 alert its new owner does not see again within ``grace_s`` is resolved by it (the evidence says so): the

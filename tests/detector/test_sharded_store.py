@@ -11,10 +11,16 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+from datetime import UTC, datetime
+from typing import Any
 
+import psycopg
 from pg_server import open_alert_store
 
+from tod_detector import store_postgres
+from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
 from tod_detector.repository import AlertQuery
+from tod_detector.store_postgres import PostgresAlertRepository
 
 WRITER = textwrap.dedent("""
     import sys
@@ -93,3 +99,37 @@ def test_the_row_limit_holds_across_writer_processes(alert_store_url: str) -> No
     # each writer prunes to the limit every 10 inserts, counting the other's rows too: at most the limit plus
     # what one pass interval of both writers adds (without the recount each kept ~50 of its own: ~100)
     assert 50 <= rows <= 50 + 2 * 10, rows
+
+
+def test_a_retention_pass_skipped_while_another_detector_prunes_is_retried(postgres_server: Any) -> None:
+    """On PostgreSQL one detector prunes at a time (an advisory lock); a writer whose pass finds it taken skips it.
+    The other pass may have counted the rows before this writer's last inserts committed, so the skipped pass is
+    retried at this writer's next upsert: the table exceeds the row limit by at most ``prune_every`` rows between
+    passes, as on SQLite (where a pass waits for the write lock), not by two intervals."""
+    schema = postgres_server.new_schema()
+    url = postgres_server.url(schema=schema, app=schema)
+    repo = PostgresAlertRepository(url, max_rows=5, prune_every=10)
+    other = psycopg.connect(url)  # another detector, its retention pass under way (the lock, its count done)
+    try:
+        def write(i: int) -> None:
+            repo.upsert(NewAlert(fingerprint=f"fp-{i}", vehicle_id="fv00001", kind=AlertKind.PHYSICS_RESIDUAL,
+                                 severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=float(i),
+                                 starts_at=datetime.now(UTC), summary=f"write {i}"))
+
+        def rows() -> int:
+            return len(repo.query(AlertQuery(), limit=1000).items)
+
+        with other.transaction():
+            other.execute("SELECT pg_advisory_xact_lock(%s, 'alerts'::regclass::oid::int)",
+                          (store_postgres._LOCK_PRUNE,))
+            for i in range(10):
+                write(i)  # the 10th insert's pass finds the lock taken: skipped
+            assert rows() == 10 and repo.pruned == {"age": 0, "rows": 0}
+        # the other pass ended without these rows; this writer's next inserts prune
+        for i in range(10, 19):
+            write(i)
+            assert rows() <= 5 + 10, (i, rows())
+        assert repo.pruned["rows"] >= 5
+    finally:
+        other.close()
+        repo.close()

@@ -19,7 +19,8 @@ bounded passes, the same metrics).
 - **Several writers** (partitioned detectors on one database): an upsert locks the fingerprint's
   row (``SELECT ... FOR UPDATE``; a concurrent first insert is caught by ``ON CONFLICT``), so
   deduplication holds across processes; a retention pass takes a per-table advisory lock (one
-  pruner at a time) and recounts the rows.
+  pruner at a time) and recounts the rows; a pass that finds the lock taken is retried at the next
+  upsert (the other pass may have counted before this process's last inserts committed).
 - **Lost connection**: an operation whose connection broke (server restart, failover, idle
   connection cut) reconnects once at once and retries; reconnects are counted in
   ``tod_detector_alerts_store_reconnects_total{outcome="ok"|"failed"}``. A write whose commit
@@ -810,8 +811,8 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
         with conn.transaction():
             row = conn.execute("SELECT pg_try_advisory_xact_lock(%s, 'alerts'::regclass::oid::int)",
                                (_LOCK_PRUNE,)).fetchone()
-            if row is None or not row[0]:  # another detector is pruning this table now
-                self._backlog = False
+            if row is None or not row[0]:  # another detector is pruning this table now: its count may predate
+                self._backlog = True  # this process's last inserts, so the pass is retried at the next upsert
                 return 0
             if self._max_age_ns > 0:
                 cutoff = max(to_ns(self._clock()) - self._max_age_ns, STORE_MIN_NS - 1)

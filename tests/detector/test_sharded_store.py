@@ -11,11 +11,13 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+import threading
 from datetime import UTC, datetime
 from typing import Any
 
 import psycopg
 from pg_server import open_alert_store
+from prometheus_client import CollectorRegistry
 
 from tod_detector import store_postgres
 from tod_detector.model import AlertKind, AlertStatus, NewAlert, Severity
@@ -133,3 +135,50 @@ def test_a_retention_pass_skipped_while_another_detector_prunes_is_retried(postg
     finally:
         other.close()
         repo.close()
+
+
+def test_a_detector_frozen_inside_a_write_holds_the_others_up_only_briefly(postgres_server: Any) -> None:
+    """On PostgreSQL every write takes the one-row change counter's row lock (commit order across detectors), so a
+    detector frozen inside a write transaction (a paused VM, a partition mid-commit: the server cannot tell) would
+    stop every other shard's writes until it resumed. The store's sessions end a transaction left idle for
+    ``idle_in_transaction_timeout_s``: the others' writes wait that long, and the frozen one's next write reconnects
+    (counted) and is stored."""
+    schema = postgres_server.new_schema()
+    url = postgres_server.url(schema=schema, app=schema)
+    registry = CollectorRegistry()
+    frozen = PostgresAlertRepository(url, idle_in_transaction_timeout_s=1.0, registry=registry)
+    other = PostgresAlertRepository(url, idle_in_transaction_timeout_s=1.0)
+
+    def alert(i: int) -> NewAlert:
+        return NewAlert(fingerprint=f"fp-{i}", vehicle_id=f"fv0000{i}", kind=AlertKind.PHYSICS_RESIDUAL,
+                        severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=float(i),
+                        starts_at=datetime.now(UTC), summary=f"write {i}")
+
+    stored = threading.Event()
+    writer = threading.Thread(target=lambda: (other.upsert(alert(1)), stored.set()), daemon=True)
+    try:
+        frozen.upsert(alert(0))
+        conn = frozen._w
+        assert conn is not None
+        conn.execute("BEGIN")  # frozen inside a write, just after taking the change counter's lock
+        conn.execute(store_postgres._LOCK_CHANGES)
+        writer.start()
+        assert stored.wait(60), "the other detector's write is held up by the frozen one"
+        frozen.upsert(alert(2))  # resumed: its session was ended by the server; reconnected and stored
+        assert registry.get_sample_value("tod_detector_alerts_store_reconnects_total", {"outcome": "ok"}) == 1
+        assert sorted(a.fingerprint for a in other.query(AlertQuery()).items) == ["fp-0", "fp-1", "fp-2"]
+        assert other.last_change() == 3
+        def limit(repo: PostgresAlertRepository) -> Any:
+            return repo._on_reader(lambda c: c.execute("SHOW idle_in_transaction_session_timeout").fetchone())
+
+        assert limit(other) == ("1s",)
+        operators = "options=-cidle_in_transaction_session_timeout%3D5min%20"
+        own = PostgresAlertRepository(url.replace("options=", operators))
+        try:
+            assert limit(own) == ("5min",)  # a limit the URL sets is the operator's: kept
+        finally:
+            own.close()
+    finally:
+        frozen.close()
+        writer.join(timeout=60)
+        other.close()

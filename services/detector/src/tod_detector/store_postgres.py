@@ -20,7 +20,12 @@ bounded passes, the same metrics).
   row (``SELECT ... FOR UPDATE``; a concurrent first insert is caught by ``ON CONFLICT``), so
   deduplication holds across processes; a retention pass takes a per-table advisory lock (one
   pruner at a time) and recounts the rows; a pass that finds the lock taken is retried at the next
-  upsert (the other pass may have counted before this process's last inserts committed).
+  upsert (the other pass may have counted before this process's last inserts committed). Every
+  write takes the change counter's row lock (below), so a detector frozen inside a write (a paused
+  VM, a partition mid-commit) would stop every other one's writes: its sessions set
+  ``idle_in_transaction_session_timeout`` (``idle_in_transaction_timeout_s``, default 10 s, unless
+  the URL's ``options`` set one), so the server ends such a transaction and the others wait at
+  most that long (the frozen one reconnects on its next write).
 - **Lost connection**: an operation whose connection broke (server restart, failover, idle
   connection cut) reconnects once at once and retries; reconnects are counted in
   ``tod_detector_alerts_store_reconnects_total{outcome="ok"|"failed"}``. A write whose commit
@@ -251,6 +256,7 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
         registry: CollectorRegistry | None = None,
         monotonic: Callable[[], float] = time.monotonic,
         connect_timeout_s: float = 2.0,
+        idle_in_transaction_timeout_s: float = 10.0,
         retry_interval_s: float = 1.0,
         spool_max: int = 10_000,
     ) -> None:
@@ -259,6 +265,7 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
         if max_rows < 0 or prune_every < 1 or prune_batch < 1 or spool_max < 0:
             raise ValueError("max_rows and spool_max must be >= 0; prune_every and prune_batch >= 1")
         for name, value in (("prune_interval_s", prune_interval_s), ("connect_timeout_s", connect_timeout_s),
+                            ("idle_in_transaction_timeout_s", idle_in_transaction_timeout_s),
                             ("retry_interval_s", retry_interval_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0")
@@ -273,6 +280,7 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
                            ("keepalives_count", 3)):
             params.setdefault(key, value)
         self._params: dict[str, Any] = params
+        self._idle_tx_ms = str(max(1, round(idle_in_transaction_timeout_s * 1000)))
         self._clock = clock
         self._mono = monotonic
         self._ids = UlidGenerator()
@@ -325,7 +333,14 @@ class PostgresAlertRepository(RetentionSchedule, Notifier):
         return float(conn is not None and not conn.closed and not conn.broken)
 
     def _connect(self) -> psycopg.Connection[Any]:
-        return psycopg.connect(autocommit=True, **self._params)
+        conn = psycopg.connect(autocommit=True, **self._params)
+        try:  # the server ends this session if it ever idles inside a transaction (unless the URL set a limit)
+            conn.execute("SELECT set_config('idle_in_transaction_session_timeout', %s, false)"
+                         " WHERE current_setting('idle_in_transaction_session_timeout') = '0'", (self._idle_tx_ms,))
+        except BaseException:
+            conn.close()
+            raise
+        return conn
 
     def _reconnect_counted(self) -> psycopg.Connection[Any]:
         try:

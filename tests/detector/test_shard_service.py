@@ -104,6 +104,13 @@ def stored_firing(repo: AlertRepository, vid: str, fp: str, kind: AlertKind) -> 
     return alert.id
 
 
+def new_owner_episode(vid: str) -> NewAlert:
+    """The new owner's core raising a residual episode of ``vid`` (under its own fingerprint)."""
+    return NewAlert(fingerprint="new-owner-episode", vehicle_id=vid, kind=AlertKind.PHYSICS_RESIDUAL,
+                    severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=2.0,
+                    starts_at=datetime.now(UTC), summary=f"{vid}: residual")
+
+
 def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_duplicated(
         zenoh_client: Any, alert_store_url: str) -> None:
     svc, repo, reg = service(zenoh_client, alert_store_url, grace_s=0.3)
@@ -115,9 +122,7 @@ def test_an_adopted_vehicles_firing_alerts_are_continued_or_resolved_never_dupli
         feed(svc, [vid, quiet], 1)  # adopted: their firing alerts loaded
         assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="loaded") == 2
         # the new owner's core raises the same episode kind for vid: stored into the inherited alert
-        again = NewAlert(fingerprint="new-owner-episode", vehicle_id=vid, kind=AlertKind.PHYSICS_RESIDUAL,
-                         severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=2.0,
-                         starts_at=datetime.now(UTC), summary=f"{vid}: residual")
+        again = new_owner_episode(vid)
         (a,) = svc.raise_alerts([again])
         assert a.id == continued and a.occurrences == 2
         (r,) = svc.raise_alerts([again.model_copy(update={"status": AlertStatus.RESOLVED})])
@@ -161,9 +166,7 @@ def test_firing_alerts_of_a_vehicle_adopted_while_postgres_is_unreachable_are_in
         svc._next_shard_check = 0.0
         svc.shard_tick()  # back: loaded now
         assert value(reg, "tod_detector_shard_inherited_alerts_total", outcome="loaded") == 1
-        again = NewAlert(fingerprint="new-owner-episode", vehicle_id=vid, kind=AlertKind.PHYSICS_RESIDUAL,
-                         severity=Severity.CRITICAL, status=AlertStatus.FIRING, starts_at_sim=2.0,
-                         starts_at=datetime.now(UTC), summary=f"{vid}: residual")
+        again = new_owner_episode(vid)
         (a,) = svc.raise_alerts([again])
         assert a.id == continued and a.occurrences == 2
         assert [x.id for x in repo.query(AlertQuery(vehicle_id=vid)).items] == [continued]  # no duplicate

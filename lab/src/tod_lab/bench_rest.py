@@ -19,7 +19,8 @@ A client in a separate process (its own GIL) requests ``/api/v1/alerts?limit=100
 messages/s, the 1-minute load average before and after, and the interpreter's switch interval.
 
 JSON fields: ``vehicles``, ``seconds``, ``alerts``, ``feeders``, ``rate``, ``switch_interval_s``, ``loadavg``
-(before, after), ``handled_msgs_s``, ``overflow``, ``routes`` {route: {p50_ms, p99_ms, max_ms, requests,
+(before, after), ``handled_msgs_s``, ``ingest_yield_s`` (the ingest worker's waits for REST requests in flight,
+:mod:`tod_detector.api.inflight`), ``overflow``, ``routes`` {route: {p50_ms, p99_ms, max_ms, requests,
 errors}}.
 """
 
@@ -174,8 +175,10 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
             views = getattr(svc, "views", None)  # the published vehicle views (absent before issue 9's snapshot)
             directory = ConsoleVehicles(core, svc.lock, repo) if views is None else \
                 ConsoleVehicles(core, svc.lock, repo, published=views.current)
-            app = create_app(settings, repo=repo, vehicles=directory,
-                             readiness=lambda: {"ok": True}, registry=registry, errors=errors)
+            in_flight = getattr(svc, "requests", None)  # the requests the ingest worker yields to (issue 9)
+            extra = {} if in_flight is None else {"in_flight": in_flight}
+            app = create_app(settings, repo=repo, vehicles=directory, readiness=lambda: {"ok": True},
+                             registry=registry, errors=errors, **extra)
             stop = threading.Event()
             overflow = [0]
 
@@ -216,6 +219,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 gc.callbacks.append(gcp)
                 load0 = os.getloadavg()
                 done0 = _handled(svc)
+                yield0 = _counter(svc, "ingest_yield")
                 out = Path(tmp) / "client.json"
                 t0 = time.monotonic()
                 subprocess.run([sys.executable, "-m", "tod_lab.bench_rest", "--client", api.url,
@@ -226,6 +230,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 objects = len(gc.get_objects())
                 frozen = gc.get_freeze_count()
                 handled = _handled(svc) - done0
+                yielded = _counter(svc, "ingest_yield") - yield0
                 load1 = os.getloadavg()
                 stop.set()
                 for f in feeders:
@@ -238,7 +243,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                   "errors": got["err"][r]} for r in ROUTES}
     return {"vehicles": n, "seconds": ns.seconds, "alerts": ns.alerts, "feeders": ns.feeders, "rate": rate,
             "switch_interval_s": sys.getswitchinterval(), "loadavg": [round(load0[0], 2), round(load1[0], 2)],
-            "handled_msgs_s": round(handled / span, 1), "overflow": overflow[0], "routes": routes,
+            "handled_msgs_s": round(handled / span, 1),
+            "ingest_yield_s": round(yielded, 3), "overflow": overflow[0], "routes": routes,
             "gc": gcp.summary(), "gc_threshold": list(gc.get_threshold()), "gc_objects": objects,
             "gc_frozen": frozen}
 
@@ -250,6 +256,14 @@ def _handled(svc: Any) -> float:
             if s.name.endswith("_total"):
                 total += s.value
     return total
+
+
+def _counter(svc: Any, attr: str) -> float:
+    """A counter of the service's metrics by attribute (0.0 when this detector has none)."""
+    c = getattr(svc.metrics, attr, None)
+    if c is None:
+        return 0.0
+    return sum(s.value for m in c.collect() for s in m.samples if s.name.endswith("_total"))
 
 
 def _ms(x: float | None) -> float | None:
@@ -282,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     res = run(ns)
     print(f"rest under ingest: {res['vehicles']} vehicles, {res['rate']:.0f} msg/s offered, "
           f"switch interval {1000 * res['switch_interval_s']:.2f} ms, load {res['loadavg'][0]} -> {res['loadavg'][1]}")
-    print(f"  ingest handled {res['handled_msgs_s']:.0f} msg/s, feeder overflow {res['overflow']}")
+    print(f"  ingest handled {res['handled_msgs_s']:.0f} msg/s, feeder overflow {res['overflow']}, "
+          f"yielded to REST requests {res['ingest_yield_s']} s")
     print(f"  gc pauses (threshold {res['gc_threshold']}, {res['gc_objects']} tracked objects, "
           f"{res['gc_frozen']} frozen): {res['gc']}")
     for r, v in res["routes"].items():

@@ -102,11 +102,12 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
                                       mission_duty=settings.mission_parse_share, auth=auth, shard=shard,
-                                      adopt_grace_s=settings.shard_adopt_grace_s)
+                                      adopt_grace_s=settings.shard_adopt_grace_s,
+                                      yield_share=settings.ingest_yield_share)
             vehicles = ConsoleVehicles(core, service.lock, repo, published=service.views.current)
             app = create_app(settings, repo=repo, vehicles=vehicles,
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
-                             registry=registry, errors=errors)
+                             registry=registry, errors=errors, in_flight=service.requests)
             with ApiServer(app, settings.api_host, settings.api_port, name="detector-api"):
                 # everything built so far (modules, the app, the models) lives as long as the process: out of the
                 # cyclic collector's full passes, which stop every thread (the REST API's p99 under ingest load:

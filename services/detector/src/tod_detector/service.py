@@ -45,6 +45,7 @@ from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, Verdict
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
+from tod_detector.api.inflight import YIELD_SHARE, RequestsInFlight
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
@@ -130,6 +131,7 @@ class _Batch:
     processing: list[float] = field(default_factory=list)
     vehicles: int | None = None
     skipped: int = 0  # messages of vehicles another shard owns
+    yielded: float = 0.0  # seconds the worker waited for REST requests in flight
 
     def count(self, stream: str, result: str) -> None:
         k = (stream, result)
@@ -173,6 +175,12 @@ class Metrics:
                                       registry=registry)
         self.rejected = RejectCounter(registry, "tod_detector_rejected_messages_total", log, reasons=REJECT_REASONS)
         self.errors = errors or ErrorLog(registry, "tod_detector_internal_errors_total", log)
+        self.ingest_yield = Counter("tod_detector_ingest_yield_seconds",
+                                    "Seconds the ingest worker waited (GIL released) for REST requests in flight",
+                                    registry=registry)
+        self.ingest_yield_refused = Counter("tod_detector_ingest_yield_refused",
+                                            "Waits for REST requests in flight refused: the yield budget was spent",
+                                            registry=registry)
         for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
             self.errors.count(where)
 
@@ -182,7 +190,8 @@ class DetectorService:
                  registry: CollectorRegistry, *, queue_size: int = 50_000, tick_s: float = 0.1,
                  errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
                  auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
-                 adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9) -> None:
+                 adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9,
+                 yield_share: float = YIELD_SHARE) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
         ``auth``: the keyring and whether authentication is required (off by default).
@@ -190,7 +199,9 @@ class DetectorService:
         handles only the vehicles it owns and inherits the firing alerts of those it adopts, resolving the
         ones it does not see again within ``adopt_grace_s`` (:mod:`tod_detector.sharding`).
         ``shed_window_s``: how long after the inbox dropped a vehicle's commands its telemetry may echo them
-        (:data:`SHED_WINDOW_NS`)."""
+        (:data:`SHED_WINDOW_NS`).
+        ``yield_share``: the share of its wall time the ingest worker may spend waiting for the REST requests in
+        flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.api.inflight`)."""
         self.tick_s = tick_s
         self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session
@@ -201,6 +212,9 @@ class DetectorService:
         self._shed_seen: dict[str, int] = {}  # core.shed_gap_messages already exported
         self._shed_echoes_seen = 0
         self.errors = self.metrics.errors
+        #: the REST requests in flight (the API's InFlightGate counts them; the ingest worker yields to them)
+        self.requests = RequestsInFlight(yield_share)
+        self._refused_seen = 0
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.lock = threading.Lock()  # guards the core (ingest and mission hand-over; the API reads self.views)
         #: the vehicle views the REST API reads (published by the ingest worker, see handle_batch and run)
@@ -420,11 +434,17 @@ class DetectorService:
 
         A batch smaller than :data:`INGEST_BATCH` (the worker keeps up) publishes the vehicle views before its
         metrics are exported, so a message counted there is in the REST API's views; under saturation they are
-        published every :data:`VIEWS_PERIOD_S` by :meth:`run`."""
+        published every :data:`VIEWS_PERIOD_S` by :meth:`run`.
+
+        Between messages, while a REST request is in flight, the worker waits for it (bounded:
+        :meth:`RequestsInFlight.pause`) so the API's threads get the GIL without a forced switch."""
         b = _Batch()
         stored: list[Alert] = []
+        requests = self.requests
         try:
             for item in items:
+                if requests.count:  # an int read per message; the wait is rare and bounded
+                    b.yielded += requests.pause()
                 try:
                     stored += self._handle(item, b)
                 except Exception as exc:  # never let one message take the batch (or the detector) down
@@ -447,6 +467,11 @@ class DetectorService:
             m.vehicles.set(b.vehicles)
         if b.skipped and self.shard is not None:
             self.shard.skipped.inc(b.skipped)
+        if b.yielded:
+            m.ingest_yield.inc(b.yielded)
+        if (refused := self.requests.refused) != self._refused_seen:
+            m.ingest_yield_refused.inc(refused - self._refused_seen)
+            self._refused_seen = refused
 
     def _handle(self, item: Received, b: _Batch) -> list[Alert]:
         stream = item.stream

@@ -26,6 +26,9 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     idle_ttl_s: float = Field(default=300.0, gt=0.0, description="wall seconds before an idle vehicle is forgotten")
     stale_after_sim_s: float = Field(default=2.0, gt=0.0, description="sim seconds without telemetry = stale")
     queue_size: int = Field(default=50_000, ge=100)
+    ingest_yield_share: float = Field(default=0.2, ge=0.0, le=1.0, description=(
+        "share of its wall time the ingest worker may spend waiting for REST requests in flight, so they get "
+        "the GIL without a forced switch (0 = never wait)"))
     mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,
                                        description="share of one core the mission worker may spend parsing")
     public_url: str | None = Field(default=None, description="the detector's URL as receivers reach it (the "

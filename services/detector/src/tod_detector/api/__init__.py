@@ -66,6 +66,7 @@ from tod_detector import console
 from tod_detector.api import alerts, health, silences
 from tod_detector.api import vehicles as vehicle_routes
 from tod_detector.api.http_metrics import HttpMetrics
+from tod_detector.api.inflight import InFlightGate, RequestsInFlight
 from tod_detector.api.params import ALERT_ID_PATTERN, reason
 from tod_detector.repository import AlertRepository
 from tod_detector.settings import DetectorSettings
@@ -108,6 +109,7 @@ def create_app(
     errors: ErrorLog | None = None,
     auth: WriteAuth | None = None,
     webhook: WebhookSender | None = None,
+    in_flight: RequestsInFlight | None = None,
 ) -> FastAPI:
     """The REST app over ``repo`` and ``vehicles``; ``/metrics`` exposes ``registry`` (HTTP metrics added to it).
 
@@ -116,7 +118,9 @@ def create_app(
     exception answers a 500 problem, counted in ``errors`` (``where="api"``; by default
     ``tod_detector_internal_errors_total`` in ``registry``) and logged once per cause per interval.
     ``auth`` guards every write (default: from the environment, ``TOD_DETECTOR_TOKEN`` ..., its metrics
-    in ``registry``).
+    in ``registry``). ``in_flight``: counts the HTTP requests in flight (the service's
+    :attr:`~tod_detector.service.DetectorService.requests`: its ingest worker yields to them,
+    :mod:`tod_detector.api.inflight`); default: a counter nothing reads.
     """
     settings = settings if settings is not None else DetectorSettings()
     guard = auth if auth is not None else WriteAuth.from_env("detector", registry, logger=_log)
@@ -176,4 +180,6 @@ def create_app(
     app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
     app.add_middleware(WriteGuard, auth=guard)  # before the body is read; inside HttpMetrics: refusals are counted
     app.add_middleware(HttpMetrics, requests=requests, latency=latency)
+    # outermost: a request is in flight from its arrival (the ingest worker yields to it)
+    app.add_middleware(InFlightGate, requests=in_flight if in_flight is not None else RequestsInFlight(0.0))
     return app

@@ -457,6 +457,11 @@ class DetectorService:
 
     def _export(self, b: _Batch) -> None:
         m = self.metrics
+        if b.yielded:  # first: the waits of a batch are exported before its messages are counted
+            m.ingest_yield.inc(b.yielded)
+        if (refused := self.requests.refused) != self._refused_seen:
+            m.ingest_yield_refused.inc(refused - self._refused_seen)
+            self._refused_seen = refused
         for (stream, result), n in b.counts.items():
             m.messages.labels(stream=stream, result=result).inc(n)
         if b.lags:
@@ -467,11 +472,6 @@ class DetectorService:
             m.vehicles.set(b.vehicles)
         if b.skipped and self.shard is not None:
             self.shard.skipped.inc(b.skipped)
-        if b.yielded:
-            m.ingest_yield.inc(b.yielded)
-        if (refused := self.requests.refused) != self._refused_seen:
-            m.ingest_yield_refused.inc(refused - self._refused_seen)
-            self._refused_seen = refused
 
     def _handle(self, item: Received, b: _Batch) -> list[Alert]:
         stream = item.stream

@@ -8,7 +8,8 @@ switch interval each, and longer when the Zenoh callback threads are queued for 
 
 How: :class:`InFlightGate` (pure ASGI middleware, outermost) counts the HTTP requests in flight in
 :class:`RequestsInFlight`: from the request's arrival until its response is complete, or until the first part of
-a streamed body (an SSE stream then sends on its own schedule and is not waited for). The ingest worker reads
+a streamed body, or the headers of an event stream (an SSE stream sends on its own schedule for as long as its
+client listens: it is never waited for). The ingest worker reads
 :attr:`RequestsInFlight.count` between messages (an int attribute: ~nothing per message) and, while it is
 non-zero, calls :meth:`RequestsInFlight.pause`: it waits on an event set when the last request completes, at
 most :data:`YIELD_SLICE_S` at a time, so the API's threads take the GIL without waiting for a forced switch.
@@ -85,9 +86,17 @@ class RequestsInFlight:
         return waited
 
 
+def _event_stream(message: Message) -> bool:
+    """A response start of ``text/event-stream`` (an SSE stream: open for as long as its client listens)."""
+    if message["type"] != "http.response.start":
+        return False
+    return any(k.lower() == b"content-type" and v.lower().startswith(b"text/event-stream")
+               for k, v in message.get("headers", ()))
+
+
 class InFlightGate:
-    """ASGI middleware: each HTTP request is in ``requests`` (:class:`RequestsInFlight`) until its response is
-    complete, or its body starts streaming (``more_body``), or it fails."""
+    """ASGI middleware: each HTTP request is in ``requests`` (:class:`RequestsInFlight`) until the first part of its
+    response body is sent (all of it for a plain response), or its event-stream headers are, or it fails."""
 
     def __init__(self, app: ASGIApp, *, requests: RequestsInFlight) -> None:
         self.app = app
@@ -104,8 +113,8 @@ class InFlightGate:
         async def send_until_done(message: Message) -> None:
             nonlocal inside
             await send(message)  # written to the socket (released only after: the worker would take the GIL)
-            if inside and message["type"] == "http.response.body":
-                inside = False  # the whole body, or the first part of a stream: nothing more to hurry
+            if inside and (message["type"] == "http.response.body" or _event_stream(message)):
+                inside = False  # the whole body, the first part of a streamed one, an event stream's headers
                 requests.leave()
 
         try:

@@ -2,7 +2,7 @@
 ``/api/v1/alerts`` p99 <= 50 ms while ingesting 1,000 vehicles).
 
 ``tod bench rest [--vehicles N] [--seconds S] [--alerts A] [--feeders F] [--rate R] [--switch-interval MS]
-[--json F]``
+[--yield-share S] [--gc-full-period S] [--json F]``
 
 In one process, as ``python -m tod_detector`` runs it: the real :class:`~tod_detector.service.DetectorService`
 (its ``run`` loop: ingest worker, mission worker, a real Zenoh session without endpoints), the real core
@@ -99,6 +99,7 @@ class GcPauses:
 
     def __init__(self) -> None:
         self.pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
+        self.collected: dict[int, int] = {0: 0, 1: 0, 2: 0}  # unreachable objects found (cyclic garbage)
         self._t0 = 0.0
 
     def __call__(self, phase: str, info: dict[str, Any]) -> None:
@@ -106,10 +107,11 @@ class GcPauses:
             self._t0 = time.perf_counter()
         else:
             self.pauses[int(info["generation"])].append(time.perf_counter() - self._t0)
+            self.collected[int(info["generation"])] += int(info["collected"])
 
     def summary(self) -> dict[str, Any]:
-        return {f"gen{g}": {"count": len(v), "max_ms": _ms(max(v, default=None)), "total_ms": _ms(sum(v))}
-                for g, v in self.pauses.items()}
+        return {f"gen{g}": {"count": len(v), "max_ms": _ms(max(v, default=None)), "total_ms": _ms(sum(v)),
+                            "collected": self.collected[g]} for g, v in self.pauses.items()}
 
 
 def run(ns: argparse.Namespace) -> dict[str, Any]:
@@ -154,7 +156,13 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
         core = DetectorCore(CoreConfig(max_vehicles=n + 100), turn_stage=shipped_stage(lambda _f: None),
                             residual=ResidualCalibration.load(), on_error=errors.report)
         with zenoh.open(make_config("peer")) as session:
-            svc = DetectorService(session, core, repo, registry, auth=AuthConfig(ring, True), errors=errors)
+            tuning: dict[str, float] = {}  # as python -m tod_detector passes them (absent before issue 9's)
+            if ns.yield_share is not None:
+                tuning["yield_share"] = ns.yield_share
+            if ns.gc_full_period:
+                tuning["gc_full_period_s"] = ns.gc_full_period
+            svc = DetectorService(session, core, repo, registry, auth=AuthConfig(ring, True), errors=errors,
+                                  **tuning)
             signer = Signer(ring, "operator")
             epoch = new_epoch()
             plans = [fleet_gen.plan(i, n, recs, 600.0, 0) for i in range(n)]
@@ -281,6 +289,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="override sys.setswitchinterval for this run (ms)")
     p.add_argument("--gc-freeze", action="store_true", help="gc.freeze() once the service is set up")
     p.add_argument("--gc-threshold", default="", metavar="G0,G1,G2", help="gc.set_threshold for this run")
+    p.add_argument("--yield-share", type=float, default=None, metavar="S",
+                   help="the ingest worker's yield budget for REST requests in flight (default: the service's)")
+    p.add_argument("--gc-full-period", type=float, default=0.0, metavar="S",
+                   help="full gc passes on the ingest worker every S s (tod_detector.gcpolicy; default: CPython's)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--client", default=None, help=argparse.SUPPRESS)
     p.add_argument("--vid", default="", help=argparse.SUPPRESS)

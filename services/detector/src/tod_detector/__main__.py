@@ -103,7 +103,8 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
                                       tick_s=SIM_DT / settings.time_scale, errors=errors,
                                       mission_duty=settings.mission_parse_share, auth=auth, shard=shard,
                                       adopt_grace_s=settings.shard_adopt_grace_s,
-                                      yield_share=settings.ingest_yield_share)
+                                      yield_share=settings.ingest_yield_share,
+                                      gc_full_period_s=settings.gc_full_period_s or None)
             vehicles = ConsoleVehicles(core, service.lock, repo, published=service.views.current)
             app = create_app(settings, repo=repo, vehicles=vehicles,
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},
@@ -111,7 +112,8 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
             with ApiServer(app, settings.api_host, settings.api_port, name="detector-api"):
                 # everything built so far (modules, the app, the models) lives as long as the process: out of the
                 # cyclic collector's full passes, which stop every thread (the REST API's p99 under ingest load:
-                # ~330k -> ~150k objects scanned per pass, pauses 0.8 -> 0.4 s per 12 s at 1,000 vehicles)
+                # ~330k -> ~150k objects scanned per pass, pauses 0.8 -> 0.4 s per 12 s at 1,000 vehicles); the
+                # remaining full passes are the ingest worker's (--gc-full-period-s, tod_detector.gcpolicy)
                 gc.collect()
                 gc.freeze()
                 service.run(stop)

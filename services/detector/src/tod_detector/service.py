@@ -48,6 +48,7 @@ from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.api.inflight import YIELD_SHARE, RequestsInFlight
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
+from tod_detector.gcpolicy import FullPasses
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertQuery, AlertRepository
@@ -70,9 +71,10 @@ STREAMS: dict[str, type[Any]] = {
 LAG_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 PROC_BUCKETS = (0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.05)
 PARSE_BUCKETS = (0.0001, 0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
+GC_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 #: The ``where`` of the shell's internal errors (the core adds its own, :data:`tod_detector.core.WHERE`).
 WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.handover", "physics", "sweep", "store",
-         "publish", "undeclare", "batch", "shard", "views")
+         "publish", "undeclare", "batch", "shard", "views", "gc")
 #: Every reason of ``tod_detector_rejected_messages_total`` (each series exists at 0 from the start).
 REJECT_REASONS = (*codec.REASONS, "overflow", "too_many_vehicles", REJECT_REASON)
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
@@ -181,6 +183,9 @@ class Metrics:
         self.ingest_yield_refused = Counter("tod_detector_ingest_yield_refused",
                                             "Waits for REST requests in flight refused: the yield budget was spent",
                                             registry=registry)
+        self.gc_full = Histogram("tod_detector_gc_full_pass_seconds",
+                                 "Full passes of the cyclic garbage collector run by the ingest worker (they stop "
+                                 "every thread)", buckets=GC_BUCKETS, registry=registry)
         for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
             self.errors.count(where)
 
@@ -191,7 +196,7 @@ class DetectorService:
                  errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
                  auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
                  adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9,
-                 yield_share: float = YIELD_SHARE) -> None:
+                 yield_share: float = YIELD_SHARE, gc_full_period_s: float | None = None) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
         ``auth``: the keyring and whether authentication is required (off by default).
@@ -201,7 +206,10 @@ class DetectorService:
         ``shed_window_s``: how long after the inbox dropped a vehicle's commands its telemetry may echo them
         (:data:`SHED_WINDOW_NS`).
         ``yield_share``: the share of its wall time the ingest worker may spend waiting for the REST requests in
-        flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.api.inflight`)."""
+        flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.api.inflight`).
+        ``gc_full_period_s``: while :meth:`run` runs, the cyclic collector's full passes are the ingest worker's,
+        this often, off the REST requests (:mod:`tod_detector.gcpolicy`: process-wide; None leaves the collector
+        alone)."""
         self.tick_s = tick_s
         self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session
@@ -215,6 +223,7 @@ class DetectorService:
         #: the REST requests in flight (the API's InFlightGate counts them; the ingest worker yields to them)
         self.requests = RequestsInFlight(yield_share)
         self._refused_seen = 0
+        self.full_gc = None if gc_full_period_s is None else FullPasses(gc_full_period_s)
         self.inbox = Inbox(maxsize=queue_size, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
         self.lock = threading.Lock()  # guards the core (ingest and mission hand-over; the API reads self.views)
         #: the vehicle views the REST API reads (published by the ingest worker, see handle_batch and run)
@@ -812,6 +821,11 @@ class DetectorService:
         """Publish the views of the vehicles touched since the last call (the API reads them); how many."""
         return self.views.publish(self.core, self.lock)
 
+    def _full_gc_tick(self) -> None:
+        assert self.full_gc is not None
+        if (pause := self.full_gc.tick(time.monotonic(), self.requests.count)) > 0.0:
+            self.metrics.gc_full.observe(pause)
+
     def _guarded(self, where: str, fn: Any, *args: Any) -> None:
         try:
             fn(*args)
@@ -824,6 +838,8 @@ class DetectorService:
         next_sweep = time.monotonic() + 0.5
         next_flush = time.monotonic() + self.tick_s
         next_views = time.monotonic()
+        if self.full_gc is not None:
+            self.full_gc.install()
         try:
             while not stop.is_set():
                 self._heartbeat = time.monotonic()
@@ -839,12 +855,16 @@ class DetectorService:
                     self._guarded("views", self.publish_views)
                 if self.shard is not None:
                     self._guarded("shard", self.shard_tick)
+                if self.full_gc is not None:
+                    self._guarded("gc", self._full_gc_tick)
                 if time.monotonic() >= next_sweep:
                     self.metrics.queue.set(self.inbox.qsize())
                     self.metrics.mission_queue.set(self.missions.qsize())
                     self._guarded("sweep", self.sweep)
                     next_sweep = time.monotonic() + 0.5
         finally:
+            if self.full_gc is not None:
+                self.full_gc.uninstall()
             self._heartbeat = 0.0
             self._declared = False
             self.mission_worker.stop()

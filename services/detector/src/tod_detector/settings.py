@@ -29,6 +29,9 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     ingest_yield_share: float = Field(default=0.2, ge=0.0, le=1.0, description=(
         "share of its wall time the ingest worker may spend waiting for REST requests in flight, so they get "
         "the GIL without a forced switch (0 = never wait)"))
+    gc_full_period_s: float = Field(default=60.0, ge=0.0, le=3600.0, description=(
+        "the cyclic garbage collector's full passes (they stop every thread) run by the ingest worker this "
+        "often, when no REST request is in flight, instead of CPython's own (0 = CPython's own)"))
     mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,
                                        description="share of one core the mission worker may spend parsing")
     public_url: str | None = Field(default=None, description="the detector's URL as receivers reach it (the "

@@ -20,8 +20,8 @@ messages/s, the 1-minute load average before and after, and the interpreter's sw
 
 JSON fields: ``vehicles``, ``seconds``, ``alerts``, ``feeders``, ``rate``, ``switch_interval_s``, ``loadavg``
 (before, after), ``handled_msgs_s``, ``ingest_yield_s`` (the ingest worker's waits for REST requests in flight,
-:mod:`tod_detector.api.inflight`), ``overflow``, ``routes`` {route: {p50_ms, p99_ms, max_ms, requests,
-errors}}.
+:mod:`tod_detector.api.inflight`), ``rss_mb`` (before, after), ``overflow``, ``routes`` {route: {p50_ms, p99_ms,
+max_ms, requests, errors}}, ``gc`` (per generation: passes, max and total pause, unreachable objects collected).
 """
 
 from __future__ import annotations
@@ -226,6 +226,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 gcp = GcPauses()
                 gc.callbacks.append(gcp)
                 load0 = os.getloadavg()
+                rss0 = _rss_mb()
                 done0 = _handled(svc)
                 yield0 = _counter(svc, "ingest_yield")
                 out = Path(tmp) / "client.json"
@@ -240,6 +241,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                 handled = _handled(svc) - done0
                 yielded = _counter(svc, "ingest_yield") - yield0
                 load1 = os.getloadavg()
+                rss1 = _rss_mb()
                 stop.set()
                 for f in feeders:
                     f.join(5)
@@ -252,7 +254,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
     return {"vehicles": n, "seconds": ns.seconds, "alerts": ns.alerts, "feeders": ns.feeders, "rate": rate,
             "switch_interval_s": sys.getswitchinterval(), "loadavg": [round(load0[0], 2), round(load1[0], 2)],
             "handled_msgs_s": round(handled / span, 1),
-            "ingest_yield_s": round(yielded, 3), "overflow": overflow[0], "routes": routes,
+            "ingest_yield_s": round(yielded, 3), "rss_mb": [rss0, rss1], "overflow": overflow[0], "routes": routes,
             "gc": gcp.summary(), "gc_threshold": list(gc.get_threshold()), "gc_objects": objects,
             "gc_frozen": frozen}
 
@@ -264,6 +266,17 @@ def _handled(svc: Any) -> float:
             if s.name.endswith("_total"):
                 total += s.value
     return total
+
+
+def _rss_mb() -> float:
+    """This process's resident set (MB), from /proc (0.0 where there is none)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        pass
+    return 0.0
 
 
 def _counter(svc: Any, attr: str) -> float:
@@ -309,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rest under ingest: {res['vehicles']} vehicles, {res['rate']:.0f} msg/s offered, "
           f"switch interval {1000 * res['switch_interval_s']:.2f} ms, load {res['loadavg'][0]} -> {res['loadavg'][1]}")
     print(f"  ingest handled {res['handled_msgs_s']:.0f} msg/s, feeder overflow {res['overflow']}, "
-          f"yielded to REST requests {res['ingest_yield_s']} s")
+          f"yielded to REST requests {res['ingest_yield_s']} s, RSS {res['rss_mb'][0]} -> {res['rss_mb'][1]} MB")
     print(f"  gc pauses (threshold {res['gc_threshold']}, {res['gc_objects']} tracked objects, "
           f"{res['gc_frozen']} frozen): {res['gc']}")
     for r, v in res["routes"].items():

@@ -67,7 +67,7 @@ class FullPasses:
         t0 = time.perf_counter()
         gc.collect(2)
         dt = time.perf_counter() - t0
-        self._due = time.monotonic() + self.period_s
+        self._due = now + dt + self.period_s
         self.passes += 1
         self.pause_s += dt
         return dt

@@ -25,9 +25,9 @@ from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import declare_publisher, make_config
 from tod_detector.api import create_app
-from tod_detector.api.inflight import RequestsInFlight
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
+from tod_detector.inflight import RequestsInFlight
 from tod_detector.server import ApiServer
 from tod_detector.service import DetectorService
 from tod_detector.store_sqlite import SqliteAlertRepository

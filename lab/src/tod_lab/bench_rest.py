@@ -20,7 +20,7 @@ messages/s, the 1-minute load average before and after, and the interpreter's sw
 
 JSON fields: ``vehicles``, ``seconds``, ``alerts``, ``feeders``, ``rate``, ``switch_interval_s``, ``loadavg``
 (before, after), ``handled_msgs_s``, ``ingest_yield_s`` (the ingest worker's waits for REST requests in flight,
-:mod:`tod_detector.api.inflight`), ``rss_mb`` (before, after), ``overflow``, ``routes`` {route: {p50_ms, p99_ms,
+:mod:`tod_detector.inflight`), ``rss_mb`` (before, after), ``overflow``, ``routes`` {route: {p50_ms, p99_ms,
 max_ms, requests, errors}}, ``gc`` (per generation: passes, max and total pause, unreachable objects collected).
 """
 

@@ -45,10 +45,10 @@ from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, Verdict
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
-from tod_detector.api.inflight import YIELD_SHARE, RequestsInFlight
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
 from tod_detector.gcpolicy import FullPasses
+from tod_detector.inflight import YIELD_SHARE, RequestsInFlight
 from tod_detector.missions import MISSION_DUTY, MissionQueue, MissionWorker, Offer, Parsed
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert
 from tod_detector.repository import AlertQuery, AlertRepository
@@ -206,7 +206,7 @@ class DetectorService:
         ``shed_window_s``: how long after the inbox dropped a vehicle's commands its telemetry may echo them
         (:data:`SHED_WINDOW_NS`).
         ``yield_share``: the share of its wall time the ingest worker may spend waiting for the REST requests in
-        flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.api.inflight`).
+        flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.inflight`).
         ``gc_full_period_s``: while :meth:`run` runs, the cyclic collector's full passes are the ingest worker's,
         this often, off the REST requests (:mod:`tod_detector.gcpolicy`: process-wide; None leaves the collector
         alone)."""

@@ -9,6 +9,8 @@ from pydantic_settings import SettingsConfigDict
 
 from tod_common.secoc import AuthSettings
 from tod_common.settings import ServiceSettings
+from tod_detector.gcpolicy import FULL_PERIOD_S
+from tod_detector.inflight import YIELD_SHARE
 
 
 class DetectorSettings(ServiceSettings, AuthSettings):
@@ -26,10 +28,10 @@ class DetectorSettings(ServiceSettings, AuthSettings):
     idle_ttl_s: float = Field(default=300.0, gt=0.0, description="wall seconds before an idle vehicle is forgotten")
     stale_after_sim_s: float = Field(default=2.0, gt=0.0, description="sim seconds without telemetry = stale")
     queue_size: int = Field(default=50_000, ge=100)
-    ingest_yield_share: float = Field(default=0.2, ge=0.0, le=1.0, description=(
+    ingest_yield_share: float = Field(default=YIELD_SHARE, ge=0.0, le=1.0, description=(
         "share of its wall time the ingest worker may spend waiting for REST requests in flight, so they get "
         "the GIL without a forced switch (0 = never wait)"))
-    gc_full_period_s: float = Field(default=60.0, ge=0.0, le=3600.0, description=(
+    gc_full_period_s: float = Field(default=FULL_PERIOD_S, ge=0.0, le=3600.0, description=(
         "the cyclic garbage collector's full passes (they stop every thread) run by the ingest worker this "
         "often, when no REST request is in flight, instead of CPython's own (0 = CPython's own)"))
     mission_parse_share: float = Field(default=0.05, gt=0.0, le=1.0,

@@ -120,7 +120,7 @@ def create_app(
     ``auth`` guards every write (default: from the environment, ``TOD_DETECTOR_TOKEN`` ..., its metrics
     in ``registry``). ``in_flight``: counts the HTTP requests in flight (the service's
     :attr:`~tod_detector.service.DetectorService.requests`: its ingest worker yields to them,
-    :mod:`tod_detector.api.inflight`); default: a counter nothing reads.
+    :mod:`tod_detector.inflight`); default: a counter nothing reads.
     """
     settings = settings if settings is not None else DetectorSettings()
     guard = auth if auth is not None else WriteAuth.from_env("detector", registry, logger=_log)

@@ -41,6 +41,17 @@ def test_install_stops_only_cpythons_full_passes_and_uninstall_restores(threshol
     assert gc.get_threshold() == thresholds
 
 
+def test_two_installed_services_restore_the_original_thresholds_whatever_their_stop_order(
+        thresholds: tuple[int, int, int]) -> None:
+    a, b = FullPasses(60.0), FullPasses(60.0)
+    a.install()
+    b.install()  # a second service in the same process: still CPython's thresholds saved, not a's
+    a.uninstall()
+    assert gc.get_threshold()[2] == NEVER  # b still runs its own passes
+    b.uninstall()
+    assert gc.get_threshold() == thresholds
+
+
 class _Cycle:
     def __init__(self) -> None:
         self.me = self

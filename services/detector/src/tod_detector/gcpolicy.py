@@ -22,6 +22,7 @@ thresholds.
 from __future__ import annotations
 
 import gc
+import threading
 import time
 
 #: Default wall seconds between the ingest worker's full passes (``--gc-full-period-s``; 0: CPython's own).
@@ -30,6 +31,12 @@ FULL_PERIOD_S = 60.0
 DEFER_MAX_S = 5.0
 #: The oldest generation's threshold while installed: never reached (a full pass per 10^9 young-pass pairs).
 NEVER = 1_000_000_000
+
+# The process's thresholds are one setting shared by every installed FullPasses (several services in one process,
+# as in the tests): the first install saves CPython's, the last uninstall restores them.
+_installed_lock = threading.Lock()
+_installed: list[FullPasses] = []
+_original: tuple[int, int, int] | None = None
 
 
 class FullPasses:
@@ -40,7 +47,6 @@ class FullPasses:
             raise ValueError(f"full gc period {period_s} s is not positive")
         self.period_s = period_s
         self.defer_max_s = defer_max_s
-        self._saved: tuple[int, int, int] | None = None
         self._due = time.monotonic() + period_s
         #: passes run, and their pauses (seconds): exported by the service
         self.passes = 0
@@ -48,16 +54,24 @@ class FullPasses:
 
     def install(self) -> None:
         """Stop CPython's own full passes (the young generations keep their thresholds)."""
-        if self._saved is None:
-            t0, t1, t2 = gc.get_threshold()
-            self._saved = (t0, t1, t2)
-            gc.set_threshold(t0, t1, NEVER)
+        global _original
+        with _installed_lock:
+            if self not in _installed:
+                if not _installed:
+                    _original = gc.get_threshold()
+                    gc.set_threshold(_original[0], _original[1], NEVER)
+                _installed.append(self)
         self._due = time.monotonic() + self.period_s
 
     def uninstall(self) -> None:
-        if self._saved is not None:
-            gc.set_threshold(*self._saved)
-            self._saved = None
+        """Give CPython its full passes back once no installed :class:`FullPasses` is left."""
+        global _original
+        with _installed_lock:
+            if self in _installed:
+                _installed.remove(self)
+                if not _installed and _original is not None:
+                    gc.set_threshold(*_original)
+                    _original = None
 
     def tick(self, now: float, in_flight: int) -> float:
         """Run the full pass if it is due and no request is in flight (or it was deferred ``defer_max_s``); its

@@ -95,6 +95,36 @@ def test_key_parsing_is_exact() -> None:
     assert keys.parse_vehicle_key("tod/a/b/telemetry", keys.TELEMETRY) is None
 
 
+
+def test_the_key_caches_give_the_uncached_answers_and_stay_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The parse of a key and the validity of an id are cached (positive answers only, bounded): the same key
+    asked for another stream, a hostile id asked again, a str subclass, every answer as without the cache."""
+    monkeypatch.setattr(keys, "MAX_CACHED_KEYS", 8)
+    keys._PARSED_KEYS.clear()
+    keys._VALID_IDS.clear()
+    for _ in range(2):  # the second round answers from the caches
+        assert keys.parse_vehicle_key("tod/van-1/telemetry/raw", keys.TELEMETRY_RAW) == "van-1"
+        assert keys.parse_vehicle_key("tod/van-1/telemetry/raw", keys.TELEMETRY) is None
+        assert keys.parse_vehicle_key("tod/van-1/telemetry", keys.TELEMETRY) == "van-1"
+        assert keys.parse_vehicle_key("tod/van-1/telemetry", keys.CMD_OPERATOR) is None
+        assert keys.parse_vehicle_key("tod/mitm/telemetry", keys.TELEMETRY) is None
+        assert keys.parse_vehicle_key("tod/a b/telemetry", keys.TELEMETRY) is None
+        assert not keys.valid_vehicle_id("mitm") and not keys.valid_vehicle_id("a/b")
+    assert "mitm" not in keys._VALID_IDS and "a b" not in keys._VALID_IDS  # only positive answers are kept
+
+    class Sneaky(str):
+        def __eq__(self, other: object) -> bool:
+            return True
+
+        __hash__ = str.__hash__
+
+    assert not keys.valid_vehicle_id(Sneaky("a/b"))
+    assert keys.valid_vehicle_id(Sneaky("van-2")) and all(type(k) is str for k in keys._VALID_IDS)
+    for i in range(50):  # a flood of distinct valid keys: the caches never exceed their bound
+        assert keys.parse_vehicle_key(f"tod/v{i}/telemetry", keys.TELEMETRY) == f"v{i}"
+        assert len(keys._PARSED_KEYS) <= 8 and len(keys._VALID_IDS) <= 8
+    assert keys.parse_vehicle_key("tod/van-1/telemetry", keys.TELEMETRY) == "van-1"
+
 # -- bounded physical ranges (issue 11) -------------------------------------------------------------
 def _valid(kind: str) -> tod_pb2.ControlCommand | tod_pb2.Telemetry | tod_pb2.ContextEvent | tod_pb2.Alert:
     h = codec.header("van-1", 1, 1.0)

@@ -480,3 +480,47 @@ def test_the_cached_verifier_gives_the_reference_verdict_on_every_stream(data: s
             for k, s in new.freshness._streams.items()} == \
         {k: (s.epoch, s.last_seq, s.newest_t_sim, s.newest_wall_ns, list(s.retired))
          for k, s in ref.freshness._streams.items()}
+
+
+def test_a_gate_with_a_tally_counts_what_it_counts_without() -> None:
+    """The same messages (verified, unauthenticated, replayed, tampered, missing) through a gate that counts at
+    once and one that keeps a tally until export: the same verdicts, failures, verified counts and observations."""
+    import logging
+
+    from prometheus_client import CollectorRegistry
+
+    from tod_common.badinput import RejectCounter
+
+    signer = secoc.Signer(RING, "vehicle")
+    payloads = [signer.payload(_tel(seq), "telemetry") for seq in (1, 2, 2, 3)]
+    payloads += [_tel(9).SerializeToString()]  # no authenticator
+    tampered = _decoded(signer.payload(_tel(10), "telemetry"), tod_pb2.Telemetry)
+    tampered.velocity_mps = 9.0
+    payloads += [tampered.SerializeToString()]
+    runs = []
+    for deferred in (False, True):
+        reg = CollectorRegistry()
+        gate = secoc.AuthGate(secoc.AuthConfig(RING, True), reg, "tod_t", RejectCounter(reg, "tod_t_rejected_total",
+                                                                                   logging.getLogger("t")),
+                              ("telemetry",), max_streams=16)
+        tally = secoc.AuthTally() if deferred else None
+        verdicts = []
+        for p in payloads:
+            try:
+                verdicts.append(gate.check(_decoded(p, tod_pb2.Telemetry), "telemetry", tally))
+            except secoc.AuthError as exc:
+                verdicts.append(exc.reason)
+        if tally is not None:
+            assert tally.seconds and tally.verified == {"telemetry": 3}
+            gate.export(tally)
+            assert not tally.seconds and not tally.verified
+            gate.export(tally)  # an empty tally adds nothing
+        samples = {(s.name, tuple(sorted(s.labels.items()))): s.value for m in reg.collect() for s in m.samples
+                   if not s.name.endswith(("_created", "_sum", "_bucket"))}
+        runs.append((verdicts, samples))
+    assert runs[0] == runs[1]
+    verdicts, samples = runs[0]
+    assert [v if isinstance(v, str) else v.role for v in verdicts] == ["vehicle", "vehicle", "stale", "vehicle",
+                                                                       "missing", "bad_tag"]
+    assert samples[("tod_t_auth_verify_seconds_count", ())] == 6
+    assert samples[("tod_t_auth_verified_total", (("stream", "telemetry"),))] == 3

@@ -72,6 +72,7 @@ from pydantic_settings import BaseSettings
 
 from tod_common.badinput import RejectCounter
 from tod_common.keyring import ALG_ED25519, ALG_HMAC, ENV_FILE, Key, KeyFileError, Keyring, load_keyring, mode_warning
+from tod_common.metrics_http import observe_many
 
 DOMAIN: Final = b"tod-secoc/1\x00"
 TAG_BYTES: Final = {ALG_HMAC: 16, ALG_ED25519: 64}
@@ -472,6 +473,15 @@ def load_auth_or_exit(settings: AuthSettings, prog: str, logger: logging.Logger 
 VERIFY_BUCKETS: Final = (5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 5e-3)
 
 
+@dataclass(slots=True)
+class AuthTally:
+    """Verify times and verified counts (by stream) that :meth:`AuthGate.check` deferred to
+    :meth:`AuthGate.export` (failures are never deferred)."""
+
+    seconds: list[float] = field(default_factory=list)
+    verified: dict[str, int] = field(default_factory=dict)
+
+
 class AuthGate:
     """A receiver's verification: the :class:`Verifier`, ``<prefix>_auth_failures_total{stream,reason}``,
     ``<prefix>_auth_verify_seconds`` and the rejection (reason ``auth``) in the service's RejectCounter.
@@ -501,7 +511,10 @@ class AuthGate:
     def enabled(self) -> bool:
         return self.cfg.enabled
 
-    def check(self, msg: Message, stream: str) -> Verdict:
+    def check(self, msg: Message, stream: str, tally: AuthTally | None = None) -> Verdict:
+        """The verdict (or :class:`AuthError`, counted at once). With a ``tally`` the verify time and the
+        verified count are kept there until :meth:`export` (a receiver that exports its metrics per batch:
+        ~1 us per message less than a histogram observation and a counter increment each)."""
         if not self.cfg.enabled:
             return UNAUTHENTICATED
         t0 = time.perf_counter()
@@ -512,11 +525,28 @@ class AuthGate:
             self._rejected.reject(REJECT_REASON, f"{stream}: {exc}")
             raise
         finally:
-            self.seconds.observe(time.perf_counter() - t0)
+            if tally is None:
+                self.seconds.observe(time.perf_counter() - t0)
+            else:
+                tally.seconds.append(time.perf_counter() - t0)
         if verdict.authenticated:
-            child = self._verified_by_stream.get(stream)
-            (child if child is not None else self.verified.labels(stream=stream)).inc()
+            if tally is not None:
+                tally.verified[stream] = tally.verified.get(stream, 0) + 1
+            else:
+                child = self._verified_by_stream.get(stream)
+                (child if child is not None else self.verified.labels(stream=stream)).inc()
         return verdict
+
+    def export(self, tally: AuthTally) -> None:
+        """Add what :meth:`check` kept in ``tally`` to the metrics (the same counts and buckets as without it)
+        and empty it."""
+        if tally.seconds:
+            observe_many(self.seconds, tally.seconds)
+            tally.seconds.clear()
+        for stream, n in tally.verified.items():
+            child = self._verified_by_stream.get(stream)
+            (child if child is not None else self.verified.labels(stream=stream)).inc(n)
+        tally.verified.clear()
 
     def failure_count(self, stream: str, reason: str) -> float:
         return float(self.failures.labels(stream=stream, reason=reason)._value.get())

@@ -27,13 +27,12 @@ cannot be stored or published never drops the others.
 
 from __future__ import annotations
 
-import bisect
 import logging
 import queue
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -42,7 +41,8 @@ import zenoh
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
-from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, Verdict
+from tod_common.metrics_http import observe_many
+from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, AuthTally, Verdict
 from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
@@ -94,33 +94,6 @@ INGEST_BATCH = 256
 VIEWS_PERIOD_S = 0.25
 
 
-def observe_many(hist: Histogram, values: Iterable[float]) -> None:
-    """``hist.observe(v)`` for every value, each bucket incremented once by its count (the counts and buckets
-    are those of one ``observe`` per value; the sum is added once). Falls back to ``observe`` per value if the
-    client library's histogram has not the layout this relies on (pinned by a test)."""
-    bounds = getattr(hist, "_upper_bounds", None)
-    buckets = getattr(hist, "_buckets", None)
-    total = getattr(hist, "_sum", None)
-    if bounds is None or buckets is None or total is None or len(bounds) != len(buckets):
-        for v in values:
-            hist.observe(v)
-        return
-    counts: dict[int, int] = {}
-    s = 0.0
-    n = 0
-    for v in values:
-        n += 1
-        s += v
-        i = bisect.bisect_left(bounds, v)  # the first bound >= v, as observe's "v <= bound" (NaN: none)
-        if v == v and i < len(bounds):
-            counts[i] = counts.get(i, 0) + 1
-    if n == 0:
-        return
-    total.inc(s)
-    for i, c in counts.items():
-        buckets[i].inc(c)
-
-
 @dataclass
 class _Batch:
     """What one batch of the ingest worker observed, exported once at its end (plain ints and lists)."""
@@ -130,6 +103,7 @@ class _Batch:
     processing: list[float] = field(default_factory=list)
     vehicles: int | None = None
     skipped: int = 0  # messages of vehicles another shard owns
+    auth: AuthTally = field(default_factory=AuthTally)  # verify times and verified counts
 
     def count(self, stream: str, result: str) -> None:
         k = (stream, result)
@@ -401,10 +375,10 @@ class DetectorService:
         self.views.touch(vid)
         return self.raise_alerts(new)
 
-    def _verify(self, msg: Any, stream: str) -> Verdict | str:
-        """The message's verdict, or the failure reason (already counted)."""
+    def _verify(self, msg: Any, stream: str, tally: AuthTally | None = None) -> Verdict | str:
+        """The message's verdict, or the failure reason (already counted; the rest in ``tally`` if given)."""
         try:
-            return self.auth.check(msg, stream)
+            return self.auth.check(msg, stream, tally)
         except AuthError as exc:
             return exc.reason
 
@@ -447,6 +421,7 @@ class DetectorService:
             m.vehicles.set(b.vehicles)
         if b.skipped and self.shard is not None:
             self.shard.skipped.inc(b.skipped)
+        self.auth.export(b.auth)
 
     def _handle(self, item: Received, b: _Batch) -> list[Alert]:
         stream = item.stream
@@ -471,7 +446,7 @@ class DetectorService:
             self.metrics.rejected.reject(exc.reason, exc.detail)
             b.count(stream, "rejected")
             return []
-        verdict = self._verify(msg, stream)
+        verdict = self._verify(msg, stream, b.auth)
         if isinstance(verdict, str):
             b.count(stream, "rejected")
             stored = self.auth_failure(vid, stream, verdict, item.recv_ns)

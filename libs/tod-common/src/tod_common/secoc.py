@@ -386,8 +386,11 @@ class Verifier:
             if got is not None and got[0] is key:
                 self._prefixed.move_to_end(ck)
                 return got[1]
-        state = hmac.new(keyring.hmac_key(key, vid), auth_input(type_name, bind, key.id, key.alg, epoch, b""),
+        keyed = hmac.new(keyring.hmac_key(key, vid), auth_input(type_name, bind, key.id, key.alg, epoch, b""),
                          hashlib.sha256)
+        # the OpenSSL HMAC object the wrapper delegates to when it has one (the same copy/update/digest, without
+        # the wrapper's Python frames: ~0.3 us per message); the wrapper itself otherwise
+        state = getattr(keyed, "_hmac", None) or keyed
         with self._lock:
             self._prefixed[ck] = (key, state)
             self._prefixed.move_to_end(ck)

@@ -128,8 +128,13 @@ class RouteMonitor:
         return best
 
     def next_intersection(self) -> RefIntersection | None:
-        remaining = [it for it in self.ref.intersections if it.id not in self.visited]
-        return remaining[0] if remaining else None
+        """The first intersection of the route not visited (the REST view of every touched vehicle asks: it stops
+        there instead of listing every unvisited one)."""
+        visited = self.visited
+        for it in self.ref.intersections:
+            if it.id not in visited:
+                return it
+        return None
 
     def update(self, t: float, x: float, y: float, heading: float
                ) -> tuple[list[ManeuverObservation], list[OffRouteObservation]]:

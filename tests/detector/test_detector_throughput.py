@@ -90,6 +90,23 @@ def test_near_matching_on_shipped_missions_driven_along_the_route() -> None:
         assert near.full_searches * 5 < near.near_searches, (near.full_searches, near.near_searches)
 
 
+def test_abs_of_a_complex_is_the_hypot_of_numpy_bit_for_bit() -> None:
+    """The near matcher's distance, ``abs(complex(ex, ey))``, is libm's hypot() as numpy's full search calls it:
+    equal bit for bit on 600,000 points of every scale the route's frame holds (math.hypot is not: it differs by
+    an ulp in ~0.15 % of them, so it would change answers at a rounding edge)."""
+    rng = np.random.default_rng(9)
+    n = 100_000
+    differ = 0
+    for scale in (1e-6, 1e-2, 1.0, 30.0, 1e4, 1e7):
+        a = rng.normal(0.0, scale, n)
+        b = a * rng.choice([0.0, 1e-9, 1e-3, 1.0, 1e3], n) + rng.normal(0.0, scale, n)
+        full = np.hypot(a, b).tolist()
+        ours = [abs(complex(x, y)) for x, y in zip(a.tolist(), b.tolist(), strict=True)]
+        assert ours == full, scale
+        differ += sum(math.hypot(x, y) != h for x, y, h in zip(a.tolist(), b.tolist(), full, strict=True))
+    assert differ > 0  # the reason math.hypot is not used
+
+
 class _FullSearch:
     def __init__(self, ref: Reference) -> None:
         self.match = ref.match

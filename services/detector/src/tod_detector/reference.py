@@ -167,8 +167,8 @@ class NearMatcher:
     the full search's as long as the rest's bound minus r exceeds it too (with a rounding margin);
     otherwise, when p is farther than ``NEAR_RADIUS_M`` from the anchor or not finite, a full search
     re-anchors. Each candidate is computed with the full search's own float operations (the distance by
-    ``np.hypot``, the same libm call as the full search, whenever it can decide the answer), ties go to
-    the lowest segment index as ``argmin`` does. Per vehicle state: ~13 (distance, index) pairs."""
+    libm's ``hypot``, the call ``np.hypot`` makes, through ``abs(complex)``), ties go to the lowest segment
+    index as ``argmin`` does. Per vehicle state: ~13 (distance, index) pairs."""
 
     __slots__ = ("_cands", "_eps", "_rest", "_x0", "_y0", "full_searches", "near_searches", "ref")
 
@@ -216,7 +216,7 @@ class NearMatcher:
         """The answer from the candidates, or None when they cannot prove it (the caller re-anchors)."""
         seg, eps = self.ref._seg, self._eps
         best = math.inf
-        found: list[tuple[float, int, float, float, float]] = []  # approx distance, j, t, ex, ey
+        found: list[tuple[float, int, float]] = []  # distance, j, t
         for d0, j in self._cands:
             if d0 - r - eps > best:
                 break
@@ -224,15 +224,15 @@ class NearMatcher:
             ax, ay, dx, dy, len2 = seg[b], seg[b + 1], seg[b + 2], seg[b + 3], seg[b + 4]
             t = ((x - ax) * dx + (y - ay) * dy) / len2  # the full search's operations, in its order
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-            ex, ey = (ax + dx * t) - x, (ay + dy * t) - y
-            h = math.hypot(ex, ey)  # within an ulp of np.hypot: to rank; the answer's value is np.hypot's
-            found.append((h, j, t, ex, ey))
-            best = min(best, h)
+            # the full search's distance: abs(complex) is libm's hypot(), the call np.hypot makes (bit for bit,
+            # pinned by a test; math.hypot is not: it differs by an ulp in ~0.15 % of points)
+            h = abs(complex((ax + dx * t) - x, (ay + dy * t) - y))
+            found.append((h, j, t))
+            if h < best:
+                best = h
         if not found or not self._rest - r - eps > best:
             return None
-        # every candidate within rounding of the best, decided by the full search's own hypot and index order
-        close = [(float(np.hypot(ex, ey)), j, t) for h, j, t, ex, ey in found if h <= best + eps]
-        d, j, t = min(close)
+        d, j, t = min(found)  # the smallest distance, ties to the lowest segment index (as argmin)
         return d, seg[6 * j + 5] + t * math.sqrt(seg[6 * j + 4])
 
 

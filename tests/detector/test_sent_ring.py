@@ -52,6 +52,8 @@ def test_the_compact_ring_is_the_ordered_dict(size: int, ops: list[tuple[bool, i
         assert len(ring) == len(ref) and bool(ring) == bool(ref)
     for seq in [*ref._d, *(s for _a, s, *_ in script), start - 1, start + run]:
         assert ring.get(seq) == ref.get(seq)
+        cmd = ref.get(seq)
+        assert ring.sw_deg(seq) == (cmd.sw_deg if cmd is not None else None)
 
 
 def test_a_stream_with_restarts_and_repeats_keeps_the_last_512() -> None:

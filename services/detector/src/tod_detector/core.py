@@ -1074,8 +1074,8 @@ class DetectorCore:
             r = step.residual
             if r is not None and r.t_sim == t_sim:
                 pred = r.yaw_pred * _DEG
-            if e is not None and (cmd := det.sent.get(e.seq)) is not None:
-                sent = cmd.sw_deg
+            if e is not None and (sw := det.sent.sw_deg(e.seq)) is not None:
+                sent = sw
         tr.trace.add((t_sim, score, cusum, t.yaw_rate_radps * _DEG, pred, sent, echo, t.velocity_mps))
 
     def _trace(self, tr: VehicleTrack, **marks: float) -> dict[str, Any] | None:

@@ -703,6 +703,11 @@ class SentRing:
         v = self._val
         return SentCommand(v[3 * i], v[3 * i + 1], v[3 * i + 2])
 
+    def sw_deg(self, seq: int) -> float | None:
+        """``get(seq).sw_deg`` without building the command (the residual and the trace read only it)."""
+        i = self._find(seq)
+        return self._val[3 * i] if i >= 0 else None
+
     def __len__(self) -> int:
         return self._live
 
@@ -750,12 +755,11 @@ class ResidualDetector:
         if self.model is None:
             return ResidualStep(False, 0.0, 0.0, None)
         model, cusum = self.model, self.cusum
-        cmd = self.sent.get(echo_seq) if echo_seq is not None else None
+        sent_sw = self.sent.sw_deg(echo_seq) if echo_seq is not None else None
         resets = model.numeric_resets
         model.learning = cusum.s < LEARN_FREEZE_FRAC * cusum.h
         # the Observation's values, without building it (its command pedals and config are not scored)
-        score = model.score_values(t_sim, cmd.sw_deg if cmd is not None else None, velocity_mps, yaw_rate_radps,
-                                   ay_mps2, wheel_speed_radps)
+        score = model.score_values(t_sim, sent_sw, velocity_mps, yaw_rate_radps, ay_mps2, wheel_speed_radps)
         alarm = cusum.update(score)
         s = cusum.s
         if alarm:

@@ -134,6 +134,46 @@ def test_route_monitor_with_near_matching_is_the_monitor_with_the_full_search() 
     assert mon.excursions > 0 and mon.progress_m > 0.5 * float(ref._cum[-1])
 
 
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 400), st.lists(st.tuples(st.floats(-700.0, 700.0), st.floats(-700.0, 700.0)), min_size=1,
+                                     max_size=40),
+       st.sampled_from([(0.0, 0.0), (25.0, 40.0), (25.0, 25.0), (1.0, 400.0), (10.0, 5000.0), (30.0, 20.0),
+                        (-1.0, 40.0), (25.0, math.inf), (math.nan, 40.0)]))
+def test_near_pair_is_two_near_lookups(seed: int, pts: list[tuple[float, float]], radii: tuple[float, float]) -> None:
+    """One walk for two radii gives each radius's lookup exactly (members, order, ties in route order), points
+    on and beside the intersections, cell edges, huge and bad radii and non-finite points too."""
+    ref = parse_reference(json.dumps(to_geojson(generate_mission(seed, "van-1"))))
+    r_in, r_out = radii
+    extra = [(it.x + dx, it.y + dy) for it in ref.intersections[:3] for dx, dy in ((0.0, 0.0), (r_in, 0.0),
+                                                                                   (0.0, -r_out), (64.0, 0.0))]
+    for x, y in [*pts, *extra, (math.nan, 0.0), (math.inf, 1.0), (0.0, 0.0)]:
+        assert ref.near_pair(x, y, r_in, r_out) == (ref.near(x, y, r_in), ref.near(x, y, r_out)), (x, y)
+
+
+def test_route_monitor_with_the_gate_lookup_is_the_monitor_without_it() -> None:
+    """A monitor that finds the approach gate's intersections in its zone lookup (``gate_m``) answers
+    ``update`` and ``approaching`` as one that looks them up again, over drives through every intersection."""
+    from tod_detector.physics_stage import GATE_M
+
+    for seed in (1, 111, 192):
+        ref = parse_reference(json.dumps(to_geojson(generate_mission(seed, "van-1"))))
+        mon, plain = RouteMonitor(ref, gate_m=GATE_M), RouteMonitor(ref)
+        t = 0.0
+        asked = 0
+        for (xa, ya), (xb, yb) in itertools.pairwise(ref.route_xy.tolist()):
+            h = math.atan2(yb - ya, xb - xa)
+            for k in range(25):
+                x, y = xa + (xb - xa) * k / 25 + 0.7, ya + (yb - ya) * k / 25 - 1.3
+                assert mon.update(t, x, y, h) == plain.update(t, x, y, h)
+                for within in (GATE_M, 10.0):
+                    got = mon.approaching(x, y, h, within)
+                    assert got == plain.approaching(x, y, h, within)
+                    asked += got is not None
+                t += 0.1
+        assert mon.passed == plain.passed and mon.passed > 0 and asked > 0
+
+
 # -- loss the detector causes itself (overload) -------------------------------------------------------------
 
 def _cmd(vid: str, k: int) -> tod_pb2.ControlCommand:

@@ -583,7 +583,7 @@ class DetectorCore:
             return self._drain()
         check_reference(ref)
         tr = self.track(vid, now_mono)
-        tr.ref, tr.monitor = ref, RouteMonitor(ref)
+        tr.ref, tr.monitor = ref, RouteMonitor(ref, gate_m=TURN_GATE_M if self.turn_stage is not None else None)
         tr.deviations.clear()
         self._drop_mission(tr)
         if geojson is not None:

@@ -148,6 +148,42 @@ class Reference:
             out.sort(key=_route_index)
         return out
 
+    def near_pair(self, x: float, y: float, r_in: float, r_out: float
+                  ) -> tuple[list[RefIntersection], list[RefIntersection]]:
+        """``(self.near(x, y, r_in), self.near(x, y, r_out))`` for ``r_in <= r_out`` from one walk over the
+        outer radius's cells (the route monitor asks both per sample). Each list is exactly :meth:`near`'s: the
+        inner box's cells lie in the outer box (its bounds are the same roundings, monotone in the radius) and are
+        visited in the same order, each distance is the same expression, the same stable sort; any case
+        :meth:`near` would not walk cells for is left to it."""
+        finite = math.isfinite(x) and math.isfinite(y) and math.isfinite(r_in) and math.isfinite(r_out)
+        if not (finite and 0 <= r_in <= r_out):
+            return self.near(x, y, r_in), self.near(x, y, r_out)
+        (i0, j0), (i1, j1) = _cell(x - r_out, y - r_out), _cell(x + r_out, y + r_out)
+        (a0, b0), (a1, b1) = _cell(x - r_in, y - r_in), _cell(x + r_in, y + r_in)
+        cells = self._cells
+        limit = max(64, len(cells))
+        if (i1 - i0 + 1) * (j1 - j0 + 1) > limit or (a1 - a0 + 1) * (b1 - b0 + 1) > limit:
+            return self.near(x, y, r_in), self.near(x, y, r_out)
+        hypot = math.hypot
+        inner: list[RefIntersection] = []
+        outer: list[RefIntersection] = []
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                cell = cells.get((i, j))
+                if cell is not None:
+                    in_box = a0 <= i <= a1 and b0 <= j <= b1
+                    for it in cell:
+                        d = hypot(x - it.x, y - it.y)
+                        if d <= r_out:
+                            outer.append(it)
+                        if in_box and d <= r_in:
+                            inner.append(it)
+        if len(inner) > 1:
+            inner.sort(key=_route_index)
+        if len(outer) > 1:
+            outer.sort(key=_route_index)
+        return inner, outer
+
 
 #: :class:`NearMatcher`: segments kept as candidates after a full search, and how far (m) the vehicle may
 #: move from that search's point before the next full search.

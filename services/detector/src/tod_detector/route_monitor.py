@@ -89,6 +89,10 @@ class RouteMonitor:
     _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
     _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
     _matcher: NearMatcher = field(init=False, repr=False)  # map matching near the previous match
+    #: the radius the caller's :meth:`approaching` asks for after each :meth:`update` (None: not known); the
+    #: zone lookup then finds both lists in one walk (:meth:`Reference.near_pair`)
+    gate_m: float | None = None
+    _gated: tuple[float, float, list[RefIntersection]] | None = field(default=None, repr=False)  # x, y, gate list
 
     def __post_init__(self) -> None:
         self._by_index = sorted(self.ref.intersections, key=lambda it: it.route_index)
@@ -103,7 +107,12 @@ class RouteMonitor:
         z = self._zone
         if z is not None and math.hypot(x - z.centre[0], y - z.centre[1]) <= ZONE_RADIUS_M + ZONE_HYSTERESIS_M:
             return z.centre
-        near = self._near(x, y, ZONE_RADIUS_M)
+        gate = self.gate_m
+        if gate is not None and gate >= ZONE_RADIUS_M:
+            near, within = self.ref.near_pair(x, y, ZONE_RADIUS_M, gate)
+            self._gated = (x, y, within)  # a pure function of (x, y): valid whenever they are the same
+        else:
+            near = self._near(x, y, ZONE_RADIUS_M)
         return (near[0].x, near[0].y) if near else None
 
     def approaching(self, x: float, y: float, heading: float, within_m: float) -> RefIntersection | None:
@@ -116,7 +125,10 @@ class RouteMonitor:
         if self._zone is not None:
             return None
         best: RefIntersection | None = None
-        for it in self._near(x, y, within_m):
+        g = self._gated
+        cands = g[2] if g is not None and g[0] == x and g[1] == y and within_m == self.gate_m else \
+            self._near(x, y, within_m)
+        for it in cands:
             if it.id in self.visited:
                 continue
             ahead = (it.x - x) * math.cos(it.approach_heading) + (it.y - y) * math.sin(it.approach_heading)

@@ -1,0 +1,139 @@
+"""In-process cost of the detector's ingest path per message, in batches as its worker takes them (issue 9).
+
+``DetectorService.handle_batch`` on chunks of ``--batch`` received samples (key parse, decode, SecOC verify,
+the core, the vehicle views, the batch's metrics), ``flush`` per tick, authentication on, ``--vehicles``
+vehicles replaying the load test's recordings for ``--ticks`` ticks (signed beforehand, missions installed).
+No transport: the receive (Zenoh callbacks, inbox) is what ``tod bench fleet`` adds. Prints the median over
+``--repeats`` of the CPU microseconds (this thread) per message.
+
+    python -m tod_lab.ingest_bench --recordings /tmp/recs.pickle [--vehicles 500] [--ticks 30] [--batch 128]
+    python -m tod_lab.ingest_bench --recordings /tmp/recs.pickle --against /path/to/other/worktree --rounds 5
+
+``--against TREE``: alternating runs of this benchmark with the other tree's packages and this one's
+(separate processes), every run and the medians with their ratio (as :mod:`tod_lab.core_bench`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from tod_lab import fleet_gen, fleet_wire
+from tod_lab.core_bench import PARTS
+
+
+def once(recs: list[fleet_wire.Recording], vehicles: int, ticks: int, batch: int) -> float:
+    """One pass: CPU us per message of ``handle_batch`` (+ ``flush`` per tick)."""
+    import zenoh
+    from prometheus_client import CollectorRegistry
+
+    from tod_common.badinput import ErrorLog
+    from tod_common.keyring import generate, parse_keyring
+    from tod_common.secoc import AuthConfig, Signer, new_epoch
+    from tod_common.zenoh_io import Received, make_config
+    from tod_detector.core import CoreConfig, DetectorCore
+    from tod_detector.missions import parse_mission
+    from tod_detector.physics_stage import shipped_stage
+    from tod_detector.residual import ResidualCalibration
+    from tod_detector.service import DetectorService
+    from tod_detector.store_sqlite import SqliteAlertRepository
+    from tod_operator_sim.mission import to_geojson
+    from tod_proto import codec, keys, tod_pb2
+
+    logging.getLogger("tod.detector").setLevel(logging.ERROR)
+    ring = parse_keyring(generate())
+    epoch = new_epoch()
+    signer = Signer(ring, "operator")
+    with tempfile.TemporaryDirectory(prefix="tod-ingest-") as tmp, zenoh.open(make_config("peer")) as session:
+        registry = CollectorRegistry()
+        errors = ErrorLog(registry, "tod_detector_internal_errors_total", logging.getLogger("tod.detector"))
+        repo = SqliteAlertRepository(str(Path(tmp) / "b.sqlite"), registry=registry)
+        core = DetectorCore(CoreConfig(max_vehicles=vehicles + 16), turn_stage=shipped_stage(lambda _f: None),
+                            residual=ResidualCalibration.load(), on_error=errors.report)
+        svc = DetectorService(session, core, repo, registry, auth=AuthConfig(ring, True), errors=errors)
+        enc = []
+        for i in range(vehicles):
+            p = fleet_gen.plan(i, vehicles, recs, ticks * fleet_gen.TICK_S, 0)
+            vid = fleet_gen.vehicle_id(i)
+            m = fleet_wire.mission_for(recs[p.rec], vid)
+            msg = tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
+                                  geojson=json.dumps(to_geojson(m)))
+            svc._on_parsed(parse_mission(Received(keys.MISSION, keys.vehicle_key(vid, keys.MISSION),
+                                                  signer.payload(msg, keys.MISSION), time.time_ns())))
+            enc.append((vid, p,
+                        fleet_wire.StreamEncoder(vid, keys.TELEMETRY, "tod.v1.Telemetry", ring, "vehicle", epoch),
+                        fleet_wire.StreamEncoder(vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", ring, "operator",
+                                                 epoch)))
+        svc.install_missions()
+        per_tick: list[list[Any]] = []
+        for k in range(ticks):
+            items = []
+            for vid, p, tel, cmd in enc:
+                rec = recs[p.rec]
+                rk = min(p.offset + k, len(rec) - 1)
+                now = time.time_ns()
+                items.append(Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY),
+                                      tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], rec.t_sim[rk], now), now))
+                items.append(Received(keys.CMD_OPERATOR, keys.vehicle_key(vid, keys.CMD_OPERATOR),
+                                      cmd.encode(rec.commands[rk], rec.command_seq[rk], rec.t_sim[rk], now), now))
+            per_tick.append(items)
+        c0 = time.thread_time()
+        n = 0
+        for items in per_tick:
+            for j in range(0, len(items), batch):
+                svc.handle_batch(items[j:j + batch])
+            n += len(items)
+            svc.flush()
+        cpu = time.thread_time() - c0
+        repo.close()
+    return cpu / n * 1e6
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tod_lab.ingest_bench", description=(__doc__ or "").split("\n\n")[0])
+    p.add_argument("--recordings", type=Path, required=True)
+    p.add_argument("--vehicles", type=int, default=500)
+    p.add_argument("--ticks", type=int, default=30)
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--against", type=Path, help="another worktree whose detector to compare with, same session")
+    p.add_argument("--rounds", type=int, default=5)
+    ns = p.parse_args(argv)
+    if not ns.recordings.exists():
+        fleet_wire.save(fleet_wire.record(seconds=120.0), ns.recordings)
+    if ns.against is not None:
+        this = Path(__file__).resolve().parents[3]
+        args = ["--recordings", str(ns.recordings), "--vehicles", str(ns.vehicles), "--ticks", str(ns.ticks),
+                "--batch", str(ns.batch), "--repeats", str(ns.repeats), "--json"]
+        runs: dict[str, list[float]] = {"other": [], "this": []}
+        for _ in range(ns.rounds):
+            for name, tree in (("other", ns.against), ("this", this)):
+                env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / part) for part in PARTS))
+                out = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], env=env, check=True,
+                                     capture_output=True, text=True).stdout
+                runs[name].append(json.loads(out.strip().splitlines()[-1])["us_per_msg"])
+                print(name, runs[name][-1], flush=True)
+        med = {k: statistics.median(v) for k, v in runs.items()}
+        print(json.dumps({"median": med, "ratio": round(med["this"] / med["other"], 3), "runs": runs}))
+        return 0
+    recs = fleet_wire.load(ns.recordings)
+    us = [round(once(recs, ns.vehicles, ns.ticks, ns.batch), 2) for _ in range(ns.repeats)]
+    median = round(statistics.median(us), 2)
+    print(json.dumps({"us_per_msg": median, "runs": us}) if ns.json
+          else f"ingest path: median {median} us CPU per message (runs: {us})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

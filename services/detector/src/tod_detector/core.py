@@ -583,7 +583,7 @@ class DetectorCore:
             return self._drain()
         check_reference(ref)
         tr = self.track(vid, now_mono)
-        tr.ref, tr.monitor = ref, RouteMonitor(ref)
+        tr.ref, tr.monitor = ref, RouteMonitor(ref, gate_m=TURN_GATE_M if self.turn_stage is not None else None)
         tr.deviations.clear()
         self._drop_mission(tr)
         if geojson is not None:
@@ -1074,8 +1074,8 @@ class DetectorCore:
             r = step.residual
             if r is not None and r.t_sim == t_sim:
                 pred = r.yaw_pred * _DEG
-            if e is not None and (cmd := det.sent.get(e.seq)) is not None:
-                sent = cmd.sw_deg
+            if e is not None and (sw := det.sent.sw_deg(e.seq)) is not None:
+                sent = sw
         tr.trace.add((t_sim, score, cusum, t.yaw_rate_radps * _DEG, pred, sent, echo, t.velocity_mps))
 
     def _trace(self, tr: VehicleTrack, **marks: float) -> dict[str, Any] | None:

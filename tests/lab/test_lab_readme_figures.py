@@ -107,13 +107,16 @@ def test_the_attack_target_row_uses_the_latency_above_the_detection_delay_when_m
 
     root = ROOT / "docs/bench"
     docs = {f: json.loads((root / f).read_text(encoding="utf-8")) for f in bench_report.SIZING_JSON}
-    old = "\n".join(bench_report.targets_markdown(docs))
-    # a committed run without the split: the wall latency, the delay included, no verdict
-    assert "| attack -> alert p99 <= 200 ms above the detection delay |" in old
-    assert "(detection delay included) | – |" in old
     fleet = copy.deepcopy(docs["fleet.json"])
     last = fleet["runs"][-1]
     last["detector"]["lost"] = 0
+    last["detector"]["alerts"]["latency_s"] = {"p50": 0.2, "p99": 0.45, "max": 0.45}
+    for r in fleet["runs"]:  # runs without the split: the wall latency, the delay included, no verdict
+        for k in ("detection_delay_s", "latency_over_delay_s"):
+            r["detector"].get("alerts", {}).pop(k, None)
+    old = "\n".join(bench_report.targets_markdown({**docs, "fleet.json": fleet}))
+    assert "| attack -> alert p99 <= 200 ms above the detection delay |" in old
+    assert "(detection delay included) | – |" in old
     last["detector"]["alerts"].update(
         detected=4, latency_s={"p50": 0.2, "p99": 0.45, "max": 0.45},
         detection_delay_s={"p50": 0.15, "p99": 0.3, "max": 0.3},
@@ -129,3 +132,32 @@ def test_the_attack_target_row_uses_the_latency_above_the_detection_delay_when_m
            "150 ms / p99 300 ms, both together p50 200 ms / p99 450 ms) | met |" in met, met
     last["detector"]["alerts"]["latency_over_delay_s"]["p99"] = 0.25
     assert attack_row(fleet).endswith("| not met |")
+
+
+def test_the_rest_target_pools_the_requests_of_the_newest_detectors_1000_vehicle_runs() -> None:
+    import copy
+
+    from tod_lab import bench_report
+
+    root = ROOT / "docs/bench"
+    docs = {f: json.loads((root / f).read_text(encoding="utf-8")) for f in bench_report.SIZING_JSON}
+    fleet = copy.deepcopy(docs["fleet.json"])
+    run = copy.deepcopy(fleet["runs"][-1])
+    run.update(vehicles=1000, label="detector at abc1234")
+
+    def rest_row(*samples: list[float]) -> str:
+        runs = []
+        for s in samples:
+            r = copy.deepcopy(run)
+            r["detector"]["rest_alerts_s"] = {"p50": 0.0, "p99": 0.0, "max": 0.0, "requests": len(s), "errors": 0,
+                                              "samples": s}
+            runs.append(r)
+        text = "\n".join(bench_report.targets_markdown({**docs, "fleet.json": {"runs": [*fleet["runs"], *runs]}}))
+        (line,) = [ln for ln in text.splitlines() if ln.startswith("| REST /api/v1/alerts")]
+        return line
+
+    fast = [0.01] * 99
+    # one slow request in 200: the pooled p99 stays below the target (a single run's p99 would be its slowest)
+    line = rest_row([*fast, 0.3], [*fast, 0.02])
+    assert "over 200 requests in 2 runs (max 300 ms) | met |" in line, line
+    assert rest_row([*fast, 0.3], [0.2] * 100).endswith("| not met |")

@@ -77,7 +77,8 @@ field                              meaning
                                    ``ticks_after_attack`` p50/p99/max of the first alert there, ``same_tick`` (the
                                    run's alert was raised on the same tick of the data), ``differ``, ``per_vehicle``
 ``detector.rest_alerts_s``         ``GET /api/v1/alerts?limit=100`` latency p50/p99/max (s), one request per
-                                   poll during the traffic (an operator reading alerts), ``errors``
+                                   poll during the traffic (an operator reading alerts), ``errors``,
+                                   ``samples`` (every request's latency, s: runs are pooled for the REST target)
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
 ``detector.router_cpu_pct``        the Zenoh router process's CPU % of one core over the run (for sizing routers)
 ``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
@@ -701,7 +702,8 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         "router_cpu_pct": None if router_cpu is None else round(100 * router_cpu / span, 1),
         "rest_alerts_s": {"p50": _r(pct(rest_lat, 50)), "p99": _r(pct(rest_lat, 99)),
                           "max": _r(max(rest_lat, default=None)),
-                          "requests": len(rest_lat), "errors": len(rest_err)},
+                          "requests": len(rest_lat), "errors": len(rest_err),
+                          "samples": [round(v, 5) for v in rest_lat]},
     }
     return detector, _gen_summary(gstats, opts.seconds)
 

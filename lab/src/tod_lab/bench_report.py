@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tod_lab.bench_fleet import pct
 from tod_lab.eval_report import rewrite_readme
 
 #: README block name -> the benchmark JSON under docs/bench/
@@ -226,7 +227,14 @@ def targets_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
     if vs_naive:
         row(">= 10x the naive per-message baseline", f"{min(vs_naive):.2f}-{max(vs_naive):.2f}x", max(vs_naive) >= 10)
     r1k = _newest_at(fleet, 1000)
-    if r1k:
+    pooled = [v for r in mine if r["vehicles"] == 1000 for v in r["detector"]["rest_alerts_s"].get("samples") or []]
+    if pooled:  # a run's ~40 requests make its p99 its slowest one: the newest detector's runs pooled
+        n_runs = sum(1 for r in mine if r["vehicles"] == 1000 and r["detector"]["rest_alerts_s"].get("samples"))
+        p50, p99 = pct(pooled, 50), pct(pooled, 99)
+        row("REST /api/v1/alerts p99 <= 50 ms while ingesting 1,000 vehicles",
+            f"p50 {_ms(p50)} / p99 {_ms(p99)} over {len(pooled)} requests in {n_runs} runs "
+            f"(max {_ms(max(pooled))})", p99 is not None and p99 <= 0.05)
+    elif r1k:
         rest = r1k["detector"]["rest_alerts_s"]
         row("REST /api/v1/alerts p99 <= 50 ms while ingesting 1,000 vehicles",
             f"p50 {_ms(rest['p50'])} / p99 {_ms(rest['p99'])}", rest["p99"] is not None and rest["p99"] <= 0.05)

@@ -159,3 +159,24 @@ def test_alert_latency_splits_each_attack_at_the_message_the_alert_was_raised_on
     lost = bench_fleet._alert_latency([(ticks[10][2], *alert("fv00001", ticks[10][2] + 50_000_000, "x"))], gstats, 5)
     assert lost["detected"] == 1 and lost["trigger_unmatched"] == 1
     assert lost["latency_over_delay_s"]["p99"] is None and lost["per_vehicle"]["fv00001"]["trigger"] is None
+
+
+def test_the_generators_mission_server_answers_queries_before_the_traffic(zenoh_endpoint: str) -> None:
+    """The detector asks for a mission whose put it missed; the bench waits for every mission before the traffic
+    starts, so the generator answers from the start (it answered only inside the tick loop: 245 of 250 once)."""
+    import zenoh
+
+    from tod_common.zenoh_io import make_config
+    from tod_proto import keys
+
+    conf = make_config("client", connect=[zenoh_endpoint])
+    with zenoh.open(conf) as gen, zenoh.open(make_config("client", connect=[zenoh_endpoint])) as det:
+        server = fleet_gen.MissionServer(gen.declare_queryable(keys.wildcard(keys.MISSION)), {"van-1": b"mission"})
+        server.start()
+        try:
+            got = [bytes(r.ok.payload.to_bytes()) for r in det.get(keys.vehicle_key("van-1", keys.MISSION),
+                                                                  timeout=5.0) if r.ok is not None]
+            unknown = [r for r in det.get(keys.vehicle_key("van-2", keys.MISSION), timeout=1.0) if r.ok is not None]
+        finally:
+            assert server.stop() == 2
+    assert got == [b"mission"] and unknown == []

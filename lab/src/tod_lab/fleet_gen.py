@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,6 +161,10 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
         # each vehicle's liveliness token, as vehicle-sim declares it (shards discover their vehicles by it)
         tokens = [session.liveliness().declare_token(keys.alive_key(v.vid)) for v in fleet]
         queryable: Any = session.declare_queryable(keys.wildcard(keys.MISSION))
+        # answered from the start, while the bench waits for the missions too: a put the router dropped in the
+        # start-up burst is asked for by the detector, and went unanswered until the traffic began
+        server = MissionServer(queryable, missions)
+        server.start()
         if not ns.no_mission_put:
             for v in fleet:
                 session.put(keys.vehicle_key(v.vid, keys.MISSION), missions[v.vid])
@@ -176,7 +181,6 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
         timeline: list[tuple[float, int]] = []
         late: list[float] = []
         attack_start: dict[str, int] = {}
-        queries = 0
         cpu0 = _cpu_s()
         while (now := time.time()) < t0:
             time.sleep(min(0.05, t0 - now))
@@ -196,14 +200,9 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                     if sent and v.attack_k == k and v.sent:  # the attack starts as its tick is published
                         attack_start[v.vid] = v.sent[-1][2]
                 timeline.append((round(time.time() - t0, 4), published))
-                while (q := queryable.try_recv()) is not None:
-                    queries += 1
-                    vid = keys.parse_vehicle_key(str(q.key_expr), keys.MISSION)
-                    if vid is not None and vid in missions:
-                        q.reply(keys.vehicle_key(vid, keys.MISSION), missions[vid])
         cpu = _cpu_s() - cpu0
         wall = time.time() - t0
-        queryable.undeclare()
+        queries = server.stop()
         for token in tokens:
             token.undeclare()
         return {
@@ -219,6 +218,37 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
         }
     finally:
         session.close()
+
+
+class MissionServer:
+    """Answers mission queries on its own thread (the queryable's channel, never a Zenoh callback)."""
+
+    def __init__(self, queryable: Any, missions: dict[str, bytes]) -> None:
+        self._queryable, self._missions = queryable, missions
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="missions", daemon=True)
+        self.queries = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> int:
+        """Stop answering and undeclare the queryable; the queries answered."""
+        self._stop.set()
+        self._thread.join(5.0)
+        self._queryable.undeclare()
+        return self.queries
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            q = self._queryable.try_recv()
+            if q is None:
+                self._stop.wait(0.01)
+                continue
+            self.queries += 1
+            vid = keys.parse_vehicle_key(str(q.key_expr), keys.MISSION)
+            if vid is not None and vid in self._missions:
+                q.reply(keys.vehicle_key(vid, keys.MISSION), self._missions[vid])
 
 
 def _missions(fleet: list[Vehicle], keyring: Keyring | None) -> dict[str, bytes]:

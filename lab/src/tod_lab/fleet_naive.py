@@ -36,7 +36,7 @@ from tod_proto import codec, keys, tod_pb2
 
 
 @contextlib.contextmanager
-def _detector(keyring: Keyring | None, max_vehicles: int) -> Iterator[tuple[Any, Any]]:
+def detector_service(keyring: Keyring | None, max_vehicles: int) -> Iterator[tuple[Any, Any]]:
     """The detector's service (its per-message path) over a SQLite store in a temporary directory and a real
     Zenoh session with no endpoint (its publications go nowhere): ``(service, repository)``."""
     from tod_detector.core import CoreConfig, DetectorCore
@@ -59,7 +59,7 @@ def _detector(keyring: Keyring | None, max_vehicles: int) -> Iterator[tuple[Any,
             repo.close()
 
 
-def _install_missions(svc: Any, recs: list[fleet_wire.Recording], fleet: list[tuple[str, fleet_gen.Plan]],
+def install_missions(svc: Any, recs: list[fleet_wire.Recording], fleet: list[tuple[str, fleet_gen.Plan]],
                       keyring: Keyring | None) -> None:
     """Each vehicle's mission, signed as the operator's, through the mission worker's hand-over."""
     from tod_detector.missions import parse_mission
@@ -75,31 +75,37 @@ def _install_missions(svc: Any, recs: list[fleet_wire.Recording], fleet: list[tu
     svc.install_missions()
 
 
-def _encoders(vid: str, keyring: Keyring | None, epoch: int) -> tuple[fleet_wire.StreamEncoder,
+def stream_encoders(vid: str, keyring: Keyring | None, epoch: int) -> tuple[fleet_wire.StreamEncoder,
                                                                       fleet_wire.StreamEncoder]:
     return (fleet_wire.StreamEncoder(vid, keys.TELEMETRY, "tod.v1.Telemetry", keyring, "vehicle", epoch),
             fleet_wire.StreamEncoder(vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", keyring, "operator", epoch))
+
+
+def tick_messages(recs: list[fleet_wire.Recording], encoders: list[Any], k: int) -> list[Received]:
+    """Tick ``k`` of every vehicle in ``encoders`` (``(vid, plan, telemetry encoder, command encoder)``), its
+    telemetry then its command, signed and stamped now (a recording's last sample repeats past its end)."""
+    items: list[Received] = []
+    for vid, p, tel, cmd in encoders:
+        rec = recs[p.rec]
+        rk = min(p.offset + k, len(rec) - 1)
+        now = time.time_ns()
+        items.append(Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY),
+                              tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], rec.t_sim[rk], now), now))
+        items.append(Received(keys.CMD_OPERATOR, keys.vehicle_key(vid, keys.CMD_OPERATOR),
+                              cmd.encode(rec.commands[rk], rec.command_seq[rk], rec.t_sim[rk], now), now))
+    return items
 
 
 def run(recs: list[fleet_wire.Recording], keyring: Keyring | None, *, vehicles: int = 200,
         ticks: int = 50) -> dict[str, Any]:
     """Handle ``vehicles`` x ``ticks`` x 2 messages through the detector's per-message path; the figures."""
     epoch = new_epoch()
-    with _detector(keyring, vehicles + 16) as (svc, _repo):
+    with detector_service(keyring, vehicles + 16) as (svc, _repo):
         plans = [fleet_gen.plan(i, vehicles, recs, ticks * fleet_gen.TICK_S, 0) for i in range(vehicles)]
         fleet = [(fleet_gen.vehicle_id(i), p) for i, p in enumerate(plans)]
-        _install_missions(svc, recs, fleet, keyring)
-        encoders = [(vid, p, *_encoders(vid, keyring, epoch)) for vid, p in fleet]
-        items: list[Received] = []
-        for k in range(ticks):
-            for vid, p, tel, cmd in encoders:
-                rec = recs[p.rec]
-                rk = min(p.offset + k, len(rec) - 1)
-                now = time.time_ns()
-                items.append(Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY),
-                                      tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], rec.t_sim[rk], now), now))
-                items.append(Received(keys.CMD_OPERATOR, keys.vehicle_key(vid, keys.CMD_OPERATOR),
-                                      cmd.encode(rec.commands[rk], rec.command_seq[rk], rec.t_sim[rk], now), now))
+        install_missions(svc, recs, fleet, keyring)
+        encoders = [(vid, p, *stream_encoders(vid, keyring, epoch)) for vid, p in fleet]
+        items = [item for k in range(ticks) for item in tick_messages(recs, encoders, k)]
         per_tick = 2 * len(encoders)
         cpu0, wall0 = time.process_time(), time.perf_counter()
         for j, item in enumerate(items):
@@ -131,9 +137,9 @@ def replay_detections(recs: list[fleet_wire.Recording], keyring: Keyring | None,
     plans = dict(fleet)
     epoch = new_epoch()
     out: dict[str, Any] = {}
-    with _detector(keyring, len(fleet) + 16) as (svc, _repo):
-        _install_missions(svc, recs, fleet, keyring)
-        encoders = [(vid, p, *_encoders(vid, keyring, epoch)) for vid, p in fleet]
+    with detector_service(keyring, len(fleet) + 16) as (svc, _repo):
+        install_missions(svc, recs, fleet, keyring)
+        encoders = [(vid, p, *stream_encoders(vid, keyring, epoch)) for vid, p in fleet]
         earlier: set[str] = set()  # alerts first raised before their vehicle's attack (updates are not detections)
         for k in range(ticks):
             raised: list[Any] = []

@@ -17,76 +17,31 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-from tod_lab import fleet_gen, fleet_wire
+from tod_lab import fleet_gen, fleet_naive, fleet_wire
 from tod_lab.core_bench import PARTS
 
 
 def once(recs: list[fleet_wire.Recording], vehicles: int, ticks: int, batch: int) -> float:
     """One pass: CPU us per message of ``handle_batch`` (+ ``flush`` per tick)."""
-    import zenoh
-    from prometheus_client import CollectorRegistry
-
-    from tod_common.badinput import ErrorLog
     from tod_common.keyring import generate, parse_keyring
-    from tod_common.secoc import AuthConfig, Signer, new_epoch
-    from tod_common.zenoh_io import Received, make_config
-    from tod_detector.core import CoreConfig, DetectorCore
-    from tod_detector.missions import parse_mission
-    from tod_detector.physics_stage import shipped_stage
-    from tod_detector.residual import ResidualCalibration
-    from tod_detector.service import DetectorService
-    from tod_detector.store_sqlite import SqliteAlertRepository
-    from tod_operator_sim.mission import to_geojson
-    from tod_proto import codec, keys, tod_pb2
+    from tod_common.secoc import new_epoch
 
-    logging.getLogger("tod.detector").setLevel(logging.ERROR)
     ring = parse_keyring(generate())
     epoch = new_epoch()
-    signer = Signer(ring, "operator")
-    with tempfile.TemporaryDirectory(prefix="tod-ingest-") as tmp, zenoh.open(make_config("peer")) as session:
-        registry = CollectorRegistry()
-        errors = ErrorLog(registry, "tod_detector_internal_errors_total", logging.getLogger("tod.detector"))
-        repo = SqliteAlertRepository(str(Path(tmp) / "b.sqlite"), registry=registry)
-        core = DetectorCore(CoreConfig(max_vehicles=vehicles + 16), turn_stage=shipped_stage(lambda _f: None),
-                            residual=ResidualCalibration.load(), on_error=errors.report)
-        svc = DetectorService(session, core, repo, registry, auth=AuthConfig(ring, True), errors=errors)
-        enc = []
-        for i in range(vehicles):
-            p = fleet_gen.plan(i, vehicles, recs, ticks * fleet_gen.TICK_S, 0)
-            vid = fleet_gen.vehicle_id(i)
-            m = fleet_wire.mission_for(recs[p.rec], vid)
-            msg = tod_pb2.Mission(header=codec.header(vid, 0, 0.0), mission_id=m.mission_id,
-                                  geojson=json.dumps(to_geojson(m)))
-            svc._on_parsed(parse_mission(Received(keys.MISSION, keys.vehicle_key(vid, keys.MISSION),
-                                                  signer.payload(msg, keys.MISSION), time.time_ns())))
-            enc.append((vid, p,
-                        fleet_wire.StreamEncoder(vid, keys.TELEMETRY, "tod.v1.Telemetry", ring, "vehicle", epoch),
-                        fleet_wire.StreamEncoder(vid, keys.CMD_OPERATOR, "tod.v1.ControlCommand", ring, "operator",
-                                                 epoch)))
-        svc.install_missions()
-        per_tick: list[list[Any]] = []
-        for k in range(ticks):
-            items = []
-            for vid, p, tel, cmd in enc:
-                rec = recs[p.rec]
-                rk = min(p.offset + k, len(rec) - 1)
-                now = time.time_ns()
-                items.append(Received(keys.TELEMETRY, keys.vehicle_key(vid, keys.TELEMETRY),
-                                      tel.encode(rec.telemetry[rk], rec.telemetry_seq[rk], rec.t_sim[rk], now), now))
-                items.append(Received(keys.CMD_OPERATOR, keys.vehicle_key(vid, keys.CMD_OPERATOR),
-                                      cmd.encode(rec.commands[rk], rec.command_seq[rk], rec.t_sim[rk], now), now))
-            per_tick.append(items)
+    with fleet_naive.detector_service(ring, vehicles + 16) as (svc, _repo):
+        fleet = [(fleet_gen.vehicle_id(i), fleet_gen.plan(i, vehicles, recs, ticks * fleet_gen.TICK_S, 0))
+                 for i in range(vehicles)]
+        fleet_naive.install_missions(svc, recs, fleet, ring)
+        enc = [(vid, p, *fleet_naive.stream_encoders(vid, ring, epoch)) for vid, p in fleet]
+        per_tick = [fleet_naive.tick_messages(recs, enc, k) for k in range(ticks)]
         c0 = time.thread_time()
         n = 0
         for items in per_tick:
@@ -95,7 +50,6 @@ def once(recs: list[fleet_wire.Recording], vehicles: int, ticks: int, batch: int
             n += len(items)
             svc.flush()
         cpu = time.thread_time() - c0
-        repo.close()
     return cpu / n * 1e6
 
 

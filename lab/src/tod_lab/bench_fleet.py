@@ -81,7 +81,7 @@ field                              meaning
                                    ``samples`` (every request's latency, s: runs are pooled for the REST target)
 ``detector.mitm_cpu_pct``          with ``--through-mitm``: the MITM process's CPU % of one core over the run
 ``detector.router_cpu_pct``        the Zenoh router process's CPU % of one core over the run (for sizing routers)
-``detector.missions_installed``    missions the detector accepted before the traffic started (of N; waited
+``detector.missions_installed``    vehicles with a mission installed before the traffic started (of N; waited
                                    for at most 120 s, ``missions_install_s``)
 ``ceiling``                        the sink: ``offered``, ``decoded``, ``lost``, ``lag_s`` (exact p50/p99/
                                    max), ``cpu_pct``, ``us_per_msg_cpu``
@@ -290,6 +290,14 @@ def fifo_lags(polls: list[tuple[float, float]], timelines: list[list[tuple[float
             continue
         out.append(max(0.0, (t - t0) - float(grid[i])))
     return out
+
+
+def missions_installed(http: httpx.Client, url: str) -> int:
+    """The vehicles the detector at ``url`` has a mission for (not its accepted mission messages: a vehicle's put
+    and the reply to the detector's query for it are both accepted)."""
+    r = http.get(f"{url}/api/v1/vehicles")
+    r.raise_for_status()
+    return sum(1 for v in r.json()["items"] if v.get("mission_id"))
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -593,8 +601,7 @@ def _detector_phase(opts: Options, prog: Progress, run_dir: Path, endpoint: str,
         deadline = t_missions + 120
         installed = 0.0
         while time.monotonic() < deadline:
-            s = parse_metrics(http.get(f"{url}/metrics").text)
-            installed = metric(s, "tod_detector_messages_total", stream=keys.MISSION, result="accepted")
+            installed = float(missions_installed(http, url))
             prog.update(task, completed=installed, info=f"{installed:.0f}/{n} installed")
             if installed >= n:
                 break

@@ -100,6 +100,7 @@ from tod_lab.bench_fleet import (
     _wait,
     by_label,
     metric,
+    missions_installed,
     parse_metrics,
     prepare_run_dir,
     proc_cpu_s,
@@ -107,7 +108,6 @@ from tod_lab.bench_fleet import (
     run_header,
     start_router,
 )
-from tod_proto import keys
 
 GROUP = "bench"
 TAKEOVER_POLL_S = 0.2
@@ -218,8 +218,7 @@ def _phase(opts: Options, prog: Any, run_dir: Path, endpoint: str, recs_path: Pa
         deadline = t_missions + MISSIONS_WAIT_S
         installed = 0.0
         while time.monotonic() < deadline:
-            installed = sum(metric(samples(m), "tod_detector_messages_total", stream=keys.MISSION, result="accepted")
-                            for m in members)
+            installed = sum(missions_installed(http, urls[m]) for m in members)
             prog.update(task, completed=installed, info=f"{installed:.0f}/{n} installed")
             if installed >= n:
                 break

@@ -387,3 +387,33 @@ def test_every_alert_kind_and_rejection_reason_is_a_series_at_zero_from_the_star
     for reason in REJECT_REASONS:
         assert f'tod_detector_rejected_messages_total{{reason="{reason}"}} 0.0' in text, reason
     assert {"auth", "overflow", "too_many_vehicles", "malformed"} <= set(REJECT_REASONS)
+
+
+def test_vehicles_tokens_are_discovered_on_the_discovery_session_and_its_link_counts_for_readiness(
+        zenoh_endpoint: str, zenoh_client: Any, tmp_path: Path) -> None:
+    """The liveliness subscriber lives on ``discovery`` (a session of its own in the detector: a session with it
+    matches every sample it receives against the fleet's tokens, ``python -m tod_lab.bench_subscribers``): a
+    vehicle's token appears and goes through it, and readiness needs its link too."""
+    from tod_detector.service import ALIVE, ALIVE_GONE
+
+    repo = SqliteAlertRepository(str(tmp_path / "d.sqlite"))
+    discovery = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    van = zenoh.open(make_config("client", connect=[zenoh_endpoint]))
+    try:
+        svc = DetectorService(zenoh_client, DetectorCore(CoreConfig(max_vehicles=8)), repo, CollectorRegistry(),
+                              discovery=discovery)
+        svc.declare()
+        token = van.liveliness().declare_token(keys.alive_key("van-t"))
+        got: list[tuple[str, str]] = []
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and len(got) < 2:
+            got += [(r.stream, r.key) for r in svc.inbox.get_batch(16, 0.2)]
+            if len(got) == 1:
+                token.undeclare()
+        assert got == [(ALIVE, keys.alive_key("van-t")), (ALIVE_GONE, keys.alive_key("van-t"))], got
+        assert svc.readiness()["zenoh"]
+        discovery.close()
+        assert not svc.readiness()["zenoh"]  # the tokens' session is down: not ready
+    finally:
+        van.close()
+        repo.close()

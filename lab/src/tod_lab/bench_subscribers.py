@@ -4,7 +4,10 @@ What a partitioned detector's receive costs in the Zenoh client alone (docs/benc
 subscriptions"): a router process, a publisher process putting ``--messages`` 300-byte samples on
 ``tod/<v>/telemetry`` of ``--vehicles`` vehicles, and this process subscribed either with the three wildcards
 of an unsharded detector (``wild``) or with one subscriber per stream and vehicle (``exact``; ``declared``: the
-same on key expressions declared first), its callback only counting. Prints the CPU time of this process per
+same on key expressions declared first), its callback only counting; ``wild+tokens``: the wildcards, the
+publisher declaring each vehicle's liveliness token and this session subscribed to them (as a detector
+discovers its vehicles), ``wild+tokens-apart``: the same with the liveliness subscriber on a second session.
+Prints the CPU time of this process per
 received sample for each mode, ``--rounds`` times alternated. A benchmark (figures printed), not a test.
 """
 
@@ -22,7 +25,7 @@ import zenoh
 from tod_common.zenoh_io import free_port, make_config
 
 STREAMS = ("telemetry", "cmd/operator", "context")
-MODES = ("wild", "exact", "declared")
+MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart")
 
 
 def _cpu_s() -> float:
@@ -36,15 +39,18 @@ def _router(endpoint: str) -> None:
     session.close()
 
 
-def _publisher(endpoint: str, vehicles: int, messages: int) -> None:
+def _publisher(endpoint: str, vehicles: int, messages: int, tokens: bool) -> None:
     session: Any = zenoh.open(make_config("client", connect=[endpoint]))
     pubs = [session.declare_publisher(f"tod/fv{i:05d}/telemetry") for i in range(vehicles)]
+    alive = [session.liveliness().declare_token(f"tod/fv{i:05d}/alive") for i in range(vehicles)] if tokens else []
     sys.stdin.readline()
     payload = b"x" * 300
     for _ in range(max(1, messages // vehicles)):
         for p in pubs:
             p.put(payload)
         time.sleep(0.002)
+    for token in alive:
+        token.undeclare()
     session.close()
 
 
@@ -61,9 +67,13 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         got[0] += 1
 
     subs: list[Any] = []
+    apart: Any = zenoh.open(make_config("client", connect=[endpoint])) if mode == "wild+tokens-apart" else None
     try:
-        if mode == "wild":
+        if mode.startswith("wild"):
             subs = [session.declare_subscriber(f"tod/*/{s}", on_sample) for s in STREAMS]
+            if mode != "wild":
+                subs.append((apart or session).liveliness().declare_subscriber("tod/*/alive", lambda _s: None,
+                                                                                history=True))
         else:
             for i in range(vehicles):
                 for s in STREAMS:
@@ -72,7 +82,8 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
                         key = session.declare_keyexpr(key)
                     subs.append(session.declare_subscriber(key, on_sample))
         pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
-                                "--messages", str(messages)], stdin=subprocess.PIPE)
+                                "--messages", str(messages), *(["--tokens"] if "tokens" in mode else [])],
+                               stdin=subprocess.PIPE)
         assert pub.stdin is not None
         time.sleep(1.5)
         c0 = _cpu_s()
@@ -86,6 +97,8 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         for s in subs:
             s.undeclare()
         session.close()
+        if apart is not None:
+            apart.close()
         assert router.stdin is not None
         router.stdin.write(b"\n")
         router.stdin.flush()
@@ -100,12 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default=",".join(MODES))
     p.add_argument("--role", choices=("bench", "router", "pub"), default="bench", help=argparse.SUPPRESS)
     p.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
+    p.add_argument("--tokens", action="store_true", help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
     if ns.role == "router":
         _router(ns.endpoint)
         return 0
     if ns.role == "pub":
-        _publisher(ns.endpoint, ns.vehicles, ns.messages)
+        _publisher(ns.endpoint, ns.vehicles, ns.messages, ns.tokens)
         return 0
     modes = [m for m in ns.modes.split(",") if m]
     if not modes or any(m not in MODES for m in modes) or ns.vehicles < 1 or ns.messages < 1:
@@ -114,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in range(ns.rounds):
         for mode in modes:
             n, us = measure(mode, ns.vehicles, ns.messages)
-            subs = 3 if mode == "wild" else 3 * ns.vehicles
+            subs = 3 if mode.startswith("wild") else 3 * ns.vehicles
             print(f"round {r + 1} {mode:8} {subs:5} subscribers: received {n}/{ns.messages}, {us:.1f} us CPU per "
                   "sample", flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")

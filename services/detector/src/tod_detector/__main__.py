@@ -96,7 +96,9 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
         stale_after_s=max(settings.stale_after_sim_s / settings.time_scale, 10 * SIM_DT / settings.time_scale),
     ), turn_stage=shipped_stage(_no_turn_model), residual=ResidualCalibration.load(), on_error=errors.report)
     try:
-        with zenoh.open(zenoh_config(settings)) as session:
+        # the vehicles' liveliness tokens on a session of their own, off the data session's routing (see
+        # DetectorService's ``discovery``)
+        with zenoh.open(zenoh_config(settings)) as session, zenoh.open(zenoh_config(settings)) as discovery:
             shard = None if settings.shard_group is None else ShardMember(
                 session, settings.shard_group, shard_member_id(settings), registry)
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,
@@ -104,7 +106,7 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
                                       mission_duty=settings.mission_parse_share, auth=auth, shard=shard,
                                       adopt_grace_s=settings.shard_adopt_grace_s,
                                       yield_share=settings.ingest_yield_share,
-                                      gc_full_period_s=settings.gc_full_period_s or None)
+                                      gc_full_period_s=settings.gc_full_period_s or None, discovery=discovery)
             vehicles = ConsoleVehicles(core, service.lock, repo, published=service.views.current)
             app = create_app(settings, repo=repo, vehicles=vehicles,
                              readiness=lambda: {**service.readiness(), "database": repo.writable()},

@@ -170,7 +170,8 @@ class DetectorService:
                  errors: ErrorLog | None = None, mission_duty: float = MISSION_DUTY,
                  auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
                  adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9,
-                 yield_share: float = YIELD_SHARE, gc_full_period_s: float | None = None) -> None:
+                 yield_share: float = YIELD_SHARE, gc_full_period_s: float | None = None,
+                 discovery: zenoh.Session | None = None) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
         ``auth``: the keyring and whether authentication is required (off by default).
@@ -183,10 +184,15 @@ class DetectorService:
         flight (:attr:`requests`, counted by the API's middleware; :mod:`tod_detector.inflight`).
         ``gc_full_period_s``: while :meth:`run` runs, the cyclic collector's full passes are the ingest worker's,
         this often, off the REST requests (:mod:`tod_detector.gcpolicy`: process-wide; None leaves the collector
-        alone)."""
+        alone).
+        ``discovery``: the session that subscribes to the vehicles' liveliness tokens (default ``session``). Give
+        it a session of its own: a Zenoh session with a liveliness subscriber matches every sample it receives
+        against the tokens it knows, ~0.1 µs per token (2,000 vans' tokens: 4.6 -> 234 µs CPU per received
+        sample, `python -m tod_lab.bench_subscribers --modes wild,wild+tokens,wild+tokens-apart`)."""
         self.tick_s = tick_s
         self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session
+        self.discovery = discovery if discovery is not None else session
         self.core = core
         self.repo = repo
         self.metrics = Metrics(registry, errors)
@@ -244,7 +250,8 @@ class DetectorService:
         """``zenoh``: declared and connected to a router or peer right now; ``workers``: the ingest loop
         turns and the mission worker lives (for ``/readyz``, called from the API thread)."""
         ingest = self._heartbeat > 0.0 and time.monotonic() - self._heartbeat < INGEST_STALL_S
-        checks = {"zenoh": self._declared and connected(self.session),
+        checks = {"zenoh": self._declared and connected(self.session)
+                  and (self.discovery is self.session or connected(self.discovery)),
                   "workers": ingest and self.mission_worker.alive()}
         if self.shard is not None:  # its group's members are known (start-up query done, token declared)
             checks["shard"] = self.shard.ready
@@ -260,7 +267,7 @@ class DetectorService:
             for stream in STREAMS:
                 self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), self._stream_callback(stream)))
         self._decl.append(self.session.declare_subscriber(keys.wildcard(keys.MISSION), self._on_mission_sample))
-        self._decl.append(self.session.liveliness().declare_subscriber(
+        self._decl.append(self.discovery.liveliness().declare_subscriber(
             keys.wildcard(ALIVE), self._on_alive, history=True))
         self._declared = True
 

@@ -187,8 +187,9 @@ class DetectorService:
         alone).
         ``discovery``: the session that subscribes to the vehicles' liveliness tokens (default ``session``). Give
         it a session of its own: a Zenoh session with a liveliness subscriber matches every sample it receives
-        against the tokens it knows, ~0.1 µs per token (2,000 vans' tokens: 4.6 -> 234 µs CPU per received
-        sample, `python -m tod_lab.bench_subscribers --modes wild,wild+tokens,wild+tokens-apart`)."""
+        against the tokens it knows (2,000 vans' tokens: 7.2 -> 166 µs CPU per received sample, 5.7 with them on
+        a second session: ``python -m tod_lab.bench_subscribers --vehicles 2000 --modes
+        wild,wild+tokens,wild+tokens-apart``)."""
         self.tick_s = tick_s
         self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session

@@ -17,6 +17,7 @@ import argparse
 import os
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
@@ -25,7 +26,7 @@ import zenoh
 from tod_common.zenoh_io import free_port, make_config
 
 STREAMS = ("telemetry", "cmd/operator", "context")
-MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart")
+MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs", "wild+pubchurn", "wild+puts")
 
 
 def _cpu_s() -> float:
@@ -52,6 +53,47 @@ def _publisher(endpoint: str, vehicles: int, messages: int, tokens: bool) -> Non
     for token in alive:
         token.undeclare()
     session.close()
+
+
+class _Alerts:
+    """What the session sends while it receives: ``wild+pubs`` one declared publisher per vehicle put 20 times
+    per s in all; ``wild+pubchurn`` the same, each put on a publisher declared for it and undeclared after (an
+    LRU of alert publishers under churn); ``wild+puts`` undeclared ``session.put``s."""
+
+    def __init__(self, session: Any, mode: str, vehicles: int) -> None:
+        self.session, self.mode, self.vehicles = session, mode, vehicles
+        self.pubs = ([session.declare_publisher(f"tod/fv{i:05d}/alerts") for i in range(vehicles)]
+                     if mode == "wild+pubs" else [])
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+        if mode in ("wild+pubs", "wild+pubchurn", "wild+puts"):
+            self.thread.start()
+
+    def run(self) -> None:
+        i = 0
+        while not self.done.wait(0.05):
+            key = f"tod/fv{i % self.vehicles:05d}/alerts"
+            if self.mode == "wild+pubs":
+                self.pubs[i % self.vehicles].put(b"a" * 200)
+            elif self.mode == "wild+pubchurn":
+                p = self.session.declare_publisher(key)
+                p.put(b"a" * 200)
+                p.undeclare()
+            else:
+                self.session.put(key, b"a" * 200)
+            i += 1
+
+    def stop(self) -> None:
+        self.done.set()
+        if self.thread.is_alive():
+            self.thread.join()
+        for p in self.pubs:
+            p.undeclare()
+        self.pubs = []
+
+
+def _start_alerts(session: Any, mode: str, vehicles: int) -> _Alerts:
+    return _Alerts(session, mode, vehicles)
 
 
 def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
@@ -81,6 +123,7 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
                     if mode == "declared":
                         key = session.declare_keyexpr(key)
                     subs.append(session.declare_subscriber(key, on_sample))
+        churn = _start_alerts(session, mode, vehicles)
         pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
                                 "--messages", str(messages), *(["--tokens"] if "tokens" in mode else [])],
                                stdin=subprocess.PIPE)
@@ -92,6 +135,7 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         pub.wait(timeout=120)
         time.sleep(0.3)
         cpu = _cpu_s() - c0
+        churn.stop()
         return got[0], 1e6 * cpu / max(1, got[0])
     finally:
         for s in subs:

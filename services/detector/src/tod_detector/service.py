@@ -42,8 +42,9 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.metrics_http import observe_many
+from tod_common.outbox import Outbox
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, AuthTally, Verdict
-from tod_common.zenoh_io import Inbox, Received, connected, declare_publisher
+from tod_common.zenoh_io import Inbox, Received, connected
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
@@ -77,6 +78,10 @@ WHERE = (*STREAMS, ALIVE, ALIVE_GONE, "mission", "mission.parse", "mission.hando
          "publish", "undeclare", "batch", "shard", "views", "gc")
 #: Every reason of ``tod_detector_rejected_messages_total`` (each series exists at 0 from the start).
 REJECT_REASONS = (*codec.REASONS, "overflow", "too_many_vehicles", REJECT_REASON)
+#: Stored alerts that may wait for the outbox's sender (the oldest is dropped, and counted, beyond).
+ALERT_OUTBOX = 10_000
+#: How long a stopping detector waits for its outbox to send what waits.
+OUTBOX_CLOSE_S = 1.0
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
 MISSION_ASK_INTERVAL_S = 10.0
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
@@ -134,6 +139,12 @@ class Metrics:
                                        buckets=PARSE_BUCKETS, registry=registry)
         self.vehicles = Gauge("tod_detector_vehicles", "Vehicles with live state", registry=registry)
         self.queue = Gauge("tod_detector_queue_depth", "Samples waiting for the ingest worker", registry=registry)
+        self.outbox = Gauge("tod_detector_alert_outbox_depth", "Stored alerts waiting to be published on Zenoh",
+                            registry=registry)
+        self.unpublished = Counter("tod_detector_alerts_unpublished",
+                                   "Stored alerts not published on Zenoh: the outbox was full (the oldest waiting "
+                                   "is dropped) or closed; the REST API and the change feeds still have them",
+                                   registry=registry)
         self.mission_queue = Gauge("tod_detector_mission_queue_depth", "Missions waiting to be parsed",
                                    registry=registry)
         self.liveliness = Counter("tod_detector_liveliness_events_total",
@@ -210,7 +221,11 @@ class DetectorService:
         #: the vehicle views the REST API reads (published by the ingest worker, see handle_batch and run)
         self.views = ViewPublisher()
         self._decl: list[Any] = []
-        self._pubs: OrderedDict[str, Any] = OrderedDict()  # alert publishers, least recently used first
+        #: alerts on their way to tod/<v>/alerts, sent by a thread of their own: undeclared puts (declared
+        #: publishers cost the session per received sample) that never block the ingest worker
+        self.outbox = Outbox(session, ALERT_OUTBOX, on_dropped=lambda _key: self.metrics.unpublished.inc(),
+                             on_error=lambda key, exc: self.errors.report("publish", exc, key),
+                             name="detector-alerts")
         self.seqs = AlertSeqs(max(4 * core.config.max_vehicles, 1024))
         self._asked: OrderedDict[str, float] = OrderedDict()  # vehicle -> when its mission was last asked
         max_pending = max(core.config.max_vehicles, 64)
@@ -570,17 +585,12 @@ class DetectorService:
         return out
 
     def publish(self, alert: Alert) -> None:
+        """Hand a stored alert to the outbox (its sequence number taken now: the wire order is this order)."""
         vid = alert.vehicle_id
-        pub = self._pubs.get(vid)
-        if pub is None:
-            if len(self._pubs) >= self.core.config.max_vehicles:
-                self._pubs.popitem(last=False)[1].undeclare()
-            pub = self._pubs[vid] = declare_publisher(self.session, keys.vehicle_key(vid, keys.ALERTS))
-        self._pubs.move_to_end(vid)
-        pub.put(to_proto(alert, self.seqs.next(vid)).SerializeToString())
+        self.outbox.offer(keys.vehicle_key(vid, keys.ALERTS), to_proto(alert, self.seqs.next(vid)).SerializeToString())
 
     def sweep(self) -> list[Alert]:
-        """The core's bounded sweep (stale alerts, idle eviction); evicted vehicles lose their publisher."""
+        """The core's bounded sweep (stale alerts, idle eviction)."""
         with self.lock:
             new, evicted = self.core.sweep(time.monotonic())
             self.metrics.vehicles.set(len(self.core.tracks))
@@ -604,9 +614,6 @@ class DetectorService:
             if self.streams is not None and not self.streams.known.alive(vid):  # gone: its token too
                 self.streams.unsubscribe(vid)
                 self.streams.known.forget(vid)
-            pub = self._pubs.pop(vid, None)
-            if pub is not None:
-                pub.undeclare()
         return self.raise_alerts(new)
 
     def flush(self) -> list[Alert]:
@@ -769,8 +776,6 @@ class DetectorService:
             self._unloaded.pop(vid, None)
             self.inherit.release(vid)
             self.watch.release(vid)
-            if (pub := self._pubs.pop(vid, None)) is not None:
-                self._guarded("undeclare", pub.undeclare)
         adopted = [vid for vid in streams.known if vid not in streams and self.shard.mine(vid)]
         now = time.monotonic()
         wall_ns = time.time_ns()
@@ -843,6 +848,7 @@ class DetectorService:
                 if time.monotonic() >= next_sweep:
                     self.metrics.queue.set(self.inbox.qsize())
                     self.metrics.mission_queue.set(self.missions.qsize())
+                    self.metrics.outbox.set(self.outbox.qsize())
                     self._guarded("sweep", self.sweep)
                     next_sweep = time.monotonic() + 0.5
         finally:
@@ -851,8 +857,9 @@ class DetectorService:
             self._heartbeat = 0.0
             self._declared = False
             self.mission_worker.stop()
-            for d in (*self._decl, *self._pubs.values()):
+            for d in self._decl:
                 self._guarded("undeclare", d.undeclare)
+            self._guarded("publish", self.outbox.close, OUTBOX_CLOSE_S)
             if self.streams is not None:
                 self._guarded("undeclare", self.streams.close)
             if self.shard is not None:

@@ -7,8 +7,8 @@ import threading
 from typing import Any
 
 import zenoh
-
 from helpers import wait_until
+
 from tod_common.outbox import Outbox
 from tod_common.zenoh_io import make_config
 

@@ -84,6 +84,8 @@ ALERT_OUTBOX = 10_000
 OUTBOX_CLOSE_S = 1.0
 #: A vehicle without a mission is asked for it at most this often (wall seconds).
 MISSION_ASK_INTERVAL_S = 10.0
+#: At most this many vehicles still without a mission are asked again per sweep (every 0.5 s).
+MISSION_REASKS_PER_SWEEP = 100
 #: The ingest worker counts as stuck when its loop has not turned for this long (readiness).
 INGEST_STALL_S = 10.0
 #: Streams whose messages are authenticated (label values of tod_detector_auth_failures_total{stream}).
@@ -147,6 +149,9 @@ class Metrics:
                                    registry=registry)
         self.mission_queue = Gauge("tod_detector_mission_queue_depth", "Missions waiting to be parsed",
                                    registry=registry)
+        self.mission_queries = Counter("tod_detector_mission_queries",
+                                       "Mission queries sent to vehicles without a mission (first asks and asks again)",
+                                       registry=registry)
         self.liveliness = Counter("tod_detector_liveliness_events_total",
                                   "Vehicle liveliness tokens (tod/<v>/alive) that appeared or went away",
                                   ["event"], registry=registry)
@@ -182,7 +187,8 @@ class DetectorService:
                  auth: AuthConfig = AUTH_OFF, shard: ShardMember | None = None,
                  adopt_grace_s: float = 30.0, shed_window_s: float = SHED_WINDOW_NS / 1e9,
                  yield_share: float = YIELD_SHARE, gc_full_period_s: float | None = None,
-                 discovery: zenoh.Session | None = None) -> None:
+                 discovery: zenoh.Session | None = None,
+                 mission_ask_interval_s: float = MISSION_ASK_INTERVAL_S) -> None:
         """``errors``: the internal-error log (also the core's ``on_error``); one is made when None.
         ``mission_duty``: the share of one core the mission worker may spend parsing.
         ``auth``: the keyring and whether authentication is required (off by default).
@@ -200,7 +206,9 @@ class DetectorService:
         it a session of its own: a Zenoh session with a liveliness subscriber matches every sample it receives
         against the tokens it knows (2,000 vans' tokens: 7.2 -> 166 µs CPU per received sample, 5.7 with them on
         a second session: ``python -m tod_lab.bench_subscribers --vehicles 2000 --modes
-        wild,wild+tokens,wild+tokens-apart``)."""
+        wild,wild+tokens,wild+tokens-apart``).
+        ``mission_ask_interval_s``: a vehicle without a mission is asked for it at most this often, and again at
+        this interval while it has none (:meth:`sweep`)."""
         self.tick_s = tick_s
         self._shed_window_ns = int(shed_window_s * 1e9)
         self.session = session
@@ -228,6 +236,7 @@ class DetectorService:
                              name="detector-alerts")
         self.seqs = AlertSeqs(max(4 * core.config.max_vehicles, 1024))
         self._asked: OrderedDict[str, float] = OrderedDict()  # vehicle -> when its mission was last asked
+        self.mission_ask_interval_s = mission_ask_interval_s
         max_pending = max(core.config.max_vehicles, 64)
         self.missions = MissionQueue(max_pending)
         self._parsed: dict[str, Parsed] = {}  # parsed missions waiting for the ingest worker (latest wins)
@@ -322,7 +331,7 @@ class DetectorService:
     def _ask_mission(self, vid: str, now: float) -> None:
         """Query the vehicle's mission, at most once per interval (the reply goes to the mission worker)."""
         last = self._asked.get(vid)
-        if last is not None and now - last < MISSION_ASK_INTERVAL_S:
+        if last is not None and now - last < self.mission_ask_interval_s:
             return
         self._asked[vid] = now
         self._asked.move_to_end(vid)
@@ -334,7 +343,27 @@ class DetectorService:
                 s = reply.ok
                 self.offer_mission(Received(keys.MISSION, str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
 
+        self.metrics.mission_queries.inc()
         self.session.get(keys.vehicle_key(vid, keys.MISSION), on_reply, timeout=2.0)
+
+    def _reask_missions(self, now: float) -> None:
+        """Ask again the vehicles asked an interval ago that still have no mission (oldest first, bounded): one
+        whose put and reply were both lost (a start-up burst) is otherwise asked again only when its telemetry
+        comes, and one that has a token but does not drive yet, never. Those with a mission are forgotten."""
+        due: list[str] = []
+        for vid, t in self._asked.items():  # ordered by the last ask
+            if now - t < self.mission_ask_interval_s or len(due) >= MISSION_REASKS_PER_SWEEP:
+                break
+            due.append(vid)
+        if not due:
+            return
+        with self.lock:
+            tracks = self.core.tracks
+            missing = [vid for vid in due if (tr := tracks.get(vid)) is None or tr.ref is None]
+        for vid in due:
+            self._asked.pop(vid, None)
+        for vid in missing:
+            self._ask_mission(vid, now)
 
     # -- missions (parsed by the mission worker, installed here) -----------------------------------
     def _on_parsed(self, parsed: Parsed) -> None:  # mission worker thread
@@ -548,6 +577,7 @@ class DetectorService:
             return
         if item.stream == ALIVE_GONE:
             self.metrics.liveliness.labels(event="gone").inc()
+            self._asked.pop(vid, None)  # not asked again while gone (its telemetry would ask)
             log.info("vehicle %s: liveliness token gone", vid)
             if self.streams is not None:
                 self._token_gone(vid)
@@ -608,6 +638,7 @@ class DetectorService:
             self.metrics.shed_echoes.inc(echoes)
         self.views.touch_all(a.vehicle_id for a in new)  # stale marks
         self.views.touch_all(evicted)
+        self._reask_missions(time.monotonic())
         for vid in evicted:
             self._asked.pop(vid, None)
             self._adopted.pop(vid, None)

@@ -6,9 +6,10 @@ subscriptions"): a router process, a publisher process putting ``--messages`` 30
 of an unsharded detector (``wild``) or with one subscriber per stream and vehicle (``exact``; ``declared``: the
 same on key expressions declared first), its callback only counting; ``wild+tokens``: the wildcards, the
 publisher declaring each vehicle's liveliness token and this session subscribed to them (as a detector
-discovers its vehicles), ``wild+tokens-apart``: the same with the liveliness subscriber on a second session.
-Prints the CPU time of this process per
-received sample for each mode, ``--rounds`` times alternated. A benchmark (figures printed), not a test.
+discovers its vehicles), ``wild+tokens-apart``: the same with the liveliness subscriber on a second session;
+``wild+pubs``, ``wild+pubs-apart``, ``wild+pubchurn``, ``wild+puts``: the wildcards while this process sends a
+few alerts per second in four ways (:class:`_Alerts`). Prints the CPU time of this process per received sample
+for each mode, ``--rounds`` times alternated. A benchmark (figures printed), not a test.
 """
 
 from __future__ import annotations
@@ -26,12 +27,12 @@ import zenoh
 from tod_common.zenoh_io import free_port, make_config
 
 STREAMS = ("telemetry", "cmd/operator", "context")
-MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs", "wild+pubchurn", "wild+puts")
+MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs", "wild+pubs-apart",
+         "wild+pubchurn", "wild+puts")
 
 
 def _cpu_s() -> float:
-    t = os.times()
-    return t.user + t.system
+    return time.process_time()  # every thread of this process (Zenoh's included), finer than os.times()
 
 
 def _router(endpoint: str) -> None:
@@ -56,24 +57,26 @@ def _publisher(endpoint: str, vehicles: int, messages: int, tokens: bool) -> Non
 
 
 class _Alerts:
-    """What the session sends while it receives: ``wild+pubs`` one declared publisher per vehicle put 20 times
-    per s in all; ``wild+pubchurn`` the same, each put on a publisher declared for it and undeclared after (an
-    LRU of alert publishers under churn); ``wild+puts`` undeclared ``session.put``s."""
+    """What the session sends while it receives, 20 alerts per s in all: ``wild+pubs`` on one declared
+    publisher per vehicle (``wild+pubs-apart``: declared on a second session, ``tx``); ``wild+pubchurn`` each on
+    a publisher declared for it and undeclared after (an LRU of publishers under churn); ``wild+puts``
+    undeclared ``session.put``s."""
 
-    def __init__(self, session: Any, mode: str, vehicles: int) -> None:
+    def __init__(self, session: Any, mode: str, vehicles: int, tx: Any) -> None:
         self.session, self.mode, self.vehicles = session, mode, vehicles
-        self.pubs = ([session.declare_publisher(f"tod/fv{i:05d}/alerts") for i in range(vehicles)]
-                     if mode == "wild+pubs" else [])
+        self.pubs = ([(tx or session).declare_publisher(f"tod/fv{i:05d}/alerts") for i in range(vehicles)]
+                     if mode.startswith("wild+pubs") else [])
         self.done = threading.Event()
         self.thread = threading.Thread(target=self.run, daemon=True)
-        if mode in ("wild+pubs", "wild+pubchurn", "wild+puts"):
+        if mode in ("wild+pubs", "wild+pubs-apart", "wild+pubchurn",
+         "wild+puts"):
             self.thread.start()
 
     def run(self) -> None:
         i = 0
         while not self.done.wait(0.05):
             key = f"tod/fv{i % self.vehicles:05d}/alerts"
-            if self.mode == "wild+pubs":
+            if self.mode.startswith("wild+pubs"):
                 self.pubs[i % self.vehicles].put(b"a" * 200)
             elif self.mode == "wild+pubchurn":
                 p = self.session.declare_publisher(key)
@@ -92,8 +95,8 @@ class _Alerts:
         self.pubs = []
 
 
-def _start_alerts(session: Any, mode: str, vehicles: int) -> _Alerts:
-    return _Alerts(session, mode, vehicles)
+def _start_alerts(session: Any, mode: str, vehicles: int, tx: Any) -> _Alerts:
+    return _Alerts(session, mode, vehicles, tx)
 
 
 def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
@@ -109,11 +112,11 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         got[0] += 1
 
     subs: list[Any] = []
-    apart: Any = zenoh.open(make_config("client", connect=[endpoint])) if mode == "wild+tokens-apart" else None
+    apart: Any = zenoh.open(make_config("client", connect=[endpoint])) if mode.endswith("-apart") else None
     try:
         if mode.startswith("wild"):
             subs = [session.declare_subscriber(f"tod/*/{s}", on_sample) for s in STREAMS]
-            if mode != "wild":
+            if "tokens" in mode:
                 subs.append((apart or session).liveliness().declare_subscriber("tod/*/alive", lambda _s: None,
                                                                                 history=True))
         else:
@@ -123,7 +126,7 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
                     if mode == "declared":
                         key = session.declare_keyexpr(key)
                     subs.append(session.declare_subscriber(key, on_sample))
-        churn = _start_alerts(session, mode, vehicles)
+        churn = _start_alerts(session, mode, vehicles, apart)
         pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
                                 "--messages", str(messages), *(["--tokens"] if "tokens" in mode else [])],
                                stdin=subprocess.PIPE)
@@ -133,6 +136,7 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         pub.stdin.write(b"go\n")
         pub.stdin.flush()
         pub.wait(timeout=120)
+        pub.stdin.close()
         time.sleep(0.3)
         cpu = _cpu_s() - c0
         churn.stop()
@@ -146,6 +150,7 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
         assert router.stdin is not None
         router.stdin.write(b"\n")
         router.stdin.flush()
+        router.stdin.close()
         router.wait(timeout=10)
 
 

@@ -66,6 +66,7 @@ class Stack:
     registry: CollectorRegistry
     delivered: Collector
     telemetry: Collector
+    egress: zenoh.Session
 
     def metric(self, name: str, **labels: str) -> float:
         v = self.registry.get_sample_value(name, labels)
@@ -93,18 +94,18 @@ def stack(monkeypatch: pytest.MonkeyPatch) -> Iterator[Stack]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(make_config("router", listen=[endpoint]))
-    sessions = [zenoh.open(make_config("client", connect=[endpoint])) for _ in range(3)]
-    op, veh, mitm_session = sessions
+    sessions = [zenoh.open(make_config("client", connect=[endpoint])) for _ in range(4)]
+    op, veh, mitm_session, egress = sessions  # the relay's two sessions, as its __main__ opens them
     registry = CollectorRegistry()
     settings = MitmSettings(zenoh_mode="client", zenoh_connect=[endpoint], api_port=0)
-    mitm = MitmService(settings, mitm_session, registry)
+    mitm = MitmService(settings, mitm_session, registry, egress=egress)
     delivered, telemetry = Collector(), Collector()
     subs = [
         veh.declare_subscriber(f"tod/{V}/cmd/vehicle", delivered),
         op.declare_subscriber(f"tod/{V}/telemetry", telemetry),
     ]
     mitm.start()
-    st = Stack(op, veh, mitm, registry, delivered, telemetry)
+    st = Stack(op, veh, mitm, registry, delivered, telemetry, egress)
     # warm-up: wait until routes are in place end to end
     pub = op.declare_publisher(f"tod/{V}/cmd/operator")
     assert wait_until(lambda: (pub.put(cmd_bytes(0, 0.0, 0.0)), bool(delivered.snapshot()))[1], 10.0)
@@ -131,6 +132,21 @@ def test_idle_relay_preserves_every_message_in_order(stack: Stack) -> None:
     assert stack.delivered.snapshot() == sent  # identical bytes, in order, nothing dropped
     assert stack.metric("tod_mitm_commands_total", result="forwarded") >= 500
     assert stack.metric("tod_mitm_commands_total", result="modified") == 0
+
+
+def test_relayed_streams_leave_on_the_egress_session_and_its_link_counts_for_readiness(stack: Stack) -> None:
+    """The per-vehicle publishers live on ``egress`` (a session holding them pays for them per received sample,
+    ``python -m tod_lab.bench_subscribers``): with it closed nothing more is delivered, the failed puts are
+    counted, and the relay is not ready."""
+    pub = stack.op.declare_publisher(f"tod/{V}/cmd/operator", congestion_control=BLOCK)
+    pub.put(cmd_bytes(1, 0.1, 3.0))
+    assert wait_until(lambda: len(stack.delivered.snapshot()) == 1)
+    assert stack.mitm.readiness()["zenoh"]
+    stack.egress.close()  # type: ignore[no-untyped-call]
+    assert not stack.mitm.readiness()["zenoh"]
+    pub.put(cmd_bytes(2, 0.2, 3.0))
+    assert wait_until(lambda: stack.metric("tod_mitm_internal_errors_total", where="command") >= 1)
+    assert len(stack.delivered.snapshot()) == 1  # received by the relay, never sent on the data session
 
 
 def test_attack_over_zenoh_control_modifies_only_window_and_stealth_echo(stack: Stack) -> None:

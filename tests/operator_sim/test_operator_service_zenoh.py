@@ -36,8 +36,10 @@ def test_operator_station_over_zenoh(zenoh_endpoint: str, zenoh_client: Any) -> 
         keys.vehicle_key("van-7", keys.CMD_OPERATOR),
         lambda s: cmds.append(codec.decode(tod_pb2.ControlCommand, s.payload.to_bytes(), key_vehicle="van-7")))
     stop = threading.Event()
-    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
-        svc = OperatorSimService(settings, session, registry, {"van-7": m})
+    conf = make_config("client", connect=[zenoh_endpoint])
+    with zenoh.open(conf) as session, zenoh.open(make_config("client", connect=[zenoh_endpoint])) as egress:
+        # two sessions, as its __main__: the command publishers on egress (closed at the end: no more commands)
+        svc = OperatorSimService(settings, session, registry, {"van-7": m}, egress=egress)
         th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
         th.start()
         try:
@@ -62,6 +64,9 @@ def test_operator_station_over_zenoh(zenoh_endpoint: str, zenoh_client: Any) -> 
             deadline = time.monotonic() + 5
             while len(cmds) < 20 and time.monotonic() < deadline:
                 time.sleep(0.05)
+            egress.close()  # the commands leave on egress: telemetry still comes in, no command goes out
+            zenoh_client.put(tkey, _telemetry("van-7", 21, x, y, m.origin))
+            time.sleep(0.5)
         finally:
             stop.set()
             th.join(timeout=10)

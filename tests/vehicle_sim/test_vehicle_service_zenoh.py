@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 import zenoh
+from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.badinput import Throttle
@@ -31,8 +32,9 @@ def running(zenoh_endpoint: str, zenoh_client: Any) -> Iterator[tuple[VehicleSim
     settings = VehicleSimSettings(vehicles=["van-1:ev2"], time_scale=10.0, zenoh_connect=[zenoh_endpoint])
     registry = CollectorRegistry()
     stop = threading.Event()
-    with zenoh.open(make_config("client", connect=[zenoh_endpoint])) as session:
-        svc = VehicleSimService(settings, session, registry)
+    conf = make_config("client", connect=[zenoh_endpoint])
+    with zenoh.open(conf) as session, zenoh.open(make_config("client", connect=[zenoh_endpoint])) as egress:
+        svc = VehicleSimService(settings, session, registry, egress=egress)  # two sessions, as its __main__
         th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
         th.start()
         try:
@@ -65,6 +67,29 @@ def _join(client: Any, svc: VehicleSimService, *vehicle_ids: str) -> None:
             client.put(keys.vehicle_key(vid, keys.MISSION), payload)
         time.sleep(0.1)
     assert sorted(s.vehicle_id for s in svc.slots) == sorted(missions), "the vehicles did not join"
+
+
+def test_telemetry_and_tokens_leave_on_the_egress_session(
+        running: tuple[VehicleSimService, CollectorRegistry, Any]) -> None:
+    """The per-vehicle publishers and liveliness tokens live on ``egress``, not on the session that receives the
+    fleet's commands (``python -m tod_lab.bench_subscribers --modes wild,wild+pubs,wild+pubs-apart``): closing
+    it takes the van's token away and stops its telemetry."""
+    svc, _registry, client = running
+    events: list[str] = []
+    alive = client.liveliness().declare_subscriber(keys.alive_key("van-1"),
+                                                   lambda s: events.append(str(s.kind)), history=True)
+    got, sub = _collect(client, keys.vehicle_key("van-1", keys.TELEMETRY_RAW))
+    try:
+        _join(client, svc, "van-1")
+        assert wait_until(lambda: len(got) >= 3 and len(events) == 1)
+        svc.egress.close()
+        assert wait_until(lambda: len(events) == 2)  # the token went with its session
+        assert "DELETE" in events[1], events
+        n = len(got)
+        assert not wait_until(lambda: len(got) > n, timeout=1.0)  # ten ticks: no telemetry
+    finally:
+        sub.undeclare()
+        alive.undeclare()
 
 
 def test_start_pose_is_on_the_right_hand_lane_of_the_route_start() -> None:

@@ -98,6 +98,26 @@ def make_config(
     return conf
 
 
+def companion_endpoints(connect: Sequence[str], listen: Sequence[str]) -> list[str]:
+    """Where a service's second session connects (its egress or discovery session, beside the one that subscribes
+    to the fleet): the first one's ``connect`` endpoints, or, for a peer that only listens, its ``listen``
+    endpoints (a wildcard host becomes loopback). Never a listen of its own: the port is the first session's."""
+    if connect:
+        return list(connect)
+    out = []
+    for ep in listen:
+        proto, sep, addr = ep.partition("/")
+        host, colon, port = addr.rpartition(":")
+        host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]", "": "127.0.0.1"}.get(host, host)
+        out.append(f"{proto}{sep}{host}{colon}{port}" if sep and colon else ep)
+    return out
+
+
+def companion_config(mode: Mode, connect: Sequence[str], listen: Sequence[str]) -> zenoh.Config:
+    """The config of a service's second session (:func:`companion_endpoints`; TLS from the environment too)."""
+    return make_config(mode, companion_endpoints(connect, listen))
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (for tests and the local launcher)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -24,7 +24,7 @@ from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.secoc import AuthConfig, load_auth_or_exit
 from tod_common.tokens import TokenConfigError, token_config
-from tod_common.zenoh_io import make_config
+from tod_common.zenoh_io import companion_config, make_config
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
@@ -54,8 +54,10 @@ def _no_turn_model(feature_set: str) -> None:
     log.warning("no shipped turn model for feature set %s; its vehicles get no turn-signature check", feature_set)
 
 
-def zenoh_config(settings: DetectorSettings) -> zenoh.Config:
-    conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+def zenoh_config(settings: DetectorSettings, companion: bool = False) -> zenoh.Config:
+    """The data session's config; ``companion``: the discovery session's (no listen of its own)."""
+    conf = (companion_config if companion else make_config)(settings.zenoh_mode, settings.zenoh_connect,
+                                                            settings.zenoh_listen)
     if settings.shard_group is not None:  # the router drops a silent shard (and its token) after the lease
         lease_ms = round(settings.shard_lease_s * 1000)
         conf.insert_json5("transport/link/tx/lease", str(lease_ms))
@@ -98,7 +100,8 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
     try:
         # the vehicles' liveliness tokens on a session of their own, off the data session's routing (see
         # DetectorService's ``discovery``)
-        with zenoh.open(zenoh_config(settings)) as session, zenoh.open(zenoh_config(settings)) as discovery:
+        with zenoh.open(zenoh_config(settings)) as session, \
+                zenoh.open(zenoh_config(settings, companion=True)) as discovery:
             shard = None if settings.shard_group is None else ShardMember(
                 session, settings.shard_group, shard_member_id(settings), registry)
             service = DetectorService(session, core, repo, registry, queue_size=settings.queue_size,

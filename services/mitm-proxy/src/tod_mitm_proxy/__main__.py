@@ -13,7 +13,7 @@ from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.secoc import load_auth
 from tod_common.tokens import TokenConfigError, token_config
-from tod_common.zenoh_io import make_config
+from tod_common.zenoh_io import companion_config, make_config
 from tod_mitm_proxy.service import MitmService, load_attacks_file
 from tod_mitm_proxy.settings import MitmSettings
 from tod_mitm_proxy.specwire import SpecError
@@ -58,8 +58,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     stop = stop_on_signals()
     registry = CollectorRegistry()
-    with zenoh.open(zenoh_config(settings)) as session:
-        MitmService(settings, session, registry, insider=insider).run(stop)
+    # two sessions: the relayed streams' per-vehicle publishers on one, the fleet's subscriptions on the other
+    egress_conf = companion_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+    with zenoh.open(zenoh_config(settings)) as session, zenoh.open(egress_conf) as egress:
+        MitmService(settings, session, registry, insider=insider, egress=egress).run(stop)
     return 0
 
 

@@ -165,10 +165,16 @@ class MitmService:
         controller: AttackController | None = None,
         serve_api: bool = True,
         insider: Keyring | None = None,
+        egress: zenoh.Session | None = None,
     ) -> None:
-        """``insider``: the symmetric keys the relay re-signs what it modifies with (None: it holds no keys)."""
+        """``insider``: the symmetric keys the relay re-signs what it modifies with (None: it holds no keys).
+        ``egress``: the session the relayed streams are published on (default ``session``). Give it a session
+        of its own: a session holding a declared publisher per vehicle pays for them on every sample it
+        receives (2,000: ~4 -> ~41 µs CPU per received sample, ~4 with them on a second session; ``python -m
+        tod_lab.bench_subscribers --vehicles 2000 --modes wild,wild+pubs,wild+pubs-apart``)."""
         self.settings = settings
         self.session = session
+        self.egress = egress if egress is not None else session
         self.registry = registry if registry is not None else CollectorRegistry()
         self.controller = controller or AttackController(settings.max_live_attacks, settings.max_attack_history)
         self.metrics = RelayMetrics(self.registry, self.controller, log)
@@ -200,7 +206,8 @@ class MitmService:
 
     def readiness(self) -> dict[str, bool]:
         """The /readyz checks: started, and the Zenoh session connected to a router or peer right now."""
-        return {"started": self._started, "zenoh": connected(self.session)}
+        return {"started": self._started,
+                "zenoh": connected(self.session) and (self.egress is self.session or connected(self.egress))}
 
     def alive(self) -> bool:
         """Liveness: every worker thread runs (before start: nothing to run yet, alive)."""
@@ -317,7 +324,7 @@ class MitmService:
 
     def _put(self, publishers: IdleLru[str, Any], key: str, payload: bytes, where: str) -> None:
         declare = declare_telemetry_publisher if key.endswith(_TELEMETRY_SUFFIX) else declare_publisher
-        pub, evicted = publishers.touch(key, partial(declare, self.session, key))
+        pub, evicted = publishers.touch(key, partial(declare, self.egress, key))
         self._undeclare(evicted, where)
         pub.put(payload)
 

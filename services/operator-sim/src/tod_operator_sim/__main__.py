@@ -18,7 +18,7 @@ from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
 from tod_common.secoc import AuthConfig, load_auth_or_exit
-from tod_common.zenoh_io import make_config
+from tod_common.zenoh_io import companion_config, make_config
 from tod_operator_sim.mission import Mission
 from tod_operator_sim.service import OperatorSimService, load_missions
 from tod_operator_sim.settings import OperatorSimSettings
@@ -44,8 +44,11 @@ def main(settings: OperatorSimSettings, missions: dict[str, Mission], stop: thre
     registry = CollectorRegistry()
     server = serve_metrics(registry, settings.metrics_port, settings.metrics_addr) if settings.metrics_port else None
     try:
-        with zenoh.open(make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)) as session:
-            OperatorSimService(settings, session, registry, missions, auth=auth).run(stop)
+        conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+        # two sessions: the per-vehicle command publishers on one, the fleet's subscriptions on the other
+        egress_conf = companion_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+        with zenoh.open(conf) as session, zenoh.open(egress_conf) as egress:
+            OperatorSimService(settings, session, registry, missions, auth=auth, egress=egress).run(stop)
     finally:
         if server is not None:
             server.shutdown()

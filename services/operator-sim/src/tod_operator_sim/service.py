@@ -114,7 +114,12 @@ class OperatorSimService:
         registry: CollectorRegistry,
         missions: dict[str, Mission],
         auth: AuthConfig = AUTH_OFF,
+        egress: zenoh.Session | None = None,
     ) -> None:
+        """``egress``: the session the per-vehicle command publishers are declared on (default ``session``). Give it a
+        session of its own: a session holding a declared publisher per vehicle pays for them on every sample it
+        receives (``python -m tod_lab.bench_subscribers --vehicles 2000 --modes wild,wild+pubs,wild+pubs-apart``:
+        ~4 -> ~41 µs CPU per received sample, ~4 on a second session)."""
         self.settings = settings
         self.session = session
         self.metrics = Metrics(registry)
@@ -140,7 +145,8 @@ class OperatorSimService:
                 m,
                 driver,
                 msg.SerializeToString() if self.signer is None else self.signer.payload(msg, keys.MISSION),
-                declare_publisher(session, keys.vehicle_key(vid, keys.CMD_OPERATOR)),
+                declare_publisher(egress if egress is not None else session,
+                                  keys.vehicle_key(vid, keys.CMD_OPERATOR)),
             )
 
     def declare(self) -> None:

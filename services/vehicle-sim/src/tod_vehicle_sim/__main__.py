@@ -18,7 +18,7 @@ from tod_common.lifecycle import stop_on_signals
 from tod_common.logs import setup_logging
 from tod_common.metrics_http import serve_metrics
 from tod_common.secoc import AuthConfig, load_auth_or_exit
-from tod_common.zenoh_io import make_config
+from tod_common.zenoh_io import companion_config, make_config
 from tod_vehicle_sim.service import VehicleSimService
 from tod_vehicle_sim.settings import VehicleSimSettings
 
@@ -43,8 +43,10 @@ def main(settings: VehicleSimSettings, stop: threading.Event, auth: AuthConfig |
     server = serve_metrics(registry, settings.metrics_port, settings.metrics_addr) if settings.metrics_port else None
     conf = make_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
     try:
-        with zenoh.open(conf) as session:
-            VehicleSimService(settings, session, registry, auth=auth).run(stop)
+        # two sessions: the fleet's per-vehicle publishers and tokens on one, its subscriptions on the other
+        egress_conf = companion_config(settings.zenoh_mode, settings.zenoh_connect, settings.zenoh_listen)
+        with zenoh.open(conf) as session, zenoh.open(egress_conf) as egress:
+            VehicleSimService(settings, session, registry, auth=auth, egress=egress).run(stop)
     finally:
         if server is not None:
             server.shutdown()

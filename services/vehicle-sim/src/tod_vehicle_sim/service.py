@@ -133,9 +133,14 @@ def start_pose(geojson_text: str) -> tuple[GeoOrigin, float, float, float]:
 
 class VehicleSimService:
     def __init__(self, settings: VehicleSimSettings, session: zenoh.Session, registry: CollectorRegistry,
-                 auth: AuthConfig = AUTH_OFF) -> None:
+                 auth: AuthConfig = AUTH_OFF, egress: zenoh.Session | None = None) -> None:
+        """``egress``: the session the per-vehicle telemetry publishers and liveliness tokens are declared on
+        (default ``session``). Give it a session of its own: a session holding a declared publisher per vehicle
+        pays for them on every sample it receives (``python -m tod_lab.bench_subscribers --vehicles 2000 --modes
+        wild,wild+pubs,wild+pubs-apart``: ~4 -> ~41 µs CPU per received sample, ~4 on a second session)."""
         self.settings = settings
         self.session = session
+        self.egress = egress if egress is not None else session
         self.metrics = Metrics(registry)
         self.wanted = {vid: (config, plant) for vid, config, plant in settings.fleet()}
         self.inbox = Inbox(maxsize=50_000, on_overflow=lambda s: self.metrics.rejected.reject("overflow", s))
@@ -191,8 +196,8 @@ class VehicleSimService:
         origin, x, y, heading = start_pose(mission.geojson)
         config, plant = self.wanted[vehicle_id]
         draw = draw_vehicle(config, plant, plant_seed(self.settings.seed, vehicle_id))
-        publisher = declare_telemetry_publisher(self.session, keys.vehicle_key(vehicle_id, self._tlm_stream))
-        token = self.session.liveliness().declare_token(keys.alive_key(vehicle_id))
+        publisher = declare_telemetry_publisher(self.egress, keys.vehicle_key(vehicle_id, self._tlm_stream))
+        token = self.egress.liveliness().declare_token(keys.alive_key(vehicle_id))
         self.index[vehicle_id] = self.loop.join(vehicle_id, config, origin, x, y, heading, draw)
         self.outlets.append(Outlet(publisher, token))
         self.metrics.vehicles.set(len(self.slots))

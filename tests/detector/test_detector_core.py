@@ -258,6 +258,30 @@ def test_sweep_only_visits_idle_vehicles_and_keeps_the_active_ones() -> None:
     assert alerts == [] and evicted == ["old"] and len(core.tracks) == 4000
 
 
+def test_a_vehicle_whose_telemetry_the_shell_shed_is_not_alerted_stale_for_a_bounded_while() -> None:
+    """Overload: the shell's queue dropped the vehicle's telemetry (``shed_heard``), so it talks and the detector
+    does not keep up: no stale alert, until ``shed_stale_max_s`` after its last handled sample (a key on the wire
+    is enough to be dropped: the excuse never silences a silent vehicle for good). Controls: a vehicle not shed is
+    alerted at once, and the same vehicle without ``shed_heard``."""
+    core = DetectorCore(CoreConfig(stale_after_s=1.0, shed_stale_max_s=5.0))
+    for vid in ("shed", "silent"):
+        for seq in range(10):
+            core.on_telemetry(vid, _tlm(vid, seq, seq / 10), now_mono=0.0)
+    shed = {"shed"}
+    alerts, _ = core.sweep(now_mono=1.5, shed_heard=shed.__contains__)
+    assert [a.vehicle_id for a in alerts] == ["silent"] and core.stale_excused == 1
+    for t in (2.0, 2.6, 3.7, 4.8):
+        assert core.sweep(now_mono=t, shed_heard=shed.__contains__) == ([], [])
+    (late,), _ = core.sweep(now_mono=5.9, shed_heard=shed.__contains__)  # 5.9 s after its last handled sample
+    assert late.vehicle_id == "shed" and late.status is AlertStatus.FIRING
+    assert core.stale_excused == 4  # at 1.5, 2.6, 3.7 and 4.8 (looked at again a stale interval later)
+    control = DetectorCore(CoreConfig(stale_after_s=1.0, shed_stale_max_s=5.0))
+    for seq in range(10):
+        control.on_telemetry("shed", _tlm("shed", seq, seq / 10), now_mono=0.0)
+    (a,), _ = control.sweep(now_mono=1.5)
+    assert a.vehicle_id == "shed" and control.stale_excused == 0
+
+
 def test_stale_alert_resolves_when_telemetry_returns() -> None:
     core = DetectorCore(CoreConfig(stale_after_s=1.0))
     r = Run(core)

@@ -287,6 +287,45 @@ def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still
         repo.close()
 
 
+def test_the_sweep_excuses_only_vehicles_whose_telemetry_its_own_inbox_shed(zenoh_client: Any,
+                                                                           tmp_path: Path) -> None:
+    """The service's ``shed_heard`` for the core's sweep: telemetry of a vehicle that its inbox dropped (full)
+    counts as heard, for that vehicle only and only for telemetry; the stale alert of the other comes, and the
+    excuse is exported in ``tod_detector_shed_stale_excused_total``."""
+    class Sample:
+        def __init__(self, key: str) -> None:
+            self.key_expr, self.payload = key, self
+
+        def __len__(self) -> int:
+            return 1
+
+        def to_bytes(self) -> bytes:
+            return b"x"
+
+    reg = CollectorRegistry()
+    repo = SqliteAlertRepository(str(tmp_path / "a.sqlite"))
+    svc = DetectorService(zenoh_client, DetectorCore(CoreConfig(max_vehicles=8, stale_after_s=0.2)), repo, reg,
+                          queue_size=2)
+    try:
+        t0 = time.monotonic()
+        for vid in ("talks", "silent"):
+            for seq in range(10):
+                svc.core.on_telemetry(vid, tod_pb2.Telemetry(header=codec.header(vid, seq, seq / 10)), t0)
+        tel = svc.inbox.callback(keys.TELEMETRY)
+        cmd = svc.inbox.callback(keys.CMD_OPERATOR)
+        for _ in range(3):  # the queue holds 2: the third is dropped, and so is every later one
+            tel(Sample(keys.vehicle_key("talks", keys.TELEMETRY)))
+        cmd(Sample(keys.vehicle_key("silent", keys.CMD_OPERATOR)))  # a command shed: not its telemetry
+        assert svc._telemetry_shed("talks") and not svc._telemetry_shed("silent")
+        time.sleep(0.25)  # stale_after_s since their last handled sample (shed_stale_max_s is 10 s)
+        tel(Sample(keys.vehicle_key("talks", keys.TELEMETRY)))  # still shed within the interval
+        stored = svc.sweep()
+        assert [(a.vehicle_id, str(a.kind)) for a in stored] == [("silent", "integrity.stream_gap")]
+        assert reg.get_sample_value("tod_detector_shed_stale_excused_total") == 1.0
+    finally:
+        repo.close()
+
+
 def test_inbox_hands_its_drops_to_the_next_sample_of_the_key_and_bounds_the_keys() -> None:
     class Sample:
         def __init__(self, key: str) -> None:

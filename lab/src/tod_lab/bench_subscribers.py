@@ -8,7 +8,10 @@ same on key expressions declared first), its callback only counting; ``wild+toke
 publisher declaring each vehicle's liveliness token and this session subscribed to them (as a detector
 discovers its vehicles), ``wild+tokens-apart``: the same with the liveliness subscriber on a second session;
 ``wild+pubs``, ``wild+pubs-apart``, ``wild+pubchurn``, ``wild+puts``: the wildcards while this process sends a
-few alerts per second in four ways (:class:`_Alerts`). Prints the CPU time of this process per received sample
+few alerts per second in four ways (:class:`_Alerts`); ``wild-drained``: the wildcards through
+:func:`tod_common.zenoh_io.subscribe_drained` (a Zenoh channel and a drain thread instead of a callback). With
+``--busy`` a CPU-bound Python thread runs beside the receive (an ingest worker's stand-in: the GIL contended), and
+its progress is printed. Prints the CPU time of this process per received sample
 for each mode, ``--rounds`` times alternated. A benchmark (figures printed), not a test.
 """
 
@@ -24,11 +27,11 @@ from typing import Any
 
 import zenoh
 
-from tod_common.zenoh_io import free_port, make_config
+from tod_common.zenoh_io import free_port, make_config, subscribe_drained
 
 STREAMS = ("telemetry", "cmd/operator", "context")
-MODES = ("wild", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs", "wild+pubs-apart",
-         "wild+pubchurn", "wild+puts")
+MODES = ("wild", "wild-drained", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs",
+         "wild+pubs-apart", "wild+pubchurn", "wild+puts")
 
 
 def _cpu_s() -> float:
@@ -99,8 +102,16 @@ def _start_alerts(session: Any, mode: str, vehicles: int, tx: Any) -> _Alerts:
     return _Alerts(session, mode, vehicles, tx)
 
 
-def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
-    """(samples received, CPU µs of this process per received sample)."""
+def _busy(stop: threading.Event, loops: list[int]) -> None:
+    while not stop.is_set():
+        x = 0
+        for i in range(2000):
+            x += i * i
+        loops[0] += 1
+
+
+def measure(mode: str, vehicles: int, messages: int, busy: bool = False) -> tuple[int, float, float]:
+    """(samples received, CPU µs of this process per received sample, the busy thread's loops per s)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     me = [sys.executable, "-m", "tod_lab.bench_subscribers"]
     router = subprocess.Popen([*me, "--role", "router", "--endpoint", endpoint], stdin=subprocess.PIPE)
@@ -114,7 +125,10 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
     subs: list[Any] = []
     apart: Any = zenoh.open(make_config("client", connect=[endpoint])) if mode.endswith("-apart") else None
     try:
-        if mode.startswith("wild"):
+        if mode == "wild-drained":
+            subs = [subscribe_drained(session, f"tod/*/{s}", on_sample, name=f"drain-{i}")
+                    for i, s in enumerate(STREAMS)]
+        elif mode.startswith("wild"):
             subs = [session.declare_subscriber(f"tod/*/{s}", on_sample) for s in STREAMS]
             if "tokens" in mode:
                 subs.append((apart or session).liveliness().declare_subscriber("tod/*/alive", lambda _s: None,
@@ -132,15 +146,22 @@ def measure(mode: str, vehicles: int, messages: int) -> tuple[int, float]:
                                stdin=subprocess.PIPE)
         assert pub.stdin is not None
         time.sleep(1.5)
-        c0 = _cpu_s()
+        stop, loops = threading.Event(), [0]
+        worker = threading.Thread(target=_busy, args=(stop, loops), daemon=True)
+        if busy:
+            worker.start()
+        c0, t0 = _cpu_s(), time.monotonic()
         pub.stdin.write(b"go\n")
         pub.stdin.flush()
         pub.wait(timeout=120)
         pub.stdin.close()
         time.sleep(0.3)
-        cpu = _cpu_s() - c0
+        cpu, wall = _cpu_s() - c0, time.monotonic() - t0
         churn.stop()
-        return got[0], 1e6 * cpu / max(1, got[0])
+        stop.set()
+        if busy:
+            worker.join()
+        return got[0], 1e6 * cpu / max(1, got[0]), loops[0] / wall
     finally:
         for s in subs:
             s.undeclare()
@@ -160,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--messages", type=int, default=60_000)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--modes", default=",".join(MODES))
+    p.add_argument("--busy", action="store_true", help="a CPU-bound Python thread beside the receive")
     p.add_argument("--role", choices=("bench", "router", "pub"), default="bench", help=argparse.SUPPRESS)
     p.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
     p.add_argument("--tokens", action="store_true", help=argparse.SUPPRESS)
@@ -176,10 +198,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f}")
     for r in range(ns.rounds):
         for mode in modes:
-            n, us = measure(mode, ns.vehicles, ns.messages)
+            n, us, loops = measure(mode, ns.vehicles, ns.messages, ns.busy)
             subs = 3 if mode.startswith("wild") else 3 * ns.vehicles
+            busy = f", busy thread {loops:,.0f} loops/s" if ns.busy else ""
             print(f"round {r + 1} {mode:8} {subs:5} subscribers: received {n}/{ns.messages}, {us:.1f} us CPU per "
-                  "sample", flush=True)
+                  f"sample{busy}", flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
     return 0
 

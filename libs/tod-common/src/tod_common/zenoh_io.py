@@ -265,6 +265,62 @@ class Inbox:
             return None
 
 
+#: Samples a drained subscriber's channel holds (:func:`subscribe_drained`); beyond, Zenoh's receive thread waits.
+DRAIN_CAPACITY = 8192
+#: Samples a drain hands over per wake-up before it looks at the channel's blocking end again.
+DRAIN_BATCH = 1024
+
+
+class Drained:
+    """A subscriber whose samples Zenoh queues in a channel of its own (no Python callback on Zenoh's receive
+    thread) and a thread of ours hands to ``on_sample`` in batches: :func:`subscribe_drained`."""
+
+    def __init__(self, subscriber: Any, on_sample: Callable[[Any], None], name: str,
+                 on_error: Callable[[Exception], None] | None = None) -> None:
+        self._sub, self._on_sample, self._on_error = subscriber, on_sample, on_error
+        self._thread = threading.Thread(target=self._run, args=(subscriber.handler,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, handler: Any) -> None:
+        on_sample, batch = self._on_sample, DRAIN_BATCH
+        while True:
+            try:
+                sample = handler.recv()  # blocks with the GIL released; raises once undeclared and empty
+            except Exception:
+                return
+            try:
+                on_sample(sample)
+                for _ in range(batch):  # what queued meanwhile, with the GIL held: one hand-off for many samples
+                    if (sample := handler.try_recv()) is None:
+                        break
+                    on_sample(sample)
+            except Exception as exc:  # on_sample must not raise (an Inbox callback does not); never stop
+                if self._on_error is not None:
+                    self._on_error(exc)
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def undeclare(self) -> None:
+        """Undeclare the subscriber; the thread hands over what is queued, then ends."""
+        self._sub.undeclare()
+        self._thread.join(timeout=5.0)
+
+
+def subscribe_drained(session: Any, key: str, on_sample: Callable[[Any], None], *, name: str,
+                      capacity: int = DRAIN_CAPACITY, on_error: Callable[[Exception], None] | None = None) -> Drained:
+    """Subscribe ``key`` with a bounded Zenoh channel drained by a thread of its own into ``on_sample`` (e.g. an
+    :meth:`Inbox.callback`: it must not block). For a subscriber of a whole fleet's streams in a process whose
+    worker holds the GIL most of the time: with a Python callback, Zenoh's receive thread takes the GIL once per
+    sample and waits for it each time behind the worker (at 2,000 vans the worker then ran at ~25 % of a core
+    while its queue overflowed); the drain takes it once per batch. ``python -m tod_lab.bench_subscribers
+    --modes wild,wild-drained --busy`` measures both beside a CPU-bound Python thread. The channel holds
+    ``capacity`` samples; full, Zenoh's receive thread waits (the drain only copies and enqueues, so it is not
+    what falls behind: the bounded queue it feeds drops, and counts, first)."""
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+    return Drained(sub, on_sample, name, on_error)
+
+
 def connected(session: Any) -> bool:
     """Whether ``session`` is connected to at least one router or peer right now (for readiness).
 

@@ -138,6 +138,9 @@ SEQ_RESTART_BACK = 1000
 #: After the detector's own ingest dropped operator commands of a vehicle (overload), echoes of a seq it never saw
 #: are not counted as unknown for this long (monotonic s): the command was shed here, not forged on the way.
 SHED_GRACE_S = 2.0
+#: A vehicle whose telemetry the shell shed (overload) is alerted stale at most this long after its last handled
+#: sample (wall s): the overload's flapping stale alerts are not raised, a silent vehicle is still alerted.
+SHED_STALE_MAX_S = 10.0
 
 
 #: Largest number of features/intersections/route points of a usable reference, and its extent (m).
@@ -304,6 +307,8 @@ class VehicleTrack:
     last: LastTelemetry | None = None
     last_seen_mono: float = 0.0  # any message
     last_telemetry_mono: float = 0.0
+    #: when the sweep last found its telemetry heard but shed by the detector's own queue (see :meth:`sweep`)
+    shed_heard_mono: float = -math.inf
     telemetry_samples: int = 0
     stale: bool = False
     stale_alert: NewAlert | None = None  # the open stale alert, resolved when telemetry returns
@@ -354,6 +359,9 @@ class CoreConfig:
     stale_min_samples: int = 10
     #: wall seconds after its ingest shed a vehicle's commands during which an unknown echo seq is excused
     shed_grace_s: float = SHED_GRACE_S
+    #: wall seconds without a *handled* telemetry sample after which a vehicle is alerted stale even though the
+    #: detector's own queue shed its samples meanwhile (overload delays a stale alert by at most this, never more)
+    shed_stale_max_s: float = SHED_STALE_MAX_S
 
 
 class DetectorCore:
@@ -397,6 +405,8 @@ class DetectorCore:
         self.shed_gap_messages: dict[str, int] = {}
         #: Echoes of a command seq never seen, not counted as unknown because the detector shed commands then.
         self.shed_echoes_excused = 0
+        #: Stale checks passed because the shell's own queue shed the vehicle's telemetry (:meth:`sweep`).
+        self.stale_excused = 0
 
     # -- state ---------------------------------------------------------------------------------------
     def track(self, vehicle_id: str, now_mono: float) -> VehicleTrack:
@@ -950,15 +960,28 @@ class DetectorCore:
         for o in offs:
             self._build("check.route", alerts, self._off_route_alert, tr, o, t)
 
-    def sweep(self, now_mono: float) -> tuple[list[NewAlert], list[str]]:
+    def sweep(self, now_mono: float, shed_heard: Callable[[str], bool] | None = None
+              ) -> tuple[list[NewAlert], list[str]]:
         """Stale telemetry alerts and idle eviction; returns (alerts, vehicle ids evicted since the last sweep).
+
+        ``shed_heard(vehicle_id)``: whether the shell's own queue dropped telemetry of the vehicle within the last
+        ``stale_after_s`` (overload: the vehicle talks, the detector does not keep up). Such a vehicle is not
+        alerted stale, for at most ``shed_stale_max_s`` after its last handled sample (counted in
+        :attr:`stale_excused`): a key on the wire is enough to be dropped, so the excuse is bounded.
 
         Bounded work: only idle entries are visited, from the least recently seen end."""
         alerts = self._drain()
+        stale_after, max_excuse = self.config.stale_after_s, self.config.shed_stale_max_s
         while self._fresh:
             tr = next(iter(self._fresh.values()))
-            if now_mono - tr.last_telemetry_mono < self.config.stale_after_s:
+            if now_mono - max(tr.last_telemetry_mono, tr.shed_heard_mono) < stale_after:
                 break
+            if shed_heard is not None and now_mono - tr.last_telemetry_mono < max_excuse \
+                    and shed_heard(tr.vehicle_id):
+                tr.shed_heard_mono = now_mono  # looked at again stale_after_s from now
+                self._fresh.move_to_end(tr.vehicle_id)
+                self.stale_excused += 1
+                continue
             del self._fresh[tr.vehicle_id]
             if not tr.stale and self._established(tr):
                 self._build("sweep", alerts, self._mark_stale, tr)

@@ -35,6 +35,7 @@ from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import partial
 from typing import Any
 
 import zenoh
@@ -44,7 +45,7 @@ from tod_common.badinput import ErrorLog, RejectCounter
 from tod_common.metrics_http import observe_many
 from tod_common.outbox import Outbox
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, AuthTally, Verdict
-from tod_common.zenoh_io import Inbox, Received, connected
+from tod_common.zenoh_io import Drained, Inbox, Received, connected, subscribe_drained
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
@@ -162,6 +163,10 @@ class Metrics:
         self.shed_echoes = Counter("tod_detector_shed_echoes_excused_total",
                                    "Command echoes of a seq never seen, not counted against the vehicle because this "
                                    "detector had just dropped its commands (overflow)", registry=registry)
+        self.shed_stale = Counter("tod_detector_shed_stale_excused_total",
+                                  "Stale checks passed because this detector had just dropped the vehicle's telemetry "
+                                  "(overflow); bounded by shed_stale_max_s after its last handled sample",
+                                  registry=registry)
         self.numeric_resets = Counter("tod_detector_residual_numeric_resets_total",
                                       "Residual predictors reset because a state or score was not finite",
                                       registry=registry)
@@ -219,6 +224,7 @@ class DetectorService:
         self._resets_seen = 0  # core.numeric_resets already exported
         self._shed_seen: dict[str, int] = {}  # core.shed_gap_messages already exported
         self._shed_echoes_seen = 0
+        self._stale_excused_seen = 0  # core.stale_excused already exported
         self.errors = self.metrics.errors
         #: the REST requests in flight (the API's InFlightGate counts them; the ingest worker yields to them)
         self.requests = RequestsInFlight(yield_share)
@@ -229,6 +235,7 @@ class DetectorService:
         #: the vehicle views the REST API reads (published by the ingest worker, see handle_batch and run)
         self.views = ViewPublisher()
         self._decl: list[Any] = []
+        self._drains: list[Drained] = []  # the unsharded stream subscribers' drain threads
         #: alerts on their way to tod/<v>/alerts, sent by a thread of their own: undeclared puts (declared
         #: publishers cost the session per received sample) that never block the ingest worker
         self.outbox = Outbox(session, ALERT_OUTBOX, on_dropped=lambda _key: self.metrics.unpublished.inc(),
@@ -277,7 +284,7 @@ class DetectorService:
         ingest = self._heartbeat > 0.0 and time.monotonic() - self._heartbeat < INGEST_STALL_S
         checks = {"zenoh": self._declared and connected(self.session)
                   and (self.discovery is self.session or connected(self.discovery)),
-                  "workers": ingest and self.mission_worker.alive()}
+                  "workers": ingest and self.mission_worker.alive() and all(d.alive() for d in self._drains)}
         if self.shard is not None:  # its group's members are known (start-up query done, token declared)
             checks["shard"] = self.shard.ready
         return checks
@@ -289,12 +296,19 @@ class DetectorService:
         if self.shard is not None:  # members known before the first message is handled
             self.shard.declare()
         else:
-            for stream in STREAMS:
-                self._decl.append(self.session.declare_subscriber(keys.wildcard(stream), self._stream_callback(stream)))
+            for stream in STREAMS:  # drained in batches: Zenoh's receive thread never waits for the GIL per sample
+                self._drains.append(subscribe_drained(
+                    self.session, keys.wildcard(stream), self._stream_callback(stream),
+                    name=f"detector-rx-{stream.replace('/', '-')}",
+                    on_error=partial(self._drain_error, stream)))
+            self._decl.extend(self._drains)
         self._decl.append(self.session.declare_subscriber(keys.wildcard(keys.MISSION), self._on_mission_sample))
         self._decl.append(self.discovery.liveliness().declare_subscriber(
             keys.wildcard(ALIVE), self._on_alive, history=True))
         self._declared = True
+
+    def _drain_error(self, stream: str, exc: Exception) -> None:  # a drain thread: counted, the drain goes on
+        self.errors.report(stream, exc)
 
     def _stream_callback(self, stream: str) -> Any:
         return self.inbox.callback(stream, max_bytes=codec.MAX_PAYLOAD_BYTES, on_oversized=self._on_oversized)
@@ -344,7 +358,9 @@ class DetectorService:
                 self.offer_mission(Received(keys.MISSION, str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
 
         self.metrics.mission_queries.inc()
-        self.session.get(keys.vehicle_key(vid, keys.MISSION), on_reply, timeout=2.0)
+        # called on Zenoh's thread (it only enqueues): a plain callable would get a Python thread per query
+        self.session.get(keys.vehicle_key(vid, keys.MISSION), zenoh.handlers.Callback(on_reply, indirect=False),
+                         timeout=2.0)
 
     def _reask_missions(self, now: float) -> None:
         """Ask again the vehicles asked an interval ago that still have no mission (oldest first, bounded): one
@@ -619,16 +635,24 @@ class DetectorService:
         vid = alert.vehicle_id
         self.outbox.offer(keys.vehicle_key(vid, keys.ALERTS), to_proto(alert, self.seqs.next(vid)).SerializeToString())
 
+    def _telemetry_shed(self, vid: str) -> bool:
+        """Whether the inbox dropped telemetry of ``vid`` (its own overload) within the last stale interval."""
+        since = time.time_ns() - int(self.core.config.stale_after_s * 1e9)
+        return self.inbox.dropped_since(keys.vehicle_key(vid, keys.TELEMETRY), since)
+
     def sweep(self) -> list[Alert]:
-        """The core's bounded sweep (stale alerts, idle eviction)."""
+        """The core's bounded sweep (stale alerts, idle eviction; a vehicle whose telemetry the inbox shed is not
+        alerted stale for a while, :meth:`DetectorCore.sweep`)."""
         with self.lock:
-            new, evicted = self.core.sweep(time.monotonic())
+            new, evicted = self.core.sweep(time.monotonic(), self._telemetry_shed)
             self.metrics.vehicles.set(len(self.core.tracks))
             resets, self._resets_seen = self.core.numeric_resets - self._resets_seen, self.core.numeric_resets
             shed = {s: n - self._shed_seen.get(s, 0) for s, n in self.core.shed_gap_messages.items()}
             self._shed_seen = dict(self.core.shed_gap_messages)
             echoes = self.core.shed_echoes_excused - self._shed_echoes_seen
             self._shed_echoes_seen = self.core.shed_echoes_excused
+            excused = self.core.stale_excused - self._stale_excused_seen
+            self._stale_excused_seen = self.core.stale_excused
         if resets > 0:
             self.metrics.numeric_resets.inc(resets)
         for s, n in shed.items():
@@ -636,6 +660,8 @@ class DetectorService:
                 self.metrics.shed_gaps.labels(stream=s).inc(n)
         if echoes > 0:
             self.metrics.shed_echoes.inc(echoes)
+        if excused > 0:
+            self.metrics.shed_stale.inc(excused)
         self.views.touch_all(a.vehicle_id for a in new)  # stale marks
         self.views.touch_all(evicted)
         self._reask_missions(time.monotonic())

@@ -55,6 +55,9 @@ def test_the_readme_benchmark_tables_equal_the_committed_bench_json(tmp_path: Pa
     deploy = (ROOT / "deploy/README.md").read_text(encoding="utf-8")
     assert "<!-- bench:sizing:table -->" in deploy, "the deploy guide shows no sizing table"
     assert bench_report.render_readme(deploy, bench) == deploy, "deploy/README.md's sizing differs: re-render"
+    fleet_md = (bench / "fleet.md").read_text(encoding="utf-8")
+    assert "<!-- bench:sizing:targets -->" in fleet_md, "docs/bench/fleet.md shows no target table"
+    assert bench_report.render_readme(fleet_md, bench) == fleet_md, "docs/bench/fleet.md's targets differ: re-render"
     # and a changed figure is caught
     doc = json.loads((bench / "console.json").read_text(encoding="utf-8"))
     doc["js_errors"]["count"] = 7

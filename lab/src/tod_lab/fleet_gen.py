@@ -158,13 +158,15 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
                  for i in range(ns.first, ns.last)
                  for p in (plan(i, ns.vehicles, recs, ns.seconds, ns.attacked, ns.attack_frac),)]
         missions = _missions(fleet, keyring)
-        # each vehicle's liveliness token, as vehicle-sim declares it (shards discover their vehicles by it)
-        tokens = [session.liveliness().declare_token(keys.alive_key(v.vid)) for v in fleet]
         queryable: Any = session.declare_queryable(keys.wildcard(keys.MISSION))
         # answered from the start, while the bench waits for the missions too: a put the router dropped in the
         # start-up burst is asked for by the detector, and went unanswered until the traffic began
         server = MissionServer(queryable, missions)
         server.start()
+        # each vehicle's liveliness token, as vehicle-sim declares it (shards discover their vehicles by it); after
+        # the queryable: the detector asks a vehicle for its mission when its token appears (declared before, the
+        # first asks found no queryable and the missions whose put was lost came with the asks again, 10 s later)
+        tokens = [session.liveliness().declare_token(keys.alive_key(v.vid)) for v in fleet]
         if not ns.no_mission_put:
             for v in fleet:
                 session.put(keys.vehicle_key(v.vid, keys.MISSION), missions[v.vid])

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
+import random
 from typing import Any
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from tod_common.geo import GeoOrigin
@@ -62,6 +63,8 @@ coord = st.floats(-300.0, 300.0)
 @given(st.lists(st.tuples(coord, coord), min_size=1, max_size=30), st.tuples(coord, coord),
        st.one_of(st.floats(0.0, 120.0), st.sampled_from([0.0, 25.0, 40.0, 1e4, math.inf, math.nan, -1.0])),
        st.randoms(use_true_random=False))
+# found by CI: a point a subnormal below the box's edge, at a distance hypot rounds down to the radius
+@example([(0.0, -7.548039251717724e-43)], (0.0, 1.0), 1.0, random.Random(0))
 def test_the_spatial_index_finds_the_intersections_a_scan_finds(points: list[tuple[float, float]],
                                                                 at: tuple[float, float], radius: float,
                                                                 rnd: Any) -> None:

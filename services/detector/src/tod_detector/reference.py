@@ -70,6 +70,14 @@ def _cell(x: float, y: float) -> tuple[int, int]:
     return math.floor(x / INDEX_CELL_M), math.floor(y / INDEX_CELL_M)
 
 
+def _box(x: float, y: float, r: float) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The index cells a disc of radius ``r`` at (x, y) may touch, widened by a rounding margin: ``hypot`` may round
+    a distance just above ``r`` down to ``r`` (a point at 1e-42 m below the box's edge, ``r`` = 1, is at 1.0), and
+    the scan it must equal keeps that point. Monotone in ``r`` (:meth:`Reference.near_pair` relies on it)."""
+    m = r + (abs(x) + abs(y) + r) * 1e-12 + 1e-9
+    return _cell(x - m, y - m), _cell(x + m, y + m)
+
+
 @dataclass(frozen=True)
 class Reference:
     mission_id: str
@@ -131,7 +139,7 @@ class Reference:
         """The intersections within ``radius_m`` of (x, y), in route order (a spatial-index lookup)."""
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(radius_m)) or radius_m < 0:
             return []
-        (i0, j0), (i1, j1) = _cell(x - radius_m, y - radius_m), _cell(x + radius_m, y + radius_m)
+        (i0, j0), (i1, j1) = _box(x, y, radius_m)
         cells = self._cells
         hypot = math.hypot
         if (i1 - i0 + 1) * (j1 - j0 + 1) > max(64, len(cells)):
@@ -158,8 +166,8 @@ class Reference:
         finite = math.isfinite(x) and math.isfinite(y) and math.isfinite(r_in) and math.isfinite(r_out)
         if not (finite and 0 <= r_in <= r_out):
             return self.near(x, y, r_in), self.near(x, y, r_out)
-        (i0, j0), (i1, j1) = _cell(x - r_out, y - r_out), _cell(x + r_out, y + r_out)
-        (a0, b0), (a1, b1) = _cell(x - r_in, y - r_in), _cell(x + r_in, y + r_in)
+        (i0, j0), (i1, j1) = _box(x, y, r_out)
+        (a0, b0), (a1, b1) = _box(x, y, r_in)
         cells = self._cells
         limit = max(64, len(cells))
         if (i1 - i0 + 1) * (j1 - j0 + 1) > limit or (a1 - a0 + 1) * (b1 - b0 + 1) > limit:

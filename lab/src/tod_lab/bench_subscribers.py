@@ -3,8 +3,9 @@
 What a partitioned detector's receive costs in the Zenoh client alone (docs/bench/fleet.md, "Per-vehicle
 subscriptions"): a router process, a publisher process putting ``--messages`` 300-byte samples on
 ``tod/<v>/telemetry`` of ``--vehicles`` vehicles, and this process subscribed either with the three wildcards
-of an unsharded detector (``wild``) or with one subscriber per stream and vehicle (``exact``; ``declared``: the
-same on key expressions declared first), its callback only counting; ``wild+tokens``: the wildcards, the
+of an unsharded detector (``wild``) or with one subscriber per stream and vehicle (``exact``; ``exact-direct``:
+their callbacks on Zenoh's receive thread instead of a Python thread each; ``declared``: on key expressions
+declared first), its callback only counting; ``wild+tokens``: the wildcards, the
 publisher declaring each vehicle's liveliness token and this session subscribed to them (as a detector
 discovers its vehicles), ``wild+tokens-apart``: the same with the liveliness subscriber on a second session;
 ``wild+pubs``, ``wild+pubs-apart``, ``wild+pubchurn``, ``wild+puts``: the wildcards while this process sends a
@@ -30,7 +31,7 @@ import zenoh
 from tod_common.zenoh_io import free_port, make_config, subscribe_drained
 
 STREAMS = ("telemetry", "cmd/operator", "context")
-MODES = ("wild", "wild-drained", "exact", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs",
+MODES = ("wild", "wild-drained", "exact", "exact-direct", "declared", "wild+tokens", "wild+tokens-apart", "wild+pubs",
          "wild+pubs-apart", "wild+pubchurn", "wild+puts")
 
 
@@ -134,12 +135,15 @@ def measure(mode: str, vehicles: int, messages: int, busy: bool = False) -> tupl
                 subs.append((apart or session).liveliness().declare_subscriber("tod/*/alive", lambda _s: None,
                                                                                 history=True))
         else:
+            # a plain callable gets a Python thread of its own from zenoh-python (one per subscriber); a direct
+            # Callback runs on Zenoh's receive thread
+            handler: Any = zenoh.handlers.Callback(on_sample, indirect=False) if mode == "exact-direct" else on_sample
             for i in range(vehicles):
                 for s in STREAMS:
                     key: Any = f"tod/fv{i:05d}/{s}"
                     if mode == "declared":
                         key = session.declare_keyexpr(key)
-                    subs.append(session.declare_subscriber(key, on_sample))
+                    subs.append(session.declare_subscriber(key, handler))
         churn = _start_alerts(session, mode, vehicles, apart)
         pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
                                 "--messages", str(messages), *(["--tokens"] if "tokens" in mode else [])],

@@ -358,7 +358,9 @@ class DetectorService:
                 self.offer_mission(Received(keys.MISSION, str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
 
         self.metrics.mission_queries.inc()
-        # called on Zenoh's thread (it only enqueues): a plain callable would get a Python thread per query
+        # called on Zenoh's thread (it only enqueues): a plain callable would get a Python thread per query. A direct
+        # callback waits for the GIL on that thread (bench_subscribers --modes exact,exact-direct --busy: per-sample
+        # streams starve), acceptable for a reply per mission, not for the streams (drained or plain callables)
         self.session.get(keys.vehicle_key(vid, keys.MISSION), zenoh.handlers.Callback(on_reply, indirect=False),
                          timeout=2.0)
 

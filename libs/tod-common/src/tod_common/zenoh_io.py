@@ -311,10 +311,11 @@ def subscribe_drained(session: Any, key: str, on_sample: Callable[[Any], None], 
                       capacity: int = DRAIN_CAPACITY, on_error: Callable[[Exception], None] | None = None) -> Drained:
     """Subscribe ``key`` with a bounded Zenoh channel drained by a thread of its own into ``on_sample`` (e.g. an
     :meth:`Inbox.callback`: it must not block). For a subscriber of a whole fleet's streams in a process whose
-    worker holds the GIL most of the time: with a Python callback, Zenoh's receive thread takes the GIL once per
-    sample and waits for it each time behind the worker (at 2,000 vans the worker then ran at ~25 % of a core
-    while its queue overflowed); the drain takes it once per batch. ``python -m tod_lab.bench_subscribers
-    --modes wild,wild-drained --busy`` measures both beside a CPU-bound Python thread. The channel holds
+    worker holds the GIL most of the time: zenoh-python calls a plain Python callback from a thread of its own
+    that takes the GIL once per sample, each time behind the worker; the drain takes it once per batch
+    (``python -m tod_lab.bench_subscribers --vehicles 2000 --messages 120000 --modes wild,wild-drained --busy``,
+    beside a CPU-bound Python thread: 25-29 k of 120 k received at 28-38 µs per sample with the callback,
+    103-109 k at 9-11 µs drained). The channel holds
     ``capacity`` samples; full, Zenoh's receive thread waits (the drain only copies and enqueues, so it is not
     what falls behind: the bounded queue it feeds drops, and counts, first)."""
     sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))

@@ -1,10 +1,12 @@
 """detector imperative shell: Zenoh ingest -> core -> repository -> Zenoh alerts.
 
-Zenoh callbacks only copy the sample into a bounded :class:`Inbox` (commands,
-telemetry, context, liveliness) or the :class:`MissionQueue` (missions and the
-replies to mission queries); they never block and never call Zenoh. One ingest
-worker decodes, runs the core and persists every alert through the repository
-*before* publishing it on ``tod/<v>/alerts``. Missions are parsed by their own
+Zenoh callbacks (and the drain threads of the unsharded wildcard subscribers,
+:func:`tod_common.zenoh_io.subscribe_drained`) only copy the sample into a bounded
+:class:`Inbox` (commands, telemetry, context, liveliness) or the :class:`MissionQueue`
+(missions and the replies to mission queries); they never block and never call Zenoh.
+One ingest worker decodes, runs the core and persists every alert through the repository
+*before* handing it to the :class:`~tod_common.outbox.Outbox` that publishes it on
+``tod/<v>/alerts`` from a thread of its own. Missions are parsed by their own
 thread (:mod:`tod_detector.missions`), so the ingest worker never parses one and
 never holds the lock longer than a message's checks; it only installs the parsed
 reference. The REST API reads the repository and the vehicle views the ingest worker

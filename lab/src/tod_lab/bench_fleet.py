@@ -130,6 +130,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -1037,8 +1038,8 @@ def plot(json_path: Path, png_path: Path | None = None) -> Path:
     loads = "; ".join(f"{head}: " + ", ".join(f"{r['machine']['loadavg_before'][0]:g}"
                                               for r in sorted(rs, key=lambda r: r["vehicles"]))
                       for head, rs in groups.items())
-    fig.suptitle(f"tod bench fleet on {runs[0]['machine']['cpus']} CPUs (1-min load average at start, by N: {loads})",
-                 fontsize=9)
+    title = f"tod bench fleet on {runs[0]['machine']['cpus']} CPUs (1-min load average at start, by N: {loads})"
+    fig.suptitle(textwrap.fill(title, 160), fontsize=8)  # one line per ~160 characters: every series' loads fit
     fig.tight_layout()
     out = png_path or json_path.with_suffix(".png")
     fig.savefig(out, dpi=110)

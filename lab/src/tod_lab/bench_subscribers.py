@@ -99,10 +99,6 @@ class _Alerts:
         self.pubs = []
 
 
-def _start_alerts(session: Any, mode: str, vehicles: int, tx: Any) -> _Alerts:
-    return _Alerts(session, mode, vehicles, tx)
-
-
 def _busy(stop: threading.Event, loops: list[int]) -> None:
     while not stop.is_set():
         x = 0
@@ -144,7 +140,7 @@ def measure(mode: str, vehicles: int, messages: int, busy: bool = False) -> tupl
                     if mode == "declared":
                         key = session.declare_keyexpr(key)
                     subs.append(session.declare_subscriber(key, handler))
-        churn = _start_alerts(session, mode, vehicles, apart)
+        churn = _Alerts(session, mode, vehicles, apart)
         pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", endpoint, "--vehicles", str(vehicles),
                                 "--messages", str(messages), *(["--tokens"] if "tokens" in mode else [])],
                                stdin=subprocess.PIPE)

@@ -8,7 +8,7 @@ PARTS := proto libs/tod-common services/vehicle-sim services/operator-sim servic
 PYPROJECTS := $(addsuffix /pyproject.toml,$(PARTS))
 ARGS ?=
 
-.PHONY: demo test lint typecheck unit e2e bench install clean certs postgres browser-prometheus
+.PHONY: demo test lint typecheck unit e2e bench install clean certs postgres browser-prometheus native
 
 $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | postgres browser-prometheus
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,19 @@ $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | post
 	$(BIN)/python -m pip install -q -c requirements/constraints.txt -r requirements/dev.txt $(addprefix -e ,$(PARTS))
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) native
+
+# The detector's per-sample core compiled with mypyc (tod_detector.native; ~1 min, nothing to do when the build
+# matches the sources; an edited source is run interpreted until rebuilt). Needs a C compiler and Python's
+# headers: gcc and python3-dev (Debian packages) are installed when missing. Needs root (or sudo) only then.
+native: $(STAMP)
+	@if ! command -v cc >/dev/null 2>&1 || ! $(BIN)/python -c "import sys, sysconfig, pathlib; \
+		sys.exit(not (pathlib.Path(sysconfig.get_paths()['include']) / 'Python.h').exists())"; then \
+		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends \
+			gcc libc6-dev python3-dev; \
+	fi
+	$(BIN)/python -m tod_detector.native_build build
 
 # PostgreSQL server binaries for the alert store's contract tests (tests/pg_server.py starts a
 # throw-away server with initdb + pg_ctl from /usr/lib/postgresql/<ver>/bin). Debian/Ubuntu package;
@@ -43,7 +55,7 @@ browser-prometheus:
 		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends chromium prometheus; \
 	fi
 
-demo: $(STAMP)
+demo: $(STAMP) native
 	$(BIN)/tod demo $(ARGS)
 
 lint: $(STAMP)
@@ -68,8 +80,11 @@ typecheck: $(STAMP)
 		lab/src/tod_lab/bench_report.py \
 		services/detector/src/tod_detector
 
-test: lint typecheck
-	$(BIN)/pytest
+# The suite runs the compiled core (TOD_DETECTOR_NATIVE=1 refuses anything else); the tests that inject faults by
+# replacing a core method (marked `interpreted`) then run on the interpreted sources.
+test: lint typecheck native
+	TOD_DETECTOR_NATIVE=1 $(BIN)/pytest
+	TOD_DETECTOR_NATIVE=0 $(BIN)/pytest -m interpreted
 
 # The secrets of deploy/ (see deploy/README.md): TLS / mutual TLS / access-control certificates of the
 # Zenoh mesh and the REST bearer tokens (`tod certs generate --tokens`); CERTS_DIR to write elsewhere,

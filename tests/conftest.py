@@ -1,7 +1,12 @@
-"""Shared fixtures: real Zenoh sessions on 127.0.0.1 (scouting off, explicit endpoints, free ports)."""
+"""Shared fixtures: real Zenoh sessions on 127.0.0.1 (scouting off, explicit endpoints, free ports).
+
+Tests marked ``interpreted`` replace a method of the detector's core to inject a fault, which a compiled class
+does not allow: where the compiled core runs (``tod_detector.native``) they are deselected and the summary says
+so; ``make test`` runs them in its second run, ``TOD_DETECTOR_NATIVE=0 pytest -m interpreted``."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from typing import Any
 
@@ -10,6 +15,30 @@ import zenoh
 from pg_server import alert_store_url, postgres_server  # noqa: F401  # fixtures for every test directory
 
 from tod_common.zenoh_io import free_port, make_config
+
+_DESELECTED = pytest.StashKey[int]()
+
+
+def _core_compiled() -> bool:
+    from tod_detector import native
+
+    return os.environ.get(native.ENV, "").strip() != "0" and native.inspect_build().state == "compiled"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    drop = [it for it in items if it.get_closest_marker("interpreted") is not None]
+    if drop and _core_compiled():
+        config.hook.pytest_deselected(items=drop)
+        items[:] = [it for it in items if it.get_closest_marker("interpreted") is None]
+        config.stash[_DESELECTED] = len(drop)
+
+
+def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
+    n = config.stash.get(_DESELECTED, 0)
+    if n:
+        terminalreporter.write_line(f"{n} test(s) marked 'interpreted' inject faults into the detector's core and "
+                                    "need it interpreted: deselected here, run by `make test` as "
+                                    "`TOD_DETECTOR_NATIVE=0 pytest -m interpreted`", yellow=True)
 
 
 @pytest.fixture

@@ -342,6 +342,7 @@ def test_on_reference_installs_a_parsed_mission_and_refuses_unusable_ones() -> N
     assert "van-2" not in core.tracks
 
 
+@pytest.mark.interpreted  # replaces CommandIntegrity.on_echo on an instance
 def test_default_on_error_logs_once_per_cause(caplog: pytest.LogCaptureFixture) -> None:
     core = DetectorCore()
     Run(core)

@@ -301,6 +301,7 @@ BREAKS: list[tuple[str, tuple[type, str], set[AlertKind]]] = [
 ]
 
 
+@pytest.mark.interpreted  # replaces a check's method on its class
 @pytest.mark.parametrize(("where", "target", "owned"), BREAKS, ids=[b[0] for b in BREAKS])
 def test_a_failing_check_keeps_every_other_checks_alerts(where: str, target: tuple[type, str], owned: set[AlertKind],
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
@@ -318,6 +319,7 @@ def test_a_failing_check_keeps_every_other_checks_alerts(where: str, target: tup
     assert errors and {w for w, _ in errors} == {where} and all(e is boom for _, e in errors)
 
 
+@pytest.mark.interpreted  # replaces ResidualDetector.on_telemetry
 def test_command_mismatch_is_kept_when_the_residual_raises_on_the_same_sample(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Issue 11: an exception in the residual aborted on_telemetry and dropped the mismatch alert built before."""

@@ -25,6 +25,7 @@ from tod_common.logs import setup_logging
 from tod_common.secoc import AuthConfig, load_auth_or_exit
 from tod_common.tokens import TokenConfigError, token_config
 from tod_common.zenoh_io import companion_config, make_config
+from tod_detector import native
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
@@ -92,6 +93,8 @@ def main(settings: DetectorSettings, stop: threading.Event, auth: AuthConfig | N
         auth = load_auth_or_exit(settings, "tod-detector", log)
     registry = CollectorRegistry()
     errors = ErrorLog(registry, "tod_detector_internal_errors_total", log)
+    build = native.status()
+    log.info("detection core: %s%s", build.mode, f" ({build.reason})" if build.reason else " (mypyc)")
     repo = open_store(settings, registry)
     core = DetectorCore(CoreConfig(
         max_vehicles=settings.max_vehicles, idle_ttl_s=settings.idle_ttl_s,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,7 +91,7 @@ class Reference:
     _cum: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
     _cells: dict[tuple[int, int], tuple[RefIntersection, ...]] = field(init=False, repr=False, compare=False)
     #: per segment j, ``_seg[6 j : 6 j + 6]`` = ax, ay, dx, dy, len2, cum (Python floats on indexing; 48 bytes)
-    _seg: memoryview = field(init=False, repr=False, compare=False)
+    _seg: Sequence[float] = field(init=False, repr=False, compare=False)
     #: the largest coordinate magnitude of the route (the rounding margin of :class:`NearMatcher` scales with it)
     _scale: float = field(init=False, repr=False, compare=False)
 
@@ -380,7 +380,10 @@ def parse_reference(geojson_text: str) -> Reference:
     route_xy = np.array([origin.to_xy(lon, lat) for lon, lat in lonlat.tolist()], dtype=np.float64)
     mid = props.get("mission_id") or _props(doc, "mission").get("mission_id") or ""
     mission_id = str(mid)[:128]
-    vertex_of = {(lon, lat): k for k, (lon, lat) in reversed(list(enumerate(map(tuple, lonlat.tolist()))))}
+    vertex_of: dict[tuple[float, float], int] = {}
+    rows: list[list[float]] = lonlat.tolist()
+    for k in range(len(rows) - 1, -1, -1):  # the first vertex of a repeated point wins
+        vertex_of[(rows[k][0], rows[k][1])] = k
     out: list[RefIntersection] = []
     for n, f in points:
         p = _props(f, f"intersection feature {n}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from tod_common.maneuver import ZONE_HYSTERESIS_M, Maneuver, classify_heading_change, net_heading_change_deg
 from tod_detector.reference import NearMatcher, Reference, RefIntersection
@@ -59,6 +60,13 @@ class OffRouteObservation:
     ended_at: float | None  # sim time it came back on route (None while still off)
 
 
+class Matcher(Protocol):
+    """Map matching: ``(distance, arc length)`` of the route point nearest (x, y), as :meth:`Reference.match`
+    answers it (:class:`NearMatcher` near the previous match; the reference's full search is the same)."""
+
+    def match(self, x: float, y: float) -> tuple[float, float]: ...
+
+
 @dataclass
 class _Zone:
     centre: tuple[float, float]
@@ -88,7 +96,7 @@ class RouteMonitor:
     _prev: tuple[float, float, float, float] | None = None  # t, x, y, heading
     _by_index: list[RefIntersection] = field(default_factory=list)  # by route_index
     _skipped: int = 0  # how many of ``_by_index`` are visited for good (a prefix)
-    _matcher: NearMatcher = field(init=False, repr=False)  # map matching near the previous match
+    _matcher: Matcher = field(init=False, repr=False)  # map matching near the previous match (NearMatcher)
     #: the radius the caller's :meth:`approaching` asks for after each :meth:`update` (None: not known); the
     #: zone lookup then finds both lists in one walk (:meth:`Reference.near_pair`)
     gate_m: float | None = None

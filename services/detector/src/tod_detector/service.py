@@ -48,6 +48,7 @@ from tod_common.metrics_http import observe_many
 from tod_common.outbox import Outbox
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, AuthTally, Verdict
 from tod_common.zenoh_io import Drained, Inbox, Received, connected, subscribe_drained
+from tod_detector import native
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
@@ -185,6 +186,12 @@ class Metrics:
                                  "every thread)", buckets=GC_BUCKETS, registry=registry)
         for where in (*WHERE, *CORE_WHERE):  # every series exists from the start (at 0), for rate() alerts
             self.errors.count(where)
+        build = native.status()
+        self.core_build = Gauge("tod_detector_core_build_info",
+                                "1 for how the detection core runs: mode compiled (mypyc) or interpreted, and the "
+                                "reason when interpreted (forced, stale, absent)", ["mode", "reason"],
+                                registry=registry)
+        self.core_build.labels(mode=build.mode, reason=build.reason).set(1)
 
 
 class DetectorService:

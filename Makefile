@@ -21,8 +21,8 @@ $(STAMP): $(PYPROJECTS) requirements/constraints.txt requirements/dev.txt | post
 
 install: $(STAMP) native
 
-# The detector's per-sample core compiled with mypyc (tod_detector.native; ~1 min, nothing to do when the build
-# matches the sources; an edited source is run interpreted until rebuilt). Needs a C compiler and Python's
+# The detector's per-sample core and the messages' authentication compiled with mypyc (tod_common.native; ~1.5 min,
+# nothing to do when a build matches its sources; an edited source runs interpreted until rebuilt). Needs a C compiler and Python's
 # headers: gcc and python3-dev (Debian packages) are installed when missing. Needs root (or sudo) only then.
 native: $(STAMP)
 	@if ! command -v cc >/dev/null 2>&1 || ! $(BIN)/python -c "import sys, sysconfig, pathlib; \
@@ -31,7 +31,7 @@ native: $(STAMP)
 		$$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y --no-install-recommends \
 			gcc libc6-dev python3-dev; \
 	fi
-	$(BIN)/python -m tod_detector.native_build build
+	$(BIN)/python -m tod_common.native_build build tod_common tod_detector
 
 # PostgreSQL server binaries for the alert store's contract tests (tests/pg_server.py starts a
 # throw-away server with initdb + pg_ctl from /usr/lib/postgresql/<ver>/bin). Debian/Ubuntu package;
@@ -80,11 +80,11 @@ typecheck: $(STAMP)
 		lab/src/tod_lab/bench_report.py \
 		services/detector/src/tod_detector
 
-# The suite runs the compiled core (TOD_DETECTOR_NATIVE=1 refuses anything else); the tests that inject faults by
-# replacing a core method (marked `interpreted`) then run on the interpreted sources.
+# The suite runs the compiled modules (TOD_NATIVE=1 refuses anything else); the tests that inject faults by
+# replacing a compiled class's method (marked `interpreted`) then run on the interpreted sources.
 test: lint typecheck native
-	TOD_DETECTOR_NATIVE=1 $(BIN)/pytest
-	TOD_DETECTOR_NATIVE=0 $(BIN)/pytest -m interpreted
+	TOD_NATIVE=1 $(BIN)/pytest
+	TOD_NATIVE=0 $(BIN)/pytest -m interpreted
 
 # The secrets of deploy/ (see deploy/README.md): TLS / mutual TLS / access-control certificates of the
 # Zenoh mesh and the REST bearer tokens (`tod certs generate --tokens`); CERTS_DIR to write elsewhere,

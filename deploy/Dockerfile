@@ -36,16 +36,16 @@ RUN python -m pip install -c requirements/constraints.txt \
         ./cli \
     && python -m pip check
 
-# The detector's per-sample core compiled with mypyc (tod_detector.native: the same arithmetic, ~30 % less CPU
-# per message), in the installed package; the compiler and mypy leave the image in the same layer.
+# The detector's per-sample core and the messages' authentication compiled with mypyc (tod_common.native: the
+# same arithmetic, less CPU per message) in the installed packages; the compiler and mypy leave in the same layer.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
     && python -m pip install -c requirements/constraints.txt mypy \
-    && python -m tod_detector.native_build build \
+    && python -m tod_common.native_build build tod_common tod_detector \
     && python -m pip uninstall -y mypy \
     && apt-get purge -y --auto-remove gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/* \
-    && TOD_DETECTOR_NATIVE=1 python -c "import tod_detector.core"
+    && TOD_NATIVE=1 python -c "import tod_common.secoc, tod_detector.core"
 
 # Unprivileged runtime user; /data holds the detector's SQLite file (a named
 # volume in compose is initialised from this directory, ownership included).

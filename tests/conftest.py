@@ -1,8 +1,8 @@
 """Shared fixtures: real Zenoh sessions on 127.0.0.1 (scouting off, explicit endpoints, free ports).
 
-Tests marked ``interpreted`` replace a method of the detector's core to inject a fault, which a compiled class
-does not allow: where the compiled core runs (``tod_detector.native``) they are deselected and the summary says
-so; ``make test`` runs them in its second run, ``TOD_DETECTOR_NATIVE=0 pytest -m interpreted``."""
+Tests marked ``interpreted`` replace a method of a class mypyc compiles to inject a fault, which a compiled class
+does not allow: where the compiled modules run (``tod_common.native``) they are deselected and the summary says
+so; ``make test`` runs them in its second run, ``TOD_NATIVE=0 pytest -m interpreted``."""
 
 from __future__ import annotations
 
@@ -20,9 +20,11 @@ _DESELECTED = pytest.StashKey[int]()
 
 
 def _core_compiled() -> bool:
-    from tod_detector import native
+    from tod_common import native
+    from tod_detector.native import GROUP
 
-    return os.environ.get(native.ENV, "").strip() != "0" and native.inspect_build().state == "compiled"
+    return (os.environ.get(native.ENV, "").strip() != "0"
+            and all(native.inspect_build(g).state == "compiled" for g in (native.GROUP, GROUP)))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -36,9 +38,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
     n = config.stash.get(_DESELECTED, 0)
     if n:
-        terminalreporter.write_line(f"{n} test(s) marked 'interpreted' inject faults into the detector's core and "
-                                    "need it interpreted: deselected here, run by `make test` as "
-                                    "`TOD_DETECTOR_NATIVE=0 pytest -m interpreted`", yellow=True)
+        terminalreporter.write_line(f"{n} test(s) marked 'interpreted' inject faults into compiled classes and need "
+                                    "them interpreted: deselected here, run by `make test` as "
+                                    "`TOD_NATIVE=0 pytest -m interpreted`", yellow=True)
 
 
 @pytest.fixture

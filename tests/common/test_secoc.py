@@ -14,7 +14,7 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from tod_common import keyring as kr
-from tod_common import secoc
+from tod_common import secoc, secoc_bench
 from tod_proto import codec, tod_pb2
 
 DOC = kr.generate()
@@ -314,7 +314,7 @@ def test_unreadable_key_files(tmp_path: Path) -> None:
 
 
 def test_bench_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    assert secoc.main(["--bench", "-n", "20"]) == 0
+    assert secoc_bench.main(["-n", "20"]) == 0
     out = capsys.readouterr().out
     assert "telemetry_hmac_verify_us" in out and "context_ed25519_sign_us" in out
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from tod_common import keyring as kr
-from tod_common import secoc
+from tod_common import secoc, secoc_bench
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -172,7 +172,7 @@ def detector_processing_us(ring: kr.Keyring | None, ticks: int) -> tuple[float, 
 
 
 def bench_main(n: int, ticks: int) -> int:
-    figures = secoc.bench(max(10, n))
+    figures = secoc_bench.bench(max(10, n))
     for k, v in figures.items():
         print(f"{k:36s} {v:9.1f} us")
     ring = kr.parse_keyring(kr.generate())

@@ -44,12 +44,11 @@ verified, so forgeries cannot poison it. Failures have a bounded reason
 (key id not held, wrong algorithm or a role that may not sign this type), ``bad_tag``,
 ``stale``. Services reject them with reason ``auth`` and count the detail.
 
-``python -m tod_common.secoc --bench`` prints the cost of signing and verifying.
+``python -m tod_common.secoc_bench`` prints the cost of signing and verifying.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import hmac
 import logging
@@ -67,9 +66,8 @@ from typing import Any, Final
 from cryptography.exceptions import InvalidSignature
 from google.protobuf.message import Message
 from prometheus_client import CollectorRegistry, Counter, Histogram
-from pydantic import Field
-from pydantic_settings import BaseSettings
 
+from tod_common.auth_settings import AuthSettings as AuthSettings
 from tod_common.badinput import RejectCounter
 from tod_common.keyring import ALG_ED25519, ALG_HMAC, ENV_FILE, Key, KeyFileError, Keyring, load_keyring, mode_warning
 from tod_common.metrics_http import observe_many
@@ -414,16 +412,6 @@ def _type_info(cls: type[Message]) -> tuple[str, str, frozenset[str], bool]:
 
 # -- the service edge: settings, config, metrics ---------------------------------------------------
 
-class AuthSettings(BaseSettings):
-    """Mixed into each service's settings (its own env prefix applies: ``TOD_<SERVICE>_KEYS_FILE``, ...)."""
-
-    keys_file: Path | None = Field(
-        default=None, description="key file (tod-keys/1); unset: $TOD_KEYS_FILE, then $TOD_KEYS (inline JSON), "
-                                  "then authentication off")
-    require_auth: bool | None = Field(
-        default=None, description="reject messages without an authenticator (default: true iff keys are configured)")
-
-
 @dataclass(frozen=True, slots=True)
 class AuthConfig:
     """What a process holds: its keyring (None = authentication off) and whether receivers require it."""
@@ -553,76 +541,3 @@ class AuthGate:
 
     def failure_count(self, stream: str, reason: str) -> float:
         return float(self.failures.labels(stream=stream, reason=reason)._value.get())
-
-
-# -- benchmark -------------------------------------------------------------------------------------
-
-def _median_us(fn: Callable[[], object], n: int) -> float:
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter_ns()
-        fn()
-        times.append(time.perf_counter_ns() - t0)
-    times.sort()
-    return times[n // 2] / 1000.0
-
-
-def bench(n: int = 2000) -> dict[str, float]:
-    """Median sign / verify cost (us per message) of a telemetry sample (HMAC) and a context event (Ed25519)."""
-    from tod_common.keyring import generate, parse_keyring
-    from tod_proto import codec, tod_pb2  # the bench needs real messages
-
-    ring = parse_keyring(generate())
-    out: dict[str, float] = {}
-    tel = tod_pb2.Telemetry(header=codec.header("van-1", 0, 0.1), config=tod_pb2.DRIVETRAIN_CONFIG_EV4,
-                            battery_soc=0.8, velocity_mps=8.3, yaw_rate_radps=0.12, latitude_deg=48.1,
-                            longitude_deg=11.5, wheel_speed_radps=[26.0, 26.1, 26.0, 26.2],
-                            echo=tod_pb2.CommandEcho(seq=1, steering_wheel_deg=12.0, accelerator_pct=20.0))
-    for _ in range(4):
-        tel.motors.add(position=tod_pb2.MOTOR_POSITION_FRONT_LEFT, speed_rpm=3000.0, torque_nm=50.0, power_w=1e4)
-    ev = tod_pb2.ContextEvent(header=codec.header("van-1", 0, 1.0), event_id="ev-1",
-                              kind=tod_pb2.CONTEXT_KIND_WEATHER, latitude_deg=48.1, longitude_deg=11.5,
-                              radius_m=150.0, t_start=1.0, description="rain")
-    for name, msg, role, stream in (("telemetry_hmac", tel, "vehicle", "telemetry"),
-                                    ("context_ed25519", ev, "operator", "context")):
-        out.update(_bench_one(name, ring, msg, role, stream, n))
-    return out
-
-
-def _bench_one(name: str, ring: Keyring, msg: Any, role: str, stream: str, n: int) -> dict[str, float]:
-    from tod_proto import codec
-
-    signer = Signer(ring, role)
-    seq = iter(range(10**9))
-
-    def sign() -> bytes:
-        msg.header.seq = next(seq)
-        return signer.payload(msg, stream)
-
-    out = {f"{name}_sign_us": _median_us(sign, n)}
-    payloads = [sign() for _ in range(n)]
-    ver = Verifier(ring, require=True)
-    it = iter(payloads)
-    cls = type(msg)
-    out[f"{name}_decode_verify_us"] = _median_us(
-        lambda: ver.verify(codec.decode(cls, next(it), key_vehicle="van-1"), stream), n)
-    out[f"{name}_decode_us"] = _median_us(lambda: codec.decode(cls, payloads[0], key_vehicle="van-1"), n)
-    out[f"{name}_verify_us"] = out[f"{name}_decode_verify_us"] - out[f"{name}_decode_us"]
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tod_common.secoc", description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", help="print the median sign/verify cost per message")
-    p.add_argument("-n", type=int, default=2000, help="messages per figure")
-    ns = p.parse_args(argv)
-    if not ns.bench:
-        p.print_help()
-        return 0
-    for k, v in bench(max(10, ns.n)).items():
-        print(f"{k:32s} {v:9.1f} us")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

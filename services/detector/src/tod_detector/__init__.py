@@ -1,5 +1,6 @@
 """PCADS detector service: context-aware (and later physics-informed) FDI detection."""
 
-from tod_detector import native as _native
+from tod_common.native import install_guard
+from tod_detector.native import GROUP
 
-_native.install_guard()  # the compiled core only while it matches its sources (tod_detector.native)
+install_guard(GROUP)  # the compiled core only while it matches its sources (tod_common.native)

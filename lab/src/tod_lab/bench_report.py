@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import re
+import statistics
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -221,7 +222,19 @@ def targets_markdown(docs: dict[str, dict[str, Any]]) -> list[str]:
               for r in mine if r.get("ratios")]
     vs_ceiling = [a for a, _ in ratios if a is not None]
     vs_naive = [b for _, b in ratios if b is not None]
-    if vs_ceiling:
+    # capacity compares where the detector is saturated and the ceiling is not: below, a lightly loaded detector's
+    # fixed costs weigh on each message; above, the ceiling's own losses show the machine oversubscribed
+    saturated = [r for r in mine if r.get("ratios", {}).get("detector_capacity_vs_ceiling") is not None
+                 and r["detector"].get("lost") and r.get("ceiling", {}).get("lost") == 0]
+    if saturated:
+        sat = sorted(r["ratios"]["detector_capacity_vs_ceiling"] for r in saturated)
+        med = statistics.median(sat)
+        sizes = ", ".join(sorted({f"{r['vehicles']:,}" for r in saturated}))
+        row(">= 50 % of the same run's bare ceiling (capacity per CPU second)",
+            f"median {med:.2f} over the {len(sat)} runs where the detector saturated and the ceiling did not "
+            f"({sizes} vehicles: {', '.join(f'{v:.2f}' for v in sat)}); every run {min(vs_ceiling):.2f}-"
+            f"{max(vs_ceiling):.2f}", med >= 0.5)
+    elif vs_ceiling:
         row(">= 50 % of the same run's bare ceiling (capacity per CPU second)",
             f"{min(vs_ceiling):.2f}-{max(vs_ceiling):.2f}", max(vs_ceiling) >= 0.5)
     if vs_naive:

@@ -8,9 +8,12 @@ No transport: the receive (Zenoh callbacks, inbox) is what ``tod bench fleet`` a
 
     python -m tod_lab.ingest_bench --recordings /tmp/recs.pickle [--vehicles 500] [--ticks 30] [--batch 128]
     python -m tod_lab.ingest_bench --recordings /tmp/recs.pickle --against /path/to/other/worktree --rounds 5
+    python -m tod_lab.ingest_bench --recordings /tmp/recs.pickle --against-interpreted --rounds 5
 
 ``--against TREE``: alternating runs of this benchmark with the other tree's packages and this one's
 (separate processes), every run and the medians with their ratio (as :mod:`tod_lab.core_bench`).
+``--against-interpreted``: the same with this tree's sources as the other (``TOD_NATIVE=0``) and its compiled
+modules as this (``TOD_NATIVE=1``, :mod:`tod_common.native`).
 """
 
 from __future__ import annotations
@@ -62,18 +65,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", action="store_true")
     p.add_argument("--against", type=Path, help="another worktree whose detector to compare with, same session")
+    p.add_argument("--against-interpreted", action="store_true",
+                   help="compare this tree's compiled modules with its sources (TOD_NATIVE=1 / 0, tod_common.native)")
     p.add_argument("--rounds", type=int, default=5)
     ns = p.parse_args(argv)
     if not ns.recordings.exists():
         fleet_wire.save(fleet_wire.record(seconds=120.0), ns.recordings)
-    if ns.against is not None:
+    if ns.against is not None or ns.against_interpreted:
         this = Path(__file__).resolve().parents[3]
         args = ["--recordings", str(ns.recordings), "--vehicles", str(ns.vehicles), "--ticks", str(ns.ticks),
                 "--batch", str(ns.batch), "--repeats", str(ns.repeats), "--json"]
         runs: dict[str, list[float]] = {"other": [], "this": []}
+        other = (ns.against or this, {"TOD_NATIVE": "0"} if ns.against_interpreted else {})
         for _ in range(ns.rounds):
-            for name, tree in (("other", ns.against), ("this", this)):
-                env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / part) for part in PARTS))
+            for name, (tree, extra) in (("other", other), ("this", (this, {"TOD_NATIVE": "1"} if ns.against_interpreted
+                                                                         else {}))):
+                env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(tree / part) for part in PARTS), **extra)
                 out = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], env=env, check=True,
                                      capture_output=True, text=True).stdout
                 runs[name].append(json.loads(out.strip().splitlines()[-1])["us_per_msg"])

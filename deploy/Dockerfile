@@ -40,7 +40,7 @@ RUN python -m pip install -c requirements/constraints.txt \
 # same arithmetic, less CPU per message) in the installed packages; the compiler and mypy leave in the same layer.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
-    && python -m pip install -c requirements/constraints.txt mypy \
+    && python -m pip install -c requirements/constraints.txt mypy setuptools \
     && python -m tod_common.native_build build tod_common tod_detector \
     && python -m pip uninstall -y mypy \
     && apt-get purge -y --auto-remove gcc libc6-dev \

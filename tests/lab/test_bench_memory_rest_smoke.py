@@ -8,17 +8,22 @@ the fill, and the REST client got answers from every route.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from tod_cli.main import main as tod
 from tod_lab import bench_memory, bench_rest
 
 
-def test_bench_memory_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_memory_smoke(tmp_path: Path) -> None:
+    """In a process of its own, as the command runs: the RSS it reports is that process's, not a test session's
+    whose allocator already holds the memory earlier tests freed (there the RSS need not grow with the fleet)."""
     out = tmp_path / "memory.json"
-    assert tod(["bench", "memory", "--vehicles", "200", "--ticks", "3", "--json", str(out), "--no-progress"]) == 0
+    done = subprocess.run([sys.executable, "-m", "tod_cli.main", "bench", "memory", "--vehicles", "200", "--ticks",
+                           "3", "--json", str(out), "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
     doc = json.loads(out.read_text())
     for key in ("vehicles", "ticks", "auth", "rss_mb", "per_vehicle_bytes", "target_mb", "within_target",
                 "messages", "alerts", "tracked", "with_mission", "sent_rings_min_fill", "wall_s", "top_allocations",
@@ -29,7 +34,7 @@ def test_bench_memory_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert doc["sent_rings_min_fill"] == bench_memory.SENT_FILL  # every vehicle's rings at their bound
     assert set(doc["rss_mb"]) == {"setup", "missions", "traffic", "filled"}
     assert doc["rss_mb"]["filled"] > doc["rss_mb"]["setup"] > 0 and doc["per_vehicle_bytes"] > 0
-    assert "per vehicle" in capsys.readouterr().out
+    assert "per vehicle" in done.stdout
 
 
 def test_bench_rest_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -230,12 +230,19 @@ def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still
             alerts.extend(svc.handle(item))
 
     try:
-        # shed: 40 queued (commands and telemetry 1..20), then 21..30 of both dropped by the full queue
+        # shed: 40 queued (telemetry, then commands 1..20), then 21..30 of both dropped by the full queue. In three
+        # steps, each queued before the next is sent: the two streams' drains hand over whole batches, so one burst
+        # of both would leave to their scheduling which of the two streams the full queue sheds
         shed, wire = "van-shed", "van-wire"
+        for k in range(1, 21):
+            put(shed, keys.TELEMETRY, _tel(shed, k, k))
+        _wait(lambda: svc.inbox.qsize() == 20, "telemetry 1..20 queued")
         for k in range(1, 31):
             put(shed, keys.CMD_OPERATOR, _cmd(shed, k))
+        _wait(lambda: overflowed() >= 10, "commands 21..30 overflow the queue")
+        for k in range(21, 31):
             put(shed, keys.TELEMETRY, _tel(shed, k, k))
-        _wait(lambda: overflowed() >= 20, "the burst overflows the queue")
+        _wait(lambda: overflowed() >= 20, "telemetry 21..30 overflow the queue")
         assert svc.inbox.qsize() == 40 and overflowed() == 20
         drain()
 
@@ -264,11 +271,10 @@ def test_gaps_made_by_the_detectors_own_queue_raise_no_alert_and_wire_gaps_still
         gaps = sorted((a.evidence["stream"], a.evidence["missing"]) for a in alerts
                       if a.vehicle_id == wire and str(a.kind) == "integrity.stream_gap")
         assert gaps == [("cmd/operator", 10), ("telemetry", 10)]
-        # the 20 dropped (10 of each, give or take how Zenoh interleaved the two keys' callbacks): the queue took
-        # the first 40 to arrive, so the shed ones are the last C commands and the last T telemetry samples
+        # the 20 dropped: commands and telemetry 21..30, the last C commands and the last T telemetry samples
         shed_cmds = int(metric("tod_detector_shed_gap_messages_total", stream=keys.CMD_OPERATOR))
         shed_tel = int(metric("tod_detector_shed_gap_messages_total", stream=keys.TELEMETRY))
-        assert shed_cmds + shed_tel == 20
+        assert shed_cmds + shed_tel == 20 and shed_cmds == shed_tel == 10
         # every echo the detector handled of a command it shed is excused (the burst's telemetry 1..30-T echoes its
         # own seq, the resumed 31..38 echo 21..28); an echo handled before its own command (the two keys' callbacks
         # interleave) is unknown at that moment and excused too, so that is a lower bound, the echoes handled the

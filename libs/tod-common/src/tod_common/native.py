@@ -3,9 +3,9 @@
 A *group* (:class:`Group`) is a package's type-annotated hot modules: ``tod_common``'s message authentication
 (:data:`GROUP`) and ``tod_detector``'s per-sample core (``tod_detector.native.GROUP``). mypyc compiles each
 group into one shared library beside its package (``<name>__mypyc``), plus one small extension per module next
-to its source. The C code performs the same IEEE-754 double operations in the same order, and calls the same
-libm functions, as the interpreter does. The detector's golden digest (``tests/detector/test_core_golden.py``)
-pins this, compiled and interpreted.
+to its source. mypyc turns a ``float`` expression into the same IEEE-754 double operations in the same order;
+the detector's golden digest (``tests/detector/test_core_golden.py``) pins that the answers are the same bit for
+bit, compiled and interpreted.
 
 Which one runs:
 
@@ -103,11 +103,12 @@ class Build:
 
 def inspect_build(group: Group, pkg: Path | None = None) -> Build:
     pkg = pkg or group.package_dir()
-    if not any(extension_of(m, pkg) is not None for m in group.modules):
+    built = {m: extension_of(m, pkg) for m in group.modules}
+    if not any(built.values()):
         return Build("absent")
     manifest = _manifest(pkg)
-    changed = tuple(m for m in group.modules
-                    if extension_of(m, pkg) is None or manifest.get(m) != digest_of(source_of(m, pkg)))
+    changed = tuple(m for m, ext in built.items()
+                    if ext is None or manifest.get(m) != digest_of(source_of(m, pkg)))
     return Build("stale", changed) if changed else Build("compiled")
 
 

@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tod_common.maneuver import STRAIGHT_DEG, TURN_DEG, Maneuver, TurnStart
+from tod_detector import events
 from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.reference import RefIntersection
 from tod_detector.turn_model import TurnClassifier, shipped
@@ -222,7 +223,7 @@ def test_the_detector_anchors_the_turn_window_where_it_did(
         turn_model: TurnClassifier, s: Series, data: st.DataObject) -> None:
     st_ = TurnSignatureStage({"D": turn_model})  # a fresh stage per example
     gate = data.draw(st.one_of(st.sampled_from([0.0, *[x for x in s.t if math.isfinite(x)]]), st.floats(0.0, 25.0)))
-    st_.on_telemetry("v", "ev4", _telemetry(0.0))
+    st_.on_telemetry("v", "ev4", events.telemetry(_telemetry(0.0)))
     st_.approach("v", RefIntersection("I01", 0.0, 0.0, 48.0, 11.0, Maneuver.LEFT, 10.0, 5.0, 1, 0.0), gate)
     for tk, a in zip(s.t, s.alpha, strict=True):
         st_.on_command("v", tk, a)

@@ -18,13 +18,13 @@ import numpy.typing as npt
 import pytest
 
 from tod_detector import core as core_mod
+from tod_detector import events
 from tod_detector.core import TRACE_SAMPLES, TRACE_SERIES, CoreConfig, DetectorCore, TraceRing
 from tod_detector.fuzz import Drive
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.physics_stage import TurnSignatureStage
 from tod_detector.reference import parse_reference
 from tod_detector.residual import ResidualCalibration
-from tod_proto import codec, tod_pb2
 
 ROOT = Path(__file__).resolve().parents[2]
 MISSIONS = sorted((ROOT / "services/operator-sim/src/tod_operator_sim/missions").glob("*.geojson"))
@@ -45,8 +45,8 @@ def _attacked(core: DetectorCore, *, steps: int = 300, fdi: tuple[int, int] = (3
     for k in range(steps):
         d.fdi_deg = 200.0 if fdi[0] <= k < fdi[1] else 0.0
         cmd, tlm = d.step()
-        yield core.on_command("v0", cmd, 0.0, authenticated=True)
-        yield core.on_telemetry("v0", tlm, 0.0, authenticated=True)
+        yield core.on_command("v0", events.command(cmd), 0.0, authenticated=True)
+        yield core.on_telemetry("v0", events.telemetry(tlm), 0.0, authenticated=True)
 
 
 def _residual_alerts(**kw: object) -> list[NewAlert]:
@@ -182,7 +182,7 @@ def test_non_finite_signals_are_null_in_the_trace() -> None:
 def test_mission_is_served_as_received_and_parsed_once() -> None:
     core = _core()
     assert core.mission("v0") is None
-    core.on_mission("v0", tod_pb2.Mission(header=codec.header("v0", 0, 0.0), geojson=MISSION_TEXT), 0.0)
+    core.on_mission("v0", MISSION_TEXT, 0.0)
     doc = core.mission("v0")
     assert doc == json.loads(MISSION_TEXT)
     assert doc is not None and doc["features"][0]["properties"]["grid"]  # what the reference does not keep

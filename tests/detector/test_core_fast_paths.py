@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from tod_common.geo import GeoOrigin
 from tod_common.maneuver import Maneuver
+from tod_detector import events
 from tod_detector.features import FEATURE_SETS, PHYSICS_COMMON, TOD_INPUTS, raw_indices, raw_row, telemetry_features
 from tod_detector.reference import Reference, RefIntersection
 from tod_proto import tod_pb2
@@ -29,7 +30,7 @@ def _plain(msg: tod_pb2.Telemetry, fs: str) -> np.ndarray | str:
     need = sum(1 for n in FEATURE_SETS[fs] if n.endswith("_speed_rpm"))
     if len(msg.motors) < need:
         return "motors"
-    row = raw_row(msg)[raw_indices(fs)]
+    row = raw_row(events.telemetry(msg))[raw_indices(fs)]
     return row if bool(np.all(np.isfinite(row))) else "non-finite"
 
 
@@ -46,7 +47,7 @@ def test_a_feature_row_read_directly_is_the_raw_rows_selection(scalars: list[flo
         msg.motors.add(speed_rpm=s, torque_nm=t, power_w=p)
     want = _plain(msg, fs)
     try:
-        got: np.ndarray | str = telemetry_features(msg, fs)
+        got: np.ndarray | str = telemetry_features(events.telemetry(msg), fs)
     except ValueError as exc:
         got = "motors" if "motors" in str(exc) else "non-finite"
     if isinstance(want, str):

@@ -31,7 +31,6 @@ from tod_detector.repository import AlertQuery
 from tod_detector.server import ApiServer
 from tod_detector.store_sqlite import SqliteAlertRepository
 from tod_detector.views import FleetItem, MissionProgress, VehicleState, VehicleSummary
-from tod_proto import codec, tod_pb2
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, tzinfo=UTC)
 TOKEN = "test-detector-token-0123456789ab"
@@ -470,7 +469,7 @@ def _mission_geojson() -> str:
 def test_the_mission_a_real_core_received_is_served_as_geojson(tmp_path: Path) -> None:
     core, lock = DetectorCore(), threading.Lock()
     text = _mission_geojson()
-    core.on_mission("van-7", tod_pb2.Mission(header=codec.header("van-7", 0, 0.0), geojson=text), 0.0)
+    core.on_mission("van-7", text, 0.0)
     repo = SqliteAlertRepository(tmp_path / "alerts.db")
     registry = CollectorRegistry()
     app = create_app(repo=repo, vehicles=ConsoleVehicles(core, lock, repo), readiness=dict, registry=registry)

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles, wall
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.reference import parse_reference
@@ -51,7 +52,7 @@ class Run:
         self.seq = 0
         self.t = 0.0
         self.alerts: list[NewAlert] = []
-        self.core.on_mission(vid, tod_pb2.Mission(header=codec.header(vid, 0, 0.0), geojson=mission_geojson()), 0.0)
+        self.core.on_mission(vid, mission_geojson(), 0.0)
 
     def telemetry(self, x: float, y: float, h: float, *, health: int = tod_pb2.HEALTH_STATUS_OK,
                   echo: tuple[int, float] | None = None, faults: tuple[str, ...] = (),
@@ -62,7 +63,7 @@ class Run:
                               config=tod_pb2.DRIVETRAIN_CONFIG_EV1, faults=list(faults))
         if echo is not None:
             t.echo.CopyFrom(tod_pb2.CommandEcho(seq=echo[0], steering_wheel_deg=echo[1]))
-        self.alerts += self.core.on_telemetry(self.vid, t, 0.0, authenticated=authenticated)
+        self.alerts += self.core.on_telemetry(self.vid, events.telemetry(t), 0.0, authenticated=authenticated)
         self.seq += 1
         self.t = round(self.t + 0.1, 3)
 
@@ -73,10 +74,10 @@ class Run:
     def context(self, intersection_id: str, x: float, y: float, radius: float = 150.0,
                 publisher_role: str | None = "operator") -> None:
         lon, lat = ORIGIN.to_lonlat(x, y)
-        self.alerts += self.core.on_context(self.vid, tod_pb2.ContextEvent(
+        self.alerts += self.core.on_context(self.vid, events.context(tod_pb2.ContextEvent(
             header=codec.header(self.vid, 0, self.t), event_id=f"closure-{intersection_id}",
             kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=intersection_id, latitude_deg=lat,
-            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks"), 0.0,
+            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks")), 0.0,
             publisher_role=publisher_role)
 
     def kinds(self, status: AlertStatus | None = None) -> list[tuple[str, str | None]]:
@@ -174,8 +175,8 @@ def test_command_mismatch_opens_and_resolves() -> None:
     core = DetectorCore()
     r = Run(core)
     for seq in range(60):
-        core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
-                                                        steering_wheel_deg=10.0), 0.0)
+        core.on_command("van-1", events.command(tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
+                                                        steering_wheel_deg=10.0)), 0.0)
     for seq in range(60):
         sw = 130.0 if 10 <= seq < 30 else 10.0  # an FDI between seq 10 and 29
         r.telemetry(-50.0 + seq, 0.0, 0.0, echo=(seq, sw))
@@ -213,12 +214,12 @@ def _tlm(vid: str, seq: int, t: float = 0.0) -> tod_pb2.Telemetry:
 def test_a_new_vehicle_is_admitted_at_the_cap_by_evicting_the_least_recently_seen_idle_one() -> None:
     core = DetectorCore(CoreConfig(max_vehicles=3, idle_ttl_s=300.0, stale_after_s=1.0))
     for seq in range(12):  # v0 has an established stream
-        core.on_telemetry("v0", _tlm("v0", seq, seq / 10), now_mono=0.0)
-    core.on_telemetry("v1", _tlm("v1", 0), now_mono=0.1)
-    core.on_telemetry("v2", _tlm("v2", 0), now_mono=0.2)
-    core.on_telemetry("v1", _tlm("v1", 1), now_mono=0.9)  # v1 becomes the most recently seen
+        core.on_telemetry("v0", events.telemetry(_tlm("v0", seq, seq / 10)), now_mono=0.0)
+    core.on_telemetry("v1", events.telemetry(_tlm("v1", 0)), now_mono=0.1)
+    core.on_telemetry("v2", events.telemetry(_tlm("v2", 0)), now_mono=0.2)
+    core.on_telemetry("v1", events.telemetry(_tlm("v1", 1)), now_mono=0.9)  # v1 becomes the most recently seen
     # at 1.05 s v0 is idle >= stale_after_s: a new vehicle gets its slot at once (no 300 s lockout)
-    got = core.on_telemetry("v3", _tlm("v3", 0), now_mono=1.05)
+    got = core.on_telemetry("v3", events.telemetry(_tlm("v3", 0)), now_mono=1.05)
     assert list(core.tracks) == ["v2", "v1", "v3"]
     # the evicted vehicle's stale alert is not lost: it comes with the call that evicted it
     assert [(a.vehicle_id, a.kind, a.status) for a in got] == [
@@ -226,21 +227,21 @@ def test_a_new_vehicle_is_admitted_at_the_cap_by_evicting_the_least_recently_see
     alerts, evicted = core.sweep(now_mono=1.05)
     assert evicted == ["v0"] and alerts == []
     with pytest.raises(TooManyVehicles):  # v2 was seen 0.85 s ago, v1 and v3 even later
-        core.on_telemetry("v4", _tlm("v4", 0), now_mono=1.05)
+        core.on_telemetry("v4", events.telemetry(_tlm("v4", 0)), now_mono=1.05)
 
 
 def test_one_message_garbage_ids_raise_no_stale_alerts_and_are_forgotten() -> None:
     core = DetectorCore(CoreConfig(max_vehicles=100, idle_ttl_s=5.0, stale_after_s=1.0))
     for i in range(100):
-        core.on_telemetry(f"g{i}", _tlm(f"g{i}", 0), now_mono=0.0)
+        core.on_telemetry(f"g{i}", events.telemetry(_tlm(f"g{i}", 0)), now_mono=0.0)
     for i in range(100, 200):  # the flood continues: each new id takes an idle one's slot
-        core.on_telemetry(f"g{i}", _tlm(f"g{i}", 0), now_mono=2.0 + i * 1e-3)
+        core.on_telemetry(f"g{i}", events.telemetry(_tlm(f"g{i}", 0)), now_mono=2.0 + i * 1e-3)
     assert len(core.tracks) == 100 and "g0" not in core.tracks and "g199" in core.tracks
     with pytest.raises(TooManyVehicles):  # 100 ids seen within stale_after_s: now a true rejection
-        core.on_telemetry("g200", _tlm("g200", 0), now_mono=2.5)
+        core.on_telemetry("g200", events.telemetry(_tlm("g200", 0)), now_mono=2.5)
     alerts, evicted = core.sweep(now_mono=2.5)
     assert alerts == [] and len(evicted) == 100
-    core.on_telemetry("real", _tlm("real", 0), now_mono=3.5)  # once they are idle, a newcomer gets in
+    core.on_telemetry("real", events.telemetry(_tlm("real", 0)), now_mono=3.5)  # once they are idle, a newcomer gets in
     alerts, evicted = core.sweep(now_mono=8.0)  # idle TTL: the rest goes, still without alerts
     assert alerts == [] and len(evicted) == 100 and list(core.tracks) == ["real"]
 
@@ -248,9 +249,9 @@ def test_one_message_garbage_ids_raise_no_stale_alerts_and_are_forgotten() -> No
 def test_sweep_only_visits_idle_vehicles_and_keeps_the_active_ones() -> None:
     core = DetectorCore(CoreConfig(max_vehicles=5000, idle_ttl_s=10.0, stale_after_s=1.0))
     for seq in range(10):
-        core.on_telemetry("old", _tlm("old", seq, seq / 10), now_mono=0.0)
+        core.on_telemetry("old", events.telemetry(_tlm("old", seq, seq / 10)), now_mono=0.0)
     for i in range(4000):
-        core.on_telemetry(f"v{i}", _tlm(f"v{i}", 0), now_mono=5.0)
+        core.on_telemetry(f"v{i}", events.telemetry(_tlm(f"v{i}", 0)), now_mono=5.0)
     alerts, evicted = core.sweep(now_mono=5.5)
     assert [a.vehicle_id for a in alerts] == ["old"] and evicted == []
     assert core.sweep(now_mono=5.6) == ([], [])
@@ -266,7 +267,7 @@ def test_a_vehicle_whose_telemetry_the_shell_shed_is_not_alerted_stale_for_a_bou
     core = DetectorCore(CoreConfig(stale_after_s=1.0, shed_stale_max_s=5.0))
     for vid in ("shed", "silent"):
         for seq in range(10):
-            core.on_telemetry(vid, _tlm(vid, seq, seq / 10), now_mono=0.0)
+            core.on_telemetry(vid, events.telemetry(_tlm(vid, seq, seq / 10)), now_mono=0.0)
     shed = {"shed"}
     alerts, _ = core.sweep(now_mono=1.5, shed_heard=shed.__contains__)
     assert [a.vehicle_id for a in alerts] == ["silent"] and core.stale_excused == 1
@@ -277,7 +278,7 @@ def test_a_vehicle_whose_telemetry_the_shell_shed_is_not_alerted_stale_for_a_bou
     assert core.stale_excused == 4  # at 1.5, 2.6, 3.7 and 4.8 (looked at again a stale interval later)
     control = DetectorCore(CoreConfig(stale_after_s=1.0, shed_stale_max_s=5.0))
     for seq in range(10):
-        control.on_telemetry("shed", _tlm("shed", seq, seq / 10), now_mono=0.0)
+        control.on_telemetry("shed", events.telemetry(_tlm("shed", seq, seq / 10)), now_mono=0.0)
     (a,), _ = control.sweep(now_mono=1.5)
     assert a.vehicle_id == "shed" and control.stale_excused == 0
 
@@ -299,8 +300,8 @@ def test_firing_alerts_have_no_end_and_no_alert_ends_before_it_starts() -> None:
     core = DetectorCore()
     r = Run(core)
     for seq in range(60):
-        core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
-                                                        steering_wheel_deg=10.0), 0.0)
+        core.on_command("van-1", events.command(tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
+                                                        steering_wheel_deg=10.0)), 0.0)
     for seq in range(60):
         r.telemetry(-50.0 + seq, 0.0, 0.0, echo=(seq, 130.0 if 10 <= seq < 30 else 10.0))
     r.path([(10.0, 0.0), (120.0, 0.0), (120.0, -120.0), (120.0, -130.0)])  # wrong turn, off route
@@ -321,7 +322,8 @@ def test_wall_times_are_clamped_to_the_store_range() -> None:
     r = Run(core)
     t = _tlm("van-1", 9)
     t.header.t_wall_ns = 2**63 - 1  # a gap alert on a sample from the far future
-    (gap,) = core.on_telemetry("van-1", _tlm("van-1", 5), 0.0) + core.on_telemetry("van-1", t, 0.0)
+    (gap,) = (core.on_telemetry("van-1", events.telemetry(_tlm("van-1", 5)), 0.0)
+              + core.on_telemetry("van-1", events.telemetry(t), 0.0))
     assert gap.starts_at.year == 2200 and r.alerts == []
 
 
@@ -356,7 +358,7 @@ def test_default_on_error_logs_once_per_cause(caplog: pytest.LogCaptureFixture) 
     for seq in range(5):
         t = _tlm("van-1", seq)
         t.echo.seq = seq
-        core.on_telemetry("van-1", t, 0.0)
+        core.on_telemetry("van-1", events.telemetry(t), 0.0)
     errors = [r for r in caplog.records if "internal error in check.integrity" in r.getMessage()]
     assert len(errors) == 1 and errors[0].exc_info is not None
 
@@ -379,10 +381,10 @@ def test_a_publisher_restart_resynchronises_the_gap_accounting() -> None:
 def test_a_vehicle_that_comes_back_after_eviction_resolves_its_stale_alert() -> None:
     core = DetectorCore(CoreConfig(idle_ttl_s=5.0, stale_after_s=1.0))
     for seq in range(10):
-        core.on_telemetry("v0", _tlm("v0", seq, seq / 10), now_mono=0.0)
+        core.on_telemetry("v0", events.telemetry(_tlm("v0", seq, seq / 10)), now_mono=0.0)
     (stale,), _ = core.sweep(now_mono=2.0)
     assert core.sweep(now_mono=6.0) == ([], ["v0"])
-    (back,) = core.on_telemetry("v0", _tlm("v0", 100, 60.0), now_mono=100.0)
+    (back,) = core.on_telemetry("v0", events.telemetry(_tlm("v0", 100, 60.0)), now_mono=100.0)
     assert (back.fingerprint, back.status, back.ends_at_sim) == (stale.fingerprint, AlertStatus.RESOLVED, 60.0)
 
 
@@ -400,15 +402,17 @@ def test_an_adopted_vehicle_never_heard_gets_the_stale_alert_once_resolved_by_it
         "(never heard by it)"
     assert core.adopted_silent("v0", adopted_ns, "b", "token") is None  # once: its open stale alert is kept
     assert core.sweep(now_mono=5.0) == ([], [])  # no track, nothing else raised
-    (back,) = core.on_telemetry("v0", _tlm("v0", 1, 42.0), now_mono=6.0)
+    (back,) = core.on_telemetry("v0", events.telemetry(_tlm("v0", 1, 42.0)), now_mono=6.0)
     assert (back.fingerprint, back.status, back.ends_at_sim) == (a.fingerprint, AlertStatus.RESOLVED, 42.0)
     assert back.summary == "v0: telemetry was stale from its adoption by shard b (never heard by it) to t_sim=42.0s"
     assert core.adopted_silent("v0", adopted_ns, "b", "token") is None  # heard: the core's own staleness applies
 
-    core.on_command("v1", tod_pb2.ControlCommand(header=codec.header("v1", 1, 0.0, 1_000_000_000)), now_mono=6.0)
+    core.on_command("v1", events.command(tod_pb2.ControlCommand(header=codec.header("v1", 1, 0.0, 1_000_000_000))),
+                    now_mono=6.0)
     b = core.adopted_silent("v1", adopted_ns, "b", "firing_alerts")  # a track without telemetry: still never heard
     assert b is not None and core.tracks["v1"].stale_alert == b
-    resolved = [x for x in core.on_telemetry("v1", _tlm("v1", 1, 3.0), now_mono=7.0) if x.fingerprint == b.fingerprint]
+    resolved = [x for x in core.on_telemetry("v1", events.telemetry(_tlm("v1", 1, 3.0)), now_mono=7.0)
+                if x.fingerprint == b.fingerprint]
     assert [x.status for x in resolved] == [AlertStatus.RESOLVED]
 
 
@@ -417,10 +421,10 @@ def test_a_vouched_vehicle_counts_as_established_from_its_first_sample() -> None
     unvouched one does (as before), and release forgets the vouch."""
     core = DetectorCore(CoreConfig(stale_after_s=1.0, stale_min_samples=10))
     core.vouch("v0")
-    core.on_telemetry("v0", _tlm("v0", 1, 1.0), now_mono=0.0)
-    core.on_telemetry("v1", _tlm("v1", 1, 1.0), now_mono=0.0)
+    core.on_telemetry("v0", events.telemetry(_tlm("v0", 1, 1.0)), now_mono=0.0)
+    core.on_telemetry("v1", events.telemetry(_tlm("v1", 1, 1.0)), now_mono=0.0)
     alerts, _ = core.sweep(now_mono=2.0)
     assert [a.vehicle_id for a in alerts] == ["v0"] and "adopted_by" not in alerts[0].evidence
     assert core.release("v0")
-    core.on_telemetry("v0", _tlm("v0", 2, 2.0), now_mono=3.0)
+    core.on_telemetry("v0", events.telemetry(_tlm("v0", 2, 2.0)), now_mono=3.0)
     assert core.sweep(now_mono=5.0) == ([], [])  # released: no longer vouched for

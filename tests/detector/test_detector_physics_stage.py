@@ -11,6 +11,7 @@ import numpy.typing as npt
 import pytest
 
 from tod_common.maneuver import Maneuver
+from tod_detector import events
 from tod_detector.features import feature_names, telemetry_features
 from tod_detector.physics_stage import RowRing, TurnSignatureStage
 from tod_detector.reference import RefIntersection
@@ -59,7 +60,7 @@ def test_ring_windows() -> None:
 def _drive(st: TurnSignatureStage, vid: str, seqs: range, yaw: float, sw: float = 0.0) -> None:
     for seq in seqs:
         msg = _tlm(vid, seq, yaw)
-        st.on_telemetry(vid, "ev4", msg)
+        st.on_telemetry(vid, "ev4", events.telemetry(msg))
         st.on_command(vid, msg.header.t_sim, sw)
 
 
@@ -99,7 +100,7 @@ def test_straight_intersections_and_unknown_configs_are_not_classified() -> None
     st = TurnSignatureStage({"D": clf})
     _drive(st, "v1", range(40), 0.0)
     for seq in range(40):
-        st.on_telemetry("v2", "ev1", _tlm("v2", seq, 0.0))  # no model B loaded
+        st.on_telemetry("v2", "ev1", events.telemetry(_tlm("v2", seq, 0.0)))  # no model B loaded
     st.approach("v1", _it(Maneuver.STRAIGHT), t_sim=4.0)
     st.approach("v2", _it(Maneuver.LEFT), t_sim=4.0)
     _drive(st, "v1", range(40, 42), 0.0, sw=0.0)
@@ -119,7 +120,7 @@ def test_a_failing_model_call_keeps_the_other_feature_sets_verdicts() -> None:
             msg = _tlm(vid, seq, 0.2)
             if config == "ev1":
                 del msg.motors[1:]
-            st.on_telemetry(vid, config, msg)
+            st.on_telemetry(vid, config, events.telemetry(msg))
             if seq == 30:
                 st.approach(vid, _it(Maneuver.LEFT), t_sim=msg.header.t_sim)
             st.on_command(vid, msg.header.t_sim, 90.0 if seq >= 32 else 0.0)
@@ -132,7 +133,7 @@ def test_a_failing_model_call_keeps_the_other_feature_sets_verdicts() -> None:
 def test_features_of_values_beyond_float32_are_rejected_without_a_warning() -> None:
     msg = _tlm("v1", 1, 1e300)  # pytest turns a numpy overflow warning into an error
     with pytest.raises(ValueError, match="non-finite"):
-        telemetry_features(msg, "D")
+        telemetry_features(events.telemetry(msg), "D")
 
 
 class ShapeCheckingClassifier(RecordingClassifier):
@@ -162,7 +163,7 @@ def test_a_window_built_before_a_config_change_is_judged_by_its_own_model() -> N
     msg = _tlm("v1", 52, 0.2)
     msg.config = tod_pb2.DRIVETRAIN_CONFIG_EV2
     del msg.motors[2:]
-    st.on_telemetry("v1", "ev2", msg)
+    st.on_telemetry("v1", "ev2", events.telemetry(msg))
     errors: list[tuple[str, BaseException]] = []
     (v,) = st.flush(on_error=lambda where, exc: errors.append((where, exc)))
     assert errors == [] and v.predicted == "lt"

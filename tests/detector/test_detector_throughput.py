@@ -19,6 +19,7 @@ from prometheus_client import CollectorRegistry, Histogram
 
 from tod_common.geo import GeoOrigin
 from tod_common.zenoh_io import Inbox, Received, declare_publisher, make_config
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.reference import NearMatcher, Reference, parse_reference
 from tod_detector.route_monitor import RouteMonitor
@@ -316,7 +317,8 @@ def test_the_sweep_excuses_only_vehicles_whose_telemetry_its_own_inbox_shed(zeno
         t0 = time.monotonic()
         for vid in ("talks", "silent"):
             for seq in range(10):
-                svc.core.on_telemetry(vid, tod_pb2.Telemetry(header=codec.header(vid, seq, seq / 10)), t0)
+                svc.core.on_telemetry(vid, events.telemetry(tod_pb2.Telemetry(header=codec.header(vid, seq, seq / 10))),
+                                      t0)
         tel = svc.inbox.callback(keys.TELEMETRY)
         cmd = svc.inbox.callback(keys.CMD_OPERATOR)
         for _ in range(3):  # the queue holds 2: the third is dropped, and so is every later one

@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 
 from tod_common.geo import DEFAULT_ORIGIN
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles, wall
 from tod_detector.factors import (
     EXCUSES,
@@ -77,7 +78,7 @@ class Run:
         self.core = core or DetectorCore()
         self.vid, self.seq, self.t = vid, 0, 0.0
         self.alerts: list[NewAlert] = []
-        self.core.on_mission(vid, tod_pb2.Mission(header=codec.header(vid, 0, 0.0), geojson=mission_geojson()), 0.0)
+        self.core.on_mission(vid, mission_geojson(), 0.0)
 
     def telemetry(self, x: float, y: float, h: float, *, health: int = tod_pb2.HEALTH_STATUS_OK,
                   echo: tuple[int, float] | None = None, faults: tuple[str, ...] = (),
@@ -88,7 +89,7 @@ class Run:
                               config=tod_pb2.DRIVETRAIN_CONFIG_EV1, faults=list(faults))
         if echo is not None:
             t.echo.CopyFrom(tod_pb2.CommandEcho(seq=echo[0], steering_wheel_deg=echo[1]))
-        self.alerts += self.core.on_telemetry(self.vid, t, 0.0, authenticated=authenticated)
+        self.alerts += self.core.on_telemetry(self.vid, events.telemetry(t), 0.0, authenticated=authenticated)
         self.seq += 1
         self.t = round(self.t + 0.1, 3)
 
@@ -99,10 +100,10 @@ class Run:
     def context(self, intersection_id: str, x: float, y: float, radius: float = 150.0,
                 publisher_role: str | None = "operator") -> None:
         lon, lat = ORIGIN.to_lonlat(x, y)
-        self.alerts += self.core.on_context(self.vid, tod_pb2.ContextEvent(
+        self.alerts += self.core.on_context(self.vid, events.context(tod_pb2.ContextEvent(
             header=codec.header(self.vid, 0, self.t), event_id=f"closure-{intersection_id}",
             kind=tod_pb2.CONTEXT_KIND_ROAD_CLOSURE, intersection_id=intersection_id, latitude_deg=lat,
-            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks"), 0.0,
+            longitude_deg=lon, radius_m=radius, t_start=self.t, active=True, description="roadworks")), 0.0,
             publisher_role=publisher_role)
 
 
@@ -221,12 +222,13 @@ def test_an_unauthenticated_cancel_does_not_lift_a_trusted_factor() -> None:
     r = Run()
     r.context("I01", 120.0, 0.0, publisher_role="operator")
     cancel = tod_pb2.ContextEvent(header=codec.header("van-1", 1, 0.0), event_id="closure-I01", active=False)
-    r.core.on_context("van-1", cancel, 0.0)  # forged: no publisher role
+    r.core.on_context("van-1", events.context(cancel), 0.0)  # forged: no publisher role
     r.path(WRONG_TURN)
     assert _wrong(r).status is AlertStatus.SUPPRESSED
     r2 = Run()
     r2.context("I01", 120.0, 0.0, publisher_role="operator")
-    r2.core.on_context("van-1", cancel, 0.0, publisher_role="operator")  # the operator's own cancel does
+    # the operator's own cancel does
+    r2.core.on_context("van-1", events.context(cancel), 0.0, publisher_role="operator")
     r2.path(WRONG_TURN)
     assert _wrong(r2).status is AlertStatus.FIRING
 
@@ -236,7 +238,7 @@ def test_a_flood_of_forged_context_events_stays_bounded() -> None:
     for i in range(5000):
         ev = tod_pb2.ContextEvent(header=codec.header("van-1", i, 0.0), event_id=f"f{i}", active=True,
                                   radius_m=10.0, t_start=0.0)
-        r.core.on_context("van-1", ev, 0.0)
+        r.core.on_context("van-1", events.context(ev), 0.0)
     tr = r.core.tracks["van-1"]
     assert len(tr.untrusted) <= 32 and len(tr.factors) == 0
     assert r.core.context_events["unauthenticated"] == 5000
@@ -258,7 +260,7 @@ def test_an_authenticated_timeout_claim_while_commands_flow_does_not_suppress() 
     and the vehicle's echo seq advances."""
     r = Run()
     for k, (x, y, h) in enumerate(drive(WRONG_TURN)):
-        r.core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", k, r.t)), 0.0,
+        r.core.on_command("van-1", events.command(tod_pb2.ControlCommand(header=codec.header("van-1", k, r.t))), 0.0,
                           authenticated=True)
         r.telemetry(x, y, h, echo=(k, 0.0), health=tod_pb2.HEALTH_STATUS_DEGRADED, faults=("command_timeout",),
                     authenticated=True)
@@ -290,8 +292,8 @@ def _attacked(core: DetectorCore, *, config: str = "ev4", spoof_config: int | No
             tlm.faults.append("command_timeout")
         if spoof_config is not None:
             tlm.config = spoof_config  # type: ignore[assignment]
-        yield core.on_command("v0", cmd, 0.0, authenticated=authenticated)
-        yield core.on_telemetry("v0", tlm, 0.0, authenticated=authenticated)
+        yield core.on_command("v0", events.command(cmd), 0.0, authenticated=authenticated)
+        yield core.on_telemetry("v0", events.telemetry(tlm), 0.0, authenticated=authenticated)
 
 
 def _run(**kw: object) -> list[NewAlert]:
@@ -371,7 +373,7 @@ def test_a_rise_of_the_vehicles_rejected_command_count_is_an_auth_failure() -> N
     for seq, rejected in enumerate([3, 3, 3, 7, 7, 2, 2]):  # baseline 3, +4, then a vehicle restart (2)
         t = _tlm("van-1", seq, seq / 10)
         t.commands_rejected_auth = rejected
-        alerts += core.on_telemetry("van-1", t, seq * 0.1, authenticated=True)
+        alerts += core.on_telemetry("van-1", events.telemetry(t), seq * 0.1, authenticated=True)
     (a,) = [a for a in alerts if a.kind is AlertKind.INTEGRITY_AUTH_FAILURE]
     assert a.evidence["by_stream"] == {"cmd/vehicle": 4} and a.evidence["by_reason"] == {"rejected_by_vehicle": 4}
     assert a.starts_at == wall(1_000_000_000)  # the telemetry's wall time
@@ -429,7 +431,7 @@ def test_the_first_config_is_pinned_and_a_change_keeps_the_pinned_model() -> Non
     for seq in range(90):
         t = _tlm("van-1", seq, seq / 10)
         t.config = tod_pb2.DRIVETRAIN_CONFIG_EV2 if seq < 20 or seq >= 30 else tod_pb2.DRIVETRAIN_CONFIG_EV4
-        alerts += core.on_telemetry("van-1", t, 0.0, authenticated=True)
+        alerts += core.on_telemetry("van-1", events.telemetry(t), 0.0, authenticated=True)
         if 20 <= seq < 30:
             tr = core.tracks["van-1"]
             assert tr.residual is not None and tr.residual.model is not None
@@ -454,7 +456,7 @@ def test_an_authenticated_config_replaces_a_pin_from_unauthenticated_telemetry_n
                                        (tod_pb2.DRIVETRAIN_CONFIG_EV1, False)]):
         t = _tlm("van-1", seq, seq / 10)
         t.config = cfg
-        alerts += core.on_telemetry("van-1", t, 0.0, authenticated=auth)
+        alerts += core.on_telemetry("van-1", events.telemetry(t), 0.0, authenticated=auth)
     pin = core.tracks["van-1"].pin
     assert (pin.pinned, pin.authenticated, pin.repinned_from) == ("ev4", True, "ev1")
     (c,) = [a for a in alerts if a.kind is AlertKind.INTEGRITY_CONFIG_CHANGE]
@@ -467,12 +469,12 @@ def test_garbage_ids_with_no_config_raise_no_unknown_config_alert() -> None:
     for i in range(100):
         t = _tlm(f"g{i}", 0)
         t.config = tod_pb2.DRIVETRAIN_CONFIG_UNSPECIFIED
-        alerts += core.on_telemetry(f"g{i}", t, 0.0)
+        alerts += core.on_telemetry(f"g{i}", events.telemetry(t), 0.0)
     assert alerts == []
     r = Run(core, vid="van-7")  # a mission makes the stream established: the first sample alerts
     t = _tlm("van-7", 0)
     t.config = tod_pb2.DRIVETRAIN_CONFIG_UNSPECIFIED
-    (a,) = core.on_telemetry("van-7", t, 0.0)
+    (a,) = core.on_telemetry("van-7", events.telemetry(t), 0.0)
     assert (a.kind, a.observed) == (AlertKind.INTEGRITY_UNKNOWN_CONFIG, "unspecified (0)") and r.alerts == []
 
 
@@ -484,11 +486,11 @@ def test_unauthenticated_commands_cannot_overwrite_an_authenticated_operator_str
     core = DetectorCore()
     r = Run(core)
     for seq in range(60):
-        core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
-                                                        steering_wheel_deg=10.0), 0.0, authenticated=True)
+        core.on_command("van-1", events.command(tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
+                                                        steering_wheel_deg=10.0)), 0.0, authenticated=True)
         forged = 130.0 if 10 <= seq < 30 else 10.0
-        core.on_command("van-1", tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
-                                                        steering_wheel_deg=forged), 0.0)
+        core.on_command("van-1", events.command(tod_pb2.ControlCommand(header=codec.header("van-1", seq, seq / 10),
+                                                        steering_wheel_deg=forged)), 0.0)
     for seq in range(60):
         r.telemetry(-50.0 + seq, 0.0, 0.0, echo=(seq, 130.0 if 10 <= seq < 30 else 10.0))
     mm = [a for a in r.alerts if a.kind is AlertKind.INTEGRITY_COMMAND_MISMATCH]

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tod_detector import events
 from tod_detector.residual import SEQ_MAX, SentCommand, SentRing
 
 
@@ -87,7 +88,7 @@ def test_the_core_gives_a_vehicle_one_ring_for_its_integrity_check_and_its_resid
     for k in range(1, 600):
         cmd = tod_pb2.ControlCommand(header=codec.header("van-1", k, 0.1 * k), steering_wheel_deg=0.5 * k,
                                      accelerator_pct=20.0)
-        core.on_command("van-1", cmd, 0.0)
+        core.on_command("van-1", events.command(cmd), 0.0)
     tr = core.tracks["van-1"]
     assert tr.residual is not None and tr.residual.sent is tr.commands.sent
     assert len(tr.commands.sent) == 512 and tr.commands.sent.get(599) == SentCommand(299.5, 20.0, 0.0)

@@ -21,6 +21,7 @@ from helpers import wait_until
 from prometheus_client import CollectorRegistry
 
 from tod_common.zenoh_io import declare_publisher, make_config
+from tod_detector import events
 from tod_detector.api import create_app
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
@@ -41,7 +42,7 @@ def _tel(vid: str, k: int) -> tod_pb2.Telemetry:
 def test_published_views_are_immutable_and_follow_the_core() -> None:
     core, lock, pub = DetectorCore(CoreConfig(idle_ttl_s=10.0)), threading.Lock(), ViewPublisher()
     assert pub.publish(core, lock) == 0 and dict(pub.current()) == {}
-    core.on_telemetry("van-1", _tel("van-1", 1), 0.0)
+    core.on_telemetry("van-1", events.telemetry(_tel("van-1", 1)), 0.0)
     assert dict(pub.current()) == {}  # nothing published yet: the API sees the last publication
     pub.touch("van-1")
     assert pub.publish(core, lock) == 1
@@ -49,8 +50,8 @@ def test_published_views_are_immutable_and_follow_the_core() -> None:
     assert first["van-1"].last is not None and first["van-1"].last.t_sim == pytest.approx(0.1)
     with pytest.raises(TypeError):
         first["van-2"] = first["van-1"]  # type: ignore[index]
-    core.on_telemetry("van-1", _tel("van-1", 2), 1.0)
-    core.on_telemetry("van-2", _tel("van-2", 1), 1.0)
+    core.on_telemetry("van-1", events.telemetry(_tel("van-1", 2)), 1.0)
+    core.on_telemetry("van-2", events.telemetry(_tel("van-2", 1)), 1.0)
     pub.touch_all(["van-1", "van-2"])
     assert pub.publish(core, lock) == 2
     second = pub.current()

@@ -21,6 +21,7 @@ from typing import Any
 import httpx
 import pytest
 
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.fuzz import Drive
 from tod_detector.model import AlertKind, NewAlert
@@ -52,8 +53,8 @@ def _residual_alert(mission_text: str) -> NewAlert:
     for k in range(300):
         d.fdi_deg = 200.0 if 30 <= k < 160 else 0.0
         cmd, tlm = d.step()
-        core.on_command("van-1", cmd, 0.0, authenticated=True)
-        for a in core.on_telemetry("van-1", tlm, 0.0, authenticated=True):
+        core.on_command("van-1", events.command(cmd), 0.0, authenticated=True)
+        for a in core.on_telemetry("van-1", events.telemetry(tlm), 0.0, authenticated=True):
             if a.kind is AlertKind.PHYSICS_RESIDUAL:
                 return a
     raise AssertionError("no residual alert")

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from tod_detector import features
+from tod_detector import events, features
 from tod_detector.features import CONFIG_FEATURE_SET, FEATURE_SETS, RAW_FIELDS, feature_names, select
 from tod_detector.turn_model import CLASSES, ModelCard, TurnClassifier, shipped, shipped_paths
 from tod_lab.maneuvers import maneuver_spec
@@ -39,22 +39,23 @@ def test_rows_from_telemetry(config: str) -> None:
     msgs = _telemetry(config)
     msg = msgs[-1]
     s = CONFIG_FEATURE_SET[config]
-    row = features.telemetry_features(msg, s)
+    row = features.telemetry_features(events.telemetry(msg), s)
     assert row.dtype == np.float32 and row.shape == (len(feature_names(s)),)
     names = feature_names(s)
     assert row[names.index("velocity_mps")] == np.float32(msg.velocity_mps)
     assert row[names.index("yaw_rate_radps")] == np.float32(msg.yaw_rate_radps)
     last = len(msg.motors) - 1
     assert row[names.index(f"m{last}_torque_nm")] == np.float32(msg.motors[last].torque_nm)
-    a = features.telemetry_features(msg, "A")
+    a = features.telemetry_features(events.telemetry(msg), "A")
     assert a.tolist() == [np.float32(msg.steering_wheel_deg), np.float32(msg.accelerator_pct),
                           np.float32(msg.brake_pct)]
-    raw = features.telemetry_features_batch(msgs, "RAW")
+    raw = features.telemetry_features_batch([events.telemetry(m) for m in msgs], "RAW")
     assert raw.shape == (len(msgs), len(RAW_FIELDS))
-    np.testing.assert_array_equal(select(raw, s), features.telemetry_features_batch(msgs, s))
+    np.testing.assert_array_equal(select(raw, s),
+                                  features.telemetry_features_batch([events.telemetry(m) for m in msgs], s))
     if config == "ev1":
         with pytest.raises(ValueError, match="needs 4 motors"):
-            features.telemetry_features(msg, "D")
+            features.telemetry_features(events.telemetry(msg), "D")
 
 
 def test_non_finite_is_rejected() -> None:
@@ -62,8 +63,8 @@ def test_non_finite_is_rejected() -> None:
     msg.CopyFrom(_telemetry("ev4", 1.0)[-1])
     msg.ay_mps2 = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
-        features.telemetry_features(msg, "D")
-    assert np.isfinite(features.telemetry_features(msg, "A")).all()  # A does not use ay
+        features.telemetry_features(events.telemetry(msg), "D")
+    assert np.isfinite(features.telemetry_features(events.telemetry(msg), "A")).all()  # A does not use ay
 
 
 @pytest.mark.parametrize("feature_set", ["A", "B", "C", "D"])

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tod_common.seq import SeqTracker
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
 from tod_detector.fuzz import Drive
 from tod_detector.integrity import CommandIntegrity
@@ -41,6 +42,10 @@ MISSIONS = [p.read_text(encoding="utf-8")
             for p in sorted((ROOT / "services/operator-sim/src/tod_operator_sim/missions").glob("*.geojson"))]
 CAL = ResidualCalibration.load()
 STAGE = shipped_stage()
+#: The shell's hand-over to the core per decoded message type (tod_detector.events; a mission's GeoJSON text).
+HAND_OVER: dict[type[Message], Callable[[Any], Any]] = {
+    tod_pb2.Telemetry: events.telemetry, tod_pb2.ControlCommand: events.command,
+    tod_pb2.ContextEvent: events.context, tod_pb2.Mission: lambda m: m.geojson}
 VIDS = ("v0", "v1", "v2")
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                             HealthCheck.data_too_large])
@@ -168,8 +173,8 @@ class Driver:
             decoded = codec.decode(type(msg), msg.SerializeToString(), key_vehicle=vid)
         except codec.BadMessage:
             return  # not decodable: never reaches the core
-        try:
-            got = fn(vid, decoded, self.now, **trust)
+        try:  # what the shell hands over: the decoded message's event (a mission: its text)
+            got = fn(vid, HAND_OVER[type(decoded)](decoded), self.now, **trust)
         except TooManyVehicles:
             return
         except ValueError:
@@ -268,8 +273,8 @@ def _scenario(core: DetectorCore) -> Iterator[list[NewAlert]]:
         if k == 300:
             d.tlm_seq += 7
         cmd, tlm = d.step()
-        yield core.on_command("v0", cmd, 0.0)
-        yield core.on_telemetry("v0", tlm, 0.0)
+        yield core.on_command("v0", events.command(cmd), 0.0)
+        yield core.on_telemetry("v0", events.telemetry(tlm), 0.0)
         if k % 5 == 0:
             yield core.flush_physics()
 
@@ -325,11 +330,12 @@ def test_command_mismatch_is_kept_when_the_residual_raises_on_the_same_sample(
     """Issue 11: an exception in the residual aborted on_telemetry and dropped the mismatch alert built before."""
     errors: list[tuple[str, BaseException]] = []
     core = new_core(errors)
-    core.on_command("v0", tod_pb2.ControlCommand(header=codec.header("v0", 1, 0.1), steering_wheel_deg=5.0), 0.0)
+    core.on_command("v0", events.command(tod_pb2.ControlCommand(header=codec.header("v0", 1, 0.1),
+                                                                steering_wheel_deg=5.0)), 0.0)
     monkeypatch.setattr(ResidualDetector, "on_telemetry", lambda *a, **k: 1 / 0)
     t = tod_pb2.Telemetry(header=codec.header("v0", 1, 0.2), config=tod_pb2.DRIVETRAIN_CONFIG_EV1,
                           echo=tod_pb2.CommandEcho(seq=1, steering_wheel_deg=95.0))
-    (a,) = core.on_telemetry("v0", t, 0.0)
+    (a,) = core.on_telemetry("v0", events.telemetry(t), 0.0)
     assert a.kind is AlertKind.INTEGRITY_COMMAND_MISMATCH and a.status is AlertStatus.FIRING
     assert [(w, type(e)) for w, e in errors] == [("check.residual", ZeroDivisionError)]
 
@@ -345,7 +351,7 @@ def test_a_yaw_rate_of_1e200_straight_into_the_core_raises_nothing() -> None:
             t = tod_pb2.Telemetry(header=codec.header("v0", 10_000, 40.0), config=tod_pb2.DRIVETRAIN_CONFIG_EV4,
                                   yaw_rate_radps=1e200, ay_mps2=-1e308, velocity_mps=1e300,
                                   wheel_speed_radps=[1e308, -1e308, 0.0, 0.0])
-            got += core.on_telemetry("v0", t, 0.0)
+            got += core.on_telemetry("v0", events.telemetry(t), 0.0)
     assert errors == []
     route = {AlertKind.ROUTE_WRONG_MANEUVER, AlertKind.ROUTE_OFF_ROUTE}
     assert {a.fingerprint for a in got if a.kind in route} == {a.fingerprint for a in BASELINE if a.kind in route}
@@ -362,7 +368,7 @@ def test_t_wall_ns_int64_max_straight_into_the_core_gives_possible_times() -> No
     for seq in range(12):
         t = tod_pb2.Telemetry(header=codec.header("v0", seq * 3, seq / 10, 2**63 - 1),
                               config=tod_pb2.DRIVETRAIN_CONFIG_EV4, latitude_deg=48.1, longitude_deg=11.5)
-        got += core.on_telemetry("v0", t, 0.0)
+        got += core.on_telemetry("v0", events.telemetry(t), 0.0)
     got += core.sweep(5.0)[0]
     assert {AlertKind.INTEGRITY_STREAM_GAP, AlertKind.ROUTE_OFF_ROUTE} <= {a.kind for a in got} and errors == []
     assert any("stale_after_s" in a.evidence for a in got)  # the sweep's stale alert too

@@ -28,6 +28,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from schemathesis.checks import positive_data_acceptance
 
 from tod_common.tokens import TokenConfig, WriteAuth
+from tod_detector import events
 from tod_detector.api import create_app
 from tod_detector.core import DetectorCore
 from tod_detector.fleet_view import ConsoleVehicles
@@ -107,7 +108,7 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
         for seq, wall in zip((1, 5), walls, strict=True):
             t = _telemetry(vid, seq, 1_700_000_000_000_000_000 if wall is None else wall)
             with lock:
-                built = core.on_telemetry(vid, t, 0.0)
+                built = core.on_telemetry(vid, events.telemetry(t), 0.0)
             for a in built:
                 repo.upsert(a)
     assert repo.rows >= len(_seed_alerts()) + 2  # the gap alerts of van-max and van-zero are stored

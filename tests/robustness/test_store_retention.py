@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.model import Alert, AlertKind, AlertStatus, NewAlert, Severity, fingerprint
 from tod_detector.repository import STORE_MAX, STORE_MIN, AlertQuery, bound_ns, clamp_time, exact_ns
@@ -457,7 +458,7 @@ def test_int64_max_wall_time_is_stored_and_the_stale_sweep_does_not_fail(path: P
             for seq in (1, 2, 3, 4, 9):  # a gap before seq 9
                 t = tod_pb2.Telemetry(header=codec.header(vid, seq, 0.1 * seq, wall), health=tod_pb2.HEALTH_STATUS_OK,
                                       latitude_deg=48.137, longitude_deg=11.575, velocity_mps=5.0)
-                stored += [repo.upsert(a)[0] for a in core.on_telemetry(vid, t, 0.0)]
+                stored += [repo.upsert(a)[0] for a in core.on_telemetry(vid, events.telemetry(t), 0.0)]
         stale, _evicted = core.sweep(10.0)  # both vehicles went stale
         assert {a.vehicle_id for a in stale} == {"van-max", "van-zero"}
         stored += [repo.upsert(a)[0] for a in stale]

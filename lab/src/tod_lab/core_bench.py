@@ -30,6 +30,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tod_detector import events
 from tod_lab import fleet_gen, fleet_wire
 
 STAGES = ("_seq", "_state", "_observe_commands", "_integrity", "_config", "_rejected_auth", "_residual",
@@ -88,7 +89,7 @@ def once(missions: list[Any], per_tick: list[Any], stages: bool = False) -> dict
     """One pass: CPU us per telemetry sample, per command, per tick's flush (and per stage per sample)."""
     core = _core()
     for vid, msg in missions:
-        core.on_mission(vid, msg, 0.0)
+        core.on_mission(vid, msg.geojson, 0.0)
     acc: dict[str, list[float]] = {}
     if stages:
         for name in STAGES:
@@ -104,9 +105,9 @@ def once(missions: list[Any], per_tick: list[Any], stages: bool = False) -> dict
         now = 0.1 * k
         for vid, tel, cmd in items:
             t0 = clock()
-            core.on_telemetry(vid, tel, now, authenticated=True)
+            core.on_telemetry(vid, events.telemetry(tel), now, authenticated=True)
             t1 = clock()
-            core.on_command(vid, cmd, now, authenticated=True)
+            core.on_command(vid, events.command(cmd), now, authenticated=True)
             t2 = clock()
             tt += t1 - t0
             tc += t2 - t1

@@ -42,6 +42,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from tod_detector import events
+
 #: (label, config, plant, attack (profile, magnitude_deg, stealth, trigger kind, duration_s, extra) or None, seed)
 Attack = tuple[str, float, bool, str, float, dict[str, Any]]
 DRIVES: tuple[tuple[str, str, str, Attack | None, int], ...] = (
@@ -162,7 +164,7 @@ def run(drives: dict[str, Any]) -> dict[str, Any]:
         msg = tod_pb2.Mission(header=codec.header(d["vid"], 0, 0.0, 0), mission_id=d["mission_id"],
                               geojson=d["geojson"])
         record["alerts"] += [("mission", d["vid"], a.model_dump(mode="json")) for a in core.on_mission(
-            d["vid"], msg, 0.0)]
+            d["vid"], msg.geojson, 0.0)]
         ticks = [(tod_pb2.Telemetry.FromString(base64.b64decode(t)),
                   tod_pb2.ControlCommand.FromString(base64.b64decode(c)) if c is not None else None)
                  for t, c in d["ticks"]]
@@ -177,11 +179,11 @@ def run(drives: dict[str, Any]) -> dict[str, Any]:
                 continue
             tlm, cmd = ticks[k]
             mono = max(mono, 0.1 * k)
-            for a in core.on_telemetry(vid, tlm, 0.1 * k, authenticated=True):
+            for a in core.on_telemetry(vid, events.telemetry(tlm), 0.1 * k, authenticated=True):
                 record["alerts"].append((k, vid, a.model_dump(mode="json")))
             record["steps"][vid].append(_residual_state(core, vid))
             if cmd is not None:
-                for a in core.on_command(vid, cmd, 0.1 * k, authenticated=True):
+                for a in core.on_command(vid, events.command(cmd), 0.1 * k, authenticated=True):
                     record["alerts"].append((k, vid, a.model_dump(mode="json")))
         for a in core.flush_physics():
             record["alerts"].append((k, "flush", a.model_dump(mode="json")))

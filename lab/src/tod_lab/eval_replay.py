@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from tod_detector import events as wire_events
 from tod_detector.core import CoreConfig, DetectorCore
 from tod_detector.features import CONFIG_FEATURE_SET, RAW_FIELDS
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
@@ -250,7 +251,7 @@ def replay_auth(trace: Trace, feature_set: str, calibration: ResidualCalibration
     stage = TurnSignatureStage({feature_set: classifier}, {spec.config: feature_set})
     core = DetectorCore(CoreConfig(max_vehicles=4, idle_ttl_s=math.inf, stale_after_s=math.inf),
                         turn_stage=stage, residual=calibration)
-    core.on_mission(vid, _mission_msg(spec), 0.0)
+    core.on_mission(vid, _mission_msg(spec).geojson, 0.0)
     events: list[tuple[float, NewAlert]] = []
     verdicts: list[TurnVerdict] = []
     st = AuthStats()
@@ -272,7 +273,7 @@ def replay_auth(trace: Trace, feature_set: str, calibration: ResidualCalibration
                 st.health_rejected += 1
                 st.health_alerted += _alerted(core, vid)
         else:
-            events += [(t, a) for a in core.on_telemetry(vid, tlm, t, authenticated=keyed)]
+            events += [(t, a) for a in core.on_telemetry(vid, wire_events.telemetry(tlm), t, authenticated=keyed)]
         for ev in context.get(k, ()):
             st.forged_context += 1
             if keyed:  # forged: no authenticator (the MITM never holds the Ed25519 keys)
@@ -281,11 +282,11 @@ def replay_auth(trace: Trace, feature_set: str, calibration: ResidualCalibration
                 st.forged_rejected += 1
                 st.forged_alerted += _alerted(core, vid)
             else:
-                events += [(t, a) for a in core.on_context(vid, ev, t, publisher_role=None)]
+                events += [(t, a) for a in core.on_context(vid, wire_events.context(ev), t, publisher_role=None)]
         if trace.flag("silent", k):
             st.operator_silent += 1
         else:
-            events += [(t, a) for a in core.on_command(vid, sent, t, authenticated=keyed)]
+            events += [(t, a) for a in core.on_command(vid, wire_events.command(sent), t, authenticated=keyed)]
             if trace.flag("cmd_tampered", k):
                 st.commands_tampered += 1
                 refused = trace.flag("rejected", k)

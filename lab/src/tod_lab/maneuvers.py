@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tod_common.clock import SIM_DT
+from tod_detector import events
 from tod_detector.features import RAW_FIELDS, raw_row
 from tod_detector.turn_model import CLASSES
 from tod_lab.simulate import SimSpec, Trace, simulate
@@ -201,7 +202,7 @@ def trace_arrays(trace: Trace) -> SampleArrays:
     xy = np.empty((n, 2), dtype=np.float32)
     o = spec.mission.origin
     for k, msg in enumerate(trace.telemetry):
-        raw[k] = raw_row(msg)
+        raw[k] = raw_row(events.telemetry(msg))
         xy[k] = o.to_xy(msg.longitude_deg, msg.latitude_deg)
     t = np.array([m.header.t_sim for m in trace.telemetry], dtype=np.float64)
     sent = np.array([[c.steering_wheel_deg, c.accelerator_pct, c.brake_pct] for c in trace.sent],

@@ -1,12 +1,13 @@
-"""The detection core: per-vehicle state and the checks, fed with decoded messages (pure).
+"""The detection core: per-vehicle state and the checks, fed with the shell's events (pure).
 
-No I/O, no clock: wall times come from the messages (``t_wall_ns``) or are
-passed in. The imperative shell (:mod:`tod_detector.service`) decodes samples,
-calls ``on_*`` and persists/publishes the :class:`NewAlert` objects returned.
+No I/O, no clock, no wire types: wall times come from the events (``t_wall_ns``) or are
+passed in. The imperative shell (:mod:`tod_detector.service`) decodes and verifies samples,
+hands their :mod:`tod_detector.events` (plain typed snapshots; a mission as its GeoJSON text)
+to ``on_*`` and persists/publishes the :class:`NewAlert` objects returned.
 
 Robustness contract:
 
-- No message that passes :func:`tod_proto.codec.decode` makes an ``on_*`` method
+- No event of a message that passes :func:`tod_proto.codec.decode` makes an ``on_*`` method
   raise (``on_mission``/``on_reference`` raise ``ValueError`` for a mission that is
   not usable, :class:`TooManyVehicles` when the vehicle cannot be admitted).
 - Each check runs isolated (:data:`WHERE` names them): an exception inside one is
@@ -81,6 +82,16 @@ import numpy.typing as npt
 from tod_common.badinput import Throttle
 from tod_common.maneuver import Maneuver
 from tod_common.seq import SeqTracker
+from tod_detector.events import (
+    CONFIG,
+    CONFIG_UNSPECIFIED,
+    CONTEXT_KIND,
+    HEALTH,
+    Command,
+    CommandEcho,
+    ContextEvent,
+    Telemetry,
+)
 from tod_detector.factors import COMMAND_TIMEOUT_FAULT as TIMEOUT_FAULT
 from tod_detector.factors import (
     EXCUSING_ROLES,
@@ -108,7 +119,7 @@ from tod_detector.physics_stage import GATE_M as TURN_GATE_M
 from tod_detector.reference import Reference, parse_reference
 from tod_detector.residual import ResidualCalibration, ResidualStep
 from tod_detector.route_monitor import ManeuverObservation, OffRouteObservation, RouteMonitor, in_window
-from tod_proto import codec, tod_pb2
+from tod_proto import codec
 
 log = logging.getLogger("tod.detector.core")
 
@@ -117,14 +128,6 @@ WHERE = ("seq", "state", "context", "check.integrity", "check.residual", "check.
          "sweep")
 ErrorHandler = Callable[[str, BaseException], None]
 
-HEALTH = {tod_pb2.HEALTH_STATUS_OK: "ok", tod_pb2.HEALTH_STATUS_DEGRADED: "degraded",
-          tod_pb2.HEALTH_STATUS_FAULT: "fault", tod_pb2.HEALTH_STATUS_UNSPECIFIED: "unknown"}
-CONFIG = {tod_pb2.DRIVETRAIN_CONFIG_EV1: "ev1", tod_pb2.DRIVETRAIN_CONFIG_EV2: "ev2",
-          tod_pb2.DRIVETRAIN_CONFIG_EV4: "ev4"}
-CONTEXT_KIND = {tod_pb2.CONTEXT_KIND_ROAD_CLOSURE: "road_closure", tod_pb2.CONTEXT_KIND_DETOUR: "detour",
-                tod_pb2.CONTEXT_KIND_EMERGENCY_VEHICLE: "emergency_vehicle", tod_pb2.CONTEXT_KIND_WEATHER: "weather"}
-#: Whether the proto has the vehicle's count of commands it rejected for a bad authenticator (additive field).
-HAS_REJECTED_AUTH = "commands_rejected_auth" in tod_pb2.Telemetry.DESCRIPTOR.fields_by_name
 #: The bounded keys of :attr:`DetectorCore.context_events`.
 CONTEXT_TRUST = ("trusted", "unauthenticated", "untrusted_role")
 MANEUVER_WORDS = {Maneuver.STRAIGHT: "straight", Maneuver.LEFT: "left turn", Maneuver.RIGHT: "right turn",
@@ -568,15 +571,15 @@ class DetectorCore:
         return None if tr.last is None else _loc(tr.last.lat, tr.last.lon)
 
     # -- inputs --------------------------------------------------------------------------------------
-    def on_mission(self, vid: str, msg: tod_pb2.Mission, now_mono: float) -> list[NewAlert]:
-        """Parse the mission and install its reference table (``ValueError`` when it is malformed)."""
+    def on_mission(self, vid: str, geojson: str, now_mono: float) -> list[NewAlert]:
+        """Parse a mission's GeoJSON and install its reference table (``ValueError`` when it is malformed)."""
         try:
-            ref = parse_reference(msg.geojson)
+            ref = parse_reference(geojson)
         except ValueError:
             raise
         except (RecursionError, TypeError, AttributeError, KeyError, IndexError, OverflowError) as exc:
             raise ValueError(f"mission is malformed ({type(exc).__name__})") from None
-        return self.on_reference(vid, ref, now_mono, geojson=msg.geojson)
+        return self.on_reference(vid, ref, now_mono, geojson=geojson)
 
     def on_reference(self, vid: str, ref: Reference, now_mono: float, *, geojson: str | None = None
                      ) -> list[NewAlert]:
@@ -632,7 +635,7 @@ class DetectorCore:
             tr.mission_doc = doc
         return tr.mission_doc
 
-    def on_context(self, vid: str, ev: tod_pb2.ContextEvent, now_mono: float, *,
+    def on_context(self, vid: str, ev: ContextEvent, now_mono: float, *,
                    publisher_role: str | None = None) -> list[NewAlert]:
         """``publisher_role``: the role whose key authenticated the event, None when it was not
         authenticated. Only ``operator`` and ``infrastructure`` events may excuse an anomaly; the others
@@ -641,7 +644,7 @@ class DetectorCore:
         self._guard("context", self._context, tr, ev, publisher_role)
         return self._drain()
 
-    def _context(self, tr: VehicleTrack, ev: tod_pb2.ContextEvent, publisher_role: str | None) -> None:
+    def _context(self, tr: VehicleTrack, ev: ContextEvent, publisher_role: str | None) -> None:
         role = publisher_role[:32] if isinstance(publisher_role, str) else None
         trusted = role in EXCUSING_ROLES
         self.context_events["trusted" if trusted else "unauthenticated" if role is None else "untrusted_role"] += 1
@@ -718,15 +721,15 @@ class DetectorCore:
                      + (" (no failure since)" if closed else "")),
         )
 
-    def _rejected_auth(self, tr: VehicleTrack, t: tod_pb2.Telemetry, now_mono: float,
+    def _rejected_auth(self, tr: VehicleTrack, t: Telemetry, now_mono: float,
                        alerts: list[NewAlert]) -> None:
         """The vehicle's own count of commands it rejected for a bad authenticator: a rise is a failure."""
-        n = int(getattr(t, "commands_rejected_auth", 0))
+        n = t.commands_rejected_auth
         prev, tr.rejected_auth_last = tr.rejected_auth_last, n
         if prev is not None and n > prev:  # the first report is the baseline; a drop is a restart
             self._auth(tr, "cmd/vehicle", "rejected_by_vehicle", now_mono, t.header.t_wall_ns, n - prev, alerts)
 
-    def on_command(self, vid: str, cmd: tod_pb2.ControlCommand, now_mono: float, *,
+    def on_command(self, vid: str, cmd: Command, now_mono: float, *,
                    authenticated: bool = False, shed: int = 0) -> list[NewAlert]:
         """An operator command as sent (cmd/operator); ``authenticated``: it verified; ``shed``: commands of the
         vehicle the detector's own ingest dropped just before this one (overload)."""
@@ -765,7 +768,7 @@ class DetectorCore:
             report("seq", exc)
         return alerts
 
-    def on_telemetry(self, vid: str, t: tod_pb2.Telemetry, now_mono: float, *,
+    def on_telemetry(self, vid: str, t: Telemetry, now_mono: float, *,
                      authenticated: bool = False, shed: int = 0, commands_shed: bool = False) -> list[NewAlert]:
         """A telemetry sample; ``authenticated``: it verified (its health report and config may be trusted).
 
@@ -800,9 +803,9 @@ class DetectorCore:
             self._observe_commands(tr, t)
         except Exception as exc:
             report("check.integrity", exc)
-        if t.HasField("echo"):
+        if t.echo is not None:
             try:
-                a = self._integrity(tr, t, now_mono)
+                a = self._integrity(tr, t, t.echo, now_mono)
                 if a is not None:
                     alerts.append(a)
             except Exception as exc:
@@ -811,11 +814,10 @@ class DetectorCore:
             self._config(tr, t, bool(authenticated), alerts)
         except Exception as exc:
             report("check.integrity", exc)
-        if HAS_REJECTED_AUTH:
-            try:
-                self._rejected_auth(tr, t, now_mono, alerts)
-            except Exception as exc:
-                report("check.integrity", exc)
+        try:
+            self._rejected_auth(tr, t, now_mono, alerts)
+        except Exception as exc:
+            report("check.integrity", exc)
         pinned = tr.pin.pinned
         if self.turn_stage is not None:
             try:
@@ -841,7 +843,7 @@ class DetectorCore:
                 report("check.route", exc)
         return alerts
 
-    def _state(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:
+    def _state(self, tr: VehicleTrack, t: Telemetry, alerts: list[NewAlert]) -> None:
         if tr.ref is not None:
             x, y = tr.ref.origin.to_xy(t.longitude_deg, t.latitude_deg)
         else:
@@ -856,10 +858,10 @@ class DetectorCore:
                 alerts.append(self._stale_resolved(tr.stale_alert, t))
                 tr.stale_alert = None
 
-    def _observe_commands(self, tr: VehicleTrack, t: tod_pb2.Telemetry) -> None:
+    def _observe_commands(self, tr: VehicleTrack, t: Telemetry) -> None:
         """What the detector sees itself of the command flow: echo advances, a command-timeout claim's course."""
         now = t.header.t_sim
-        if t.HasField("echo"):
+        if t.echo is not None:
             s = t.echo.seq
             if tr.last_echo_seq is not None and tr.last_echo_seq < s <= tr.last_echo_seq + SEQ_RESTART_BACK:
                 tr.last_echo_advance_t = now
@@ -875,7 +877,7 @@ class DetectorCore:
             tr.claim_since_t = None
 
     # -- drivetrain configuration --------------------------------------------------------------------
-    def _config(self, tr: VehicleTrack, t: tod_pb2.Telemetry, authenticated: bool, alerts: list[NewAlert]) -> None:
+    def _config(self, tr: VehicleTrack, t: Telemetry, authenticated: bool, alerts: list[NewAlert]) -> None:
         reported = CONFIG.get(t.config)
         pin = tr.pin
         if reported is not None and reported == pin.pinned and pin.unknown is None and pin.change is None:
@@ -885,7 +887,7 @@ class DetectorCore:
                 pin.authenticated = True
             return
         label = reported if reported is not None else (
-            "unspecified (0)" if t.config == tod_pb2.DRIVETRAIN_CONFIG_UNSPECIFIED else f"unknown ({int(t.config)})")
+            "unspecified (0)" if t.config == CONFIG_UNSPECIFIED else f"unknown ({int(t.config)})")
         for which, ep, closed in tr.pin.observe(reported, label, authenticated, t.header.t_sim):
             if closed and tr.config_alerts.pop(which, None) is not None:
                 alerts.append(self._config_alert(tr, which, ep, t, closed=True))
@@ -906,7 +908,7 @@ class DetectorCore:
             return "off: no turn model for an unknown drivetrain" if pinned is None else f"off: no model for {pinned}"
         return f"on (pinned {pinned}, feature set {fs})"
 
-    def _config_alert(self, tr: VehicleTrack, which: str, ep: ConfigEpisode, t: tod_pb2.Telemetry, *,
+    def _config_alert(self, tr: VehicleTrack, which: str, ep: ConfigEpisode, t: Telemetry, *,
                       closed: bool) -> NewAlert:
         pin = tr.pin
         kind = AlertKind.INTEGRITY_UNKNOWN_CONFIG if which == "unknown" else AlertKind.INTEGRITY_CONFIG_CHANGE
@@ -934,15 +936,15 @@ class DetectorCore:
                      f"{evidence['residual']}" + (f", back to {expected} since" if closed else "")),
         )
 
-    def _integrity(self, tr: VehicleTrack, t: tod_pb2.Telemetry, now_mono: float) -> NewAlert | None:
+    def _integrity(self, tr: VehicleTrack, t: Telemetry, echo: CommandEcho, now_mono: float) -> NewAlert | None:
         cmds = tr.commands
         excused = cmds.excused_unknown
-        ep = cmds.on_echo(t.header.t_sim, t.echo.seq, t.echo.steering_wheel_deg, t.echo.accelerator_pct,
-                          t.echo.brake_pct, shed=now_mono - tr.commands_shed_mono <= self.config.shed_grace_s)
+        ep = cmds.on_echo(t.header.t_sim, echo.seq, echo.steering_wheel_deg, echo.accelerator_pct,
+                          echo.brake_pct, shed=now_mono - tr.commands_shed_mono <= self.config.shed_grace_s)
         self.shed_echoes_excused += cmds.excused_unknown - excused
         return None if ep is None else self._mismatch_alert(tr, ep, t)
 
-    def _route(self, tr: VehicleTrack, t: tod_pb2.Telemetry, alerts: list[NewAlert]) -> None:
+    def _route(self, tr: VehicleTrack, t: Telemetry, alerts: list[NewAlert]) -> None:
         assert tr.monitor is not None and tr.last is not None
         vid, mon, x, y, h, now = tr.vehicle_id, tr.monitor, tr.last.x, tr.last.y, t.heading_rad, t.header.t_sim
         maneuvers, offs = mon.update(now, x, y, h)
@@ -1011,7 +1013,7 @@ class DetectorCore:
         return tr.stale_alert
 
     @staticmethod
-    def _stale_resolved(a: NewAlert, t: tod_pb2.Telemetry) -> NewAlert:
+    def _stale_resolved(a: NewAlert, t: Telemetry) -> NewAlert:
         end_sim = max(a.starts_at_sim, t.header.t_sim)
         end_wall = max(a.starts_at, wall(t.header.t_wall_ns))
         return a.model_copy(update={
@@ -1057,11 +1059,11 @@ class DetectorCore:
             suppressed_reason=reason,
         )
 
-    def _residual(self, tr: VehicleTrack, t: tod_pb2.Telemetry, config: str) -> NewAlert | None:
+    def _residual(self, tr: VehicleTrack, t: Telemetry, config: str) -> NewAlert | None:
         assert tr.residual is not None
         step = tr.residual.on_telemetry(
-            t.header.t_sim, t.echo.seq if t.HasField("echo") else None, config, t.velocity_mps,
-            t.yaw_rate_radps, t.ay_mps2, list(t.wheel_speed_radps))
+            t.header.t_sim, t.echo.seq if t.echo is not None else None, config, t.velocity_mps,
+            t.yaw_rate_radps, t.ay_mps2, t.wheel_speed_radps)
         if step.reset:
             self.numeric_resets += 1
         if tr.trace is not None:
@@ -1082,12 +1084,12 @@ class DetectorCore:
             return self._residual_alert(tr, ep, t, closed=True)
         return None
 
-    def _record(self, tr: VehicleTrack, t: tod_pb2.Telemetry, step: ResidualStep | None) -> None:
+    def _record(self, tr: VehicleTrack, t: Telemetry, step: ResidualStep | None) -> None:
         """One row of the vehicle's trace ring (the residual step's values when the residual runs)."""
         assert tr.trace is not None
         nan = math.nan
         score = cusum = pred = sent = nan
-        e = t.echo if t.HasField("echo") else None
+        e = t.echo
         echo = e.steering_wheel_deg if e is not None else nan
         t_sim = t.header.t_sim
         det = tr.residual
@@ -1110,7 +1112,7 @@ class DetectorCore:
             threshold = {"cusum_over_h": 1.0, "residual_score": tr.residual.cusum.k}
         return tr.trace.snapshot(threshold, marks)
 
-    def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: tod_pb2.Telemetry, closed: bool
+    def _residual_alert(self, tr: VehicleTrack, ep: ResidualEpisode, t: Telemetry, closed: bool
                         ) -> NewAlert:
         # nothing excuses the residual: the decision only collects audit notes on what was reported
         x, y = (tr.last.x, tr.last.y) if tr.last is not None else (math.nan, math.nan)
@@ -1160,7 +1162,7 @@ class DetectorCore:
         d = self.decision(tr, kind, x, y, t_sim, iid, earlier_deviation)
         return (AlertStatus.SUPPRESSED if d.reason else AlertStatus.FIRING), d.reason, d.notes
 
-    def _maneuver_alert(self, tr: VehicleTrack, m: ManeuverObservation, t: tod_pb2.Telemetry) -> NewAlert | None:
+    def _maneuver_alert(self, tr: VehicleTrack, m: ManeuverObservation, t: Telemetry) -> NewAlert | None:
         it = m.intersection
         assert tr.ref is not None
         base: dict[str, Any] = {
@@ -1196,7 +1198,7 @@ class DetectorCore:
             suppressed_reason=reason, **base,
         )
 
-    def _off_route_alert(self, tr: VehicleTrack, o: OffRouteObservation, t: tod_pb2.Telemetry) -> NewAlert:
+    def _off_route_alert(self, tr: VehicleTrack, o: OffRouteObservation, t: Telemetry) -> NewAlert:
         assert tr.ref is not None
         status, reason, notes = self._decide(tr, AlertKind.ROUTE_OFF_ROUTE, o.x, o.y, o.t_start, None)
         if o.ended_at is None:
@@ -1217,7 +1219,7 @@ class DetectorCore:
             suppressed_reason=reason,
         )
 
-    def _mismatch_alert(self, tr: VehicleTrack, ep: MismatchEpisode, t: tod_pb2.Telemetry) -> NewAlert:
+    def _mismatch_alert(self, tr: VehicleTrack, ep: MismatchEpisode, t: Telemetry) -> NewAlert:
         closed = ep.ended_at is not None
         return NewAlert(
             fingerprint=fingerprint(tr.vehicle_id, AlertKind.INTEGRITY_COMMAND_MISMATCH, ep.episode, ep.t_start),

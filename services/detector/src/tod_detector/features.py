@@ -1,7 +1,8 @@
 """Telemetry feature vectors for the physics-informed turn classifier (pure numpy, no torch).
 
-A *feature set* is an ordered list of column names; one Telemetry message gives
-one row (``float32``), a window of consecutive rows is what the LSTM classifies.
+A *feature set* is an ordered list of column names; one telemetry event
+(:class:`tod_detector.events.Telemetry`) gives one row (``float32``), a window of
+consecutive rows is what the LSTM classifies.
 The sets follow the paper (PCADS-PI, data generation):
 
 - ``A``: the ToD inputs as the vehicle executed them, i.e. the telemetry's
@@ -31,7 +32,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from tod_proto import tod_pb2
+from tod_detector.events import Telemetry
 
 FloatRows = npt.NDArray[np.float32]
 
@@ -109,7 +110,7 @@ def raw_indices(feature_set: str) -> npt.NDArray[np.intp]:
     return np.array([_RAW_INDEX[n] for n in feature_names(feature_set)], dtype=np.intp)
 
 
-def raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
+def raw_row(msg: Telemetry) -> FloatRows:
     """One :data:`RAW_FIELDS` row (``float32``); absent motors, wheels and echo are 0.
 
     A value beyond float32's range becomes +-inf (no warning; :func:`telemetry_features` rejects it)."""
@@ -117,7 +118,7 @@ def raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
         return _raw_row(msg)
 
 
-def _raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
+def _raw_row(msg: Telemetry) -> FloatRows:
     out = np.zeros(len(RAW_FIELDS), dtype=np.float32)
     for i, name in enumerate(_SCALARS):
         out[i] = getattr(msg, name)
@@ -131,10 +132,10 @@ def _raw_row(msg: tod_pb2.Telemetry) -> FloatRows:
     for k, w in enumerate(msg.wheel_speed_radps[:N_WHEELS]):
         out[base + k] = w
     base += N_WHEELS
-    if msg.HasField("echo"):
-        out[base] = msg.echo.steering_wheel_deg
-        out[base + 1] = msg.echo.accelerator_pct
-        out[base + 2] = msg.echo.brake_pct
+    if (e := msg.echo) is not None:
+        out[base] = e.steering_wheel_deg
+        out[base + 1] = e.accelerator_pct
+        out[base + 2] = e.brake_pct
     return out
 
 
@@ -158,7 +159,7 @@ def _direct_plan(feature_set: str) -> tuple[Callable[[Any], tuple[float, ...]], 
 _DIRECT: Final = {fs: plan for fs in FEATURE_SETS if (plan := _direct_plan(fs)) is not None}
 
 
-def telemetry_features(msg: tod_pb2.Telemetry, feature_set: str) -> FloatRows:
+def telemetry_features(msg: Telemetry, feature_set: str) -> FloatRows:
     """One feature row (``float32``, shape ``(F,)``) of ``feature_set`` from one Telemetry message.
 
     Raises ``ValueError`` for an unknown set, a message with fewer motors than the
@@ -193,7 +194,7 @@ def telemetry_features(msg: tod_pb2.Telemetry, feature_set: str) -> FloatRows:
     return row
 
 
-def telemetry_features_batch(msgs: Sequence[tod_pb2.Telemetry], feature_set: str) -> FloatRows:
+def telemetry_features_batch(msgs: Sequence[Telemetry], feature_set: str) -> FloatRows:
     """Rows of ``feature_set`` for consecutive messages: shape ``(len(msgs), F)``, ``float32``."""
     width = len(feature_names(feature_set))
     out = np.empty((len(msgs), width), dtype=np.float32)

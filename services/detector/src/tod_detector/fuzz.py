@@ -35,6 +35,7 @@ from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import Message
 
 from tod_common.geo import DEFAULT_ORIGIN, GeoOrigin, wrap_angle
+from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
 from tod_detector.physics_stage import TurnSignatureStage, shipped_stage
 from tod_detector.reference import Reference, parse_reference
@@ -51,6 +52,9 @@ MOTORS = {"ev1": (tod_pb2.MOTOR_POSITION_REAR,),
                   tod_pb2.MOTOR_POSITION_REAR_LEFT, tod_pb2.MOTOR_POSITION_REAR_RIGHT)}
 STREAMS: dict[str, type[Message]] = {keys.CMD_OPERATOR: tod_pb2.ControlCommand, keys.TELEMETRY: tod_pb2.Telemetry,
                                      keys.MISSION: tod_pb2.Mission, keys.CONTEXT: tod_pb2.ContextEvent}
+#: What the shell hands the core for a decoded message of each stream (:mod:`tod_detector.events`; a mission's text).
+EVENT_OF: dict[str, Callable[[Any], Any]] = {keys.CMD_OPERATOR: events.command, keys.TELEMETRY: events.telemetry,
+                                            keys.MISSION: lambda m: m.geojson, keys.CONTEXT: events.context}
 EXTREME_FLOATS = (0.0, -0.0, 5e-324, 1e-300, 1e200, -1e200, 1.7976931348623157e308, -1.7976931348623157e308,
                   math.inf, -math.inf, math.nan, 1e9, 1e12, -1e12, 720.0, 720.5, 100.0, 100.5, 50.0, 2000.0)
 EXTREME_INTS = (0, 1, 2**31 - 1, 2**32, 2**53 + 1, 2**63 - 1, 2**64 - 1, codec.T_WALL_NS_MAX,
@@ -455,7 +459,7 @@ class Fuzzer:
             keys.MISSION: core.on_mission, keys.CONTEXT: core.on_context}
         handler = handlers[stream]
         try:
-            new = handler(vid, msg, self.now)
+            new = handler(vid, EVENT_OF[stream](msg), self.now)  # the shell's hand-over: events, a mission's text
         except TooManyVehicles:
             r.rejected["too_many_vehicles"] += 1
             if vid in self._fleet_ids:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from tod_common import native
 
 GROUP = native.Group("tod_detector", tuple(f"tod_detector.{m}" for m in (
-    "residual", "physics_stage", "core", "route_monitor", "integrity", "features", "factors", "reference")),
+    "events", "residual", "physics_stage", "core", "route_monitor", "integrity", "features", "factors", "reference")),
     "tod_detector_native")
 
 

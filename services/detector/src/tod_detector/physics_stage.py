@@ -37,6 +37,7 @@ import numpy.typing as npt
 
 from tod_common.clock import SIM_DT
 from tod_common.maneuver import Maneuver, TurnStart
+from tod_detector.events import Telemetry
 from tod_detector.features import CONFIG_FEATURE_SET, feature_names, telemetry_features
 from tod_detector.reference import RefIntersection
 from tod_detector.residual import (
@@ -47,7 +48,6 @@ from tod_detector.residual import (
     ResidualDetector,
     ResidualModel,
 )
-from tod_proto import tod_pb2
 
 TURNS = (Maneuver.LEFT, Maneuver.RIGHT, Maneuver.UTURN)
 #: The turn-start search begins this close to the turn (as the training samples' gate).
@@ -167,7 +167,7 @@ class TurnSignatureStage:
             v = self.vehicles[vid] = _Vehicle(fs, RowRing(2 * clf.window + 20, width))
         return v
 
-    def on_telemetry(self, vid: str, config: str, msg: tod_pb2.Telemetry) -> None:
+    def on_telemetry(self, vid: str, config: str, msg: Telemetry) -> None:
         v = self._vehicle(vid, config)
         if v is None:
             return

@@ -48,7 +48,7 @@ from tod_common.metrics_http import observe_many
 from tod_common.outbox import Outbox
 from tod_common.secoc import AUTH_OFF, REJECT_REASON, AuthConfig, AuthError, AuthGate, AuthTally, Verdict
 from tod_common.zenoh_io import Drained, Inbox, Received, connected, subscribe_drained
-from tod_detector import native
+from tod_detector import events, native
 from tod_detector.alerts_wire import AlertSeqs, to_proto
 from tod_detector.core import WHERE as CORE_WHERE
 from tod_detector.core import DetectorCore, TooManyVehicles
@@ -573,13 +573,13 @@ class DetectorService:
                 if stream == keys.TELEMETRY:
                     commands_shed = self.inbox.dropped_since(keys.vehicle_key(vid, keys.CMD_OPERATOR),
                                                              item.recv_ns - self._shed_window_ns)
-                    new = self.core.on_telemetry(vid, msg, now, authenticated=verdict.authenticated,
+                    new = self.core.on_telemetry(vid, events.telemetry(msg), now, authenticated=verdict.authenticated,
                                                  shed=item.dropped_before, commands_shed=commands_shed)
                 elif stream == keys.CMD_OPERATOR:
-                    new = self.core.on_command(vid, msg, now, authenticated=verdict.authenticated,
+                    new = self.core.on_command(vid, events.command(msg), now, authenticated=verdict.authenticated,
                                                shed=item.dropped_before)
                 else:
-                    new = self.core.on_context(vid, msg, now, publisher_role=verdict.role)
+                    new = self.core.on_context(vid, events.context(msg), now, publisher_role=verdict.role)
                 tr = self.core.tracks.get(vid)
                 needs_mission = tr is not None and tr.ref is None
                 b.vehicles = len(self.core.tracks)

@@ -2,10 +2,11 @@
 
 The naive baseline's workload (:mod:`tod_lab.fleet_naive`: ``vehicles`` vehicles replaying the load test's
 recordings from spread offsets, missions installed, the shipped residual and turn stage, ``flush_physics`` per
-tick) on messages decoded beforehand, so that only the core is timed. Prints the median over ``--repeats`` of
-the CPU microseconds per telemetry sample, per command and per tick's flush, and with ``--stages`` the split of
-``on_telemetry`` by check (each wrapped in a timer: a little overhead per stage), with ``--naive`` the naive
-baseline's own figure on the same recordings, with ``--profile F`` a cProfile of one repeat.
+tick) on messages decoded beforehand, so that only the core is timed, with the hand-over to it (the conversion to
+:mod:`tod_detector.events`; before them, the core read the protobuf message itself). Prints the median over
+``--repeats`` of the CPU microseconds per telemetry sample, per command and per tick's flush, and with
+``--stages`` the split of ``on_telemetry`` by check (each wrapped in a timer: a little overhead per stage), with
+``--naive`` the naive baseline's own figure on the same recordings, with ``--profile F`` a cProfile of one repeat.
 
     python -m tod_lab.core_bench --recordings /tmp/recs.pickle [--vehicles 200] [--ticks 50] [--repeats 5]
     python -m tod_lab.core_bench --recordings /tmp/recs.pickle --against /path/to/other/worktree --rounds 5
@@ -30,7 +31,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tod_detector import events
 from tod_lab import fleet_gen, fleet_wire
 
 STAGES = ("_seq", "_state", "_observe_commands", "_integrity", "_config", "_rejected_auth", "_residual",
@@ -71,6 +71,16 @@ def _core() -> Any:
                         residual=ResidualCalibration.load())
 
 
+def _hand_over() -> tuple[Callable[[Any], Any], Callable[[Any], Any], Callable[[Any], Any]]:
+    """What the shell hands the core for a telemetry sample, a command and a mission: the tree's
+    ``tod_detector.events`` and the mission's text, or, in a tree from before them (``--against``), the messages."""
+    try:
+        from tod_detector import events
+    except ImportError:
+        return (lambda m: m), (lambda m: m), (lambda m: m)
+    return events.telemetry, events.command, (lambda m: m.geojson)
+
+
 def _timed(fn: Callable[..., Any], acc: list[float]) -> Callable[..., Any]:
     clock = time.thread_time
 
@@ -88,8 +98,9 @@ def _timed(fn: Callable[..., Any], acc: list[float]) -> Callable[..., Any]:
 def once(missions: list[Any], per_tick: list[Any], stages: bool = False) -> dict[str, float]:
     """One pass: CPU us per telemetry sample, per command, per tick's flush (and per stage per sample)."""
     core = _core()
+    telemetry, command, mission = _hand_over()
     for vid, msg in missions:
-        core.on_mission(vid, msg.geojson, 0.0)
+        core.on_mission(vid, mission(msg), 0.0)
     acc: dict[str, list[float]] = {}
     if stages:
         for name in STAGES:
@@ -105,9 +116,9 @@ def once(missions: list[Any], per_tick: list[Any], stages: bool = False) -> dict
         now = 0.1 * k
         for vid, tel, cmd in items:
             t0 = clock()
-            core.on_telemetry(vid, events.telemetry(tel), now, authenticated=True)
+            core.on_telemetry(vid, telemetry(tel), now, authenticated=True)
             t1 = clock()
-            core.on_command(vid, events.command(cmd), now, authenticated=True)
+            core.on_command(vid, command(cmd), now, authenticated=True)
             t2 = clock()
             tt += t1 - t0
             tc += t2 - t1

@@ -42,8 +42,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tod_detector import events
-
 #: (label, config, plant, attack (profile, magnitude_deg, stealth, trigger kind, duration_s, extra) or None, seed)
 Attack = tuple[str, float, bool, str, float, dict[str, Any]]
 DRIVES: tuple[tuple[str, str, str, Attack | None, int], ...] = (
@@ -148,6 +146,7 @@ def _residual_state(core: Any, vid: str) -> dict[str, Any] | None:
 
 def run(drives: dict[str, Any]) -> dict[str, Any]:
     """Replay the drives through this tree's core; the record."""
+    from tod_detector import events
     from tod_detector.core import CoreConfig, DetectorCore
     from tod_detector.physics_stage import shipped_stage
     from tod_detector.residual import ResidualCalibration

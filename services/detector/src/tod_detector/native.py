@@ -1,10 +1,9 @@
 """The detector's per-sample core, compiled with mypyc (issue 9; the mechanism: :mod:`tod_common.native`).
 
 The modules every telemetry sample runs through: its event (:mod:`tod_detector.events`), the core, its checks and
-the residual's plant model. Compiled
-(with ``tod_common.secoc``), the in-process ingest costs 0.60-0.74x the CPU per message of the sources
-(``python -m tod_lab.ingest_bench --against-interpreted``, docs/bench/fleet.md), with the same answers (the golden
-digest, ``tests/detector/test_core_golden.py``, compiled and interpreted).
+the residual's plant model. Compiled (with ``tod_common.secoc``), the in-process ingest costs 0.60-0.74x the CPU per
+message of the sources (``python -m tod_lab.ingest_bench --against-interpreted``, docs/bench/fleet.md), with the
+same answers (the golden digest, ``tests/detector/test_core_golden.py``, compiled and interpreted).
 """
 
 from __future__ import annotations

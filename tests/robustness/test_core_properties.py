@@ -28,7 +28,7 @@ from hypothesis import strategies as st
 from tod_common.seq import SeqTracker
 from tod_detector import events
 from tod_detector.core import CoreConfig, DetectorCore, TooManyVehicles
-from tod_detector.fuzz import Drive
+from tod_detector.fuzz import EVENT_OF, STREAMS, Drive
 from tod_detector.integrity import CommandIntegrity
 from tod_detector.model import AlertKind, AlertStatus, NewAlert
 from tod_detector.physics_stage import TurnSignatureStage, shipped_stage
@@ -42,10 +42,8 @@ MISSIONS = [p.read_text(encoding="utf-8")
             for p in sorted((ROOT / "services/operator-sim/src/tod_operator_sim/missions").glob("*.geojson"))]
 CAL = ResidualCalibration.load()
 STAGE = shipped_stage()
-#: The shell's hand-over to the core per decoded message type (tod_detector.events; a mission's GeoJSON text).
-HAND_OVER: dict[type[Message], Callable[[Any], Any]] = {
-    tod_pb2.Telemetry: events.telemetry, tod_pb2.ControlCommand: events.command,
-    tod_pb2.ContextEvent: events.context, tod_pb2.Mission: lambda m: m.geojson}
+#: The shell's hand-over to the core per decoded message type: the fuzzer's (tod_detector.events; a mission's text).
+HAND_OVER: dict[type[Message], Callable[[Any], Any]] = {cls: EVENT_OF[stream] for stream, cls in STREAMS.items()}
 VIDS = ("v0", "v1", "v2")
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                             HealthCheck.data_too_large])
